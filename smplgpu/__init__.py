@@ -1,0 +1,11 @@
+"""smplgpu: batch skinning of SMPL-family body models on GPUs and CPUs."""
+from . import reference
+from .engine import Engine
+from .loaders import load_model
+from .model import BodyModel
+from .reference import ForwardOutput
+from .synthetic import synthetic_model, write_published_pkl
+
+__version__ = "0.1.0"
+__all__ = ["Engine", "BodyModel", "ForwardOutput", "load_model", "synthetic_model",
+           "write_published_pkl", "reference", "__version__"]

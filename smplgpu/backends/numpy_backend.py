@@ -1,0 +1,31 @@
+"""The float64 NumPy reference as a backend (for checking; float32 outputs)."""
+import numpy as np
+
+from .. import reference
+
+
+class NumpyBackend:
+    name = "numpy"
+
+    def __init__(self, model, device=None):
+        if device not in (None, "cpu"):
+            raise ValueError(f"device for the numpy backend must be None or 'cpu', got {device!r}")
+        self.model, self.device = model, "cpu"
+
+    def forward(self, inputs):
+        out = reference.forward(self.model, inputs.pose, inputs.betas, inputs.trans)
+        for key in ("vertices", "joints", "transforms"):
+            setattr(out, key, getattr(out, key).astype(np.float32))
+        return out
+
+    def to_numpy(self, array):
+        return np.asarray(array)
+
+    def is_finite(self, array):
+        return bool(np.all(np.isfinite(array)))
+
+    def wrap_output(self, array, kind):
+        if kind == "torch":
+            import torch
+            return torch.from_numpy(array)
+        return array

@@ -1,0 +1,147 @@
+"""Warp backend: model data uploaded once per device, buffers reused across calls."""
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..kernels import warp_lbs
+from ..reference import ForwardOutput
+
+
+@wp.kernel
+def _count_nonfinite(x: wp.array(dtype=float), count: wp.array(dtype=int)):
+    # thread per element
+    i = wp.tid()
+    if not wp.isfinite(x[i]):
+        wp.atomic_add(count, 0, 1)
+
+
+class WarpBackend:
+    name = "warp"
+
+    def __init__(self, model, device=None):
+        wp.init()
+        if device is None:
+            device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+        try:
+            self._device = wp.get_device(device)
+        except Exception as e:  # Warp raises RuntimeError/ValueError for unknown devices
+            available = [d.alias for d in wp.get_devices()]
+            raise ValueError(f"device {device!r} is not available to Warp ({e}); "
+                             f"available: {available}") from None
+        self.device = self._device.alias
+        self.model = model
+        up = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)  # noqa: E731
+        self.v_template = up(model.v_template, wp.vec3)
+        # blend shapes component-major (S×N, P×N) so neighbouring threads read neighbours
+        self.shapedirs = up(model.shapedirs.transpose(2, 0, 1), wp.vec3)
+        self.posedirs = up(model.posedirs.transpose(2, 0, 1), wp.vec3)
+        self.J_template = up(model.J_template, wp.vec3)
+        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
+        self.parents = up(model.parents, int)
+        self.skin_joints = up(model.skin_joints, int)
+        self.skin_weights = up(model.skin_weights, float)
+        self._buffers = {}
+        self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
+        self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
+        self._zero_trans = {}
+
+    # -- inputs ---------------------------------------------------------------------
+
+    def _buffer(self, name, shape, dtype):
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != shape:
+            buf = wp.empty(shape, dtype=dtype, device=self._device)
+            self._buffers[name] = buf
+        return buf
+
+    def _device_array(self, name, x, shape, dtype):
+        """`x` as a Warp array of `dtype` and `shape` on this device: NumPy is copied
+        into a reused buffer; Warp, torch and DLPack arrays are viewed without copies
+        when float32, contiguous and on this device."""
+        if isinstance(x, np.ndarray):
+            buf = self._buffer(name, shape, dtype)
+            buf.assign(np.ascontiguousarray(x, dtype=np.float32).reshape(_scalar_shape(buf)))
+            return buf
+        arr = self._as_warp(name, x)
+        if arr.device != self._device:
+            raise ValueError(f"{name} is on {arr.device} but the engine runs on {self.device}")
+        if arr.dtype != wp.float32 or not arr.is_contiguous:
+            # rare path (float64 or strided Warp arrays): one conversion through the host
+            arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
+        return _view(arr, shape, dtype)
+
+    @staticmethod
+    def _as_warp(name, x):
+        if isinstance(x, wp.array):
+            return x
+        if type(x).__module__.split(".")[0] == "torch":
+            return wp.from_torch(x.float().contiguous())
+        try:
+            return wp.from_dlpack(x)
+        except Exception as e:
+            raise TypeError(f"{name}: cannot view a {type(x).__name__} as a Warp array ({e})") from None
+
+    # -- the two kernels ------------------------------------------------------------
+
+    def forward(self, inputs):
+        m, b, k = self.model, inputs.batch, self.model.n_joints
+        if inputs.pose_is_matrix:
+            rot, aa = self._device_array("pose", inputs.pose, (b, k), wp.mat33), self._empty_aa
+        else:
+            rot, aa = self._empty_rot, self._device_array("pose", inputs.pose, (b, k), wp.vec3)
+        if inputs.betas is None:
+            betas = self._buffer("no_betas", (1, 0), float)
+        else:
+            n = inputs.betas.shape[-1]
+            betas = self._device_array("betas", inputs.betas, (1 if inputs.shared_betas else b, n), float)
+        if inputs.trans is None:
+            trans = self._zero_trans.get(b)
+            if trans is None:
+                trans = self._zero_trans[b] = wp.zeros(b, dtype=wp.vec3, device=self._device)
+        else:
+            trans = self._device_array("trans", inputs.trans, (b,), wp.vec3)
+        numpy_out = inputs.kind == "numpy"
+        alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
+        transforms = alloc("transforms", (b, k), warp_lbs.mat34)
+        joints = alloc("joints", (b, k), wp.vec3)
+        vertices = alloc("vertices", (b, m.n_verts), wp.vec3)
+        pose_feature = self._buffer("pose_feature", (b, m.n_pose_features), float)
+        shared = int(inputs.shared_betas)
+        wp.launch(warp_lbs.forward_kinematics, dim=b, device=self._device, inputs=[
+            rot, aa, int(inputs.pose_is_matrix), betas, shared, trans, self.J_template,
+            self.J_shapedirs, self.parents, transforms, joints, pose_feature])
+        wp.launch(warp_lbs.skin_vertices, dim=(b, m.n_verts), device=self._device, inputs=[
+            self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
+            betas, shared, pose_feature, transforms, trans, vertices])
+        return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
+
+    # -- outputs --------------------------------------------------------------------
+
+    def to_numpy(self, array):
+        return np.array(array.numpy(), copy=True)  # a CPU array's numpy() is a view
+
+    def is_finite(self, array):
+        arr = self._as_warp("input", array)
+        flat = _view(arr, (arr.size,), float) if arr.dtype == wp.float32 else \
+            wp.array(arr.numpy().astype(np.float32).ravel(), device=arr.device)
+        count = wp.zeros(1, dtype=int, device=flat.device)
+        wp.launch(_count_nonfinite, dim=flat.size, inputs=[flat, count], device=flat.device)
+        return int(count.numpy()[0]) == 0
+
+    def wrap_output(self, array, kind):
+        """Outputs as scalar float32 Warp arrays (B×N×3 etc.), or torch tensors."""
+        flat = _view(array, _scalar_shape(array), float)
+        return wp.to_torch(flat) if kind == "torch" else flat
+
+
+def _scalar_shape(arr):
+    return tuple(arr.shape) + tuple(getattr(arr.dtype, "_shape_", ()))
+
+
+def _view(arr, shape, dtype):
+    """A view of contiguous float32 memory as `shape` of `dtype` (no copy); the view
+    keeps `arr` alive because it borrows its memory."""
+    view = wp.array(ptr=arr.ptr, shape=shape, dtype=dtype, device=arr.device)
+    view._owner = arr
+    return view

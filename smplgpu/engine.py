@@ -1,0 +1,75 @@
+"""Engine: the public entry point that checks inputs and runs a backend."""
+from __future__ import annotations
+
+from .backends import auto_choice, backend_class
+from .inputs import check_forward_inputs
+from .loaders import load_model
+from .reference import ForwardOutput
+
+
+class Engine:
+    """Posed meshes for batches of bodies on one backend and device.
+
+    backend: "auto" (Warp on CUDA, else OpenCL, else Warp CPU, else NumPy), "warp",
+             "opencl" or "numpy".
+    device:  Warp: "cuda:N" or "cpu"; OpenCL: "opencl:P:D" (platform, device index);
+             None picks the backend's default.
+    Model data is uploaded once, at construction.
+    """
+
+    def __init__(self, model, backend: str = "auto", device: str | None = None):
+        self.model = load_model(model)
+        if not isinstance(backend, str):
+            raise TypeError(f"backend must be a string, got {type(backend).__name__}")
+        if backend == "auto":
+            errors = []
+            for name, dev in auto_choice() if device is None else []:
+                try:
+                    self._backend = backend_class(name)(self.model, dev)
+                    break
+                except (ImportError, RuntimeError, ValueError) as e:
+                    errors.append(f"{name}: {e}")
+            else:
+                if device is not None:
+                    raise ValueError("device must be None with backend='auto'; name the "
+                                     f"backend to choose a device, got device={device!r}")
+                raise RuntimeError("no backend could start: " + "; ".join(errors))
+        else:
+            self._backend = backend_class(backend)(self.model, device)
+
+    @property
+    def backend(self) -> str:
+        return self._backend.name
+
+    @property
+    def device(self) -> str:
+        return self._backend.device
+
+    def forward(self, pose, betas=None, trans=None) -> ForwardOutput:
+        """Pose a batch of B bodies.
+
+        pose:  B×3K axis-angle (radians) or B×K×3×3 rotation matrices
+        betas: B×n per body or n shared by all, n <= model.n_betas; missing
+               components (and None) mean zeros
+        trans: B×3 root translation in metres, or None
+        All inputs come from one array library: NumPy (outputs are NumPy), torch
+        (outputs are torch on the same device) or the backend's own device arrays
+        (Warp, PyOpenCL; outputs are the same kind, without host copies).
+        Returns vertices B×N×3, joints B×K×3 (translated), transforms B×K×3×4
+        (skinning transforms [R | t] with the rest pose removed, before `trans`),
+        all float32.
+        """
+        inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
+        if inputs.kind not in ("numpy", "torch"):
+            for name in ("pose", "betas", "trans"):
+                array = getattr(inputs, name)
+                if array is not None and not self._backend.is_finite(array):
+                    raise ValueError(f"{name} holds NaN or Inf")
+        out = self._backend.forward(inputs)
+        convert = self._backend.to_numpy if inputs.kind == "numpy" else \
+            lambda a: self._backend.wrap_output(a, inputs.kind)
+        return ForwardOutput(vertices=convert(out.vertices), joints=convert(out.joints),
+                             transforms=convert(out.transforms))
+
+    def __repr__(self):
+        return f"Engine({self.model!r}, backend={self.backend!r}, device={self.device!r})"

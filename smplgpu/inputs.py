@@ -1,0 +1,103 @@
+"""Checking `forward` inputs at the public entry point, whatever array library they
+come from (NumPy, Warp, PyOpenCL, torch, or anything with DLPack / CUDA array interface)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def array_kind(x) -> str:
+    """'numpy', 'torch', 'warp', 'opencl' or 'dlpack' for a device array of another library."""
+    if isinstance(x, np.ndarray):
+        return "numpy"
+    module = type(x).__module__.split(".")[0]
+    if module in ("torch", "warp"):
+        return module
+    if module == "pyopencl":
+        return "opencl"
+    if hasattr(x, "__dlpack__") or hasattr(x, "__cuda_array_interface__"):
+        return "dlpack"
+    return "numpy"  # lists, tuples, scalars: converted by np.asarray
+
+
+def _dtype_kind(x) -> str:
+    """'f' for a floating dtype, else a short description of the dtype."""
+    dtype = getattr(x, "dtype", None)
+    if isinstance(dtype, np.dtype):
+        return "f" if dtype.kind == "f" else str(dtype)
+    name = str(dtype)
+    if "float" in name or "half" in name or "double" in name:
+        return "f"
+    return name
+
+
+@dataclass
+class ForwardInputs:
+    """Checked inputs: shapes are known, kinds tell the backend how to read each array."""
+
+    pose: object  # B×3K, B×K×3 or B×K×3×3
+    betas: object  # B×n, n or None
+    trans: object  # B×3 or None
+    batch: int
+    pose_is_matrix: bool
+    shared_betas: bool
+    kind: str  # array kind of `pose`: the kind of the outputs
+
+
+def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int) -> ForwardInputs:
+    """Raise TypeError/ValueError naming the argument unless the inputs match the contract."""
+    kind = array_kind(pose)
+    pose = _as_array("pose", pose)
+    shape = tuple(pose.shape)
+    k = n_joints
+    if len(shape) == 2 and shape[1] == 3 * k:
+        is_matrix = False
+    elif len(shape) == 3 and shape[1:] == (k, 3):
+        is_matrix = False
+    elif len(shape) == 4 and shape[1:] == (k, 3, 3):
+        is_matrix = True
+    else:
+        raise ValueError(f"pose must be (B, {3 * k}) axis-angle or (B, {k}, 3, 3) rotation "
+                         f"matrices, got shape {shape}")
+    batch = shape[0]
+    if batch < 1:
+        raise ValueError(f"pose must hold at least one body, got shape {shape}")
+    shared = False
+    if betas is not None:
+        betas = _as_array("betas", betas)
+        bshape = tuple(betas.shape)
+        if len(bshape) == 1:
+            shared = True
+        elif len(bshape) != 2 or bshape[0] != batch:
+            raise ValueError(f"betas must be ({batch}, n) or (n,) with n <= {n_betas}, got "
+                             f"shape {bshape}")
+        if bshape[-1] > n_betas:
+            raise ValueError(f"betas has {bshape[-1]} components but the model has {n_betas}")
+    if trans is not None:
+        trans = _as_array("trans", trans)
+        if tuple(trans.shape) != (batch, 3):
+            raise ValueError(f"trans must be ({batch}, 3), got shape {tuple(trans.shape)}")
+    for name, x in (("pose", pose), ("betas", betas), ("trans", trans)):
+        if x is not None and array_kind(x) != array_kind(pose):
+            raise TypeError(f"{name} is a {array_kind(x)} array but pose is {array_kind(pose)}: "
+                            "pass all inputs from one array library")
+    return ForwardInputs(pose, betas, trans, batch, is_matrix, shared, kind)
+
+
+def _as_array(name, x):
+    if array_kind(x) == "numpy" and not isinstance(x, np.ndarray):
+        try:
+            x = np.asarray(x)
+        except (TypeError, ValueError) as e:
+            raise TypeError(f"{name} must be an array, got {type(x).__name__} ({e})") from None
+    if _dtype_kind(x) != "f":
+        raise TypeError(f"{name} must have a floating dtype (float32 is native), got "
+                        f"{_dtype_kind(x)}")
+    if isinstance(x, np.ndarray) and not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} holds NaN or Inf")
+    if array_kind(x) == "torch":
+        import torch
+        if not bool(torch.isfinite(x).all()):
+            raise ValueError(f"{name} holds NaN or Inf")
+    return x

@@ -1,0 +1,74 @@
+"""The NumPy float64 reference: the specification every backend is held to.
+
+Short and direct, loops over joints allowed. Same outputs as `Engine.forward`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import BodyModel
+
+
+@dataclass
+class ForwardOutput:
+    """vertices B×N×3, joints B×K×3 (posed, translated), transforms B×K×3×4 (skinning
+    transforms G'_k with the rest pose removed; `trans` is not included)."""
+
+    vertices: object
+    joints: object
+    transforms: object
+
+
+def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
+    """...×3 axis-angle to ...×3×3 rotation matrices, exact at and near zero angle."""
+    w = np.asarray(axis_angle, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    # sin(θ)/θ and (1 - cos θ)/θ² = 2 sin²(θ/2)/θ², with their limits at θ = 0
+    a = np.sinc(theta / np.pi)
+    b = 0.5 * np.sinc(theta / (2 * np.pi)) ** 2
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    zero = np.zeros_like(x)
+    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(w.shape[:-1] + (3, 3))
+    return np.eye(3) + a * skew + b * (skew @ skew)
+
+
+def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
+    """Posed meshes in float64.
+
+    pose:  B×3K axis-angle or B×K×3×3 rotation matrices
+    betas: B×n or n (shared), n <= model.n_betas; None means zeros
+    trans: B×3 or None
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    b, k = pose.shape[0], model.n_joints
+    rot = pose if pose.ndim == 4 else rodrigues(pose.reshape(b, k, 3))
+    betas = np.zeros((b, 0)) if betas is None else np.asarray(betas, dtype=np.float64)
+    betas = np.broadcast_to(betas, (b, betas.shape[-1]))
+    n = betas.shape[1]
+    trans = np.zeros((b, 3)) if trans is None else np.asarray(trans, dtype=np.float64)
+
+    shapedirs = model.shapedirs[:, :, :n].astype(np.float64)
+    v_shaped = model.v_template + np.einsum("vcs,bs->bvc", shapedirs, betas)
+    rest_joints = np.einsum("kn,bnc->bkc", model.J_regressor.astype(np.float64), v_shaped)
+    pose_feature = (rot[:, 1:] - np.eye(3)).reshape(b, -1)
+    v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64), pose_feature)
+
+    world_rot = np.zeros((b, k, 3, 3))
+    world_pos = np.zeros((b, k, 3))
+    for j in range(k):
+        p = model.parents[j]
+        if p < 0:
+            world_rot[:, j], world_pos[:, j] = rot[:, j], rest_joints[:, j]
+        else:
+            offset = rest_joints[:, j] - rest_joints[:, p]
+            world_rot[:, j] = world_rot[:, p] @ rot[:, j]
+            world_pos[:, j] = world_pos[:, p] + np.einsum("bij,bj->bi", world_rot[:, p], offset)
+    # Remove the rest pose: G'_k x = R_k (x - j_k) + g_k
+    skin_t = world_pos - np.einsum("bkij,bkj->bki", world_rot, rest_joints)
+    transforms = np.concatenate([world_rot, skin_t[..., None]], axis=-1)
+
+    blend = np.einsum("vk,bkij->bvij", model.weights.astype(np.float64), transforms)
+    vertices = np.einsum("bvij,bvj->bvi", blend[..., :3], v_posed) + blend[..., 3] + trans[:, None]
+    return ForwardOutput(vertices=vertices, joints=world_pos + trans[:, None], transforms=transforms)
