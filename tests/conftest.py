@@ -1,0 +1,69 @@
+"""Shared fixtures. Tolerances for every backend against the float64 reference live here."""
+import importlib.util
+
+import numpy as np
+import pytest
+
+import smplgpu
+
+# float32 kernels against the float64 reference, in metres (vertices, joints) and
+# unitless (transform entries). About 1e-5 m is float32 rounding through the chain.
+TOLERANCE = {"vertices": 2e-5, "joints": 1e-5, "transforms": 1e-5}
+
+
+def available_backends():
+    """(backend, device) pairs that can run on this machine."""
+    pairs = [("numpy", None)]
+    if importlib.util.find_spec("warp"):
+        import warp as wp
+        wp.init()
+        pairs.append(("warp", "cpu"))
+        pairs += [("warp", f"cuda:{i}") for i in range(wp.get_cuda_device_count())]
+    if importlib.util.find_spec("pyopencl"):
+        try:
+            import pyopencl as cl
+            if cl.get_platforms():
+                pairs.append(("opencl", None))
+        except Exception:  # no ICD loader or no platform: the backend is skipped
+            pass
+    return pairs
+
+
+BACKENDS = available_backends()
+
+
+@pytest.fixture(scope="session")
+def smpl_model():
+    return smplgpu.synthetic_model(seed=0)
+
+
+@pytest.fixture(scope="session")
+def small_model():
+    return smplgpu.synthetic_model(n_verts=60, n_joints=5, n_betas=4, seed=3)
+
+
+_engines = {}
+
+
+@pytest.fixture(params=BACKENDS, ids=lambda p: p[0] if p[1] is None else f"{p[0]}-{p[1]}")
+def engine(request, smpl_model):
+    """One engine per backend and device for the whole session (uploads once)."""
+    key = request.param
+    if key not in _engines:
+        _engines[key] = smplgpu.Engine(smpl_model, backend=key[0], device=key[1])
+    return _engines[key]
+
+
+def assert_matches_reference(out, ref):
+    for key, tol in TOLERANCE.items():
+        np.testing.assert_allclose(np.asarray(getattr(out, key)), getattr(ref, key),
+                                   rtol=0, atol=tol, err_msg=key)
+
+
+@pytest.fixture
+def rng(request):
+    # fresh random inputs every run; the seed is printed on failure
+    seed = np.random.SeedSequence().entropy % 2**32
+    request.node.user_properties.append(("seed", seed))
+    print(f"random seed {seed}")
+    return np.random.default_rng(seed)

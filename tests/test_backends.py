@@ -1,0 +1,110 @@
+"""Every backend against the float64 reference on fresh random inputs."""
+import numpy as np
+import pytest
+from conftest import TOLERANCE, assert_matches_reference
+
+import smplgpu
+from smplgpu.reference import rodrigues
+
+
+def random_inputs(rng, b, scale=1.0, n_betas=10):
+    pose = rng.normal(0, scale, (b, 72)).astype(np.float32)
+    betas = rng.normal(0, 1.5, (b, n_betas)).astype(np.float32)
+    trans = rng.normal(0, 1, (b, 3)).astype(np.float32)
+    return pose, betas, trans
+
+
+@pytest.mark.parametrize("scale", [2.0, 1e-4, 1e-7], ids=["large", "small", "near-zero"])
+def test_axis_angle_matches_reference(engine, smpl_model, rng, scale):
+    pose, betas, trans = random_inputs(rng, 5, scale)
+    out = engine.forward(pose, betas, trans)
+    assert out.vertices.shape == (5, 6890, 3) and out.vertices.dtype == np.float32
+    assert out.joints.shape == (5, 24, 3) and out.transforms.shape == (5, 24, 3, 4)
+    assert_matches_reference(out, smplgpu.reference.forward(smpl_model, pose, betas, trans))
+
+
+def test_angles_of_pi_and_beyond(engine, smpl_model, rng):
+    axis = rng.normal(size=(3, 24, 3))
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    pose = (axis * np.array([np.pi, 2 * np.pi - 1e-3, 5.0])[:, None, None]).reshape(3, 72)
+    pose = pose.astype(np.float32)
+    assert_matches_reference(engine.forward(pose), smplgpu.reference.forward(smpl_model, pose))
+
+
+def test_rotation_matrix_input(engine, smpl_model, rng):
+    pose, betas, trans = random_inputs(rng, 4)
+    rot = rodrigues(pose.reshape(4, 24, 3)).astype(np.float32)
+    out = engine.forward(rot, betas, trans)
+    assert_matches_reference(out, smplgpu.reference.forward(smpl_model, pose, betas, trans))
+
+
+def test_shared_and_partial_betas(engine, smpl_model, rng):
+    pose, _, trans = random_inputs(rng, 3)
+    shared = rng.normal(0, 1, 10).astype(np.float32)
+    assert_matches_reference(engine.forward(pose, shared, trans),
+                             smplgpu.reference.forward(smpl_model, pose, np.tile(shared, (3, 1)), trans))
+    partial = rng.normal(0, 1, (3, 4)).astype(np.float32)
+    padded = np.concatenate([partial, np.zeros((3, 6), np.float32)], axis=1)
+    assert_matches_reference(engine.forward(pose, partial, trans),
+                             smplgpu.reference.forward(smpl_model, pose, padded, trans))
+
+
+def test_missing_betas_and_trans_are_zeros(engine, smpl_model, rng):
+    pose, _, _ = random_inputs(rng, 2)
+    out = engine.forward(pose)
+    ref = smplgpu.reference.forward(smpl_model, pose, np.zeros((2, 10)), np.zeros((2, 3)))
+    assert_matches_reference(out, ref)
+
+
+def test_zero_pose_gives_template_plus_shape_blend(engine, smpl_model, rng):
+    betas = rng.normal(0, 1, (2, 10))
+    trans = rng.normal(0, 1, (2, 3))
+    out = engine.forward(np.zeros((2, 72)), betas, trans)
+    expected = (smpl_model.v_template + np.einsum("vcs,bs->bvc", smpl_model.shapedirs, betas)
+                + trans[:, None])
+    np.testing.assert_allclose(out.vertices, expected, atol=TOLERANCE["vertices"], rtol=0)
+
+
+def test_root_rotation_moves_the_body_rigidly(engine, smpl_model, rng):
+    betas = rng.normal(0, 1, (1, 10))
+    root = rng.normal(0, 1.5, 3)
+    pose = np.zeros((1, 72))
+    pose[0, :3] = root
+    rest = engine.forward(np.zeros((1, 72)), betas).vertices[0].astype(np.float64)
+    moved = engine.forward(pose, betas).vertices[0]
+    pelvis = smplgpu.reference.forward(smpl_model, np.zeros((1, 72)), betas).joints[0, 0]
+    expected = (rest - pelvis) @ rodrigues(root).T + pelvis
+    np.testing.assert_allclose(moved, expected, atol=TOLERANCE["vertices"], rtol=0)
+
+
+def test_float64_and_list_inputs(engine, smpl_model, rng):
+    pose, betas, trans = random_inputs(rng, 2)
+    out = engine.forward(pose.astype(np.float64).tolist(), betas.astype(np.float64), trans)
+    assert out.vertices.dtype == np.float32
+    assert_matches_reference(out, smplgpu.reference.forward(smpl_model, pose, betas, trans))
+
+
+def test_repeated_calls_with_changing_batch(engine, smpl_model, rng):
+    first = None
+    for b in (3, 1, 7, 3):
+        pose, betas, trans = random_inputs(rng, b)
+        out = engine.forward(pose, betas, trans)
+        if first is None:
+            first = (out.vertices, pose, betas, trans)
+        assert_matches_reference(out, smplgpu.reference.forward(smpl_model, pose, betas, trans))
+    # results handed out earlier are not overwritten by later calls
+    np.testing.assert_allclose(first[0], smplgpu.reference.forward(smpl_model, *first[1:]).vertices,
+                               atol=TOLERANCE["vertices"], rtol=0)
+
+
+def test_torch_in_torch_out(engine, smpl_model, rng):
+    torch = pytest.importorskip("torch")
+    if engine.backend == "opencl":
+        pytest.skip("the OpenCL backend takes NumPy and PyOpenCL arrays")
+    pose, betas, trans = random_inputs(rng, 2)
+    device = "cuda" if engine.device.startswith("cuda") else "cpu"
+    out = engine.forward(*(torch.from_numpy(a).to(device) for a in (pose, betas, trans)))
+    assert isinstance(out.vertices, torch.Tensor) and out.vertices.shape == (2, 6890, 3)
+    ref = smplgpu.reference.forward(smpl_model, pose, betas, trans)
+    np.testing.assert_allclose(out.vertices.cpu().numpy(), ref.vertices,
+                               atol=TOLERANCE["vertices"], rtol=0)
