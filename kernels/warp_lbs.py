@@ -115,3 +115,11 @@ def skin_vertices(
             M[1, 0] * x[0] + M[1, 1] * x[1] + M[1, 2] * x[2] + M[1, 3],
             M[2, 0] * x[0] + M[2, 1] * x[1] + M[2, 2] * x[2] + M[2, 3])
     vertices[b, v] = out + trans[b]
+
+
+@wp.kernel
+def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot: int):
+    # thread per element; for checking device inputs
+    i = wp.tid()
+    if not wp.isfinite(x[i]):
+        wp.atomic_add(counts, slot, 1)

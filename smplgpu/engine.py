@@ -60,11 +60,12 @@ class Engine:
         all float32.
         """
         inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
-        if inputs.kind not in ("numpy", "torch"):
-            for name in ("pose", "betas", "trans"):
-                array = getattr(inputs, name)
-                if array is not None and not self._backend.is_finite(array):
-                    raise ValueError(f"{name} holds NaN or Inf")
+        if inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
+            named = {n: getattr(inputs, n) for n in ("pose", "betas", "trans")
+                     if getattr(inputs, n) is not None}
+            bad = self._backend.nonfinite(named)
+            if bad:
+                raise ValueError(f"{bad[0]} holds NaN or Inf")
         out = self._backend.forward(inputs)
         convert = self._backend.to_numpy if inputs.kind == "numpy" else \
             lambda a: self._backend.wrap_output(a, inputs.kind)

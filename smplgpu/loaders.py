@@ -12,6 +12,9 @@ from .model import BodyModel
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights",
                  "kintree_table", "f")
+# Kept on BodyModel.extras: MANO's PCA pose space and mean hand pose.
+EXTRA_KEYS = ("hands_components", "hands_mean", "hands_componentsl", "hands_meanl",
+              "hands_componentsr", "hands_meanr")
 
 
 class _Pickled:
@@ -138,7 +141,7 @@ def read_npz(path: str) -> dict:
     try:
         with np.load(path, allow_pickle=False) as npz:
             return {key: npz[key] for key in npz.files
-                    if key in REQUIRED_KEYS or key in ("joint_names",)}
+                    if key in REQUIRED_KEYS + EXTRA_KEYS or key == "joint_names"}
     except ValueError as e:
         raise ValueError(f"{path}: {e} (object arrays are refused: re-save the model "
                          "with plain arrays, e.g. BodyModel.save_npz)") from None
@@ -192,7 +195,8 @@ def model_from_arrays(data: dict, name: str) -> BodyModel:
         v_template=arrays["v_template"], shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=arrays["J_regressor"], weights=arrays["weights"],
         parents=parents_from_kintree(arrays["kintree_table"], name), faces=arrays["f"],
-        joint_names=names, name=name)
+        joint_names=names, name=name,
+        extras={k: np.asarray(data[k], dtype=np.float32) for k in EXTRA_KEYS if k in data})
 
 
 def load_model(path_or_name) -> BodyModel:

@@ -46,6 +46,7 @@ class BodyModel:
     faces: np.ndarray
     joint_names: tuple = ()
     name: str = "model"
+    extras: dict = field(default_factory=dict, repr=False)  # e.g. MANO hands_components
     J_template: np.ndarray = field(init=False, repr=False)
     J_shapedirs: np.ndarray = field(init=False, repr=False)
     skin_joints: np.ndarray = field(init=False, repr=False)

@@ -147,10 +147,11 @@ def _csc(dense):
                     "indptr": indptr, "data": data, "format": "csc"})
 
 
-def write_published_pkl(model: BodyModel, path, version: str = "1.0.0") -> None:
+def write_published_pkl(model: BodyModel, path, version: str = "1.0.0", extra=None) -> None:
     """Write `model` as SMPL's published pickle: v1.0.0 (shapedirs a chumpy Select,
     v_template/weights chumpy Ch) or v1.1.0 (shapedirs a Ch, the rest plain arrays);
-    both with a scipy csc J_regressor, uint32 kintree_table and the extra keys."""
+    both with a scipy csc J_regressor, uint32 kintree_table and the extra keys.
+    `extra`: more keys to store, e.g. MANO's hands_components and hands_mean."""
     if version not in ("1.0.0", "1.1.0"):
         raise ValueError(f"version must be '1.0.0' or '1.1.0', got {version!r}")
     f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
@@ -171,5 +172,6 @@ def write_published_pkl(model: BodyModel, path, version: str = "1.0.0") -> None:
         "posedirs": f64(model.posedirs), "pose_training_info": {"rot_type": "rodrigues"},
         "bs_style": "lbs", "v_template": v_template, "shapedirs": shapedirs_obj,
         "bs_type": "lrotmin",
+        **(extra or {}),
     }
     atomic_write(os.fspath(path), lambda f: _Py2Pickler(f, protocol=2).dump(data))

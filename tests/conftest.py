@@ -9,6 +9,8 @@ import smplgpu
 # float32 kernels against the float64 reference, in metres (vertices, joints) and
 # unitless (transform entries). About 1e-5 m is float32 rounding through the chain.
 TOLERANCE = {"vertices": 2e-5, "joints": 1e-5, "transforms": 1e-5}
+# float32 against another float32 implementation (smplx): both sides round.
+PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
 
 
 def available_backends():

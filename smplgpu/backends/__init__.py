@@ -4,7 +4,7 @@ A backend is built as `Backend(model, device)` and offers
     name, device                      strings
     forward(inputs: ForwardInputs) -> ForwardOutput of its own device arrays
     to_numpy(array) -> np.ndarray     a copy on the host
-    is_finite(array) -> bool          for its own array type
+    nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)
 """
 from __future__ import annotations

@@ -21,8 +21,8 @@ class NumpyBackend:
     def to_numpy(self, array):
         return np.asarray(array)
 
-    def is_finite(self, array):
-        return bool(np.all(np.isfinite(array)))
+    def nonfinite(self, named):
+        return [n for n, a in named.items() if not np.all(np.isfinite(a))]
 
     def wrap_output(self, array, kind):
         if kind == "torch":

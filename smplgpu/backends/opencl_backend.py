@@ -137,8 +137,9 @@ class OpenCLBackend:
     def to_numpy(self, array):
         return array.get()
 
-    def is_finite(self, array):
-        return bool(np.all(np.isfinite(array.get())))
+    def nonfinite(self, named):
+        # inputs are small (B×3K at most): checking them on the host is cheaper than a kernel
+        return [n for n, a in named.items() if not np.all(np.isfinite(a.get()))]
 
     def wrap_output(self, array, kind):
         return array

@@ -8,14 +8,6 @@ from ..kernels import warp_lbs
 from ..reference import ForwardOutput
 
 
-@wp.kernel
-def _count_nonfinite(x: wp.array(dtype=float), count: wp.array(dtype=int)):
-    # thread per element
-    i = wp.tid()
-    if not wp.isfinite(x[i]):
-        wp.atomic_add(count, 0, 1)
-
-
 class WarpBackend:
     name = "warp"
 
@@ -121,13 +113,16 @@ class WarpBackend:
     def to_numpy(self, array):
         return np.array(array.numpy(), copy=True)  # a CPU array's numpy() is a view
 
-    def is_finite(self, array):
-        arr = self._as_warp("input", array)
-        flat = _view(arr, (arr.size,), float) if arr.dtype == wp.float32 else \
-            wp.array(arr.numpy().astype(np.float32).ravel(), device=arr.device)
-        count = wp.zeros(1, dtype=int, device=flat.device)
-        wp.launch(_count_nonfinite, dim=flat.size, inputs=[flat, count], device=flat.device)
-        return int(count.numpy()[0]) == 0
+    def nonfinite(self, named):
+        """Names of the arrays holding NaN or Inf: one kernel each, one read-back for all."""
+        counts = wp.zeros(len(named), dtype=int, device=self._device)
+        for slot, (name, array) in enumerate(named.items()):
+            arr = self._as_warp(name, array)
+            if arr.dtype != wp.float32 or not arr.is_contiguous or arr.device != self._device:
+                arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
+            flat = _view(arr, (arr.size,), float)
+            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, counts, slot], device=self._device)
+        return [name for name, c in zip(named, counts.numpy()) if c]
 
     def wrap_output(self, array, kind):
         """Outputs as scalar float32 Warp arrays (B×N×3 etc.), or torch tensors."""

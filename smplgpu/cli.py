@@ -1,0 +1,93 @@
+"""The `smplgpu` command line."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _int_list(text):
+    try:
+        values = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"batch sizes must be >= 1, got {text!r}")
+    return values
+
+
+def cmd_info(args):
+    from .loaders import load_model
+    m = load_model(args.model)
+    print(f"model        {m.name}")
+    print(f"vertices     {m.n_verts}")
+    print(f"faces        {m.faces.shape[0]}")
+    print(f"joints       {m.n_joints}")
+    print(f"betas        {m.n_betas}")
+    print(f"pose blends  {m.n_pose_features}")
+    print(f"influences   {m.n_influences} per vertex (top-k skinning)")
+    height = m.v_template[:, 1].max() - m.v_template[:, 1].min()
+    print(f"rest height  {height:.3f} m (Y extent)")
+    for k, (name, parent) in enumerate(zip(m.joint_names, m.parents)):
+        if args.joints:
+            print(f"  {k:3d} {name:20s} parent {parent}")
+    if m.extras:
+        print("extras       " + ", ".join(f"{k} {v.shape}" for k, v in m.extras.items()))
+    return 0
+
+
+def cmd_bench(args):
+    from . import benchmark
+    from .loaders import load_model
+    from .synthetic import synthetic_model
+    model = load_model(args.model) if args.model else synthetic_model(seed=0)
+    rows, skipped = benchmark.run_benchmark(model, backends=args.backend, batches=args.batch,
+                                            with_smplx=not args.no_smplx, min_time=args.min_time)
+    for line in skipped:
+        print(f"skipped {line}", file=sys.stderr)
+    if args.json:
+        benchmark.write_json(rows, args.json)
+    if args.plot:
+        benchmark.plot(rows, args.plot)
+    print(benchmark.table(rows))
+    return 0
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="smplgpu", description="Batch skinning of SMPL-family "
+                                "body models on GPUs (Warp) and any OpenCL device.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    info = sub.add_parser("info", help="describe a body model file")
+    info.add_argument("model", help="model .pkl/.npz, or 'default'")
+    info.add_argument("--joints", action="store_true", help="list joints and parents")
+    info.set_defaults(func=cmd_info)
+
+    bench = sub.add_parser("bench", help="forward-pass throughput against batch size")
+    bench.add_argument("--backend", nargs="+", default=["all"],
+                       choices=["all", "warp", "warp-cpu", "opencl", "numpy"],
+                       help="backends to time (default: every one that starts here)")
+    bench.add_argument("--batch", type=_int_list, default=None,
+                       help="comma-separated batch sizes (default 1,4,...,16384)")
+    bench.add_argument("--model", help="model file (default: synthetic SMPL-size model)")
+    bench.add_argument("--no-smplx", action="store_true", help="skip the smplx baseline")
+    bench.add_argument("--min-time", type=float, default=0.3, help="seconds per measurement")
+    bench.add_argument("--json", help="write JSON rows here")
+    bench.add_argument("--plot", help="write a PNG plot here")
+    bench.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if getattr(args, "batch", "unset") is None:
+        from .benchmark import DEFAULT_BATCHES
+        args.batch = list(DEFAULT_BATCHES)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError, ImportError, RuntimeError) as e:
+        print(f"smplgpu {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
