@@ -85,6 +85,12 @@ def forward_kinematics(
         joints[b, k] = joints[b, k] + trans[b]
 
 
+# Bodies per skinning thread: each blend-shape row a thread loads serves this many bodies,
+# which turns the pose blend from load-bound into FMA-bound.
+BODY_TILE = wp.constant(8)
+body_tile_xyz = wp.types.matrix(shape=(BODY_TILE, 3), dtype=wp.float32)
+
+
 @wp.kernel
 def skin_vertices(
     v_template: wp.array(dtype=wp.vec3),  # N
@@ -99,22 +105,35 @@ def skin_vertices(
     trans: wp.array(dtype=wp.vec3),  # B
     vertices: wp.array2d(dtype=wp.vec3),  # out B×N
 ):
-    # thread per (body, vertex), vertex fastest: a warp shares one body's pose
-    b, v = wp.tid()
-    row = b * (1 - shared_betas)
-    x = v_template[v]
-    for s in range(betas.shape[1]):
-        x += shapedirs[s, v] * betas[row, s]
+    # thread per (tile of BODY_TILE bodies, vertex), vertex fastest: a warp shares its
+    # bodies' pose features (broadcast loads) and reads neighbouring blend-shape entries
+    tile, v = wp.tid()
+    batch = pose_feature.shape[0]
+    b0 = tile * BODY_TILE
+    x = body_tile_xyz()
+    base = v_template[v]
+    for t in range(wp.static(BODY_TILE)):
+        row = wp.min(b0 + t, batch - 1) * (1 - shared_betas)
+        xt = base
+        for s in range(betas.shape[1]):
+            xt += shapedirs[s, v] * betas[row, s]
+        x[t] = xt
     for p in range(pose_feature.shape[1]):
-        x += posedirs[p, v] * pose_feature[b, p]
-    out = wp.vec3(0.0)
-    for i in range(skin_joints.shape[1]):
-        M = transforms[b, skin_joints[v, i]]
-        out += skin_weights[v, i] * wp.vec3(
-            M[0, 0] * x[0] + M[0, 1] * x[1] + M[0, 2] * x[2] + M[0, 3],
-            M[1, 0] * x[0] + M[1, 1] * x[1] + M[1, 2] * x[2] + M[1, 3],
-            M[2, 0] * x[0] + M[2, 1] * x[1] + M[2, 2] * x[2] + M[2, 3])
-    vertices[b, v] = out + trans[b]
+        d = posedirs[p, v]
+        for t in range(wp.static(BODY_TILE)):
+            x[t] = x[t] + d * pose_feature[wp.min(b0 + t, batch - 1), p]
+    for t in range(wp.static(BODY_TILE)):
+        b = b0 + t
+        if b < batch:
+            xt = x[t]
+            out = wp.vec3(0.0)
+            for i in range(skin_joints.shape[1]):
+                M = transforms[b, skin_joints[v, i]]
+                out += skin_weights[v, i] * wp.vec3(
+                    M[0, 0] * xt[0] + M[0, 1] * xt[1] + M[0, 2] * xt[2] + M[0, 3],
+                    M[1, 0] * xt[0] + M[1, 1] * xt[1] + M[1, 2] * xt[2] + M[1, 3],
+                    M[2, 0] * xt[0] + M[2, 1] * xt[1] + M[2, 2] * xt[2] + M[2, 3])
+            vertices[b, v] = out + trans[b]
 
 
 @wp.kernel

@@ -95,6 +95,17 @@ class SmplxRunner:
         return self.prepare(pose, betas, trans)().vertices.cpu().numpy()
 
 
+def copy_bandwidth(device: str, nbytes: int = 1 << 30) -> float:
+    """Measured device-to-device copy bandwidth in bytes/s, counting bytes read plus
+    bytes written (the usual convention), median of 10 copies."""
+    import warp as wp
+    src = wp.zeros(nbytes // 4, dtype=float, device=device)
+    dst = wp.empty_like(src)
+    seconds, _ = time_call(lambda: wp.copy(dst, src), lambda: wp.synchronize_device(device),
+                           min_time=0.0, max_reps=10)
+    return 2 * nbytes / seconds
+
+
 def _device_name(engine):
     be = engine._backend
     if engine.backend == "warp":
@@ -164,6 +175,8 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
             "host": platform.node(), "versions": versions(), "model": model.name,
             "n_verts": model.n_verts, "n_joints": model.n_joints}
     jobs = [(r, b) for r in runners for b in batches if b <= SLOW_PATH_LIMIT.get(r.label, b)]
+    bandwidth = {r.label: copy_bandwidth(r.engine.device) for r in runners
+                 if isinstance(r, EngineRunner) and r.engine.device.startswith("cuda")}
     rows = []
     errors = {r.label: float(np.abs(r.vertices(*check) - expected).max()) for r in runners}
     bar = tqdm(jobs, desc="bench", unit="config", disable=not progress)
@@ -176,6 +189,9 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
                      "bodies_per_s": batch / seconds,
                      "vertex_bytes_per_s": batch * model.n_verts * 12 / seconds,
                      "max_error_m": errors[runner.label]})
+        if runner.label in bandwidth:
+            rows[-1]["copy_bandwidth_bytes_per_s"] = bandwidth[runner.label]
+            rows[-1]["fraction_of_copy_bandwidth"] = rows[-1]["vertex_bytes_per_s"] / bandwidth[runner.label]
     return rows, skipped
 
 

@@ -103,7 +103,8 @@ class WarpBackend:
         wp.launch(warp_lbs.forward_kinematics, dim=b, device=self._device, inputs=[
             rot, aa, int(inputs.pose_is_matrix), betas, shared, trans, self.J_template,
             self.J_shapedirs, self.parents, transforms, joints, pose_feature])
-        wp.launch(warp_lbs.skin_vertices, dim=(b, m.n_verts), device=self._device, inputs=[
+        tiles = -(-b // warp_lbs.BODY_TILE)
+        wp.launch(warp_lbs.skin_vertices, dim=(tiles, m.n_verts), device=self._device, inputs=[
             self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
             betas, shared, pose_feature, transforms, trans, vertices])
         return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
