@@ -203,11 +203,14 @@ def load_model(path_or_name) -> BodyModel:
     """Load a body model.
 
     `path_or_name`: an SMPL/SMPL-H/MANO `.pkl` as published (chumpy objects need not be
-    installed), a smplx-layout `.npz` (SMPL, SMPL-H as in AMASS, SMPL-X, MANO), or a
-    BodyModel (returned as is). Raises ValueError naming the file and the problem.
+    installed), a smplx-layout `.npz` (SMPL, SMPL-H as in AMASS, SMPL-X, MANO),
+    "synthetic" (`synthetic_model(seed=0)`), or a BodyModel (returned as is). Raises ValueError naming the file and the problem.
     """
     if isinstance(path_or_name, BodyModel):
         return path_or_name
+    if path_or_name == "synthetic":
+        from .synthetic import synthetic_model
+        return synthetic_model(seed=0)
     if not isinstance(path_or_name, (str, os.PathLike)):
         raise TypeError(f"path_or_name must be a path or a model name, got "
                         f"{type(path_or_name).__name__}")
