@@ -1,9 +1,9 @@
 // smplgpu OpenCL kernels (OpenCL C 1.2, float32).
-// Compile-time sizes (-D): K joints, N vertices, P = 9(K-1) pose features,
-// T influences per vertex, S shape components in the model, BT bodies per skinning work-item.
-// Layouts: xyz data packed [.., 3] (vload3/vstore3); blend shapes component-major,
-// coordinate-planar: shapedirs[(s*3 + c)*N + v], posedirs[(p*3 + c)*N + v], so
-// neighbouring work-items read neighbouring floats.
+// Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
+// pose features, T influences per vertex, S shape components in the model, VB vertices
+// and BT bodies per skinning tile.
+// Layouts: xyz data packed [.., 3] (vload3/vstore3); blend shapes component-major with
+// packed xyz rows: shapedirs[s][3v + c], posedirs[p][3v + c], rows padded to 3·NPAD.
 
 float3 rest_joint(__global const float *J_template, __global const float *J_shapedirs,
                   __global const float *betas, int n_betas, int k) {
@@ -87,11 +87,21 @@ __kernel void forward_kinematics(
         vstore3(vload3(b * K + k, joints) + trans_b, b * K + k, joints);
 }
 
-// Work-item per (vertex, tile of BT bodies): each blend-shape row is read once per tile.
+// Work-item per (chunk of VB vertices, run of bodies_per_item bodies). The pose blend is
+// a blocked matrix product: 3*VB columns of each blend-shape row are loaded as float16
+// vectors once per tile of BT bodies, and a work-item walks all its bodies over the same
+// columns, so on a CPU its slice of posedirs stays in cache (posedirs is read from memory
+// once per call, not once per body).
+// The hot loops use operators and aligned vector loads, not fma()/vload16()/dot():
+// some CPU runtimes (PoCL builds among them) call those builtins, min() too, out of line.
+#define CH (3 * VB / 16)  // float16 chunks per work-item (VB is a multiple of 16)
+typedef __global const float16 *rows16;  // 3·NPAD rows start 64-byte aligned
+#define UNROLL _Pragma("unroll")  // so the accumulators live in registers
+#define CLAMP(a, hi) ((a) < (hi) ? (a) : (hi))
 __kernel void skin_vertices(
-    __global const float *v_template,   // N×3
-    __global const float *shapedirs,    // S×3×N
-    __global const float *posedirs,     // P×3×N
+    __global const float *v_template,   // 3·NPAD (zero-padded)
+    __global const float *shapedirs,    // S×3·NPAD
+    __global const float *posedirs,     // P×3·NPAD
     __global const int *skin_joints,    // N×T
     __global const float *skin_weights, // N×T
     __global const float *betas, int n_betas, int shared_betas,
@@ -99,37 +109,56 @@ __kernel void skin_vertices(
     __global const float *transforms,   // B×K×12
     __global const float *trans,        // B×3
     __global float *vertices,           // out B×N×3
-    int batch) {
-    int v = get_global_id(0);
-    int b0 = get_global_id(1) * BT;
-    if (v >= N) return;
-    int nb = min(BT, batch - b0);
-    float3 base = vload3(v, v_template);
-    float3 x[BT];
-    for (int t = 0; t < BT; ++t) x[t] = base;
-    for (int s = 0; s < n_betas; ++s) {
-        float3 d = (float3)(shapedirs[(s * 3) * N + v], shapedirs[(s * 3 + 1) * N + v],
-                            shapedirs[(s * 3 + 2) * N + v]);
-        for (int t = 0; t < BT; ++t) {
-            int row = shared_betas ? 0 : min(b0 + t, batch - 1);
-            x[t] += d * betas[row * n_betas + s];
+    int bodies_per_item, int batch) {
+    int chunk = get_global_id(0);
+    int col = chunk * CH;  // in float16 units
+    int first = get_global_id(1) * bodies_per_item;
+    int last = CLAMP(first + bodies_per_item, batch);
+    for (int b0 = first; b0 < last; b0 += BT) {
+        float16 acc[BT][CH];
+        UNROLL for (int t = 0; t < BT; ++t)
+            UNROLL for (int c = 0; c < CH; ++c) acc[t][c] = ((rows16)v_template)[col + c];
+        for (int s = 0; s < n_betas; ++s) {
+            rows16 row = (rows16)(shapedirs + s * 3 * NPAD) + col;
+            UNROLL for (int t = 0; t < BT; ++t) {
+                float beta = betas[(shared_betas ? 0 : CLAMP(b0 + t, batch - 1)) * n_betas + s];
+                UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += row[c] * beta;
+            }
         }
-    }
-    for (int p = 0; p < P; ++p) {
-        float3 d = (float3)(posedirs[(p * 3) * N + v], posedirs[(p * 3 + 1) * N + v],
-                            posedirs[(p * 3 + 2) * N + v]);
-        for (int t = 0; t < BT; ++t)
-            x[t] += d * pose_feature[min(b0 + t, batch - 1) * P + p];
-    }
-    for (int t = 0; t < nb; ++t) {
-        int b = b0 + t;
-        float3 out = vload3(b, trans);
-        for (int i = 0; i < T; ++i) {
-            __global const float *M = transforms + (b * K + skin_joints[v * T + i]) * 12;
-            float w = skin_weights[v * T + i];
-            float4 h = (float4)(x[t], 1.0f);
-            out += w * (float3)(dot(vload4(0, M), h), dot(vload4(0, M + 4), h), dot(vload4(0, M + 8), h));
+        for (int p = 0; p < P; ++p) {
+            rows16 row = (rows16)(posedirs + p * 3 * NPAD) + col;
+            float16 d[CH];
+            UNROLL for (int c = 0; c < CH; ++c) d[c] = row[c];
+            UNROLL for (int t = 0; t < BT; ++t) {
+                float f = pose_feature[CLAMP(b0 + t, batch - 1) * P + p];
+                UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += d[c] * f;
+            }
         }
-        vstore3(out, b * N + v, vertices);
+        // constant trip counts wherever acc is indexed, so it stays in registers
+        UNROLL for (int t = 0; t < BT; ++t) {
+            int b = b0 + t;
+            if (b < last) {
+                float16 tile[CH];
+                UNROLL for (int c = 0; c < CH; ++c) tile[c] = acc[t][c];
+                const float *xs = (const float *)tile;
+                __global const float *tb = trans + 3 * b;
+                for (int u = 0; u < VB; ++u) {
+                    int v = chunk * VB + u;
+                    if (v < N) {
+                        float x = xs[3 * u], y = xs[3 * u + 1], z = xs[3 * u + 2];
+                        float ox = tb[0], oy = tb[1], oz = tb[2];
+                        for (int i = 0; i < T; ++i) {
+                            __global const float *M = transforms + (b * K + skin_joints[v * T + i]) * 12;
+                            float w = skin_weights[v * T + i];
+                            ox += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
+                            oy += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
+                            oz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);
+                        }
+                        __global float *o = vertices + 3 * (b * N + v);
+                        o[0] = ox; o[1] = oy; o[2] = oz;
+                    }
+                }
+            }
+        }
     }
 }

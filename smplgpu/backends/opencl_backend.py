@@ -9,8 +9,10 @@ import pyopencl.array as cla
 
 from ..reference import ForwardOutput
 
-# Bodies per skinning work-item: each pose-blend row fetched once serves this many.
-BODY_TILE = 8
+# Skinning tile: VERTEX_TILE vertices (3·16 floats, three float16 vectors) by BODY_TILE
+# bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).
+VERTEX_TILE = 16
+BODY_TILE = 4
 _programs = {}  # (context, options) -> (forward_kinematics, skin_vertices)
 
 
@@ -66,14 +68,20 @@ class OpenCLBackend:
         pi = platforms.index(self._dev.platform)
         self.device = f"opencl:{pi}:{platforms[pi].get_devices().index(self._dev)}"
         self.model = model
-        options = [f"-DK={model.n_joints}", f"-DN={model.n_verts}", f"-DP={model.n_pose_features}",
-                   f"-DT={model.n_influences}", f"-DS={model.n_betas}", f"-DBT={BODY_TILE}",
+        self.n_chunks = -(-model.n_verts // VERTEX_TILE)
+        npad = self.n_chunks * VERTEX_TILE
+        options = [f"-DK={model.n_joints}", f"-DN={model.n_verts}", f"-DNPAD={npad}",
+                   f"-DP={model.n_pose_features}", f"-DT={model.n_influences}",
+                   f"-DS={model.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    "-cl-mad-enable"]
+        # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
+        self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
         up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-        self.v_template = up(model.v_template)
-        self.shapedirs = up(model.shapedirs.transpose(2, 1, 0))  # S×3×N
-        self.posedirs = up(model.posedirs.transpose(2, 1, 0))  # P×3×N
+        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))  # noqa: E731
+        self.v_template = up(np.pad(model.v_template, ((0, npad - model.n_verts), (0, 0))))
+        self.shapedirs = up(rows(model.shapedirs))  # S×NPAD×3
+        self.posedirs = up(rows(model.posedirs))  # P×NPAD×3
         self.J_template = up(model.J_template)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1))  # K×S×3
         self.parents = up(model.parents, np.int32)
@@ -127,12 +135,21 @@ class OpenCLBackend:
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
                  self.parents.data, transforms.data, joints.data, pose_feature.data, np.int32(b))
-        tiles = -(-b // BODY_TILE)
-        self._skin(self.queue, (n, tiles), None, self.v_template.data, self.shapedirs.data,
-                   self.posedirs.data, self.skin_joints.data, self.skin_weights.data, betas.data,
-                   np.int32(n_betas), shared, pose_feature.data, transforms.data, trans.data,
-                   vertices.data, np.int32(b))
+        per_item = self._bodies_per_item(b)
+        self._skin(self.queue, (self.n_chunks, -(-b // per_item)), (1, 1), self.v_template.data,
+                   self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
+                   self.skin_weights.data, betas.data, np.int32(n_betas), shared,
+                   pose_feature.data, transforms.data, trans.data, vertices.data,
+                   np.int32(per_item), np.int32(b))
         return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
+
+    def _bodies_per_item(self, batch):
+        if not self._cpu:
+            return BODY_TILE
+        # enough work-items for every core, each over as many bodies as possible
+        items_wanted = 8 * self._dev.max_compute_units
+        runs = max(1, -(-items_wanted // self.n_chunks))
+        return max(BODY_TILE, -(-batch // runs // BODY_TILE) * BODY_TILE)
 
     def to_numpy(self, array):
         return array.get()
