@@ -52,6 +52,17 @@ def cmd_bench(args):
     return 0
 
 
+def cmd_cache(args):
+    from .cache_job import CacheSettings, run_cache
+    settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
+                             backend=args.backend, device=args.device, batch=args.batch,
+                             dtype=args.dtype, workers=args.workers, strict=args.strict,
+                             progress=not args.quiet)
+    summary = run_cache(args.motion, settings)
+    print(summary.report())
+    return 0 if summary.ok else 1
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="smplgpu", description="Batch skinning of SMPL-family "
                                 "body models on GPUs (Warp) and any OpenCL device.")
@@ -61,6 +72,27 @@ def build_parser():
     info.add_argument("model", help="model .pkl/.npz, or 'default'")
     info.add_argument("--joints", action="store_true", help="list joints and parents")
     info.set_defaults(func=cmd_info)
+
+    cache = sub.add_parser("cache", help="motion sequences to vertex caches, one per sequence",
+                           description="Motion files (AMASS .npz, .smpl, pose .npy/.npz) to "
+                           "vertex caches mirroring the input tree. Resumable: a rerun skips "
+                           "what is complete. Exit status 1 if any sequence failed.")
+    cache.add_argument("motion", nargs="+", metavar="MOTION", help="files, folders (recursive) or globs")
+    cache.add_argument("-o", "--outdir", required=True, help="output folder")
+    cache.add_argument("--model", default="default",
+                       help="model file, or a folder of models chosen per sequence by gender "
+                       "and type (default: the built-in free body)")
+    cache.add_argument("--format", default="pc2", choices=["pc2", "mdd", "usd", "npy", "obj", "ply"])
+    cache.add_argument("--fps", type=float, help="resample to this rate (default: keep the source rate)")
+    cache.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
+    cache.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    cache.add_argument("--batch", type=int, default=1024, help="frames per kernel batch")
+    cache.add_argument("--dtype", default="float32", choices=["float32", "float16"],
+                       help="vertex dtype (float16 for --format npy)")
+    cache.add_argument("--workers", type=int, default=4, help="reader threads")
+    cache.add_argument("--strict", action="store_true", help="stop at the first bad file")
+    cache.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    cache.set_defaults(func=cmd_cache)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")
     bench.add_argument("--backend", nargs="+", default=["all"],

@@ -50,10 +50,12 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     trans = np.zeros((b, 3)) if trans is None else np.asarray(trans, dtype=np.float64)
 
     shapedirs = model.shapedirs[:, :, :n].astype(np.float64)
-    v_shaped = model.v_template + np.einsum("vcs,bs->bvc", shapedirs, betas)
-    rest_joints = np.einsum("kn,bnc->bkc", model.J_regressor.astype(np.float64), v_shaped)
+    v_shaped = model.v_template + np.einsum("vcs,bs->bvc", shapedirs, betas, optimize=True)
+    rest_joints = np.einsum("kn,bnc->bkc", model.J_regressor.astype(np.float64), v_shaped,
+                            optimize=True)
     pose_feature = (rot[:, 1:] - np.eye(3)).reshape(b, -1)
-    v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64), pose_feature)
+    v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64),
+                                   pose_feature, optimize=True)
 
     world_rot = np.zeros((b, k, 3, 3))
     world_pos = np.zeros((b, k, 3))
@@ -69,6 +71,7 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     skin_t = world_pos - np.einsum("bkij,bkj->bki", world_rot, rest_joints)
     transforms = np.concatenate([world_rot, skin_t[..., None]], axis=-1)
 
-    blend = np.einsum("vk,bkij->bvij", model.weights.astype(np.float64), transforms)
+    blend = np.einsum("vk,bkij->bvij", model.weights.astype(np.float64), transforms,
+                      optimize=True)
     vertices = np.einsum("bvij,bvj->bvi", blend[..., :3], v_posed) + blend[..., 3] + trans[:, None]
     return ForwardOutput(vertices=vertices, joints=world_pos + trans[:, None], transforms=transforms)

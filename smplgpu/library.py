@@ -1,0 +1,78 @@
+"""Choosing a body model per motion sequence: one model file for all, or a folder of
+model files picked by each sequence's gender and model type."""
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+
+from .loaders import load_model
+
+MODEL_EXTENSIONS = (".pkl", ".npz")
+TYPE_BY_JOINTS = {24: "smpl", 52: "smplh", 55: "smplx", 16: "mano"}
+
+
+def _gender_from_name(path: str) -> str:
+    tokens = re.split(r"[^a-z]+", path.lower())
+    for gender, aliases in (("female", {"female", "f"}), ("male", {"male", "m"}),
+                            ("neutral", {"neutral", "n"})):
+        if aliases & set(tokens):
+            return gender
+    return "neutral"
+
+
+class ModelLibrary:
+    """`spec`: a model file, "default", "synthetic", or a folder of model files (each
+    file's gender is read from its name: SMPL_MALE.pkl, basicModel_f_..., smplh/female/
+    model.npz). Models load on first use."""
+
+    def __init__(self, spec):
+        self.spec = os.fspath(spec)
+        self._models = {}
+        if os.path.isdir(self.spec):
+            self.files = sorted(os.path.join(d, f) for d, _, fs in os.walk(self.spec) for f in fs
+                                if f.lower().endswith(MODEL_EXTENSIONS))
+            if not self.files:
+                raise ValueError(f"--model folder {self.spec!r} holds no .pkl/.npz model files")
+            self._entries = None
+        else:
+            self.files = None
+
+    def fingerprint(self) -> str:
+        """Changes when any model file that may be used changes (for resume)."""
+        h = hashlib.sha256(self.spec.encode())
+        for path in self.files or ([self.spec] if os.path.isfile(self.spec) else []):
+            st = os.stat(path)
+            h.update(f"{path}:{st.st_size}:{st.st_mtime_ns}".encode())
+        return h.hexdigest()[:16]
+
+    def _load(self, key):
+        if key not in self._models:
+            self._models[key] = load_model(key)
+        return self._models[key]
+
+    def _folder_entries(self):
+        if self._entries is None:  # (path, gender, type), read once
+            self._entries = []
+            for path in self.files:
+                model = self._load(path)
+                self._entries.append((path, _gender_from_name(os.path.relpath(path, self.spec)),
+                                      TYPE_BY_JOINTS.get(model.n_joints, "custom")))
+        return self._entries
+
+    def choose(self, gender: str, model_type: str):
+        """(key, BodyModel) for a sequence: same type and gender, else same type and
+        neutral, else same type, else the first neutral model."""
+        if self.files is None:
+            return os.path.splitext(os.path.basename(self.spec))[0] or self.spec, self._load(self.spec)
+        entries = self._folder_entries()
+        for want in ((model_type, gender), (model_type, "neutral"), (model_type, None),
+                     (None, "neutral"), (None, None)):
+            for path, g, t in entries:
+                if (want[0] is None or t == want[0]) and (want[1] is None or g == want[1]):
+                    key = os.path.splitext(os.path.relpath(path, self.spec))[0].replace(os.sep, "_")
+                    return key, self._load(path)
+        raise ValueError(f"no model in {self.spec!r} for a {gender} {model_type} sequence")
+
+
+__all__ = ["ModelLibrary"]

@@ -1,0 +1,198 @@
+"""`smplgpu cache` end to end: a generated AMASS-style corpus through every format,
+read back by independent readers and compared with the reference; kill and resume."""
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import TOLERANCE
+from corpus import write_corpus
+
+import smplgpu
+from smplgpu.cache_job import CacheSettings, run_cache
+from smplgpu.motion import pose_for_model, read_motion
+
+
+@pytest.fixture(scope="module")
+def model_folder(tmp_path_factory):
+    """Two SMPL-H-size models (52 joints, 16 betas), told apart by gender in the name."""
+    d = tmp_path_factory.mktemp("models")
+    for gender, seed in (("male", 11), ("female", 12)):
+        smplgpu.synthetic_model(n_joints=52, n_betas=16, seed=seed).save_npz(d / f"SMPLH_{gender.upper()}.npz")
+    return d
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("corpus")
+    return root, write_corpus(root, 200, seed=1)
+
+
+def read_pc2(path):
+    with open(path, "rb") as f:
+        magic, version, n_verts, start, rate, n_frames = struct.unpack("<12siiffi", f.read(32))
+        assert magic == b"POINTCACHE2\0" and version == 1 and start == 0.0 and rate == 1.0
+        data = np.frombuffer(f.read(), dtype="<f4")
+    assert data.size == n_frames * n_verts * 3
+    return data.reshape(n_frames, n_verts, 3)
+
+
+def read_mdd(path):
+    with open(path, "rb") as f:
+        n_frames, n_verts = struct.unpack(">ii", f.read(8))
+        times = np.frombuffer(f.read(4 * n_frames), dtype=">f4")
+        data = np.frombuffer(f.read(), dtype=">f4")
+    assert data.size == n_frames * n_verts * 3
+    return times, data.reshape(n_frames, n_verts, 3)
+
+
+def expected_vertices(model, path, frames):
+    seq = read_motion(path)
+    pose = pose_for_model(seq.pose, model.joint_names)[frames]
+    betas = np.zeros(model.n_betas)
+    betas[: seq.betas.size] = seq.betas[: model.n_betas]
+    return smplgpu.reference.forward(model, pose, np.tile(betas, (len(frames), 1)), seq.trans[frames]).vertices
+
+
+def test_corpus_to_pc2_every_cache_matches_reference(corpus, model_folder, tmp_path):
+    root, good = corpus
+    out = tmp_path / "out"
+    summary = run_cache([root], CacheSettings(outdir=str(out), model=str(model_folder), format="pc2",
+                                              batch=512, progress=False))
+    assert summary.sequences == len(good) and summary.frames == sum(f for f, _ in good.values())
+    failed = sorted(os.path.basename(p) for p, _ in summary.failures)
+    assert failed == ["empty.npz", "nan.npz", "nokeys.npz", "truncated.npz", "width.npz"]
+    models = {g: smplgpu.load_model(model_folder / f"SMPLH_{g.upper()}.npz") for g in ("male", "female")}
+    for path, (frames, _) in good.items():
+        rel = os.path.relpath(path, root).replace(".npz", ".pc2")
+        cache = read_pc2(out / rel)
+        assert cache.shape == (frames, 6890, 3)
+        gender = read_motion(path).gender
+        check = sorted({0, frames - 1})
+        np.testing.assert_allclose(cache[check], expected_vertices(models[gender], path, check),
+                                   atol=TOLERANCE["vertices"], rtol=0)
+        assert (out / os.path.dirname(rel) / "topology-SMPLH_MALE.obj").exists() or gender == "female"
+    assert not [f for _, _, fs in os.walk(out) for f in fs if f.startswith(".smplgpu-tmp")]
+    # a rerun finds everything complete
+    again = run_cache([root], CacheSettings(outdir=str(out), model=str(model_folder), progress=False))
+    assert again.skipped == len(good) and again.sequences == 0
+
+
+@pytest.fixture(scope="module")
+def few(tmp_path_factory):
+    root = tmp_path_factory.mktemp("few")
+    good = write_corpus(root, 3, seed=2, max_frames=6, broken=False)
+    model = smplgpu.synthetic_model(n_joints=52, n_betas=16, seed=11)
+    model.save_npz(root.parent / "smplh_neutral.npz")
+    return root, good, model, root.parent / "smplh_neutral.npz"
+
+
+def _run(few, tmp_path, fmt, **kw):
+    root, good, model, model_path = few
+    out = tmp_path / fmt
+    summary = run_cache([root], CacheSettings(outdir=str(out), model=str(model_path), format=fmt,
+                                              progress=False, **kw))
+    assert summary.ok and summary.sequences == len(good)
+    return root, good, model, out
+
+
+def test_mdd(few, tmp_path):
+    root, good, model, out = _run(few, tmp_path, "mdd", fps=25.0)
+    for path in good:
+        times, cache = read_mdd(out / os.path.relpath(path, root).replace(".npz", ".mdd"))
+        from smplgpu.motion import resample
+        seq = resample(read_motion(path), 25.0)
+        assert len(cache) == seq.n_frames
+        np.testing.assert_allclose(times, np.arange(seq.n_frames) / 25.0, rtol=1e-6)
+        ref = smplgpu.reference.forward(model, seq.pose, np.tile(seq.betas, (seq.n_frames, 1)), seq.trans)
+        np.testing.assert_allclose(cache, ref.vertices, atol=TOLERANCE["vertices"], rtol=0)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float16"])
+def test_npy_memory_mappable(few, tmp_path, dtype):
+    root, good, model, out = _run(few, tmp_path, "npy", dtype=dtype)
+    for path, (frames, _) in good.items():
+        rel = os.path.relpath(path, root).replace(".npz", ".npy")
+        cache = np.load(out / rel, mmap_mode="r")
+        assert cache.dtype == np.dtype(dtype) and cache.shape == (frames, 6890, 3)
+        tol = TOLERANCE["vertices"] if dtype == "float32" else 4e-3  # float16 near 2 m
+        np.testing.assert_allclose(cache, expected_vertices(model, path, list(range(frames))), atol=tol, rtol=0)
+        faces = np.load(out / os.path.dirname(rel) / "faces-smplh_neutral.npy")
+        np.testing.assert_array_equal(faces, model.faces)
+
+
+def test_usd_read_back_with_pxr(few, tmp_path):
+    pxr = pytest.importorskip("pxr")
+    from pxr import Usd, UsdGeom
+    root, good, model, out = _run(few, tmp_path, "usd")
+    path, (frames, fps) = next(iter(good.items()))
+    stage = Usd.Stage.Open(str(out / os.path.relpath(path, root).replace(".npz", ".usd")))
+    assert stage.GetTimeCodesPerSecond() == fps and stage.GetFramesPerSecond() == fps
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Body/Mesh"))
+    np.testing.assert_array_equal(np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), model.faces)
+    points = np.array([np.array(mesh.GetPointsAttr().Get(t)) for t in range(frames)])
+    np.testing.assert_allclose(points, expected_vertices(model, path, list(range(frames))),
+                               atol=TOLERANCE["vertices"], rtol=0)
+    assert pxr
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply"])
+def test_mesh_per_frame(few, tmp_path, fmt):
+    import trimesh
+    root, good, model, out = _run(few, tmp_path, fmt)
+    path, (frames, _) = next(iter(good.items()))
+    folder = out / os.path.relpath(path, root).replace(".npz", "")
+    files = sorted(os.listdir(folder))
+    assert len(files) == frames
+    mesh = trimesh.load(folder / files[-1], process=False, maintain_order=True, file_type=fmt)
+    np.testing.assert_allclose(mesh.vertices, expected_vertices(model, path, [frames - 1])[0], atol=1e-5)
+    np.testing.assert_array_equal(mesh.faces, model.faces)
+
+
+def test_strict_stops_and_exit_status(tmp_path, few):
+    root, _, _, model_path = few
+    bad = tmp_path / "in"
+    bad.mkdir()
+    (bad / "broken.npz").write_bytes(b"PK\x03\x04")
+    cmd = [sys.executable, "-m", "smplgpu", "cache", str(root), str(bad), "-o", str(tmp_path / "o"),
+           "--model", str(model_path), "-q"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 1 and "FAILED" in r.stdout and "broken.npz" in r.stdout
+    r = subprocess.run(cmd + ["--strict"], capture_output=True, text=True)
+    assert r.returncode == 2 and "broken.npz" in r.stderr
+    r = subprocess.run(cmd[:-1] + ["--format", "pc2", "--dtype", "float16"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--dtype float16 is for --format npy" in r.stderr
+
+
+def test_kill_and_resume_gives_identical_outputs(tmp_path, model_folder):
+    root = tmp_path / "corpus"
+    good = write_corpus(root, 60, seed=3, max_frames=60, broken=False)
+    args = [sys.executable, "-m", "smplgpu", "cache", str(root), "--model", str(model_folder),
+            "--batch", "16", "-q", "--backend", "numpy"]
+    subprocess.run(args + ["-o", str(tmp_path / "clean")], check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(args + ["-o", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    manifest = killed / "manifest.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if manifest.exists() and manifest.read_text().count("\n") >= 5:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "the job finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = manifest.read_text().count("\n")
+    assert done_before < len(good)
+    subprocess.run(args + ["-o", str(killed)], check=True, capture_output=True)
+    clean_files = sorted(os.path.relpath(os.path.join(d, f), tmp_path / "clean")
+                         for d, _, fs in os.walk(tmp_path / "clean") for f in fs if f != "manifest.jsonl")
+    killed_files = sorted(os.path.relpath(os.path.join(d, f), killed)
+                          for d, _, fs in os.walk(killed) for f in fs if f != "manifest.jsonl")
+    assert clean_files == killed_files  # no partial or temporary file left
+    for rel in clean_files:
+        assert (tmp_path / "clean" / rel).read_bytes() == (killed / rel).read_bytes(), rel

@@ -1,0 +1,100 @@
+"""Motion readers, pose mapping between models, resampling."""
+import numpy as np
+import pytest
+
+from smplgpu.joint_names import SMPL_JOINT_NAMES, SMPLH_JOINT_NAMES, SMPLX_JOINT_NAMES
+from smplgpu.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
+from smplgpu.reference import rodrigues
+
+
+def test_amass_npz(tmp_path):
+    rng = np.random.default_rng(0)
+    path = tmp_path / "a.npz"
+    np.savez(path, poses=rng.normal(size=(7, 156)), trans=rng.normal(size=(7, 3)),
+             betas=rng.normal(size=16), gender=np.array(b"female"), mocap_framerate=np.array(120.0))
+    seq = read_motion(path)
+    assert seq.n_frames == 7 and seq.fps == 120.0 and seq.gender == "female"
+    assert seq.model_type == "smplh" and seq.betas.shape == (16,)
+    assert estimate_frames(path) == 7 and estimate_frames(path, 60.0) == 4
+
+
+def test_smplx_parts_are_assembled_in_smplx_order(tmp_path):
+    t = 3
+    parts = {k: np.full((t, w), i, float) for i, (k, w) in enumerate(
+        [("root_orient", 3), ("pose_body", 63), ("pose_jaw", 3), ("pose_eye", 6), ("pose_hand", 90)])}
+    np.savez(tmp_path / "x.npz", trans=np.zeros((t, 3)), mocap_frame_rate=np.array(30.0),
+             gender=np.array("male"), **parts)
+    seq = read_motion(tmp_path / "x.npz")
+    joints = seq.pose.reshape(t, 55, 3)[0, :, 0]
+    assert joints[0] == 0 and joints[1] == 1 and joints[22] == 2 and joints[23] == 3 and joints[25] == 4
+    assert seq.model_type == "smplx"
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: np.savez(p, poses=np.zeros((0, 72))), "T >= 1"),
+    (lambda p: np.savez(p, poses=np.full((2, 72), np.inf)), "poses holds NaN"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 71))), "T×3J"),
+    (lambda p: np.savez(p, foo=np.zeros(2)), "no 'poses'"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.zeros((3, 3))), r"trans must be \(2, 3\)"),
+    (lambda p: p.write_bytes(b"PK\x03\x04" + bytes(20)), "not a readable motion .npz"),
+])
+def test_bad_motion_files_name_file_and_problem(tmp_path, make, message):
+    path = tmp_path / "bad.npz"
+    make(path)
+    with pytest.raises(MotionError, match="bad.npz: .*" + message):
+        read_motion(path)
+
+
+def test_smpl_codec_file(tmp_path):
+    smplcodec = pytest.importorskip("smplcodec")
+    rng = np.random.default_rng(1)
+    codec = smplcodec.SMPLCodec(smpl_version=smplcodec.SMPLVersion.SMPLH,
+                                gender=smplcodec.SMPLGender.MALE, shape_parameters=rng.normal(size=10),
+                                frame_count=4, frame_rate=50.0, body_translation=rng.normal(size=(4, 3)),
+                                body_pose=rng.normal(size=(4, 22, 3)),
+                                left_hand_pose=rng.normal(size=(4, 15, 3)),
+                                right_hand_pose=rng.normal(size=(4, 15, 3)))
+    codec.write(str(tmp_path / "m.smpl"))
+    seq = read_motion(tmp_path / "m.smpl")
+    assert seq.n_frames == 4 and seq.fps == 50.0 and seq.gender == "male" and seq.pose.shape == (4, 156)
+    np.testing.assert_allclose(seq.pose.reshape(4, 52, 3)[:, :22], codec.body_pose, rtol=1e-6)
+
+
+def test_pose_mapping_by_joint_name():
+    rng = np.random.default_rng(2)
+    smplx = rng.normal(size=(2, 165))
+    to_smpl = pose_for_model(smplx, SMPL_JOINT_NAMES).reshape(2, 24, 3)
+    np.testing.assert_array_equal(to_smpl[:, :22], smplx.reshape(2, 55, 3)[:, :22])
+    assert not to_smpl[:, 22:].any()  # SMPL's hand joints have no SMPL-X counterpart
+    to_smplh = pose_for_model(smplx, SMPLH_JOINT_NAMES).reshape(2, 52, 3)
+    np.testing.assert_array_equal(to_smplh[:, 22:], smplx.reshape(2, 55, 3)[:, 25:])
+    back = pose_for_model(to_smplh.reshape(2, -1), SMPLX_JOINT_NAMES).reshape(2, 55, 3)
+    assert not back[:, 22:25].any()
+
+
+def _seq(pose, trans, fps):
+    from smplgpu.motion import MotionSequence
+    return MotionSequence("x", pose, trans, np.zeros(0), fps)
+
+
+def test_resample_slerps_rotations_and_lerps_translation():
+    rng = np.random.default_rng(3)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    pose = np.stack([axis * 0.2, axis * 1.0, axis * 3.0])[:, None, :].repeat(24, 1).reshape(3, 72)
+    trans = np.array([[0, 0, 0], [1, 2, 3], [3, 2, 1]], float)
+    out = resample(_seq(pose, trans, 10.0), 20.0)
+    assert out.n_frames == 5 and out.fps == 20.0
+    np.testing.assert_allclose(out.pose[2], pose[1], atol=1e-9)
+    np.testing.assert_allclose(out.pose[1].reshape(24, 3)[0], axis * 0.6, atol=1e-9)  # same axis: angles lerp
+    np.testing.assert_allclose(out.trans[3], [2, 2, 2], atol=1e-12)
+    # general rotations: the midpoint is the geodesic midpoint
+    a, b = rng.normal(size=(2, 72))
+    mid = resample(_seq(np.stack([a, b]), np.zeros((2, 3)), 1.0), 2.0).pose[1].reshape(24, 3)
+    ra, rb, rm = rodrigues(a.reshape(24, 3)), rodrigues(b.reshape(24, 3)), rodrigues(mid)
+    rel_a = np.einsum("kji,kjl->kil", ra, rm)  # Ra^T Rm
+    rel_b = np.einsum("kji,kjl->kil", rm, rb)  # Rm^T Rb
+    np.testing.assert_allclose(rel_a, rel_b, atol=1e-9)
+    same = resample(_seq(pose, trans, 10.0), 10.0)
+    np.testing.assert_array_equal(same.pose, pose)
+    assert resample(_seq(pose, trans, 10.0), 4.0).n_frames == 1  # 0.2 s at 4 fps: one frame
