@@ -204,10 +204,16 @@ def load_model(path_or_name) -> BodyModel:
 
     `path_or_name`: an SMPL/SMPL-H/MANO `.pkl` as published (chumpy objects need not be
     installed), a smplx-layout `.npz` (SMPL, SMPL-H as in AMASS, SMPL-X, MANO),
+    "default" (the free body shipped with the package, CC0, SMPL's 24 joints),
     "synthetic" (`synthetic_model(seed=0)`), or a BodyModel (returned as is). Raises ValueError naming the file and the problem.
     """
     if isinstance(path_or_name, BodyModel):
         return path_or_name
+    if path_or_name == "default":
+        import importlib.resources
+        with importlib.resources.as_file(importlib.resources.files("smplgpu") / "data/free_body.npz") as p:
+            model = model_from_arrays(read_npz(str(p)), "default")
+        return model
     if path_or_name == "synthetic":
         from .synthetic import synthetic_model
         return synthetic_model(seed=0)

@@ -168,8 +168,13 @@ def top_k_weights(weights: np.ndarray, max_influences: int = MAX_INFLUENCES):
     return np.ascontiguousarray(order, dtype=np.int32), np.ascontiguousarray(w, dtype=np.float32)
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def atomic_write(path: str, write) -> None:
-    """Call write(fileobj) on a temporary file beside `path`, then rename it into place."""
+    """Call write(fileobj) on a temporary file beside `path`, then rename it into place
+    (with the permissions a plain open() would give)."""
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
@@ -178,6 +183,7 @@ def atomic_write(path: str, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -57,21 +57,30 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64),
                                    pose_feature, optimize=True)
 
+    world_rot, world_pos, transforms = forward_kinematics(model.parents, rot, rest_joints)
+    vertices = linear_blend(model.weights.astype(np.float64), transforms, v_posed) + trans[:, None]
+    return ForwardOutput(vertices=vertices, joints=world_pos + trans[:, None], transforms=transforms)
+
+
+def forward_kinematics(parents, rot, rest_joints):
+    """World rotations B×K×3×3, joint positions B×K×3 and skinning transforms B×K×3×4
+    ([R | t] with the rest pose removed: G'_k x = R_k (x - j_k) + g_k)."""
+    b, k = rot.shape[:2]
     world_rot = np.zeros((b, k, 3, 3))
     world_pos = np.zeros((b, k, 3))
     for j in range(k):
-        p = model.parents[j]
+        p = parents[j]
         if p < 0:
             world_rot[:, j], world_pos[:, j] = rot[:, j], rest_joints[:, j]
         else:
             offset = rest_joints[:, j] - rest_joints[:, p]
             world_rot[:, j] = world_rot[:, p] @ rot[:, j]
             world_pos[:, j] = world_pos[:, p] + np.einsum("bij,bj->bi", world_rot[:, p], offset)
-    # Remove the rest pose: G'_k x = R_k (x - j_k) + g_k
     skin_t = world_pos - np.einsum("bkij,bkj->bki", world_rot, rest_joints)
-    transforms = np.concatenate([world_rot, skin_t[..., None]], axis=-1)
+    return world_rot, world_pos, np.concatenate([world_rot, skin_t[..., None]], axis=-1)
 
-    blend = np.einsum("vk,bkij->bvij", model.weights.astype(np.float64), transforms,
-                      optimize=True)
-    vertices = np.einsum("bvij,bvj->bvi", blend[..., :3], v_posed) + blend[..., 3] + trans[:, None]
-    return ForwardOutput(vertices=vertices, joints=world_pos + trans[:, None], transforms=transforms)
+
+def linear_blend(weights, transforms, vertices):
+    """Σ_k w_ik G'_k v_i for B×N×3 vertices, N×K weights and B×K×3×4 transforms."""
+    blend = np.einsum("vk,bkij->bvij", weights, transforms, optimize=True)
+    return np.einsum("bvij,bvj->bvi", blend[..., :3], vertices) + blend[..., 3]
