@@ -63,6 +63,14 @@ def cmd_cache(args):
     return 0 if summary.ok else 1
 
 
+def cmd_demo(args):
+    from .demo import run_demo
+    written = run_demo(args.outdir, backend=args.backend, device=args.device, progress=not args.quiet)
+    for what, path in written.items():
+        print(f"{what:22s} {path}")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="smplgpu", description="Batch skinning of SMPL-family "
                                 "body models on GPUs (Warp) and any OpenCL device.")
@@ -93,6 +101,15 @@ def build_parser():
     cache.add_argument("--strict", action="store_true", help="stop at the first bad file")
     cache.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     cache.set_defaults(func=cmd_cache)
+
+    demo = sub.add_parser("demo", help="the whole main job on the built-in free body",
+                          description="Writes sample motions, vertex caches in every format "
+                          "and pictures (contact sheet PNG, walk GIF) under OUTDIR.")
+    demo.add_argument("-o", "--outdir", default="smplgpu-demo")
+    demo.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
+    demo.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    demo.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    demo.set_defaults(func=cmd_demo)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")
     bench.add_argument("--backend", nargs="+", default=["all"],

@@ -8,6 +8,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .joint_names import default_joint_names
+from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
 # Pose widths of the SMPL family (3 × joints).
 MODEL_TYPE_BY_WIDTH = {72: "smpl", 156: "smplh", 165: "smplx", 48: "mano"}
@@ -157,35 +158,6 @@ def pose_for_model(pose: np.ndarray, joint_names) -> np.ndarray:
 
 # --- resampling -----------------------------------------------------------------------
 
-def _quat_from_axis_angle(aa):
-    theta = np.linalg.norm(aa, axis=-1, keepdims=True)
-    half = 0.5 * theta
-    scale = 0.5 * np.sinc(half / np.pi)  # sin(θ/2)/θ, 1/2 at θ = 0
-    return np.concatenate([np.cos(half), aa * scale], axis=-1)
-
-
-def _axis_angle_from_quat(q):
-    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)  # w >= 0: angle in [0, π]
-    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
-    angle = 2 * np.arctan2(s, q[..., :1])
-    # angle / sin(angle/2), with its limit 2 as s -> 0
-    factor = np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 2.0)
-    return q[..., 1:] * factor
-
-
-def _slerp(q0, q1, t):
-    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
-    q1 = np.where(dot < 0, -q1, q1)  # shorter arc
-    dot = np.abs(dot).clip(max=1.0)
-    omega = np.arccos(dot)
-    so = np.sin(omega)
-    small = so < 1e-8
-    w0 = np.where(small, 1 - t, np.sin((1 - t) * omega) / np.where(small, 1, so))
-    w1 = np.where(small, t, np.sin(t * omega) / np.where(small, 1, so))
-    q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
-
-
 def resample(seq: MotionSequence, fps: float) -> MotionSequence:
     """Resample to `fps`: slerp on joint rotations, linear on translation. Frame i of
     the result is at time i/fps; the last is at or before the source's last frame."""
@@ -199,8 +171,8 @@ def resample(seq: MotionSequence, fps: float) -> MotionSequence:
     i0 = np.minimum(np.floor(src_pos).astype(int), seq.n_frames - 1)
     i1 = np.minimum(i0 + 1, seq.n_frames - 1)
     t = (src_pos - i0)[:, None]
-    q = _quat_from_axis_angle(seq.pose.reshape(seq.n_frames, -1, 3))
-    pose = _axis_angle_from_quat(_slerp(q[i0], q[i1], t[:, :, None])).reshape(n_out, -1)
+    q = quat_from_axis_angle(seq.pose.reshape(seq.n_frames, -1, 3))
+    pose = axis_angle_from_quat(slerp(q[i0], q[i1], t[:, :, None])).reshape(n_out, -1)
     trans = seq.trans[i0] * (1 - t) + seq.trans[i1] * t
     return replace(seq, pose=pose, trans=trans, fps=float(fps))
 
