@@ -71,6 +71,20 @@ def cmd_demo(args):
     return 0
 
 
+def cmd_synth(args):
+    from .synth import SynthSettings, run_synth
+    settings = SynthSettings(outdir=args.outdir, count=args.count, seed=args.seed, model=args.model,
+                             motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
+                             dtype=args.dtype, backend=args.backend, device=args.device,
+                             image_size=(args.width, args.height), progress=not args.quiet)
+    manifest = run_synth(settings)
+    seconds = manifest.pop("seconds")
+    done = sum(v["samples"] for v in manifest["shards"].values())
+    print(f"{done} samples in {len(manifest['shards'])} shards under {args.outdir} "
+          f"({seconds:.1f} s this run)")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="smplgpu", description="Batch skinning of SMPL-family "
                                 "body models on GPUs (Warp) and any OpenCL device.")
@@ -110,6 +124,28 @@ def build_parser():
     demo.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
     demo.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(func=cmd_demo)
+
+    synth = sub.add_parser("synth", help="synthetic dataset: bodies, poses, cameras, 2D/3D joints",
+                           description="Shards of plain NumPy arrays plus manifest.json; "
+                           "deterministic per (seed, shard), resumable. Read them with "
+                           "smplgpu.dataset.open(OUTDIR).")
+    synth.add_argument("-o", "--outdir", required=True)
+    synth.add_argument("--count", type=int, required=True, help="samples")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--model", default="default", help="model file, or a folder for a gender mix")
+    synth.add_argument("--motion", help="folder of motion files to draw poses from (default: procedural)")
+    synth.add_argument("--shard-size", type=int, default=10000)
+    synth.add_argument("--outputs", nargs="+", default=["joints", "joints2d", "bbox"],
+                       choices=["joints", "joints2d", "bbox", "vertices", "vertices2d"],
+                       help="(parameters and cameras are always kept)")
+    synth.add_argument("--dtype", default="float16", choices=["float16", "float32"],
+                       help="of vertices and vertices2d")
+    synth.add_argument("--width", type=int, default=512)
+    synth.add_argument("--height", type=int, default=512)
+    synth.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
+    synth.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    synth.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(func=cmd_synth)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")
     bench.add_argument("--backend", nargs="+", default=["all"],

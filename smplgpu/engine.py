@@ -59,6 +59,14 @@ class Engine:
         (skinning transforms [R | t] with the rest pose removed, before `trans`),
         all float32.
         """
+        return self._run(pose, betas, trans, skin=True)
+
+    def forward_kinematics(self, pose, betas=None, trans=None) -> ForwardOutput:
+        """Like `forward` without skinning: joints and transforms only (vertices None);
+        for joint-only datasets, at a small fraction of the cost."""
+        return self._run(pose, betas, trans, skin=False)
+
+    def _run(self, pose, betas, trans, skin) -> ForwardOutput:
         inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
         if inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
             named = {n: getattr(inputs, n) for n in ("pose", "betas", "trans")
@@ -66,11 +74,11 @@ class Engine:
             bad = self._backend.nonfinite(named)
             if bad:
                 raise ValueError(f"{bad[0]} holds NaN or Inf")
-        out = self._backend.forward(inputs)
+        out = self._backend.forward(inputs, skin=skin)
         convert = self._backend.to_numpy if inputs.kind == "numpy" else \
             lambda a: self._backend.wrap_output(a, inputs.kind)
-        return ForwardOutput(vertices=convert(out.vertices), joints=convert(out.joints),
-                             transforms=convert(out.transforms))
+        return ForwardOutput(vertices=convert(out.vertices) if skin else None,
+                             joints=convert(out.joints), transforms=convert(out.transforms))
 
     def __repr__(self):
         return f"Engine({self.model!r}, backend={self.backend!r}, device={self.device!r})"

@@ -2,7 +2,8 @@
 
 A backend is built as `Backend(model, device)` and offers
     name, device                      strings
-    forward(inputs: ForwardInputs) -> ForwardOutput of its own device arrays
+    forward(inputs: ForwardInputs, skin=True) -> ForwardOutput of its own device arrays
+                                      (skin=False: joints and transforms only)
     to_numpy(array) -> np.ndarray     a copy on the host
     nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)

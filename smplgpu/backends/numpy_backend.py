@@ -12,11 +12,11 @@ class NumpyBackend:
             raise ValueError(f"device for the numpy backend must be None or 'cpu', got {device!r}")
         self.model, self.device = model, "cpu"
 
-    def forward(self, inputs):
+    def forward(self, inputs, skin=True):
         out = reference.forward(self.model, inputs.pose, inputs.betas, inputs.trans)
-        for key in ("vertices", "joints", "transforms"):
-            setattr(out, key, getattr(out, key).astype(np.float32))
-        return out
+        return reference.ForwardOutput(vertices=out.vertices.astype(np.float32) if skin else None,
+                                       joints=out.joints.astype(np.float32),
+                                       transforms=out.transforms.astype(np.float32))
 
     def to_numpy(self, array):
         return np.asarray(array)

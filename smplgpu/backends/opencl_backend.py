@@ -112,7 +112,7 @@ class OpenCLBackend:
                 self.queue, np.ascontiguousarray(x.get(), dtype=np.float32))
         return x
 
-    def forward(self, inputs):
+    def forward(self, inputs, skin=True):
         m, b = self.model, inputs.batch
         k, n = m.n_joints, m.n_verts
         pose = self._device_array("pose", inputs.pose, b * k * (9 if inputs.pose_is_matrix else 3))
@@ -129,12 +129,14 @@ class OpenCLBackend:
         alloc = self._buffer if numpy_out else (lambda name, shape: cla.empty(self.queue, shape, np.float32))
         transforms = alloc("transforms", (b, k, 3, 4))
         joints = alloc("joints", (b, k, 3))
-        vertices = alloc("vertices", (b, n, 3))
         pose_feature = self._buffer("pose_feature", (b, max(m.n_pose_features, 1)))
         shared = np.int32(inputs.shared_betas)
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
                  self.parents.data, transforms.data, joints.data, pose_feature.data, np.int32(b))
+        if not skin:
+            return ForwardOutput(vertices=None, joints=joints, transforms=transforms)
+        vertices = alloc("vertices", (b, n, 3))
         per_item = self._bodies_per_item(b)
         self._skin(self.queue, (self.n_chunks, -(-b // per_item)), (1, 1), self.v_template.data,
                    self.shapedirs.data, self.posedirs.data, self.skin_joints.data,

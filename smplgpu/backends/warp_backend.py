@@ -76,7 +76,7 @@ class WarpBackend:
 
     # -- the two kernels ------------------------------------------------------------
 
-    def forward(self, inputs):
+    def forward(self, inputs, skin=True):
         m, b, k = self.model, inputs.batch, self.model.n_joints
         if inputs.pose_is_matrix:
             rot, aa = self._device_array("pose", inputs.pose, (b, k), wp.mat33), self._empty_aa
@@ -97,12 +97,14 @@ class WarpBackend:
         alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
         transforms = alloc("transforms", (b, k), warp_lbs.mat34)
         joints = alloc("joints", (b, k), wp.vec3)
-        vertices = alloc("vertices", (b, m.n_verts), wp.vec3)
         pose_feature = self._buffer("pose_feature", (b, m.n_pose_features), float)
         shared = int(inputs.shared_betas)
         wp.launch(warp_lbs.forward_kinematics, dim=b, device=self._device, inputs=[
             rot, aa, int(inputs.pose_is_matrix), betas, shared, trans, self.J_template,
             self.J_shapedirs, self.parents, transforms, joints, pose_feature])
+        if not skin:
+            return ForwardOutput(vertices=None, joints=joints, transforms=transforms)
+        vertices = alloc("vertices", (b, m.n_verts), wp.vec3)
         tiles = -(-b // warp_lbs.BODY_TILE)
         wp.launch(warp_lbs.skin_vertices, dim=(tiles, m.n_verts), device=self._device, inputs=[
             self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
