@@ -19,6 +19,7 @@ from .motion import MotionError, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
 from .reference import rodrigues
 from .rotations import axis_angle_from_matrix
+from .writers import remove_temporaries
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
 MANIFEST = "manifest.json"
@@ -256,6 +257,7 @@ def run_synth(s: SynthSettings, shards=None) -> dict:
 
     _check(s)
     os.makedirs(s.outdir, exist_ok=True)
+    remove_temporaries(s.outdir)  # what a killed run left half-written
     library = ModelLibrary(s.model)
     fingerprint = s.fingerprint(library)
     n_shards = -(-s.count // s.shard_size)

@@ -1,0 +1,94 @@
+"""End-to-end `smplgpu cache` throughput on a generated corpus of at least 1M frames,
+beside the kernel-only rate, with peak RSS and where the time goes. Writes JSON.
+
+    python bench/stream.py --frames 1000000 --json bench/out/stream_cpu.json
+
+Outputs are real files (NPY, float16 by default), deleted after each chunk of
+sequences so that the disk holds only one chunk at a time.
+"""
+import argparse
+import json
+import os
+import resource
+import shutil
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from smplgpu import Engine, load_model, synthetic_model
+from smplgpu.benchmark import random_inputs, time_call, versions
+from smplgpu.cache_job import CacheSettings, run_cache
+from smplgpu.procedural import MOTIONS, generate, write_amass_npz
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=int, default=1_000_000)
+    p.add_argument("--model", default="smplh-size", help="model file, 'default', or 'smplh-size' (synthetic)")
+    p.add_argument("--backend", default="auto")
+    p.add_argument("--device")
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--format", default="npy")
+    p.add_argument("--dtype", default="float16")
+    p.add_argument("--chunk", type=int, default=100, help="sequences per cache run (then deleted)")
+    p.add_argument("--json")
+    p.add_argument("--workdir", default=None)
+    args = p.parse_args()
+
+    work = args.workdir or tempfile.mkdtemp(prefix="smplgpu-stream-")
+    model = synthetic_model(n_joints=52, n_betas=16, seed=0) if args.model == "smplh-size" else load_model(args.model)
+    model_path = os.path.join(work, "model.npz")
+    model.save_npz(model_path)
+    # corpus: procedural SMPL motion (mapped onto the model's joints by name), 20 to 60 s a sequence
+    rng = np.random.default_rng(0)
+    corpus, frames, k = os.path.join(work, "corpus"), 0, 0
+    while frames < args.frames:
+        seconds = float(rng.uniform(20, 60))
+        seq = generate(MOTIONS[k % len(MOTIONS)], seconds=seconds, fps=float(rng.choice([30, 60, 120])), seed=k)
+        write_amass_npz(seq, os.path.join(corpus, f"chunk_{k // args.chunk:04d}", f"seq_{k:05d}.npz"))
+        frames += seq.n_frames
+        k += 1
+    chunks = sorted(os.listdir(corpus))
+
+    eng = Engine(model, backend=args.backend, device=args.device)
+    pose, betas, trans = random_inputs(args.batch, model.n_joints, model.n_betas)
+    seconds, _ = time_call(lambda: eng.forward(pose, betas, trans), lambda: None, min_time=1.0)
+    kernel_rate = args.batch / seconds  # NumPy in and out: what the cache job sees
+
+    totals = {"sequences": 0, "frames": 0, "failures": 0}
+    stages = {}
+    t0 = time.perf_counter()
+    for chunk in chunks:
+        out = os.path.join(work, "out", chunk)
+        s = run_cache([os.path.join(corpus, chunk)], CacheSettings(
+            outdir=out, model=model_path, format=args.format, dtype=args.dtype, backend=args.backend,
+            device=args.device, batch=args.batch, progress=sys.stderr.isatty()))
+        totals["sequences"] += s.sequences
+        totals["frames"] += s.frames
+        totals["failures"] += len(s.failures)
+        for key, value in s.stages.items():
+            stages[key] = stages.get(key, 0.0) + value
+        shutil.rmtree(out)
+    wall = time.perf_counter() - t0
+    row = {"bench": "stream", "backend": eng.backend, "device": eng.device, "model": args.model,
+           "n_verts": model.n_verts, "format": args.format, "dtype": args.dtype, "batch": args.batch,
+           **totals, "wall_s": wall, "frames_per_s": totals["frames"] / wall,
+           "kernel_frames_per_s": kernel_rate, "stages_s": stages,
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+           "versions": versions(), "date": time.strftime("%Y-%m-%d")}
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            json.dump(row, f, indent=1)
+    if not args.workdir:
+        shutil.rmtree(work)
+    print(f"{totals['frames']} frames, {totals['sequences']} sequences in {wall:.1f} s: "
+          f"{row['frames_per_s']:.0f} frames/s end to end, kernels alone {kernel_rate:.0f} frames/s; "
+          f"peak RSS {row['peak_rss_mb']:.0f} MB")
+    print("time in stages (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""`smplgpu synth`: re-projection, determinism, backends, resume after SIGKILL, loading."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import BACKENDS, TOLERANCE
+from corpus import write_corpus
+
+import smplgpu
+import smplgpu.dataset
+from smplgpu.synth import SynthSettings, run_synth
+
+
+def _synth(out, **kw):
+    kw.setdefault("count", 300)
+    kw.setdefault("shard_size", 128)
+    return run_synth(SynthSettings(outdir=str(out), progress=False, **kw))
+
+
+def _shard_bytes(out):
+    return {f: (out / f).read_bytes() for f in sorted(os.listdir(out)) if f.startswith("shard_")}
+
+
+def test_reprojection_bbox_and_loading(tmp_path):
+    out = tmp_path / "d"
+    _synth(out, outputs=("joints", "joints2d", "bbox", "vertices", "vertices2d"), dtype="float32")
+    ds = smplgpu.dataset.open(out)
+    assert len(ds) == 300 and len(ds.shard_files) == 3
+    body = smplgpu.load_model("default")
+    seen = 0
+    for shard in ds:
+        n = len(shard["index"])
+        assert shard["betas"].shape == (n, 10) and shard["pose"].shape == (n, 72)
+        assert shard["joints"].shape == (n, 24, 3) and shard["joints2d"].shape == (n, 24, 2)
+        cam = np.einsum("nij,nkj->nki", shard["cam_R"].astype(np.float64), shard["joints"]) + shard["cam_t"][:, None]
+        assert (cam[..., 2] > 0.5).all()  # in front of the camera
+        uvw = np.einsum("nij,nkj->nki", shard["cam_K"].astype(np.float64), cam)
+        np.testing.assert_allclose(shard["joints2d"], uvw[..., :2] / uvw[..., 2:], atol=1e-2)
+        b = shard["bbox"]
+        j2 = shard["joints2d"]
+        assert (b[:, None, :2] <= j2 + 1e-3).all() and (j2 <= b[:, None, 2:] + 1e-3).all()
+        assert (b[:, :2] >= 0).all() and (b[:, 2:] <= 512).all()  # the body stays in view
+        np.testing.assert_allclose(b[:, :2], shard["vertices2d"].min(axis=1), atol=1e-3)
+        # the stored parameters reproduce the stored geometry
+        ref = smplgpu.reference.forward(body, shard["pose"][:4], shard["betas"][:4], shard["trans"][:4])
+        np.testing.assert_allclose(shard["vertices"][:4], ref.vertices, atol=TOLERANCE["vertices"], rtol=0)
+        np.testing.assert_allclose(shard["joints"][:4], ref.joints, atol=TOLERANCE["joints"], rtol=0)
+        seen += n
+    assert seen == 300
+
+
+def test_deterministic_and_splittable(tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    _synth(a, seed=5)
+    _synth(b, seed=5)
+    assert _shard_bytes(a) == _shard_bytes(b)
+    run_synth(SynthSettings(outdir=str(c), count=300, shard_size=128, seed=5, progress=False), shards=[2, 0])
+    run_synth(SynthSettings(outdir=str(c), count=300, shard_size=128, seed=5, progress=False), shards=[1])
+    assert _shard_bytes(a) == _shard_bytes(c)
+    d = tmp_path / "d"
+    _synth(d, seed=6)
+    assert _shard_bytes(a)["shard_00000.npz"] != _shard_bytes(d)["shard_00000.npz"]
+    with pytest.raises(ValueError, match="other settings"):
+        _synth(a, seed=7)
+
+
+@pytest.mark.parametrize("backend", sorted({b for b, _ in BACKENDS} - {"numpy"}))
+def test_backends_agree(tmp_path, backend):
+    ref, other = tmp_path / "numpy", tmp_path / backend
+    _synth(ref, count=40, backend="numpy", seed=2)
+    _synth(other, count=40, backend=backend, seed=2, device="cpu" if backend == "warp" else None)
+    for x, y in zip(smplgpu.dataset.open(ref), smplgpu.dataset.open(other)):
+        np.testing.assert_array_equal(x["pose"], y["pose"])
+        np.testing.assert_allclose(x["joints"], y["joints"], atol=TOLERANCE["joints"], rtol=0)
+        np.testing.assert_allclose(x["bbox"], y["bbox"], atol=0.05)
+
+
+def test_gender_mix_and_motion_corpus(tmp_path):
+    models = tmp_path / "models"
+    models.mkdir()
+    for g, seed in (("male", 1), ("female", 2)):
+        smplgpu.synthetic_model(seed=seed).save_npz(models / f"SMPL_{g.upper()}.npz")
+    corpus = tmp_path / "motion"
+    write_corpus(corpus, 12, seed=4, broken=True)
+    out = tmp_path / "d"
+    _synth(out, count=100, shard_size=100, model=str(models), motion=str(corpus))
+    shard = next(iter(smplgpu.dataset.open(out)))
+    assert set(shard["gender"]) == {"male", "female"}
+    assert np.isfinite(shard["joints2d"]).all()
+
+
+def test_resume_after_sigkill(tmp_path):
+    args = [sys.executable, "-m", "smplgpu", "synth", "--count", "4000", "--shard-size", "200",
+            "--seed", "3", "-q", "--backend", "numpy", "--outputs", "joints", "joints2d"]
+    subprocess.run(args + ["-o", str(tmp_path / "clean")], check=True, capture_output=True)
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(args + ["-o", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if killed.exists() and len([f for f in os.listdir(killed) if f.startswith("shard_")]) >= 3:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "the job finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert len([f for f in os.listdir(killed) if f.startswith("shard_")]) < 20
+    subprocess.run(args + ["-o", str(killed)], check=True, capture_output=True)
+    assert _shard_bytes(tmp_path / "clean") == _shard_bytes(killed)
+    assert not [f for f in os.listdir(killed) if f.startswith(".tmp")]
