@@ -240,18 +240,10 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=400, help="phenotypes sampled for the PCA")
     args = p.parse_args(argv)
     model, joint_error = build(args.wheel, args.samples)
-    save_compressed(model, args.output)
+    model.save_npz(args.output, compressed=True)
     worst = int(np.argmax(joint_error))
     print(f"{model}: joint regressor off the fitted J(β) by at most {joint_error[worst] * 1000:.2f} mm "
           f"({SMPL_JOINT_NAMES[worst]}) over the template and shape directions; wrote {args.output}")
-
-
-def save_compressed(model, path):
-    from .model import atomic_write
-    atomic_write(path, lambda f: np.savez_compressed(
-        f, v_template=model.v_template, shapedirs=model.shapedirs, posedirs=model.posedirs.astype(np.float32),
-        J_regressor=model.J_regressor, weights=model.weights, kintree_table=model.kintree_table().astype(np.int64),
-        f=model.faces, joint_names=np.array(model.joint_names)))
 
 
 if __name__ == "__main__":

@@ -100,10 +100,11 @@ class BodyModel:
         return np.stack([self.parents.astype(np.int64) % 2**32,
                          np.arange(self.n_joints)]).astype(np.uint32)
 
-    def save_npz(self, path) -> None:
+    def save_npz(self, path, compressed: bool = False) -> None:
         """Write the model with smplx's keys (loadable by `load_model` and smplx)."""
         path = os.fspath(path)
-        atomic_write(path, lambda f: np.savez(
+        save = np.savez_compressed if compressed else np.savez
+        atomic_write(path, lambda f: save(
             f, v_template=self.v_template, shapedirs=self.shapedirs,
             posedirs=self.posedirs, J_regressor=self.J_regressor, weights=self.weights,
             kintree_table=self.kintree_table().astype(np.int64), f=self.faces,

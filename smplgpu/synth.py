@@ -19,7 +19,7 @@ from .motion import MotionError, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
 from .reference import rodrigues
 from .rotations import axis_angle_from_matrix
-from .writers import remove_temporaries
+from .writers import file_hash, remove_temporaries
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
 MANIFEST = "manifest.json"
@@ -242,14 +242,6 @@ def shard_name(index: int) -> str:
     return f"shard_{index:05d}.npz"
 
 
-def _file_hash(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def run_synth(s: SynthSettings, shards=None) -> dict:
     """Write the dataset (or only the shard indices in `shards`, for splitting a run
     across machines); returns the manifest."""
@@ -282,7 +274,7 @@ def run_synth(s: SynthSettings, shards=None) -> dict:
         arrays = maker.make(i)
         target = os.path.join(s.outdir, shard_name(i))
         atomic_write(target, lambda f, a=arrays: np.savez(f, **a))
-        manifest["shards"][shard_name(i)] = {"samples": int(len(arrays["index"])), "sha256": _file_hash(target)}
+        manifest["shards"][shard_name(i)] = {"samples": int(len(arrays["index"])), "sha256": file_hash(target)}
         manifest["shards"] = dict(sorted(manifest["shards"].items()))
         atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=1, default=list).encode()))
         bar.update(len(arrays["index"]))

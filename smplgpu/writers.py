@@ -150,7 +150,7 @@ class USDWriter:
         self.layer.Save()
         del self.stage, self.layer
         os.replace(self.tmp, self.path)
-        return _file_hash(self.path)
+        return file_hash(self.path)
 
     def abort(self):
         self.stage = self.layer = None
@@ -192,7 +192,7 @@ class MeshFramesWriter:
         shutil.rmtree(self.tmp, ignore_errors=True)
 
 
-def _file_hash(path):
+def file_hash(path):
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
