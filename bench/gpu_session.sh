@@ -7,6 +7,12 @@ set -u
 export PYTHONPATH=/tmp/site:$PWD:$PWD/.device/py
 OUT=${OUT:-/tmp/out}
 ln -sfn ../kernels smplgpu/kernels  # the installed layout, without pip on the device
+stage=${1:-kernels}  # kernels | pipeline (each fits one 10-minute call)
+if [ "$stage" = pipeline ]; then
+  timeout 250 python bench/stream.py --frames 300000 --backend warp --batch 4096 --json "$OUT/stream_gpu.json" 2>&1 | tail -2
+  timeout 250 python bench/synth.py --count 1000000 --bbox-count 100000 --backend warp --json "$OUT/synth_gpu.json" 2>&1 | tail -2
+  exit 0
+fi
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee "$OUT/gpu.txt"
 timeout 150 python -m pytest -q -p no:cacheprovider -x tests/test_backends.py tests/test_engine_api.py \
   tests/test_smplx_peer.py 2>&1 | tail -5 | tee "$OUT/tests.txt"
@@ -19,5 +25,3 @@ for tile in 4 16; do
      "$OLDPWD/bench/forward.py" --backend warp --no-smplx --batch 1024,16384 \
      --json "$OUT/forward_tile$tile.json" 2>&1 | tail -3)
 done
-timeout 120 python bench/stream.py --frames 300000 --backend warp --batch 4096 --json "$OUT/stream_gpu.json" 2>&1 | tail -2
-timeout 60 python bench/synth.py --count 1000000 --bbox-count 100000 --backend warp --json "$OUT/synth_gpu.json" 2>&1 | tail -2

@@ -179,7 +179,7 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
                  if isinstance(r, EngineRunner) and r.engine.device.startswith("cuda")}
     rows = []
     errors = {r.label: float(np.abs(r.vertices(*check) - expected).max()) for r in runners}
-    bar = tqdm(jobs, desc="bench", unit="config", disable=not progress)
+    bar = tqdm(jobs, desc="bench", unit="config", disable=None if progress else True)
     for runner, batch in bar:
         bar.set_postfix_str(f"{runner.label} B={batch}")
         inputs = random_inputs(batch, model.n_joints, model.n_betas, seed=batch)

@@ -222,7 +222,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
         else:
             todo.append((path, out))
     total = sum(estimate_frames(p, settings.fps) for p, _ in todo)
-    bar = tqdm(total=total, unit="frame", unit_scale=True, desc="cache", disable=not settings.progress,
+    bar = tqdm(total=total, unit="frame", unit_scale=True, desc="cache", disable=None if settings.progress else True,
                dynamic_ncols=True)
     job = _Job(settings, files, library, manifest, settings_hash, summary, bar)
     packers = {}

@@ -268,7 +268,7 @@ def run_synth(s: SynthSettings, shards=None) -> dict:
             if not (shard_name(i) in manifest["shards"] and os.path.exists(os.path.join(s.outdir, shard_name(i))))]
     maker = _Shards(s, library)
     bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
-               unit_scale=True, desc="synth", disable=not s.progress, dynamic_ncols=True)
+               unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
     t0 = time.perf_counter()
     for i in todo:
         arrays = maker.make(i)
