@@ -152,8 +152,8 @@ def _check_settings(s: CacheSettings):
 class _Job:
     """The state one run shares between the main thread and the writer thread."""
 
-    def __init__(self, settings, files, library, manifest, settings_hash, summary, bar):
-        self.s, self.files, self.library, self.manifest = settings, files, library, manifest
+    def __init__(self, settings, manifest, settings_hash, summary, bar):
+        self.s, self.manifest = settings, manifest
         self.settings_hash, self.summary, self.bar = settings_hash, summary, bar
         self.engines, self.models, self.open = {}, {}, {}  # key -> Engine / BodyModel; seq -> writer
         self.meta = {}  # seq -> (path, output, n_frames, fps, key)
@@ -224,7 +224,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     total = sum(estimate_frames(p, settings.fps) for p, _ in todo)
     bar = tqdm(total=total, unit="frame", unit_scale=True, desc="cache", disable=None if settings.progress else True,
                dynamic_ncols=True)
-    job = _Job(settings, files, library, manifest, settings_hash, summary, bar)
+    job = _Job(settings, manifest, settings_hash, summary, bar)
     packers = {}
     read_time = 0.0
     pipeline = Pipeline(job.compute, job.consume)
