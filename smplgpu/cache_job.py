@@ -248,6 +248,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
                     futures[i] = None
                     read_time += seconds
                     key, model = library.choose(seq.gender, seq.model_type)
+                    pose = pose_for_model(seq.pose, model.joint_names).astype(np.float32)
                 except (MotionError, ValueError) as e:
                     summary.failures.append((todo[i][0], str(e).removeprefix(todo[i][0] + ": ")))
                     bar.set_postfix(failed=len(summary.failures))
@@ -255,7 +256,6 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
                         raise
                     continue
                 job.models[key] = model
-                pose = pose_for_model(seq.pose, model.joint_names).astype(np.float32)
                 betas = np.zeros(model.n_betas, np.float32)
                 n = min(model.n_betas, seq.betas.size)
                 betas[:n] = seq.betas[:n]

@@ -144,9 +144,13 @@ def read_motion(path) -> MotionSequence:
 def pose_for_model(pose: np.ndarray, joint_names) -> np.ndarray:
     """Map T×3J source pose onto a model's joints by name (SMPL-H hands onto SMPL-X,
     SMPL-X body onto SMPL, ...); joints the source lacks keep zero rotation."""
-    src_names = default_joint_names(pose.shape[1] // 3)
-    if tuple(src_names) == tuple(joint_names):
+    n_src = pose.shape[1] // 3
+    if n_src == len(joint_names):
         return pose
+    if n_src * 3 not in MODEL_TYPE_BY_WIDTH:
+        raise ValueError(f"poses are {pose.shape[1]} wide: not SMPL (72), SMPL-H (156), SMPL-X "
+                         f"(165), MANO (48), nor this model's {3 * len(joint_names)}")
+    src_names = default_joint_names(n_src)
     src = {name: i for i, name in enumerate(src_names)}
     out = np.zeros((pose.shape[0], len(joint_names), 3), dtype=pose.dtype)
     per_joint = pose.reshape(pose.shape[0], -1, 3)

@@ -70,6 +70,8 @@ def test_pose_mapping_by_joint_name():
     np.testing.assert_array_equal(to_smplh[:, 22:], smplx.reshape(2, 55, 3)[:, 25:])
     back = pose_for_model(to_smplh.reshape(2, -1), SMPLX_JOINT_NAMES).reshape(2, 55, 3)
     assert not back[:, 22:25].any()
+    with pytest.raises(ValueError, match="99 wide"):
+        pose_for_model(np.zeros((2, 99)), SMPL_JOINT_NAMES)
 
 
 def _seq(pose, trans, fps):
