@@ -164,8 +164,10 @@ class _Job:
             self.engines[key] = Engine(self.models[key], backend=self.s.backend, device=self.s.device)
         return self.engines[key]
 
-    def compute(self, batch):
-        return self.engine(batch.key).forward(batch.pose, batch.betas, batch.trans).vertices
+    def start(self, batch):
+        """Start a batch on its engine; the returned callable waits for its vertices."""
+        pending = self.engine(batch.key).submit(batch.pose, batch.betas, batch.trans)
+        return lambda: pending.result().vertices
 
     def consume(self, batch, vertices):
         """Writer thread: hand each segment's frames to its sequence's writer."""
@@ -227,7 +229,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     job = _Job(settings, manifest, settings_hash, summary, bar)
     packers = {}
     read_time = 0.0
-    pipeline = Pipeline(job.compute, job.consume)
+    pipeline = Pipeline(job.start, job.consume)
     try:
         with concurrent.futures.ThreadPoolExecutor(settings.workers, thread_name_prefix="read") as pool:
             def load(item):

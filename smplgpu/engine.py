@@ -1,7 +1,7 @@
 """Engine: the public entry point that checks inputs and runs a backend."""
 from __future__ import annotations
 
-from .backends import auto_choice, backend_class
+from .backends import Ready, auto_choice, backend_class
 from .inputs import check_forward_inputs
 from .loaders import load_model
 from .reference import ForwardOutput
@@ -60,6 +60,19 @@ class Engine:
         all float32.
         """
         return self._run(pose, betas, trans, skin=True)
+
+    def submit(self, pose, betas=None, trans=None):
+        """Start `forward` without waiting for it; NumPy in, NumPy out. Returns an
+        object whose `result()` gives the ForwardOutput. On CUDA, batches go through
+        pinned staging buffers on separate copy and compute streams, so the copies of
+        one batch overlap the kernels of the next (two batches in flight at most);
+        elsewhere the work is done at once."""
+        inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
+        if inputs.kind != "numpy":
+            raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
+        if hasattr(self._backend, "submit"):
+            return self._backend.submit(inputs)
+        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, skin=True))
 
     def forward_kinematics(self, pose, betas=None, trans=None) -> ForwardOutput:
         """Like `forward` without skinning: joints and transforms only (vertices None);

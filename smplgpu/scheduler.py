@@ -2,9 +2,10 @@
 batches (a start/count table per batch), and overlap reading, computing and writing
 with threads joined by bounded queues (backpressure keeps memory flat).
 
-Peak memory, beside the sequences read ahead, is about
-    (2 * queue_depth + 2) * batch * n_verts * 12 bytes
-(batches waiting for the kernels or the writer, one in each stage)."""
+Peak memory, beside the sequences read ahead and the model, is about
+    (queue_depth + 3) * batch * n_verts * 12 bytes
+(batches of vertices waiting for the writer, one being written, one finished and one
+in flight on the device)."""
 from __future__ import annotations
 
 import queue
@@ -82,11 +83,16 @@ class FramePacker:
 
 class _Stage(threading.Thread):
     """A worker thread: takes items from `inbox`, hands results to `outbox`; the first
-    exception stops the pipeline and is re-raised by `Pipeline.close`."""
+    exception stops the pipeline and is re-raised by `Pipeline.close`.
 
-    def __init__(self, name, work, inbox, outbox, pipeline):
+    With `overlap`, work(item) only starts the item and returns a callable that
+    finishes it; the stage finishes each item after starting the next, so a device
+    can copy one batch while it computes the next."""
+
+    def __init__(self, name, work, inbox, outbox, pipeline, overlap=False):
         super().__init__(name=name, daemon=True)
         self.work, self.inbox, self.outbox, self.pipeline = work, inbox, outbox, pipeline
+        self.overlap = overlap
         self.busy = 0.0
 
     def _put(self, item):
@@ -100,32 +106,43 @@ class _Stage(threading.Thread):
                     return
 
     def run(self):
+        pending = None  # with overlap: the started item not yet finished
         while True:
             item = self.inbox.get()
-            if item is None or self.pipeline.error is not None:
-                self._put(None)
-                return
+            stop = item is None or self.pipeline.error is not None
             try:
                 t0 = time.perf_counter()
-                result = self.work(item)
+                started = None if stop else self.work(item)
+                if self.overlap:
+                    if pending is not None and self.pipeline.error is None:
+                        self._put(pending())
+                    pending = started
+                elif not stop:
+                    self._put(started)
                 self.busy += time.perf_counter() - t0
             except BaseException as e:  # noqa: BLE001 - handed to the main thread
                 self.pipeline.error = e
+                stop = True
+            if stop:
                 self._put(None)
                 return
-            self._put(result)
 
 
 class Pipeline:
-    """compute(batch) -> vertices runs on one thread (it owns the device), consume(batch,
-    vertices) on another (the writers); `submit` blocks when both queues are full."""
+    """start(batch) -> finish() -> vertices runs on one thread (it owns the device; a
+    batch is finished after the next one is started), consume(batch, vertices) on
+    another (the writers); `submit` blocks when both queues are full."""
 
-    def __init__(self, compute, consume, queue_depth=2):
+    def __init__(self, start, consume, queue_depth=2):
         self.error = None
         self.to_compute = queue.Queue(maxsize=queue_depth)
         self.to_write = queue.Queue(maxsize=queue_depth)
-        self.compute = _Stage("compute", lambda b: (b, compute(b)), self.to_compute,
-                              self.to_write, self)
+
+        def start_batch(batch):
+            finish = start(batch)
+            return lambda: (batch, finish())
+
+        self.compute = _Stage("compute", start_batch, self.to_compute, self.to_write, self, overlap=True)
         self.write = _Stage("write", lambda bv: consume(*bv), self.to_write, None, self)
         self.compute.start()
         self.write.start()

@@ -108,3 +108,17 @@ def test_torch_in_torch_out(engine, smpl_model, rng):
     ref = smplgpu.reference.forward(smpl_model, pose, betas, trans)
     np.testing.assert_allclose(out.vertices.cpu().numpy(), ref.vertices,
                                atol=TOLERANCE["vertices"], rtol=0)
+
+
+def test_submitted_batches_match_reference(engine, smpl_model, rng):
+    """submit/result (on CUDA: pinned buffers, copy and compute streams, two slots)."""
+    batches = [random_inputs(rng, b) for b in (5, 3, 7, 2)]
+    pending = [engine.submit(*args) for args in batches[:3]]  # the third reuses a slot
+    pending.append(engine.submit(batches[3][0]))  # no betas, no trans
+    results = [p.result() for p in pending]
+    for (pose, betas, trans), out in zip(batches[:3], results[:3]):
+        assert isinstance(out.vertices, np.ndarray)
+        assert_matches_reference(out, smplgpu.reference.forward(smpl_model, pose, betas, trans))
+    assert_matches_reference(results[3], smplgpu.reference.forward(smpl_model, batches[3][0]))
+    with pytest.raises(ValueError, match="pose"):
+        engine.submit(np.zeros((2, 5)))

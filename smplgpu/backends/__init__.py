@@ -7,6 +7,9 @@ A backend is built as `Backend(model, device)` and offers
     to_numpy(array) -> np.ndarray     a copy on the host
     nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)
+and may offer
+    submit(inputs) -> object with result() -> ForwardOutput of NumPy arrays
+                                      (NumPy in: start a batch, finish it later)
 """
 from __future__ import annotations
 
@@ -19,6 +22,16 @@ REGISTRY = {
                "pip install 'smplgpu[opencl]' (pyopencl with PoCL for the CPU)"),
     "numpy": ("smplgpu.backends.numpy_backend", "NumpyBackend", "pip install numpy"),
 }
+
+
+class Ready:
+    """A submitted batch that is already computed."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
 
 
 def backend_class(name: str):

@@ -6,6 +6,7 @@ import warp as wp
 
 from ..kernels import warp_lbs
 from ..reference import ForwardOutput
+from . import Ready
 
 
 class WarpBackend:
@@ -143,3 +144,74 @@ def _view(arr, shape, dtype):
     view = wp.array(ptr=arr.ptr, shape=shape, dtype=dtype, device=arr.device)
     view._owner = arr
     return view
+
+
+class _Slot:
+    """Device and pinned host buffers for one batch in flight, and its events."""
+
+    def __init__(self):
+        self.capacity, self.pending = 0, None
+
+    def _allocate(self, backend, capacity, n_betas):
+        m, k, dev = backend.model, backend.model.n_joints, backend._device
+        pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
+        self.capacity, self.n_betas = capacity, n_betas
+        self.host_in = {"pose": pinned((capacity, k), wp.vec3), "betas": pinned((capacity, n_betas), float),
+                        "trans": pinned(capacity, wp.vec3)}
+        self.dev_in = {name: wp.empty(a.shape, dtype=a.dtype, device=dev) for name, a in self.host_in.items()}
+        self.dev_out = {"vertices": wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev),
+                        "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
+                        "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
+        self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
+        self.pose_feature = wp.empty((capacity, m.n_pose_features), dtype=float, device=dev)
+
+    def start(self, backend, inputs):
+        b = inputs.batch
+        n_betas = 0 if inputs.betas is None else inputs.betas.shape[1]
+        if b > self.capacity or n_betas != getattr(self, "n_betas", None):
+            self._allocate(backend, max(b, self.capacity), n_betas)
+        upload, compute, download = backend._streams
+        host = {name: a[:b] for name, a in self.host_in.items()}
+        dev = {name: a[:b] for name, a in self.dev_in.items()}
+        host["pose"].numpy()[:] = np.asarray(inputs.pose, np.float32).reshape(b, -1, 3)
+        if n_betas:
+            host["betas"].numpy()[:] = inputs.betas
+        host["trans"].numpy()[:] = 0 if inputs.trans is None else inputs.trans
+        for name in host:
+            if host[name].size:
+                wp.copy(dev[name], host[name], stream=upload)
+        compute.wait_event(upload.record_event())
+        out = {name: a[:b] for name, a in self.dev_out.items()}
+        pose_feature = self.pose_feature[:b]
+        m = backend.model
+        wp.launch(warp_lbs.forward_kinematics, dim=b, stream=compute, inputs=[
+            backend._empty_rot, dev["pose"], 0, dev["betas"], 0, dev["trans"], backend.J_template,
+            backend.J_shapedirs, backend.parents, out["transforms"], out["joints"], pose_feature])
+        wp.launch(warp_lbs.skin_vertices, dim=(-(-b // warp_lbs.BODY_TILE), m.n_verts), stream=compute, inputs=[
+            backend.v_template, backend.shapedirs, backend.posedirs, backend.skin_joints, backend.skin_weights,
+            dev["betas"], 0, pose_feature, out["transforms"], dev["trans"], out["vertices"]])
+        download.wait_event(compute.record_event())
+        for name, a in out.items():
+            wp.copy(self.host_out[name][:b], a, stream=download)
+        self.done = download.record_event()
+        self.pending = _Pending(self, b)
+        return self.pending
+
+    def release(self):
+        if self.pending is not None:
+            self.pending.result()
+
+
+class _Pending:
+    def __init__(self, slot, batch):
+        self.slot, self.batch, self.value = slot, batch, None
+
+    def result(self):
+        if self.value is None:
+            wp.synchronize_event(self.slot.done)
+            h, b = self.slot.host_out, self.batch
+            self.value = ForwardOutput(vertices=h["vertices"].numpy()[:b].copy(),
+                                       joints=h["joints"].numpy()[:b].copy(),
+                                       transforms=h["transforms"].numpy()[:b].copy())
+            self.slot.pending = None
+        return self.value
