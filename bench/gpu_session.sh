@@ -17,9 +17,9 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee "$OUT/
 timeout 150 python -m pytest -q -p no:cacheprovider -x tests/test_backends.py tests/test_engine_api.py \
   tests/test_smplx_peer.py 2>&1 | tail -5 | tee "$OUT/tests.txt"
 timeout 200 python bench/forward.py --backend warp --json "$OUT/forward.json" 2>&1 | grep -v '^bench' | tail -12
-for tile in 4 16; do
+for tile in 2 8; do
   rm -rf /tmp/variant && mkdir -p /tmp/variant && cp -r smplgpu kernels /tmp/variant/
-  sed -i "s/BODY_TILE = wp.constant(8)/BODY_TILE = wp.constant($tile)/" /tmp/variant/kernels/warp_lbs.py
+  sed -i "s/BODY_TILE = wp.constant(4)/BODY_TILE = wp.constant($tile)/" /tmp/variant/kernels/warp_lbs.py
   ln -sfn /tmp/variant/kernels /tmp/variant/smplgpu/kernels
   (cd /tmp/variant && PYTHONPATH=/tmp/site:/tmp/variant:$OLDPWD/.device/py timeout 60 python \
      "$OLDPWD/bench/forward.py" --backend warp --no-smplx --batch 1024,16384 \

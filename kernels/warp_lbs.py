@@ -47,7 +47,7 @@ def forward_kinematics(
     parents: wp.array(dtype=int),  # K, parent < child
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
-    pose_feature: wp.array2d(dtype=float),  # out 9(K-1)×B4 (B rounded up to BODY_TILE): R_k - I, k >= 1
+    pose_feature: wp.array2d(dtype=float),  # out B×9(K-1): R_k - I, k >= 1
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
@@ -75,7 +75,7 @@ def forward_kinematics(
                     identity = float(0.0)
                     if r == c:
                         identity = 1.0
-                    pose_feature[(k - 1) * 9 + r * 3 + c, b] = R[r, c] - identity
+                    pose_feature[b, (k - 1) * 9 + r * 3 + c] = R[r, c] - identity
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -86,8 +86,8 @@ def forward_kinematics(
 
 
 # Bodies per skinning thread: each blend-shape entry a thread loads serves this many
-# bodies, and their pose features arrive in one 16-byte load (a vec4: hence 4). Measured
-# on an H100 (bench/RESULTS.md): 4 beat 1, 2, 8, 16 and 32.
+# bodies. Measured on an H100 at batch 16384 (bench/RESULTS.md), bodies/s: 1: 393k,
+# 2: 710k, 4: 824k, 8: 753k, 16: 699k, 32: 677k.
 BODY_TILE = wp.constant(4)
 body_tile_xyz = wp.types.matrix(shape=(BODY_TILE, 3), dtype=wp.float32)
 
@@ -96,12 +96,12 @@ body_tile_xyz = wp.types.matrix(shape=(BODY_TILE, 3), dtype=wp.float32)
 def skin_vertices(
     v_template: wp.array(dtype=wp.vec3),  # N
     shapedirs: wp.array2d(dtype=wp.vec3),  # S×N
-    posedirs: wp.array2d(dtype=wp.vec4),  # P×N, xyz (w = 0): one 16-byte load
+    posedirs: wp.array2d(dtype=wp.vec3),  # P×N
     skin_joints: wp.array2d(dtype=int),  # N×T
     skin_weights: wp.array2d(dtype=float),  # N×T
     betas: wp.array2d(dtype=float),  # B×n or 1×n
     shared_betas: int,
-    pose_feature: wp.array2d(dtype=wp.vec4),  # P×tiles: feature p of a tile's 4 bodies
+    pose_feature: wp.array2d(dtype=float),  # B×P
     transforms: wp.array2d(dtype=mat34),  # B×K
     trans: wp.array(dtype=wp.vec3),  # B
     vertices: wp.array2d(dtype=wp.vec3),  # out B×N
@@ -109,7 +109,7 @@ def skin_vertices(
     # thread per (tile of BODY_TILE bodies, vertex), vertex fastest: a warp shares its
     # bodies' pose features (broadcast loads) and reads neighbouring blend-shape entries
     tile, v = wp.tid()
-    batch = trans.shape[0]
+    batch = pose_feature.shape[0]
     b0 = tile * BODY_TILE
     x = body_tile_xyz()
     base = v_template[v]
@@ -119,12 +119,10 @@ def skin_vertices(
         for s in range(betas.shape[1]):
             xt += shapedirs[s, v] * betas[row, s]
         x[t] = xt
-    for p in range(pose_feature.shape[0]):
-        d4 = posedirs[p, v]
-        d = wp.vec3(d4[0], d4[1], d4[2])
-        f = pose_feature[p, tile]  # bodies past the batch read padding, never stored
+    for p in range(pose_feature.shape[1]):
+        d = posedirs[p, v]
         for t in range(wp.static(BODY_TILE)):
-            x[t] = x[t] + d * f[t]
+            x[t] = x[t] + d * pose_feature[wp.min(b0 + t, batch - 1), p]
     for t in range(wp.static(BODY_TILE)):
         b = b0 + t
         if b < batch:

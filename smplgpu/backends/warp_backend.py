@@ -28,8 +28,7 @@ class WarpBackend:
         self.v_template = up(model.v_template, wp.vec3)
         # blend shapes component-major (S×N, P×N) so neighbouring threads read neighbours
         self.shapedirs = up(model.shapedirs.transpose(2, 0, 1), wp.vec3)
-        posedirs = model.posedirs.transpose(2, 0, 1)  # P×N×3, padded to 16-byte entries
-        self.posedirs = up(np.concatenate([posedirs, np.zeros(posedirs.shape[:2] + (1,), np.float32)], 2), wp.vec4)
+        self.posedirs = up(model.posedirs.transpose(2, 0, 1), wp.vec3)
         self.J_template = up(model.J_template, wp.vec3)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
         self.parents = up(model.parents, int)
@@ -99,7 +98,7 @@ class WarpBackend:
         alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
         transforms = alloc("transforms", (b, k), warp_lbs.mat34)
         joints = alloc("joints", (b, k), wp.vec3)
-        pose_feature, pose_feature_tiles = self.pose_feature_buffers(b)
+        pose_feature = self._buffer("pose_feature", (b, m.n_pose_features), float)
         shared = int(inputs.shared_betas)
         wp.launch(warp_lbs.forward_kinematics, dim=b, device=self._device, inputs=[
             rot, aa, int(inputs.pose_is_matrix), betas, shared, trans, self.J_template,
@@ -107,23 +106,11 @@ class WarpBackend:
         if not skin:
             return ForwardOutput(vertices=None, joints=joints, transforms=transforms)
         vertices = alloc("vertices", (b, m.n_verts), wp.vec3)
-        wp.launch(warp_lbs.skin_vertices, dim=(pose_feature_tiles.shape[1], m.n_verts), device=self._device,
-                  inputs=[self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
-                          betas, shared, pose_feature_tiles, transforms, trans, vertices])
+        tiles = -(-b // warp_lbs.BODY_TILE)
+        wp.launch(warp_lbs.skin_vertices, dim=(tiles, m.n_verts), device=self._device, inputs=[
+            self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
+            betas, shared, pose_feature, transforms, trans, vertices])
         return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
-
-    def pose_feature_buffers(self, batch, cache=None):
-        """P×B4 floats for forward_kinematics to write (B4: batch rounded up to the body
-        tile), and the same memory as P×tiles vec4 for skin_vertices to read."""
-        cache = self._buffers if cache is None else cache
-        tiles = -(-batch // warp_lbs.BODY_TILE)
-        flat = cache.get("pose_feature")
-        if flat is None or flat.shape[1] != tiles * warp_lbs.BODY_TILE:
-            flat = wp.zeros((self.model.n_pose_features, tiles * warp_lbs.BODY_TILE), dtype=float,
-                            device=self._device)
-            cache["pose_feature"] = flat
-            cache["pose_feature_tiles"] = _view(flat, (self.model.n_pose_features, tiles), wp.vec4)
-        return flat, cache["pose_feature_tiles"]
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -193,7 +180,7 @@ class _Slot:
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
-        self.pose_feature = {}
+        self.pose_feature = wp.empty((capacity, m.n_pose_features), dtype=float, device=dev)
 
     def start(self, backend, inputs):
         b = inputs.batch
@@ -212,14 +199,14 @@ class _Slot:
                 wp.copy(dev[name], host[name], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
-        pose_feature, pose_feature_tiles = backend.pose_feature_buffers(b, self.pose_feature)
+        pose_feature = self.pose_feature[:b]
         m = backend.model
         wp.launch(warp_lbs.forward_kinematics, dim=b, stream=compute, inputs=[
             backend._empty_rot, dev["pose"], 0, dev["betas"], 0, dev["trans"], backend.J_template,
             backend.J_shapedirs, backend.parents, out["transforms"], out["joints"], pose_feature])
-        wp.launch(warp_lbs.skin_vertices, dim=(pose_feature_tiles.shape[1], m.n_verts), stream=compute, inputs=[
+        wp.launch(warp_lbs.skin_vertices, dim=(-(-b // warp_lbs.BODY_TILE), m.n_verts), stream=compute, inputs=[
             backend.v_template, backend.shapedirs, backend.posedirs, backend.skin_joints, backend.skin_weights,
-            dev["betas"], 0, pose_feature_tiles, out["transforms"], dev["trans"], out["vertices"]])
+            dev["betas"], 0, pose_feature, out["transforms"], dev["trans"], out["vertices"]])
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
