@@ -73,7 +73,12 @@ class _StreamWriter:
             os.unlink(self.tmp)
 
     def encode(self, frames):
-        return np.ascontiguousarray(frames, dtype="<f4").tobytes()
+        return _raw(frames, "<f4")
+
+
+def _raw(frames, dtype):
+    """Frames as bytes in `dtype`, without a further copy (a view of one converted array)."""
+    return memoryview(np.ascontiguousarray(frames, dtype=dtype)).cast("B")
 
 
 class PC2Writer(_StreamWriter):
@@ -91,7 +96,7 @@ class MDDWriter(_StreamWriter):
         return struct.pack(">ii", self.n_frames, self.n_verts) + times.astype(">f4").tobytes()
 
     def encode(self, frames):
-        return np.ascontiguousarray(frames, dtype=">f4").tobytes()
+        return _raw(frames, ">f4")
 
 
 class NPYWriter(_StreamWriter):
@@ -106,7 +111,7 @@ class NPYWriter(_StreamWriter):
         return buf.getvalue()
 
     def encode(self, frames):
-        return np.ascontiguousarray(frames, dtype=self.dtype.newbyteorder("<")).tobytes()
+        return _raw(frames, self.dtype.newbyteorder("<"))
 
 
 class USDWriter:
