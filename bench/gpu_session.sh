@@ -2,7 +2,7 @@
 # One device-tool session: tests on CUDA, the forward benchmark against smplx, the
 # body-tile variants of the skinning kernel, and the streaming and synth benchmarks.
 # Writes JSON and logs under $OUT. Expects Warp under /tmp/site (../shared/DEVICE.md)
-# and pure-Python helpers (smplx, tqdm, trimesh, pytest, hypothesis) in .device/py.
+# and pure-Python helpers (smplx, tqdm, trimesh, pytest) in .device/py: bench/gpu_prep.sh.
 set -u
 export PYTHONPATH=/tmp/site:$PWD:$PWD/.device/py
 OUT=${OUT:-/tmp/out}
