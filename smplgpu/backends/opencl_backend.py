@@ -154,11 +154,15 @@ class OpenCLBackend:
         return max(BODY_TILE, -(-batch // runs // BODY_TILE) * BODY_TILE)
 
     def to_numpy(self, array):
-        return array.get()
+        # not array.get(): it files its copy event, which holds the host array, on the
+        # (reused) device array, so a dozen old outputs would stay alive
+        host = np.empty(array.shape, array.dtype)
+        cl.enqueue_copy(self.queue, host, array.data, wait_for=array.events, is_blocking=True)
+        return host
 
     def nonfinite(self, named):
         # inputs are small (B×3K at most): checking them on the host is cheaper than a kernel
-        return [n for n, a in named.items() if not np.all(np.isfinite(a.get()))]
+        return [n for n, a in named.items() if not np.all(np.isfinite(self.to_numpy(a)))]
 
     def wrap_output(self, array, kind):
         return array
