@@ -216,9 +216,16 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     manifest = Manifest(settings.outdir)
     settings_hash = _settings_hash(settings, library)
     summary = CacheSummary()
-    todo = []
+    todo, claimed = [], {}
     for path, root in files:
         out = output_path(settings.outdir, path, root, settings.format)
+        if out in claimed:  # e.g. a.npz and a.npy side by side, or two roots
+            message = f"its output {out} is already the output of {claimed[out]}"
+            if settings.strict:
+                raise ValueError(f"{path}: {message}")
+            summary.failures.append((path, message))
+            continue
+        claimed[out] = path
         if manifest.is_done(os.path.relpath(out, settings.outdir), path, settings_hash, settings.outdir):
             summary.skipped += 1
         else:

@@ -196,3 +196,18 @@ def test_kill_and_resume_gives_identical_outputs(tmp_path, model_folder):
     assert clean_files == killed_files  # no partial or temporary file left
     for rel in clean_files:
         assert (tmp_path / "clean" / rel).read_bytes() == (killed / rel).read_bytes(), rel
+
+
+def test_two_inputs_for_one_output_are_reported(few, tmp_path):
+    root, good, model, model_path = few
+    path = next(iter(good))
+    np.save(path.replace(".npz", ".npy"), read_motion(path).pose.astype(np.float32))
+    try:
+        summary = run_cache([root], CacheSettings(outdir=str(tmp_path / "o"), model=str(model_path),
+                                                  progress=False))
+        # inputs are taken in sorted order: the .npy claims the output first
+        assert [p for p, _ in summary.failures] == [path]
+        assert "already the output of" in summary.failures[0][1] and ".npy" in summary.failures[0][1]
+        assert summary.sequences == len(good)
+    finally:
+        os.unlink(path.replace(".npz", ".npy"))
