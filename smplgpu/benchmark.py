@@ -15,8 +15,9 @@ from . import reference
 from .engine import Engine
 
 DEFAULT_BATCHES = (1, 4, 16, 64, 256, 1024, 4096, 16384)
-# Largest batch worth timing on paths that are correctness paths, not speed paths.
-SLOW_PATH_LIMIT = {"numpy": 64, "warp-cpu": 256}
+# Largest batch worth timing on paths that are correctness paths, not speed paths, and
+# for smplx on the CPU, whose per-vertex 4×4 matrices need about 1 MB a body.
+SLOW_PATH_LIMIT = {"numpy": 64, "warp-cpu": 256, "smplx-torch-cpu": 4096}
 
 
 def versions() -> dict:
