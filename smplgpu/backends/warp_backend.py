@@ -99,18 +99,23 @@ class WarpBackend:
         transforms = alloc("transforms", (b, k), warp_lbs.mat34)
         joints = alloc("joints", (b, k), wp.vec3)
         pose_feature = self._buffer("pose_feature", (b, m.n_pose_features), float)
-        shared = int(inputs.shared_betas)
-        wp.launch(warp_lbs.forward_kinematics, dim=b, device=self._device, inputs=[
-            rot, aa, int(inputs.pose_is_matrix), betas, shared, trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, pose_feature])
-        if not skin:
-            return ForwardOutput(vertices=None, joints=joints, transforms=transforms)
-        vertices = alloc("vertices", (b, m.n_verts), wp.vec3)
-        tiles = -(-b // warp_lbs.BODY_TILE)
-        wp.launch(warp_lbs.skin_vertices, dim=(tiles, m.n_verts), device=self._device, inputs=[
-            self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
-            betas, shared, pose_feature, transforms, trans, vertices])
+        vertices = alloc("vertices", (b, m.n_verts), wp.vec3) if skin else None
+        self._launch(rot, aa, inputs.pose_is_matrix, betas, inputs.shared_betas, trans, transforms,
+                     joints, pose_feature, vertices)
         return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
+
+    def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
+                pose_feature, vertices, stream=None):
+        """The two kernels on one batch; vertices None: forward kinematics only."""
+        where = {"stream": stream} if stream is not None else {"device": self._device}
+        wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
+            rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
+            self.J_shapedirs, self.parents, transforms, joints, pose_feature])
+        if vertices is not None:
+            tiles = -(-trans.shape[0] // warp_lbs.BODY_TILE)
+            wp.launch(warp_lbs.skin_vertices, dim=(tiles, self.model.n_verts), **where, inputs=[
+                self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
+                betas, int(shared_betas), pose_feature, transforms, trans, vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -199,14 +204,9 @@ class _Slot:
                 wp.copy(dev[name], host[name], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
-        pose_feature = self.pose_feature[:b]
-        m = backend.model
-        wp.launch(warp_lbs.forward_kinematics, dim=b, stream=compute, inputs=[
-            backend._empty_rot, dev["pose"], 0, dev["betas"], 0, dev["trans"], backend.J_template,
-            backend.J_shapedirs, backend.parents, out["transforms"], out["joints"], pose_feature])
-        wp.launch(warp_lbs.skin_vertices, dim=(-(-b // warp_lbs.BODY_TILE), m.n_verts), stream=compute, inputs=[
-            backend.v_template, backend.shapedirs, backend.posedirs, backend.skin_joints, backend.skin_weights,
-            dev["betas"], 0, pose_feature, out["transforms"], dev["trans"], out["vertices"]])
+        backend._launch(backend._empty_rot, dev["pose"], False, dev["betas"], False, dev["trans"],
+                        out["transforms"], out["joints"], self.pose_feature[:b], out["vertices"],
+                        stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
