@@ -14,11 +14,11 @@ import numpy as np
 
 from .engine import Engine
 from .library import ModelLibrary
-from .motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
+from .motion import READERS, MotionError, estimate_frames, pose_for_model, read_motion, resample
 from .scheduler import FramePacker, Pipeline
 from .writers import EXTENSIONS, FORMATS, open_writer, remove_temporaries, write_topology
 
-MOTION_EXTENSIONS = (".npz", ".npy", ".smpl")
+MOTION_EXTENSIONS = tuple(READERS)  # the formats motion.read_motion knows
 # AMASS keeps a subject's shape in shape.npz beside its sequences: not a sequence.
 NOT_SEQUENCES = ("shape.npz",)
 MANIFEST = "manifest.jsonl"

@@ -93,7 +93,7 @@ class MDDWriter(_StreamWriter):
 
     def header(self):
         times = np.arange(self.n_frames, dtype=">f4") / np.float32(self.fps)
-        return struct.pack(">ii", self.n_frames, self.n_verts) + times.astype(">f4").tobytes()
+        return struct.pack(">ii", self.n_frames, self.n_verts) + times.tobytes()
 
     def encode(self, frames):
         return _raw(frames, ">f4")
