@@ -92,7 +92,7 @@ class MDDWriter(_StreamWriter):
     """LightWave MDD: big-endian frame and vertex counts, frame times, float32 xyz frames."""
 
     def header(self):
-        times = np.arange(self.n_frames, dtype=">f4") / np.float32(self.fps)
+        times = (np.arange(self.n_frames) / self.fps).astype(">f4")  # big-endian seconds
         return struct.pack(">ii", self.n_frames, self.n_verts) + times.tobytes()
 
     def encode(self, frames):
