@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Here, before a device-tool session: stage Warp (../shared/tools/device-warp-prep) and
 # the pure-Python packages the device image lacks into .device/py (git-ignored).
-# Then: call 1 carries .device/a; call 2 carries .device/b and .device/py and runs
-# `bash .device/b/install.sh && bash bench/gpu_session.sh kernels`; call 3 carries
-# .device/py (every call must name it) and runs `bash bench/gpu_session.sh pipeline`
-# (see ../shared/DEVICE.md). hypothesis is left out: its compiled part is built for
+# It also compiles the skinning kernels for sm_90 into a Warp kernel cache, .device/kc
+# (cuBLASDx compiles take minutes here, device time there).
+# Then: call 1 carries .device/a; call 2 carries .device/b, .device/py and .device/kc and
+# runs `bash .device/b/install.sh && bash bench/gpu_session.sh kernels`; call 3 carries
+# .device/py and .device/kc (paths not carried are removed) and runs
+# `bash bench/gpu_session.sh pipeline` (see ../shared/DEVICE.md). hypothesis is left out: its compiled part is built for
 # this machine's Python, not the device's; the GPU tests do not need it.
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
@@ -16,3 +18,8 @@ for pkg in smplx tqdm trimesh pytest _pytest pluggy iniconfig pygments py.py; do
 done
 find .device/py -name __pycache__ -prune -exec rm -rf {} +
 du -sh .device/py
+rm -rf .device/kcache .device/kc && mkdir -p .device/kc
+python bench/skin_tiles.py --compile-only --arch 90 --cache .device/kcache | grep compiled
+tar -C .device/kcache -cf - --exclude=lto "$(python -c 'import warp; print(warp.__version__)')" \
+  | xz -T2 -6 > .device/kc/kcache.tar.xz
+du -sh .device/kc

@@ -1,6 +1,8 @@
 """Warp kernels: forward kinematics (a thread per body) and fused shape blend + pose
-blend + sparse LBS (a thread per body and vertex). Sizes come from array shapes, so
-one compiled module serves every model."""
+blend + sparse LBS (a block per tile of bodies and vertices). Sizes come from array
+shapes, so one compiled module serves every model."""
+import functools
+
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -47,11 +49,21 @@ def forward_kinematics(
     parents: wp.array(dtype=int),  # K, parent < child
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
-    pose_feature: wp.array2d(dtype=float),  # out B×9(K-1): R_k - I, k >= 1
+    features: wp.array2d(dtype=float),  # out B×F: [R_k - I for k >= 1 | betas | 1 | 0...]
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
     row = b * (1 - shared_betas)
+    # the skinning GEMM's left operand beyond the pose features: betas, then the
+    # template's weight 1, then zeros up to the padded width
+    n_pose = 9 * (parents.shape[0] - 1)
+    for c in range(n_pose, features.shape[1]):
+        value = float(0.0)
+        if c < n_pose + betas.shape[1]:
+            value = betas[row, c - n_pose]
+        elif c == n_pose + betas.shape[1]:
+            value = 1.0
+        features[b, c] = value
     for k in range(parents.shape[0]):
         R = wp.identity(n=3, dtype=float)
         if pose_is_matrix != 0:
@@ -75,7 +87,7 @@ def forward_kinematics(
                     identity = float(0.0)
                     if r == c:
                         identity = 1.0
-                    pose_feature[b, (k - 1) * 9 + r * 3 + c] = R[r, c] - identity
+                    features[b, (k - 1) * 9 + r * 3 + c] = R[r, c] - identity
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -85,56 +97,68 @@ def forward_kinematics(
         joints[b, k] = joints[b, k] + trans[b]
 
 
-# Bodies per skinning thread: each blend-shape entry a thread loads serves this many
-# bodies. Measured on an H100 at batch 16384 (bench/RESULTS.md), bodies/s: 1: 393k,
-# 2: 710k, 4: 824k, 8: 753k, 16: 699k, 32: 677k.
-BODY_TILE = wp.constant(4)
-body_tile_xyz = wp.types.matrix(shape=(BODY_TILE, 3), dtype=wp.float32)
+def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
+    """Width of the skinning GEMM: pose features, betas and the template's 1, padded
+    to whole K chunks."""
+    return -(-(n_pose + n_betas + 1) // tile_k) * tile_k
 
 
-@wp.kernel
-def skin_vertices(
-    v_template: wp.array(dtype=wp.vec3),  # N
-    shapedirs: wp.array2d(dtype=wp.vec3),  # S×N
-    posedirs: wp.array2d(dtype=wp.vec3),  # P×N
-    skin_joints: wp.array2d(dtype=int),  # N×T
-    skin_weights: wp.array2d(dtype=float),  # N×T
-    betas: wp.array2d(dtype=float),  # B×n or 1×n
-    shared_betas: int,
-    pose_feature: wp.array2d(dtype=float),  # B×P
-    transforms: wp.array2d(dtype=mat34),  # B×K
-    trans: wp.array(dtype=wp.vec3),  # B
-    vertices: wp.array2d(dtype=wp.vec3),  # out B×N
-):
-    # thread per (tile of BODY_TILE bodies, vertex), vertex fastest: a warp shares its
-    # bodies' pose features (broadcast loads) and reads neighbouring blend-shape entries
-    tile, v = wp.tid()
-    batch = pose_feature.shape[0]
-    b0 = tile * BODY_TILE
-    x = body_tile_xyz()
-    base = v_template[v]
-    for t in range(wp.static(BODY_TILE)):
-        row = wp.min(b0 + t, batch - 1) * (1 - shared_betas)
-        xt = base
-        for s in range(betas.shape[1]):
-            xt += shapedirs[s, v] * betas[row, s]
-        x[t] = xt
-    for p in range(pose_feature.shape[1]):
-        d = posedirs[p, v]
-        for t in range(wp.static(BODY_TILE)):
-            x[t] = x[t] + d * pose_feature[wp.min(b0 + t, batch - 1), p]
-    for t in range(wp.static(BODY_TILE)):
-        b = b0 + t
-        if b < batch:
-            xt = x[t]
-            out = wp.vec3(0.0)
-            for i in range(skin_joints.shape[1]):
-                M = transforms[b, skin_joints[v, i]]
-                out += skin_weights[v, i] * wp.vec3(
-                    M[0, 0] * xt[0] + M[0, 1] * xt[1] + M[0, 2] * xt[2] + M[0, 3],
-                    M[1, 0] * xt[0] + M[1, 1] * xt[1] + M[1, 2] * xt[2] + M[1, 3],
-                    M[2, 0] * xt[0] + M[2, 1] * xt[1] + M[2, 2] * xt[2] + M[2, 3])
-            vertices[b, v] = out + trans[b]
+@functools.cache
+def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
+    """The fused skinning kernel for one tile shape, launched with `wp.launch_tiled`
+    over (vertex tiles, body tiles).
+
+    Shape and pose blend are one GEMM per block, features (B×F) @ blend (F×3N), with
+    blend = [posedirs; shapedirs; v_template; 0] and columns x,y,z per vertex, so the
+    rest-pose vertices come out of cuBLASDx in shared memory; each thread then skins
+    vertices of that tile with its few joints and writes only the final vertex."""
+    tile_cols = 3 * tile_verts
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def skin_vertices(
+        features: wp.array2d(dtype=float),  # B×F, from forward_kinematics
+        blend: wp.array2d(dtype=float),  # F×3N
+        skin_joints: wp.array2d(dtype=int),  # N×T
+        skin_weights: wp.array2d(dtype=float),  # N×T
+        transforms: wp.array2d(dtype=mat34),  # B×K
+        trans: wp.array(dtype=wp.vec3),  # B
+        vertices: wp.array2d(dtype=wp.vec3),  # out B×N
+    ):
+        vertex_tile, body_tile, lane = wp.tid()
+        b0 = body_tile * tile_bodies
+        v0 = vertex_tile * tile_verts
+        rest = wp.tile_zeros(shape=(tile_bodies, tile_cols), dtype=float, storage="shared")
+        for k0 in range(0, features.shape[1], tile_k):
+            a = wp.tile_load(features, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
+            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
+            wp.tile_matmul(a, d, rest)
+        # vertex fastest across threads: neighbouring threads write neighbouring vertices
+        for e in range(lane, tile_bodies * tile_verts, wp.block_dim()):
+            i = e // tile_verts
+            j = e - i * tile_verts
+            b = b0 + i
+            v = v0 + j
+            if b < vertices.shape[0] and v < vertices.shape[1]:
+                x = rest[i, 3 * j]
+                y = rest[i, 3 * j + 1]
+                z = rest[i, 3 * j + 2]
+                out = wp.vec3(0.0)
+                for t in range(skin_joints.shape[1]):
+                    M = transforms[b, skin_joints[v, t]]
+                    out += skin_weights[v, t] * wp.vec3(
+                        M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
+                        M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
+                        M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])
+                vertices[b, v] = out + trans[b]
+
+    return skin_vertices
+
+
+# (bodies, vertices, K chunk) per block and threads per block, chosen on an H100
+# (bench/RESULTS.md)
+SKIN_TILE = (64, 32, 32)
+SKIN_BLOCK_DIM = 128
+skin_vertices = skin_kernel(*SKIN_TILE)
 
 
 @wp.kernel

@@ -25,10 +25,9 @@ class WarpBackend:
         self.device = self._device.alias
         self.model = model
         up = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)  # noqa: E731
-        self.v_template = up(model.v_template, wp.vec3)
-        # blend shapes component-major (S×N, P×N) so neighbouring threads read neighbours
-        self.shapedirs = up(model.shapedirs.transpose(2, 0, 1), wp.vec3)
-        self.posedirs = up(model.posedirs.transpose(2, 0, 1), wp.vec3)
+        self._up = up
+        self._blend = {}  # betas given -> the skinning GEMM's right operand
+        self.skin_tile, self.block_dim = warp_lbs.SKIN_TILE, warp_lbs.SKIN_BLOCK_DIM
         self.J_template = up(model.J_template, wp.vec3)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
         self.parents = up(model.parents, int)
@@ -98,24 +97,42 @@ class WarpBackend:
         alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
         transforms = alloc("transforms", (b, k), warp_lbs.mat34)
         joints = alloc("joints", (b, k), wp.vec3)
-        pose_feature = self._buffer("pose_feature", (b, m.n_pose_features), float)
+        features = self._buffer("features", (b, self.feature_width(betas.shape[1])), float)
         vertices = alloc("vertices", (b, m.n_verts), wp.vec3) if skin else None
         self._launch(rot, aa, inputs.pose_is_matrix, betas, inputs.shared_betas, trans, transforms,
-                     joints, pose_feature, vertices)
+                     joints, features, vertices)
         return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
 
+    def feature_width(self, n_betas):
+        return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
+
+    def blend(self, n_betas):
+        """F×3N: posedirs, the first `n_betas` shapedirs, v_template, zero rows to F;
+        built once per number of betas callers pass, so unused components cost nothing."""
+        key = (n_betas, self.skin_tile[2])
+        if key not in self._blend:
+            m = self.model
+            rows = np.zeros((self.feature_width(n_betas), 3 * m.n_verts), np.float32)
+            p = m.n_pose_features
+            rows[:p] = m.posedirs.reshape(-1, p).T
+            rows[p:p + n_betas] = m.shapedirs[:, :, :n_betas].reshape(3 * m.n_verts, n_betas).T
+            rows[p + n_betas] = m.v_template.reshape(-1)
+            self._blend[key] = self._up(rows, float)
+        return self._blend[key]
+
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                pose_feature, vertices, stream=None):
+                features, vertices, stream=None):
         """The two kernels on one batch; vertices None: forward kinematics only."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, pose_feature])
+            self.J_shapedirs, self.parents, transforms, joints, features])
         if vertices is not None:
-            tiles = -(-trans.shape[0] // warp_lbs.BODY_TILE)
-            wp.launch(warp_lbs.skin_vertices, dim=(tiles, self.model.n_verts), **where, inputs=[
-                self.v_template, self.shapedirs, self.posedirs, self.skin_joints, self.skin_weights,
-                betas, int(shared_betas), pose_feature, transforms, trans, vertices])
+            tile_bodies, tile_verts, _ = self.skin_tile
+            grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
+            wp.launch_tiled(warp_lbs.skin_kernel(*self.skin_tile), dim=grid, block_dim=self.block_dim,
+                            **where, inputs=[features, self.blend(betas.shape[1]), self.skin_joints,
+                                             self.skin_weights, transforms, trans, vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -185,7 +202,7 @@ class _Slot:
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
-        self.pose_feature = wp.empty((capacity, m.n_pose_features), dtype=float, device=dev)
+        self.features = wp.empty((capacity, backend.feature_width(n_betas)), dtype=float, device=dev)
 
     def start(self, backend, inputs):
         b = inputs.batch
@@ -205,7 +222,7 @@ class _Slot:
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         backend._launch(backend._empty_rot, dev["pose"], False, dev["betas"], False, dev["trans"],
-                        out["transforms"], out["joints"], self.pose_feature[:b], out["vertices"],
+                        out["transforms"], out["joints"], self.features[:b], out["vertices"],
                         stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
