@@ -167,3 +167,10 @@ def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot:
     i = wp.tid()
     if not wp.isfinite(x[i]):
         wp.atomic_add(counts, slot, 1)
+
+
+@wp.kernel
+def to_float16(src: wp.array(dtype=float), dst: wp.array(dtype=wp.float16)):
+    # thread per element; halves the bytes copied back when float16 is what is stored
+    i = wp.tid()
+    dst[i] = wp.float16(src[i])

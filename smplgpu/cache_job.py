@@ -166,7 +166,8 @@ class _Job:
 
     def start(self, batch):
         """Start a batch on its engine; the returned callable waits for its vertices."""
-        pending = self.engine(batch.key).submit(batch.pose, batch.betas, batch.trans)
+        pending = self.engine(batch.key).submit(batch.pose, batch.betas, batch.trans,
+                                                vertex_dtype=self.s.dtype)
         return lambda: pending.result().vertices
 
     def consume(self, batch, vertices):

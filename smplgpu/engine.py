@@ -1,6 +1,10 @@
 """Engine: the public entry point that checks inputs and runs a backend."""
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
+
 from .backends import Ready, auto_choice, backend_class
 from .inputs import check_forward_inputs
 from .loaders import load_model
@@ -61,18 +65,23 @@ class Engine:
         """
         return self._run(pose, betas, trans, skin=True)
 
-    def submit(self, pose, betas=None, trans=None):
-        """Start `forward` without waiting for it; NumPy in, NumPy out. Returns an
-        object whose `result()` gives the ForwardOutput. On CUDA, batches go through
-        pinned staging buffers on separate copy and compute streams, so the copies of
-        one batch overlap the kernels of the next (two batches in flight at most);
-        elsewhere the work is done at once."""
+    def submit(self, pose, betas=None, trans=None, vertex_dtype="float32"):
+        """Start `forward` without waiting for it; NumPy in, NumPy out, vertices as
+        `vertex_dtype` ("float32" or "float16"). Returns an object whose `result()`
+        gives the ForwardOutput. On CUDA, batches go through pinned staging buffers on
+        separate copy and compute streams, so the copies of one batch overlap the
+        kernels of the next (two batches in flight at most), and float16 is converted
+        on the device; elsewhere the work is done at once."""
         inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
         if inputs.kind != "numpy":
             raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
+        dtype = np.dtype(vertex_dtype) if vertex_dtype in ("float32", "float16", np.float32, np.float16) else None
+        if dtype is None:
+            raise ValueError(f"vertex_dtype must be 'float32' or 'float16', got {vertex_dtype!r}")
         if hasattr(self._backend, "submit"):
-            return self._backend.submit(inputs)
-        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, skin=True))
+            return self._backend.submit(inputs, dtype)
+        out = self._run(inputs.pose, inputs.betas, inputs.trans, skin=True)
+        return Ready(dataclasses.replace(out, vertices=out.vertices.astype(dtype, copy=False)))
 
     def forward_kinematics(self, pose, betas=None, trans=None) -> ForwardOutput:
         """Like `forward` without skinning: joints and transforms only (vertices None);

@@ -122,3 +122,16 @@ def test_submitted_batches_match_reference(engine, smpl_model, rng):
     assert_matches_reference(results[3], smplgpu.reference.forward(smpl_model, batches[3][0]))
     with pytest.raises(ValueError, match="pose"):
         engine.submit(np.zeros((2, 5)))
+
+
+def test_submitted_float16_vertices_are_the_rounded_float32_ones(engine, rng):
+    """float16 (converted on the device on CUDA) is float32 rounded to nearest even."""
+    pose, betas, trans = random_inputs(rng, 6)
+    full = engine.submit(pose, betas, trans).result().vertices
+    half = [engine.submit(pose, betas, trans, vertex_dtype="float16") for _ in range(3)]
+    for pending in half:  # three batches through two slots
+        out = pending.result()
+        assert out.vertices.dtype == np.float16 and out.vertices.shape == full.shape
+        np.testing.assert_array_equal(out.vertices, full.astype(np.float16))
+    with pytest.raises(ValueError, match="vertex_dtype"):
+        engine.submit(pose, vertex_dtype="float64")

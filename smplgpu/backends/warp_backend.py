@@ -136,20 +136,23 @@ class WarpBackend:
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
-    def submit(self, inputs):
-        """Start a NumPy batch; `result()` gives NumPy outputs. On CUDA, pinned staging
-        buffers and three streams (upload, compute, download) let one batch's copies
-        overlap another's kernels; two slots alternate, so two batches are in flight."""
+    def submit(self, inputs, vertex_dtype=np.float32):
+        """Start a NumPy batch; `result()` gives NumPy outputs, vertices as
+        `vertex_dtype` (float32 or float16). On CUDA, pinned staging buffers and three
+        streams (upload, compute, download) let one batch's copies overlap another's
+        kernels; two slots alternate, so two batches are in flight; float16 vertices
+        are converted on the device, halving the bytes copied back."""
         if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas:
             out = self.forward(inputs)
-            return Ready(ForwardOutput(*(self.to_numpy(a) for a in (out.vertices, out.joints, out.transforms))))
+            return Ready(ForwardOutput(self.to_numpy(out.vertices).astype(vertex_dtype, copy=False),
+                                       self.to_numpy(out.joints), self.to_numpy(out.transforms)))
         if not hasattr(self, "_slots"):
             self._streams = [wp.Stream(self._device) for _ in range(3)]
             self._slots, self._turn = [_Slot(), _Slot()], 0
         slot = self._slots[self._turn]
         self._turn ^= 1
         slot.release()  # its previous batch is copied out before the buffers are reused
-        return slot.start(self, inputs)
+        return slot.start(self, inputs, np.dtype(vertex_dtype))
 
     # -- outputs --------------------------------------------------------------------
 
@@ -189,26 +192,29 @@ class _Slot:
     """Device and pinned host buffers for one batch in flight, and its events."""
 
     def __init__(self):
-        self.capacity, self.pending = 0, None
+        self.capacity, self.pending, self.n_betas, self.vertex_dtype = 0, None, None, None
 
-    def _allocate(self, backend, capacity, n_betas):
+    def _allocate(self, backend, capacity, n_betas, vertex_dtype):
         m, k, dev = backend.model, backend.model.n_joints, backend._device
         pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
-        self.capacity, self.n_betas = capacity, n_betas
+        self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "betas": pinned((capacity, n_betas), float),
                         "trans": pinned(capacity, wp.vec3)}
         self.dev_in = {name: wp.empty(a.shape, dtype=a.dtype, device=dev) for name, a in self.host_in.items()}
         self.dev_out = {"vertices": wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev),
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
+        self.vertices32 = self.dev_out["vertices"]
+        if vertex_dtype == np.float16:  # what is copied back: converted on the device
+            self.dev_out["vertices"] = wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
         self.features = wp.empty((capacity, backend.feature_width(n_betas)), dtype=float, device=dev)
 
-    def start(self, backend, inputs):
+    def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[1]
-        if b > self.capacity or n_betas != getattr(self, "n_betas", None):
-            self._allocate(backend, max(b, self.capacity), n_betas)
+        if b > self.capacity or (n_betas, vertex_dtype) != (self.n_betas, self.vertex_dtype):
+            self._allocate(backend, max(b, self.capacity), n_betas, vertex_dtype)
         upload, compute, download = backend._streams
         host = {name: a[:b] for name, a in self.host_in.items()}
         dev = {name: a[:b] for name, a in self.dev_in.items()}
@@ -222,8 +228,12 @@ class _Slot:
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         backend._launch(backend._empty_rot, dev["pose"], False, dev["betas"], False, dev["trans"],
-                        out["transforms"], out["joints"], self.features[:b], out["vertices"],
+                        out["transforms"], out["joints"], self.features[:b], self.vertices32[:b],
                         stream=compute)
+        if vertex_dtype == np.float16:
+            flat = _view(self.vertices32, (self.capacity * 3 * backend.model.n_verts,), float)
+            wp.launch(warp_lbs.to_float16, dim=out["vertices"].size, stream=compute,
+                      inputs=[flat, _view(out["vertices"], (out["vertices"].size,), wp.float16)])
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
@@ -244,7 +254,8 @@ class _Pending:
         if self.value is None:
             wp.synchronize_event(self.slot.done)
             h, b = self.slot.host_out, self.batch
-            self.value = ForwardOutput(vertices=h["vertices"].numpy()[:b].copy(),
+            vertices = h["vertices"].numpy()[:b].reshape(b, -1, 3)
+            self.value = ForwardOutput(vertices=vertices.copy(),
                                        joints=h["joints"].numpy()[:b].copy(),
                                        transforms=h["transforms"].numpy()[:b].copy())
             self.slot.pending = None
