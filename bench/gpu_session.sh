@@ -13,8 +13,8 @@ if [ -f .device/kc/kcache.tar.xz ] && [ ! -d /tmp/kcache ]; then
 fi
 stage=${1:-kernels}  # kernels | pipeline (each fits one 10-minute call)
 if [ "$stage" = pipeline ]; then
-  timeout 200 python bench/stream.py --frames 300000 --backend warp --batch 4096 --json "$OUT/stream_gpu.json" 2>&1 | tail -4
-  timeout 150 python bench/synth.py --count 1000000 --bbox-count 100000 --backend warp --json "$OUT/synth_gpu.json" 2>&1 | tail -3
+  timeout 360 python bench/stream.py --frames 1000000 --backend warp --batch 4096 --json "$OUT/stream_gpu.json" 2>&1 | tail -4
+  timeout 180 python bench/synth.py --count 1000000 --bbox-count 100000 --backend warp --json "$OUT/synth_gpu.json" 2>&1 | tail -3
   exit 0
 fi
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
