@@ -97,7 +97,7 @@ class WarpBackend:
         alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
         transforms = alloc("transforms", (b, k), warp_lbs.mat34)
         joints = alloc("joints", (b, k), wp.vec3)
-        features = self._buffer("features", (b, self.feature_width(betas.shape[1])), float)
+        features = self._buffer("features", self.features_shape(b, betas.shape[1]), float)
         vertices = alloc("vertices", (b, m.n_verts), wp.vec3) if skin else None
         self._launch(rot, aa, inputs.pose_is_matrix, betas, inputs.shared_betas, trans, transforms,
                      joints, features, vertices)
@@ -106,17 +106,27 @@ class WarpBackend:
     def feature_width(self, n_betas):
         return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
 
+    def features_shape(self, batch, n_betas):
+        """Rows padded to whole body tiles (the padding rows' vertices are never
+        written), so every tile load of the GEMM is in bounds and vectorized."""
+        tile_bodies = self.skin_tile[0]
+        return -(-batch // tile_bodies) * tile_bodies, self.feature_width(n_betas)
+
     def blend(self, n_betas):
         """F×3N: posedirs, the first `n_betas` shapedirs, v_template, zero rows to F;
-        built once per number of betas callers pass, so unused components cost nothing."""
-        key = (n_betas, self.skin_tile[2])
+        built once per number of betas callers pass, so unused components cost nothing.
+        Rows are padded to whole vertex tiles: every tile load is in bounds and 16-byte
+        aligned, so it is copied in vector loads."""
+        key = (n_betas, self.skin_tile)
         if key not in self._blend:
             m = self.model
-            rows = np.zeros((self.feature_width(n_betas), 3 * m.n_verts), np.float32)
+            cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
+            rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
             p = m.n_pose_features
-            rows[:p] = m.posedirs.reshape(-1, p).T
-            rows[p:p + n_betas] = m.shapedirs[:, :, :n_betas].reshape(3 * m.n_verts, n_betas).T
-            rows[p + n_betas] = m.v_template.reshape(-1)
+            n = 3 * m.n_verts
+            rows[:p, :n] = m.posedirs.reshape(n, p).T
+            rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
+            rows[p + n_betas, :n] = m.v_template.reshape(-1)
             self._blend[key] = self._up(rows, float)
         return self._blend[key]
 
@@ -208,7 +218,7 @@ class _Slot:
         if vertex_dtype == np.float16:  # what is copied back: converted on the device
             self.dev_out["vertices"] = wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
-        self.features = wp.empty((capacity, backend.feature_width(n_betas)), dtype=float, device=dev)
+        self.features = wp.empty(backend.features_shape(capacity, n_betas), dtype=float, device=dev)
 
     def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
@@ -228,7 +238,8 @@ class _Slot:
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         backend._launch(backend._empty_rot, dev["pose"], False, dev["betas"], False, dev["trans"],
-                        out["transforms"], out["joints"], self.features[:b], self.vertices32[:b],
+                        out["transforms"], out["joints"], self.features[:backend.features_shape(b, n_betas)[0]],
+                        self.vertices32[:b],
                         stream=compute)
         if vertex_dtype == np.float16:
             flat = _view(self.vertices32, (self.capacity * 3 * backend.model.n_verts,), float)
