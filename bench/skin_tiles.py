@@ -52,7 +52,11 @@ def main(argv=None):
     rows = []
     for tile, block_dim in SHAPES:
         backend.skin_tile, backend.block_dim = tile, block_dim
-        error = float(np.abs(engine.forward(*check).vertices - expected).max())
+        try:
+            error = float(np.abs(engine.forward(*check).vertices - expected).max())
+        except Exception as e:  # a shape this card cannot run (shared memory): the others still run
+            print(f"tile {tile} threads {block_dim}: {e}", flush=True)
+            continue
         for batch in map(int, args.batch.split(",")):
             inputs = [wp.array(a, device=backend.device)
                       for a in benchmark.random_inputs(batch, model.n_joints, model.n_betas, seed=batch)]

@@ -72,3 +72,22 @@ def test_auto_backend_runs(smpl_model):
     assert eng.backend in ("warp", "opencl", "numpy")
     out = eng.forward(np.zeros((1, 72)))
     assert out.vertices.shape == (1, 6890, 3)
+
+
+def test_warp_tile_setting_is_checked(monkeypatch, small_model):
+    pytest.importorskip("warp")
+    monkeypatch.setenv("SMPLGPU_WARP_TILE", "64,32")
+    with pytest.raises(ValueError, match="SMPLGPU_WARP_TILE"):
+        smplgpu.Engine(small_model, backend="warp", device="cpu")
+
+
+def test_warp_tile_setting_changes_the_tiles_not_the_result(monkeypatch, small_model, rng):
+    pytest.importorskip("warp")
+    pose = rng.normal(0, 0.7, (5, 3 * small_model.n_joints)).astype(np.float32)
+    betas = rng.normal(0, 1, (5, small_model.n_betas)).astype(np.float32)
+    ref = smplgpu.reference.forward(small_model, pose, betas)
+    monkeypatch.setenv("SMPLGPU_WARP_TILE", "2,8,16,32")
+    engine = smplgpu.Engine(small_model, backend="warp", device="cpu")
+    assert engine._backend.skin_tile == (2, 8, 16)
+    np.testing.assert_allclose(engine.forward(pose, betas).vertices, ref.vertices,
+                               atol=TOLERANCE["vertices"], rtol=0)

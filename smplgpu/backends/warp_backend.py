@@ -1,6 +1,8 @@
 """Warp backend: model data uploaded once per device, buffers reused across calls."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import warp as wp
 
@@ -27,7 +29,7 @@ class WarpBackend:
         up = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)  # noqa: E731
         self._up = up
         self._blend = {}  # betas given -> the skinning GEMM's right operand
-        self.skin_tile, self.block_dim = warp_lbs.SKIN_TILE, warp_lbs.SKIN_BLOCK_DIM
+        self.skin_tile, self.block_dim = _skin_tile_setting()
         self.J_template = up(model.J_template, wp.vec3)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
         self.parents = up(model.parents, int)
@@ -184,6 +186,22 @@ class WarpBackend:
         """Outputs as scalar float32 Warp arrays (B×N×3 etc.), or torch tensors."""
         flat = _view(array, _scalar_shape(array), float)
         return wp.to_torch(flat) if kind == "torch" else flat
+
+
+def _skin_tile_setting():
+    """(bodies, vertices, K chunk) and threads per block: the tuned default, or
+    SMPLGPU_WARP_TILE="bodies,vertices,k,threads" for another card (bench/skin_tiles.py)."""
+    value = os.environ.get("SMPLGPU_WARP_TILE")
+    if not value:
+        return warp_lbs.SKIN_TILE, warp_lbs.SKIN_BLOCK_DIM
+    try:
+        *tile, threads = (int(x) for x in value.split(","))
+        if len(tile) != 3 or min(*tile, threads) <= 0 or threads % 32:
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"SMPLGPU_WARP_TILE must be four positive integers 'bodies,vertices,k,threads' "
+                         f"(threads a multiple of 32), got {value!r}") from None
+    return tuple(tile), threads
 
 
 def _scalar_shape(arr):
