@@ -14,7 +14,9 @@ import numpy as np
 
 # (bodies, vertices, K chunk) per block, threads per block
 SHAPES = [((64, 32, 32), 128), ((64, 32, 16), 128), ((32, 32, 32), 128), ((64, 32, 32), 256),
-          ((128, 32, 16), 256), ((64, 64, 16), 256), ((32, 64, 32), 128)]
+          ((128, 32, 16), 256), ((64, 64, 16), 256), ((32, 64, 32), 128),
+          ((128, 32, 16), 128), ((64, 64, 16), 128), ((64, 32, 16), 64), ((128, 64, 16), 256),
+          ((32, 32, 16), 64), ((64, 32, 8), 128)]
 
 
 def main(argv=None):
@@ -23,6 +25,7 @@ def main(argv=None):
     ap.add_argument("--json", help="write rows here")
     ap.add_argument("--cache", help="Warp kernel cache directory")
     ap.add_argument("--compile-only", action="store_true")
+    ap.add_argument("--only", help="one shape, 'bodies,vertices,k,threads'")
     ap.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
     args = ap.parse_args(argv)
 
@@ -33,9 +36,13 @@ def main(argv=None):
     from smplgpu import benchmark, reference, synthetic_model
     from smplgpu.kernels import warp_lbs
 
+    shapes = SHAPES
+    if args.only:
+        *tile, threads = map(int, args.only.split(","))
+        shapes = [(tuple(tile), threads)]
     if args.compile_only:
         jobs = [(wp.get_module(warp_lbs.__name__), 256)]
-        jobs += [(warp_lbs.skin_kernel(*tile).module, block_dim) for tile, block_dim in SHAPES]
+        jobs += [(warp_lbs.skin_kernel(*tile).module, block_dim) for tile, block_dim in shapes]
         for module, block_dim in jobs:
             module.options["block_dim"] = block_dim  # what launch_tiled(block_dim=...) hashes
             for use_ptx in (False, True):
@@ -50,7 +57,7 @@ def main(argv=None):
     check = benchmark.random_inputs(8, model.n_joints, model.n_betas, seed=1)
     expected = reference.forward(model, *check).vertices
     rows = []
-    for tile, block_dim in SHAPES:
+    for tile, block_dim in shapes:
         backend.skin_tile, backend.block_dim = tile, block_dim
         try:
             error = float(np.abs(engine.forward(*check).vertices - expected).max())

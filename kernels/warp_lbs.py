@@ -154,9 +154,10 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
     return skin_vertices
 
 
-# (bodies, vertices, K chunk) per block and threads per block, chosen on an H100
-# (bench/RESULTS.md)
-SKIN_TILE = (64, 32, 32)
+# (bodies, vertices, K chunk) per block and threads per block: the fastest of the shapes
+# in bench/skin_tiles.py on an H100 at batch 16384 (bench/RESULTS.md); the spread was
+# 1.21M to 1.39M bodies/s
+SKIN_TILE = (64, 32, 16)
 SKIN_BLOCK_DIM = 128
 skin_vertices = skin_kernel(*SKIN_TILE)
 

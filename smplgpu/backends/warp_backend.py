@@ -226,8 +226,9 @@ class _Slot:
         m, k, dev = backend.model, backend.model.n_joints, backend._device
         pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
-        self.host_in = {"pose": pinned((capacity, k), wp.vec3), "betas": pinned((capacity, n_betas), float),
-                        "trans": pinned(capacity, wp.vec3)}
+        self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
+        if n_betas:  # without betas the kernels read a 1×0 array (Warp cannot slice N×0)
+            self.host_in["betas"] = pinned((capacity, n_betas), float)
         self.dev_in = {name: wp.empty(a.shape, dtype=a.dtype, device=dev) for name, a in self.host_in.items()}
         self.dev_out = {"vertices": wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev),
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
@@ -255,7 +256,8 @@ class _Slot:
                 wp.copy(dev[name], host[name], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
-        backend._launch(backend._empty_rot, dev["pose"], False, dev["betas"], False, dev["trans"],
+        betas = dev["betas"] if n_betas else backend._buffer("no_betas", (1, 0), float)
+        backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
                         out["transforms"], out["joints"], self.features[:backend.features_shape(b, n_betas)[0]],
                         self.vertices32[:b],
                         stream=compute)
