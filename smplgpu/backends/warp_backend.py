@@ -45,7 +45,9 @@ class WarpBackend:
     def _buffer(self, name, shape, dtype):
         buf = self._buffers.get(name)
         if buf is None or buf.shape != shape:
-            buf = wp.empty(shape, dtype=dtype, device=self._device)
+            # zeroed once: padding rows of features are never written, and garbage
+            # there could be denormals, which cost the CPU a hundredfold
+            buf = wp.zeros(shape, dtype=dtype, device=self._device)
             self._buffers[name] = buf
         return buf
 
@@ -237,7 +239,7 @@ class _Slot:
         if vertex_dtype == np.float16:  # what is copied back: converted on the device
             self.dev_out["vertices"] = wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
-        self.features = wp.empty(backend.features_shape(capacity, n_betas), dtype=float, device=dev)
+        self.features = wp.zeros(backend.features_shape(capacity, n_betas), dtype=float, device=dev)
 
     def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
