@@ -56,6 +56,7 @@ def main():
     pose, betas, trans = random_inputs(args.batch, model.n_joints, model.n_betas)
     seconds, _ = time_call(lambda: eng.forward(pose, betas, trans), lambda: None, min_time=1.0)
     kernel_rate = args.batch / seconds  # NumPy in and out: what the cache job sees
+    per_batch = batch_breakdown(eng, args.batch, np.dtype(args.dtype)) if eng.device.startswith("cuda") else {}
 
     totals = {"sequences": 0, "frames": 0, "failures": 0}
     stages = {}
@@ -75,7 +76,7 @@ def main():
     row = {"bench": "stream", "backend": eng.backend, "device": eng.device, "model": args.model,
            "n_verts": model.n_verts, "format": args.format, "dtype": args.dtype, "batch": args.batch,
            **totals, "wall_s": wall, "frames_per_s": totals["frames"] / wall,
-           "kernel_frames_per_s": kernel_rate, "stages_s": stages,
+           "kernel_frames_per_s": kernel_rate, "batch_breakdown_ms": per_batch, "stages_s": stages,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            "versions": versions(), "date": time.strftime("%Y-%m-%d")}
     if args.json:
@@ -88,6 +89,30 @@ def main():
           f"{row['frames_per_s']:.0f} frames/s end to end, kernels alone {kernel_rate:.0f} frames/s; "
           f"peak RSS {row['peak_rss_mb']:.0f} MB")
     print("time in stages (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
+    if per_batch:
+        print(f"one batch of {args.batch} on the GPU (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in per_batch.items()))
+
+
+def batch_breakdown(eng, batch, dtype):
+    """Milliseconds for one batch's upload (pinned host to device), kernels (device
+    arrays in and out) and download (the vertices in `dtype`, device to pinned host)."""
+    import warp as wp
+    m, dev = eng.model, eng.device
+    sync = lambda: wp.synchronize_device(dev)  # noqa: E731
+    pinned = dev.startswith("cuda")
+    host_in = [wp.array(a, device="cpu", pinned=pinned) for a in random_inputs(batch, m.n_joints, m.n_betas)]
+    dev_in = [wp.empty_like(a, device=dev) for a in host_in]
+    wp_dtype = wp.float16 if dtype == np.float16 else wp.float32
+    dev_out = wp.zeros(batch * m.n_verts * 3, dtype=wp_dtype, device=dev)
+    host_out = wp.empty(dev_out.shape, dtype=wp_dtype, device="cpu", pinned=pinned)
+
+    def upload():
+        for h, d in zip(host_in, dev_in):
+            wp.copy(d, h)
+    upload_s, _ = time_call(upload, sync)
+    kernels_s, _ = time_call(lambda: eng.forward(*dev_in), sync)
+    download_s, _ = time_call(lambda: wp.copy(host_out, dev_out), sync)
+    return {"upload": 1e3 * upload_s, "kernels": 1e3 * kernels_s, "download": 1e3 * download_s}
 
 
 if __name__ == "__main__":
