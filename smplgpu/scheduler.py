@@ -3,9 +3,10 @@ batches (a start/count table per batch), and overlap reading, computing and writ
 with threads joined by bounded queues (backpressure keeps memory flat).
 
 Peak memory, beside the sequences read ahead and the model, is about
-    (queue_depth + 3) * batch * n_verts * 12 bytes
-(batches of vertices waiting for the writer, one being written, one finished and one
-in flight on the device)."""
+    (queue_depth + 5) * batch * n_verts * 3 * itemsize bytes
+(batches of vertices waiting for the writer, one being written, up to two more held
+by the writers' hash threads, one finished and one in flight on the device; on CUDA
+add the two pinned staging slots of the same size)."""
 from __future__ import annotations
 
 import queue

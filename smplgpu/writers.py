@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import queue
 import shutil
 import struct
+import threading
 
 import numpy as np
 
@@ -34,6 +36,30 @@ def remove_temporaries(root: str) -> int:
     return removed
 
 
+class BackgroundHash:
+    """SHA-256 fed on its own thread, in order: hashing a cache costs about as much as
+    writing it, and both release the GIL, so the two overlap instead of adding up.
+    Buffers handed to `update` must not change afterwards."""
+
+    def __init__(self, depth=2):
+        self._hash = hashlib.sha256()
+        self._queue = queue.Queue(maxsize=depth)  # bounds the bytes waiting to be hashed
+        self._thread = threading.Thread(target=self._run, name="hash", daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while (data := self._queue.get()) is not None:
+            self._hash.update(data)
+
+    def update(self, data):
+        self._queue.put(data)
+
+    def hexdigest(self) -> str:
+        self._queue.put(None)
+        self._thread.join()
+        return self._hash.hexdigest()
+
+
 class _StreamWriter:
     """Base for single-file formats written as a header then frames."""
 
@@ -42,7 +68,7 @@ class _StreamWriter:
         self.n_frames, self.n_verts, self.fps, self.faces = n_frames, n_verts, fps, faces
         self.dtype = np.dtype(dtype)
         self.written = 0
-        self.hash = hashlib.sha256()
+        self.hash = BackgroundHash()
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         self.file = open(self.tmp, "wb")
         self._put(self.header())
@@ -69,6 +95,7 @@ class _StreamWriter:
 
     def abort(self):
         self.file.close()
+        self.hash.hexdigest()  # ends its thread
         if os.path.exists(self.tmp):
             os.unlink(self.tmp)
 
