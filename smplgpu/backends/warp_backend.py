@@ -26,8 +26,7 @@ class WarpBackend:
                              f"available: {available}") from None
         self.device = self._device.alias
         self.model = model
-        up = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)  # noqa: E731
-        self._up = up
+        up = self._upload
         self._blend = {}  # betas given -> the skinning GEMM's right operand
         self.skin_tile, self.block_dim = _skin_tile_setting()
         self.J_template = up(model.J_template, wp.vec3)
@@ -39,6 +38,9 @@ class WarpBackend:
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._zero_trans = {}
+
+    def _upload(self, a, dtype):
+        return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)
 
     # -- inputs ---------------------------------------------------------------------
 
@@ -131,7 +133,7 @@ class WarpBackend:
             rows[:p, :n] = m.posedirs.reshape(n, p).T
             rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
             rows[p + n_betas, :n] = m.v_template.reshape(-1)
-            self._blend[key] = self._up(rows, float)
+            self._blend[key] = self._upload(rows, float)
         return self._blend[key]
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
