@@ -6,8 +6,9 @@
 # Then: call 1 carries .device/a; call 2 carries .device/b, .device/py and .device/kc and
 # runs `bash .device/b/install.sh && bash bench/gpu_session.sh kernels`; call 3 carries
 # .device/py and .device/kc (paths not carried are removed) and runs
-# `bash bench/gpu_session.sh pipeline` (see ../shared/DEVICE.md). hypothesis is left out: its compiled part is built for
-# this machine's Python, not the device's; the GPU tests do not need it.
+# `bash bench/gpu_session.sh pipeline` (see ../shared/DEVICE.md). hypothesis is left
+# out: its compiled part is built for this machine's Python, not the device's; the GPU
+# tests do not need it.
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
 ../shared/tools/device-warp-prep "$(python -c 'import warp; print(warp.__version__)')"

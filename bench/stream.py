@@ -99,12 +99,11 @@ def batch_breakdown(eng, batch, dtype):
     import warp as wp
     m, dev = eng.model, eng.device
     sync = lambda: wp.synchronize_device(dev)  # noqa: E731
-    pinned = dev.startswith("cuda")
-    host_in = [wp.array(a, device="cpu", pinned=pinned) for a in random_inputs(batch, m.n_joints, m.n_betas)]
+    host_in = [wp.array(a, device="cpu", pinned=True) for a in random_inputs(batch, m.n_joints, m.n_betas)]
     dev_in = [wp.empty_like(a, device=dev) for a in host_in]
     wp_dtype = wp.float16 if dtype == np.float16 else wp.float32
     dev_out = wp.zeros(batch * m.n_verts * 3, dtype=wp_dtype, device=dev)
-    host_out = wp.empty(dev_out.shape, dtype=wp_dtype, device="cpu", pinned=pinned)
+    host_out = wp.empty(dev_out.shape, dtype=wp_dtype, device="cpu", pinned=True)
 
     def upload():
         for h, d in zip(host_in, dev_in):

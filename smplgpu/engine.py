@@ -75,8 +75,11 @@ class Engine:
         inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
         if inputs.kind != "numpy":
             raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
-        dtype = np.dtype(vertex_dtype) if vertex_dtype in ("float32", "float16", np.float32, np.float16) else None
-        if dtype is None:
+        try:
+            dtype = np.dtype(vertex_dtype)
+        except TypeError:
+            dtype = None
+        if dtype not in (np.float32, np.float16):
             raise ValueError(f"vertex_dtype must be 'float32' or 'float16', got {vertex_dtype!r}")
         if hasattr(self._backend, "submit"):
             return self._backend.submit(inputs, dtype)

@@ -37,6 +37,7 @@ class WarpBackend:
         self._buffers = {}
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
+        self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
         self._zero_trans = {}
 
     def _upload(self, a, dtype):
@@ -89,7 +90,7 @@ class WarpBackend:
         else:
             rot, aa = self._empty_rot, self._device_array("pose", inputs.pose, (b, k), wp.vec3)
         if inputs.betas is None:
-            betas = self._buffer("no_betas", (1, 0), float)
+            betas = self._no_betas
         else:
             n = inputs.betas.shape[-1]
             betas = self._device_array("betas", inputs.betas, (1 if inputs.shared_betas else b, n), float)
@@ -231,15 +232,16 @@ class _Slot:
         pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
-        if n_betas:  # without betas the kernels read a 1×0 array (Warp cannot slice N×0)
+        if n_betas:  # without betas the kernels read the backend's 1×0 array
             self.host_in["betas"] = pinned((capacity, n_betas), float)
         self.dev_in = {name: wp.empty(a.shape, dtype=a.dtype, device=dev) for name, a in self.host_in.items()}
-        self.dev_out = {"vertices": wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev),
+        self.vertices32 = wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev)
+        # what is copied back: the kernel's output, or its float16 conversion on the device
+        vertices_out = self.vertices32 if vertex_dtype == np.float32 else \
+            wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
+        self.dev_out = {"vertices": vertices_out,
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
-        self.vertices32 = self.dev_out["vertices"]
-        if vertex_dtype == np.float16:  # what is copied back: converted on the device
-            self.dev_out["vertices"] = wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
         self.features = wp.zeros(backend.features_shape(capacity, n_betas), dtype=float, device=dev)
 
@@ -256,19 +258,18 @@ class _Slot:
             host["betas"].numpy()[:] = inputs.betas
         host["trans"].numpy()[:] = 0 if inputs.trans is None else inputs.trans
         for name in host:
-            if host[name].size:
-                wp.copy(dev[name], host[name], stream=upload)
+            wp.copy(dev[name], host[name], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
-        betas = dev["betas"] if n_betas else backend._buffer("no_betas", (1, 0), float)
+        betas = dev["betas"] if n_betas else backend._no_betas
+        features = self.features[:backend.features_shape(b, n_betas)[0]]
+        vertices = self.vertices32[:b]
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
-                        out["transforms"], out["joints"], self.features[:backend.features_shape(b, n_betas)[0]],
-                        self.vertices32[:b],
-                        stream=compute)
+                        out["transforms"], out["joints"], features, vertices, stream=compute)
         if vertex_dtype == np.float16:
-            flat = _view(self.vertices32, (self.capacity * 3 * backend.model.n_verts,), float)
-            wp.launch(warp_lbs.to_float16, dim=out["vertices"].size, stream=compute,
-                      inputs=[flat, _view(out["vertices"], (out["vertices"].size,), wp.float16)])
+            n = out["vertices"].size
+            wp.launch(warp_lbs.to_float16, dim=n, stream=compute,
+                      inputs=[_view(vertices, (n,), float), _view(out["vertices"], (n,), wp.float16)])
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
