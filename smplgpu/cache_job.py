@@ -1,27 +1,49 @@
 """`smplgpu cache`: motion files in, one vertex cache per sequence out, mirroring the
-input tree; atomic outputs, a manifest for resuming, a progress bar and a summary."""
+input tree. The job is plan -> read -> pack -> compute -> write:
+
+- plan: resolve every path, take the job's lock on the output folder, read the
+  manifest, remove dead jobs' temporaries, and make one unit per sequence (or say why
+  an input has none: a collision, an output outside -o, a shape-only file);
+- read: a unit is claimed (its lock) just before its file is read, so jobs sharing a
+  folder share the work; frames are resampled and mapped onto the chosen model;
+- pack/compute: frames of many sequences in fixed batches through the engine;
+- write: frames streamed into the unit's temporary, which is renamed into place and
+  recorded in the manifest when complete.
+
+One failure policy: what belongs to one input (a bad file, an output that cannot be
+written) fails that input, named, and the job goes on (`--strict` stops); everything
+else (settings, a full disk, an unusable output folder) stops the job with one line."""
 from __future__ import annotations
 
 import concurrent.futures
-import glob
+import errno
 import hashlib
-import json
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .engine import Engine
+from .fingerprint import compute_identity, digest
+from .jobfiles import (JobLock, atomic_write, find_files, free_bytes, fsync_dir, is_disk_full,
+                       is_inside, prepare_output_folder, remove_path, resolve_output)
 from .library import ModelLibrary
-from .motion import READERS, MotionError, estimate_frames, pose_for_model, read_motion, resample
+from .manifest import Manifest
+from .motion import (READERS, MotionError, NotASequence, estimate_frames, is_shape_only_name,
+                     pose_for_model, read_motion, resample)
+from .rotations import axis_angle_from_matrix, rodrigues
 from .scheduler import FramePacker, Pipeline
-from .writers import EXTENSIONS, FORMATS, open_writer, remove_temporaries, write_topology
+from .writers import FORMATS, UP_AXES, is_reserved_name, output_hash, output_size, topology_bytes
 
 MOTION_EXTENSIONS = tuple(READERS)  # the formats motion.read_motion knows
-# AMASS keeps a subject's shape in shape.npz beside its sequences: not a sequence.
-NOT_SEQUENCES = ("shape.npz",)
-MANIFEST = "manifest.jsonl"
+MAX_BATCH = 1 << 20
+UP_CHOICES = ("source",) + UP_AXES
+# Rotations taking coordinates from one up axis to the other: Z-up to Y-up is
+# (x, y, z) -> (x, z, -y).
+_UP_ROTATION = {("z", "y"): np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
+                ("y", "z"): np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])}
 
 
 @dataclass
@@ -37,6 +59,20 @@ class CacheSettings:
     workers: int = 4
     strict: bool = False
     progress: bool = True
+    up: str = "source"  # "source" keeps the input's axes; "y"/"z" rotate into that convention
+    verify: bool = False  # resume checks the SHA-256 of finished outputs, not only size and frames
+
+
+class JobError(ValueError):
+    """Stops the whole job; the message is the one line the command prints."""
+
+
+class InputFailed(Exception):
+    """One input's failure: the job records (path, reason) and goes on."""
+
+    def __init__(self, path, reason):
+        super().__init__(f"{path}: {reason}")
+        self.path, self.reason = path, reason
 
 
 @dataclass
@@ -44,7 +80,10 @@ class CacheSummary:
     sequences: int = 0
     frames: int = 0
     skipped: int = 0  # already complete from an earlier run
-    failures: list = field(default_factory=list)  # (path, message)
+    elsewhere: int = 0  # claimed by another job sharing the folder
+    shape_only: list = field(default_factory=list)  # files holding a shape, no motion
+    failures: list = field(default_factory=list)  # (path, reason)
+    written: list = field(default_factory=list)  # (output, frames, fps, model key, note)
     seconds: float = 0.0
     stages: dict = field(default_factory=dict)
 
@@ -56,108 +95,244 @@ class CacheSummary:
         rate = self.frames / self.seconds if self.seconds else 0.0
         lines = [f"{self.sequences} sequences, {self.frames} frames in {self.seconds:.1f} s "
                  f"({rate:.0f} frames/s); {self.skipped} already complete; "
-                 f"{len(self.failures)} failed"]
+                 f"{self.elsewhere} done by another job; {len(self.shape_only)} shape-only files "
+                 f"skipped; {len(self.failures)} failed"]
         if self.stages:
-            lines.append("time in stages (s): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stages.items()))
-        lines += [f"  FAILED {path}: {msg}" for path, msg in self.failures]
+            lines.append("time in stages (s, work only): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stages.items()))
+        lines += [f"  {out}: {frames} frames at {fps:g} fps, model {key}" + (f" ({note})" if note else "")
+                  for out, frames, fps, key, note in self.written]
+        lines += [f"  skipped {path}: holds a shape, no motion" for path in self.shape_only]
+        lines += [f"  FAILED {path}: {reason}" for path, reason in self.failures]
         return "\n".join(lines)
 
 
-def find_motion_files(specs, outdir=None):
-    """(path, root) for each motion file named by `specs`: files, folders (recursive) or
-    globs; outputs mirror paths relative to root. Sorted, without duplicates."""
-    found = {}
-    out = os.path.abspath(outdir) if outdir else None
-    for spec in specs:
-        spec = os.fspath(spec)
-        if any(c in spec for c in "*?["):
-            prefix = spec[: min(spec.index(c) for c in "*?[" if c in spec)]
-            root = prefix if prefix.endswith(os.sep) else os.path.dirname(prefix)
-            paths = [p for p in glob.glob(spec, recursive=True) if os.path.isfile(p)]
-        elif os.path.isdir(spec):
-            root = spec
-            paths = [os.path.join(d, f) for d, _, fs in os.walk(spec) for f in fs]
-        elif os.path.isfile(spec):
-            root, paths = os.path.dirname(spec), [spec]
-        else:
-            raise ValueError(f"MOTION {spec!r}: no such file, folder or matching glob")
-        for p in paths:
-            ap = os.path.abspath(p)
-            if (out and ap.startswith(out + os.sep)) or not p.lower().endswith(MOTION_EXTENSIONS) \
-                    or os.path.basename(p) in NOT_SEQUENCES or os.path.basename(p).startswith("."):
-                continue
-            found.setdefault(ap, os.path.abspath(root or "."))
-    return sorted(found.items())
+@dataclass
+class Unit:
+    """One sequence: its input (real path) and its output (relative to -o, and real)."""
 
-
-def output_path(outdir, path, root, fmt):
-    rel = os.path.splitext(os.path.relpath(path, root))[0]
-    return os.path.join(outdir, rel + EXTENSIONS[fmt])
-
-
-class Manifest:
-    """Append-only JSON lines, one per finished output; a torn last line is ignored."""
-
-    def __init__(self, outdir):
-        self.path = os.path.join(outdir, MANIFEST)
-        self.entries = {}
-        if os.path.exists(self.path):
-            with open(self.path, encoding="utf-8") as f:
-                for line in f:
-                    try:
-                        entry = json.loads(line)
-                        self.entries[entry["output"]] = entry
-                    except (json.JSONDecodeError, KeyError, TypeError):
-                        continue
-        self.file = open(self.path, "a", encoding="utf-8")
-
-    def is_done(self, output_rel, input_path, settings_hash, outdir):
-        entry = self.entries.get(output_rel)
-        if not entry:
-            return False
-        st = os.stat(input_path)
-        return (entry.get("input_size") == st.st_size and entry.get("input_mtime_ns") == st.st_mtime_ns
-                and entry.get("settings") == settings_hash
-                and os.path.exists(os.path.join(outdir, output_rel)))
-
-    def record(self, **entry):
-        self.entries[entry["output"]] = entry
-        self.file.write(json.dumps(entry, sort_keys=True) + "\n")
-        self.file.flush()
-        os.fsync(self.file.fileno())
-
-    def close(self):
-        self.file.close()
-
-
-def _settings_hash(settings: CacheSettings, library: ModelLibrary) -> str:
-    what = {"format": settings.format, "fps": settings.fps, "dtype": settings.dtype,
-            "model": library.fingerprint()}
-    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+    index: int
+    path: str
+    rel: str
+    out: str
 
 
 def _check_settings(s: CacheSettings):
     if s.format not in FORMATS:
-        raise ValueError(f"--format must be one of {FORMATS}, got {s.format!r}")
-    if s.dtype not in ("float32", "float16"):
-        raise ValueError(f"--dtype must be float32 or float16, got {s.dtype!r}")
-    if s.dtype == "float16" and s.format != "npy":
-        raise ValueError(f"--dtype float16 is for --format npy; {s.format} stores float32")
-    if s.batch < 1 or s.workers < 1:
-        raise ValueError(f"--batch and --workers must be >= 1, got {s.batch} and {s.workers}")
-    if s.fps is not None and not s.fps > 0:
-        raise ValueError(f"--fps must be positive, got {s.fps}")
+        raise JobError(f"--format must be one of {sorted(FORMATS)}, got {s.format!r}")
+    if s.dtype not in FORMATS[s.format].dtypes:
+        raise JobError(f"--dtype {s.dtype} is not stored by --format {s.format} "
+                       f"(it stores {', '.join(FORMATS[s.format].dtypes)}); float16 is for --format npy")
+    if not 1 <= s.batch <= MAX_BATCH:
+        raise JobError(f"--batch must be between 1 and {MAX_BATCH}, got {s.batch}")
+    if not 1 <= s.workers <= 256:
+        raise JobError(f"--workers must be between 1 and 256, got {s.workers}")
+    if s.fps is not None and not (np.isfinite(s.fps) and 0 < s.fps <= 10000):
+        raise JobError(f"--fps must be a finite rate in (0, 10000], got {s.fps}")
+    if s.up not in UP_CHOICES:
+        raise JobError(f"--up must be one of {UP_CHOICES}, got {s.up!r}")
+
+
+def _check_memory(s: CacheSettings, model):
+    """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
+    need = (2 + 5) * s.batch * model.n_verts * 3 * 4
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > total // 2:
+        fits = max(1, (total // 2) // (7 * model.n_verts * 3 * 4))
+        raise JobError(f"--batch {s.batch} needs about {need / 2**30:.1f} GiB of vertex buffers for a "
+                       f"{model.n_verts}-vertex model; at most --batch {fits} fits in half of this "
+                       f"machine's {total / 2**30:.0f} GiB")
+
+
+def fingerprint(s: CacheSettings, library: ModelLibrary, engine) -> str:
+    """Everything that changes an output's bytes; a resume redoes units made otherwise."""
+    return digest({"format": s.format, "fps": s.fps, "dtype": s.dtype, "up": s.up,
+                   "model": library.fingerprint(), "compute": compute_identity(engine)})
+
+
+def output_rel(path_rel: str, fmt: str) -> str:
+    return os.path.splitext(path_rel)[0] + FORMATS[fmt].suffix
+
+
+class _Plan:
+    """Resolved paths, locks, manifest and the units still to do."""
+
+    def __init__(self, specs, s: CacheSettings):
+        self.s = s
+        _check_settings(s)
+        self.outdir = prepare_output_folder(s.outdir)
+        self.library = ModelLibrary(s.model)  # models are checked before anything is touched
+        found = find_files(specs, lambda name: name.lower().endswith(MOTION_EXTENSIONS)
+                           and not name.startswith("."))
+        self.summary = CacheSummary()
+        self.lock = JobLock(self.outdir)
+        try:
+            self.manifest = Manifest(self.outdir)
+            self._make_units(found)
+        except BaseException:
+            self.lock.close()
+            raise
+
+    def _fail(self, path, reason):
+        if self.s.strict:
+            raise JobError(f"{path}: {reason}")
+        self.summary.failures.append((path, reason))
+
+    def _make_units(self, found):
+        recorded = {r.get("output") for r in self.manifest.entries.values()}
+        inputs = set()
+        for real, root, rel in found:
+            if is_inside(real, self.outdir):
+                rel_here = os.path.relpath(real, self.outdir)
+                if rel_here in recorded or is_reserved_name(os.path.basename(real)) \
+                        or rel_here.split(os.sep)[0].startswith(".smplgpu"):
+                    continue  # an output of a job of this project, not an input
+                raise JobError(f"-o {self.s.outdir!r} lies in the input tree and input {real} lies "
+                               "under it; choose an output folder that holds no inputs")
+            inputs.add(real)
+        if not inputs and not any(is_shape_only_name(os.path.basename(r)) for r, _, _ in found):
+            raise JobError("MOTION: no motion files (" + ", ".join(MOTION_EXTENSIONS) + ") found")
+        self.lock.remove_dead_temporaries()
+        self.units, claimed, folders = [], {}, set()
+        for real, root, rel in found:
+            if real not in inputs:
+                continue
+            if is_shape_only_name(os.path.basename(real)):
+                self.summary.shape_only.append(real)
+                continue
+            rel_out = output_rel(rel, self.s.format)
+            parents = {os.path.dirname(rel_out)} | {p for p in _parents(rel_out)}
+            try:
+                if rel_out.startswith(".."):
+                    raise ValueError(f"its output {rel_out} would lie outside the output folder")
+                out = resolve_output(self.outdir, rel_out)
+                if out in inputs:
+                    raise ValueError(f"its output {out} is an input")
+                if any(is_reserved_name(part) for part in rel_out.split(os.sep)):
+                    raise ValueError(f"its output {rel_out} takes a name the job reserves "
+                                     "(manifest, locks, topology-*.obj, faces-*.npy)")
+                if out in claimed:
+                    raise ValueError(f"its output {out} is already the output of {claimed[out]}")
+                if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
+                    raise ValueError(f"its output {out} collides with a folder or file of another "
+                                     "input's output")
+                if os.path.lexists(out) and self.manifest.get(rel_out) is None:
+                    raise ValueError(f"{out} exists and was not written by smplgpu: it is not replaced")
+            except ValueError as e:
+                self._fail(real, str(e))
+                continue
+            claimed[out] = real
+            folders |= {os.path.join(self.outdir, p) for p in parents if p}
+            self.units.append(Unit(len(self.units), real, rel_out, out))
+
+    def is_done(self, unit: Unit, fp: str) -> bool:
+        """The manifest says the unit is done with these settings and this input, and the
+        output still has its size and frame count (and hash with --verify)."""
+        entry = self.manifest.get(unit.rel)
+        if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
+            return False
+        try:
+            st = os.stat(unit.path)
+            if (entry.get("input_size"), entry.get("input_mtime_ns")) != (st.st_size, st.st_mtime_ns):
+                return False
+            if output_size(unit.out) != entry.get("size"):
+                return False
+            if FORMATS[self.s.format].count_frames(unit.out) != entry.get("frames"):
+                return False
+            return not self.s.verify or output_hash(unit.out) == entry.get("sha256")
+        except (OSError, ValueError):
+            return False
+
+
+def _parents(rel):
+    head = os.path.dirname(rel)
+    while head:
+        yield head
+        head = os.path.dirname(head)
+
+
+@dataclass
+class _Prepared:
+    """A unit's frames, ready to pack, and what its writer needs to know."""
+
+    unit: Unit
+    pose: np.ndarray
+    betas: np.ndarray
+    trans: np.ndarray
+    fps: float
+    key: str
+    note: str
+    up: str  # the axis the output's coordinates have up
+    n_frames: int = 0
+
+    def __post_init__(self):
+        self.n_frames = self.pose.shape[0]
+
+
+def _reorient(pose, trans, betas, model, rotation):
+    """The same motion with world coordinates rotated: the root turns with it and trans
+    moves so that the rotation is about the world origin (the root joint j0 is where
+    the root rotation acts), which rotates every vertex exactly."""
+    j0 = model.J_template[0].astype(np.float64) + model.J_shapedirs[0].astype(np.float64) @ betas
+    pose = pose.copy()
+    pose[:, :3] = axis_angle_from_matrix(rotation @ rodrigues(pose[:, :3]))
+    return pose, (trans + j0) @ rotation.T - j0
 
 
 class _Job:
-    """The state one run shares between the main thread and the writer thread."""
+    """The state one run shares between its reader threads, its compute thread (through
+    the pipeline) and its writer thread."""
 
-    def __init__(self, settings, manifest, settings_hash, summary, bar):
-        self.s, self.manifest = settings, manifest
-        self.settings_hash, self.summary, self.bar = settings_hash, summary, bar
-        self.engines, self.models, self.open = {}, {}, {}  # key -> Engine / BodyModel; seq -> writer
-        self.meta = {}  # seq -> (path, output, n_frames, fps, key)
+    def __init__(self, plan: _Plan, fp: str, bar, engines):
+        self.plan, self.s, self.fp, self.bar = plan, plan.s, fp, bar
+        self.summary, self.lock, self.manifest = plan.summary, plan.lock, plan.manifest
+        self.engines = engines  # key -> Engine
+        self.models = {}
+        self.meta = {}  # unit index -> its _Prepared (arrays dropped once packed)
+        self.pipeline_timings = {}
+        self.open = {}  # unit index -> writer
+        self.failed = set()
         self.topology_done = set()
+        self.mutex = threading.Lock()  # manifest, summary and locks are shared by threads
+
+    # --- read ---------------------------------------------------------------------
+
+    def prepare(self, unit: Unit):
+        """Claim, read, resample and map one sequence; None if there is nothing to do."""
+        with self.mutex:
+            if not self.lock.claim(unit.rel):
+                self.summary.elsewhere += 1
+                return None
+            self.manifest.refresh()  # another job may have finished it since the plan
+            if self.plan.is_done(unit, self.fp):
+                self.lock.release(unit.rel)
+                self.summary.elsewhere += 1
+                return None
+        try:
+            seq = read_motion(unit.path)
+            if self.s.fps:
+                seq = resample(seq, self.s.fps)
+            choice = self.plan.library.choose(seq.gender, seq.model_type)
+            model = choice.model
+            betas = np.zeros(model.n_betas)
+            n = min(model.n_betas, seq.betas.size)
+            betas[:n] = seq.betas[:n]
+            pose, trans = pose_for_model(seq.pose, model.joint_names), seq.trans
+            target = seq.up if self.s.up == "source" else self.s.up
+            if target != seq.up:
+                pose, trans = _reorient(pose, trans, betas, model, _UP_ROTATION[(seq.up, target)])
+            return _Prepared(unit, pose.astype(np.float32), betas.astype(np.float32),
+                             trans.astype(np.float32), seq.fps, choice.key, choice.note, target), model
+        except NotASequence:
+            with self.mutex:
+                self.lock.release(unit.rel)
+                self.summary.shape_only.append(unit.path)
+            return None
+        except (MotionError, ValueError) as e:
+            with self.mutex:
+                self.lock.release(unit.rel)
+            raise InputFailed(unit.path, str(e).removeprefix(unit.path + ": ")) from None
+
+    # --- compute --------------------------------------------------------------------
 
     def engine(self, key):
         if key not in self.engines:
@@ -170,31 +345,95 @@ class _Job:
                                                 vertex_dtype=self.s.dtype)
         return lambda: pending.result().vertices
 
+    # --- write ----------------------------------------------------------------------
+
     def consume(self, batch, vertices):
-        """Writer thread: hand each segment's frames to its sequence's writer."""
+        """Writer thread: hand each segment's frames to its sequence's writer. A write
+        error of one output fails that input; a full disk stops the job."""
         for seg in batch.segments:
-            path, out, n_frames, fps, key = self.meta[seg.seq]
-            writer = self.open.get(seg.seq)
-            if writer is None:
-                folder = os.path.dirname(out)
-                if self.s.format in ("pc2", "mdd", "npy") and (folder, key) not in self.topology_done:
-                    write_topology(folder, key, self.models[key])
-                    self.topology_done.add((folder, key))
-                writer = self.open[seg.seq] = open_writer(
-                    self.s.format, out, n_frames, self.models[key].n_verts, fps,
-                    self.models[key].faces, np.dtype(self.s.dtype))
-            writer.write(vertices[seg.offset:seg.offset + seg.count])
-            self.bar.update(seg.count)
-            if writer.written == n_frames:
-                digest = writer.close()
-                del self.open[seg.seq]
-                st = os.stat(path)
-                self.manifest.record(
-                    input=path, input_size=st.st_size, input_mtime_ns=st.st_mtime_ns,
-                    settings=self.settings_hash, output=os.path.relpath(out, self.s.outdir),
-                    sha256=digest, frames=n_frames, fps=fps, model=key)
-                self.summary.sequences += 1
-                self.summary.frames += n_frames
+            if seg.seq in self.failed:
+                continue
+            prep = self.meta[seg.seq]
+            try:
+                writer = self.open.get(seg.seq) or self._open(prep)
+                writer.write(vertices[seg.offset:seg.offset + seg.count])
+                self.bar.update(seg.count)
+                if writer.written == prep.n_frames:
+                    self._commit(prep, writer)
+            except BaseException as e:
+                writer = self.open.pop(seg.seq, None)
+                if writer is not None:
+                    writer.abort()
+                if is_disk_full(e) or not isinstance(e, (OSError, ValueError)):
+                    raise
+                self.failed.add(seg.seq)
+                self._input_failed(prep.unit, f"writing {prep.unit.out}: {_os_reason(e)}")
+
+    def _input_failed(self, unit, reason):
+        with self.mutex:
+            self.lock.release(unit.rel)
+            if self.s.strict:
+                raise JobError(f"{unit.path}: {reason}")
+            self.summary.failures.append((unit.path, reason))
+        self.bar.set_postfix(failed=len(self.summary.failures))
+
+    def _open(self, prep):
+        folder = os.path.dirname(prep.unit.out)
+        os.makedirs(folder, exist_ok=True)
+        resolve_output(self.plan.outdir, prep.unit.rel)  # a link made since the plan
+        model = self.models[prep.key]
+        fmt = FORMATS[self.s.format]
+        if fmt.needs_topology and (folder, prep.key) not in self.topology_done:
+            self._write_topology(folder, prep.key, model)
+            self.topology_done.add((folder, prep.key))
+        writer = fmt.open(self.lock.temporary(prep.unit.out), prep.n_frames, model.n_verts, prep.fps,
+                          model.faces, self.s.dtype, prep.up)
+        self.open[prep.unit.index] = writer
+        return writer
+
+    def _write_topology(self, folder, key, model):
+        """The rest mesh and faces beside point-only caches; a file of that name that no
+        job of this project wrote is left alone and fails the input."""
+        for name, data in topology_bytes(key, model).items():
+            path = os.path.join(folder, name)
+            rel = os.path.relpath(path, self.plan.outdir)
+            digest = hashlib.sha256(data).hexdigest()
+            with self.mutex:
+                entry = self.manifest.get(rel)
+            if os.path.lexists(path):
+                if entry is not None and entry.get("sha256") == digest and os.path.isfile(path) \
+                        and os.path.getsize(path) == len(data):
+                    continue
+                if entry is None:
+                    raise ValueError(f"{path} exists and was not written by smplgpu: it is not replaced")
+            atomic_write(path, lambda f, d=data: f.write(d), self.lock.id)
+            with self.mutex:
+                self.manifest.append(rel, output=rel, state="done", kind="topology", sha256=digest,
+                                     size=len(data))
+
+    def _commit(self, prep, writer):
+        """Make the finished temporary the output: recorded as being written (so a rerun
+        knows the path holds a project output), renamed into place, recorded as done."""
+        unit = prep.unit
+        digest = writer.finish()
+        del self.open[unit.index]
+        st = os.stat(unit.path)
+        with self.mutex:
+            entry = self.manifest.get(unit.rel)
+            if os.path.lexists(unit.out) and entry is None:
+                remove_path(writer.tmp)
+                raise ValueError(f"{unit.out} appeared and was not written by smplgpu: it is not replaced")
+            self.manifest.append(unit.rel, output=unit.rel, state="writing", job=self.lock.id)
+        _replace(writer.tmp, unit.out, self.lock.temporary(unit.out + ".old"))
+        record = dict(output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
+                      input_mtime_ns=st.st_mtime_ns, settings=self.fp, sha256=digest,
+                      size=output_size(unit.out), frames=prep.n_frames, fps=prep.fps, model=prep.key)
+        with self.mutex:
+            self.manifest.append(unit.rel, **record)
+            self.lock.release(unit.rel)
+            self.summary.sequences += 1
+            self.summary.frames += prep.n_frames
+            self.summary.written.append((unit.rel, prep.n_frames, prep.fps, prep.key, prep.note))
 
     def abort(self):
         for writer in self.open.values():
@@ -202,94 +441,117 @@ class _Job:
         self.open.clear()
 
 
+def _replace(tmp, out, aside):
+    """Rename `tmp` onto `out`; an earlier output folder there is moved aside first (a
+    folder cannot be renamed over) and removed after."""
+    if os.path.isdir(out) and not os.path.islink(out):
+        os.rename(out, aside)
+        os.rename(tmp, out)
+        remove_path(aside)
+    else:
+        os.replace(tmp, out)
+    fsync_dir(os.path.dirname(out))
+
+
+def _os_reason(e) -> str:
+    if isinstance(e, OSError) and e.strerror:
+        return f"{e.strerror}" + (f" ({e.filename})" if e.filename else "")
+    return str(e)
+
+
 def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     """Write one cache per motion sequence; returns the summary (failures listed)."""
     from tqdm import tqdm
 
-    _check_settings(settings)
     t_start = time.perf_counter()
-    os.makedirs(settings.outdir, exist_ok=True)
-    remove_temporaries(settings.outdir)
-    files = find_motion_files(motion_specs, settings.outdir)
-    if not files:
-        raise ValueError(f"MOTION {list(motion_specs)}: no motion files ({', '.join(MOTION_EXTENSIONS)})")
-    library = ModelLibrary(settings.model)
-    manifest = Manifest(settings.outdir)
-    settings_hash = _settings_hash(settings, library)
-    summary = CacheSummary()
-    todo, claimed = [], {}
-    for path, root in files:
-        out = output_path(settings.outdir, path, root, settings.format)
-        if out in claimed:  # e.g. a.npz and a.npy side by side, or two roots
-            message = f"its output {out} is already the output of {claimed[out]}"
-            if settings.strict:
-                raise ValueError(f"{path}: {message}")
-            summary.failures.append((path, message))
-            continue
-        claimed[out] = path
-        if manifest.is_done(os.path.relpath(out, settings.outdir), path, settings_hash, settings.outdir):
-            summary.skipped += 1
-        else:
-            todo.append((path, out))
-    total = sum(estimate_frames(p, settings.fps) for p, _ in todo)
-    bar = tqdm(total=total, unit="frame", unit_scale=True, desc="cache", disable=None if settings.progress else True,
-               dynamic_ncols=True)
-    job = _Job(settings, manifest, settings_hash, summary, bar)
-    packers = {}
-    read_time = 0.0
+    plan = _Plan(motion_specs, settings)
+    summary = plan.summary
+    try:
+        first = plan.library.choose("neutral", "smpl")
+        _check_memory(settings, first.model)
+        engines = {first.key: Engine(first.model, backend=settings.backend, device=settings.device)}
+        fp = fingerprint(settings, plan.library, engines[first.key])
+        todo = []
+        for unit in plan.units:
+            if plan.is_done(unit, fp):
+                summary.skipped += 1
+            else:
+                todo.append(unit)
+        bar = tqdm(total=sum(estimate_frames(u.path, settings.fps) for u in todo), unit="frame",
+                   unit_scale=True, desc="cache", disable=None if settings.progress else True,
+                   dynamic_ncols=True)
+        job = _Job(plan, fp, bar, engines)
+        try:
+            read_time = _stream(job, todo)
+        finally:
+            bar.close()
+    finally:
+        plan.manifest.close()
+        plan.lock.close()
+    summary.seconds = time.perf_counter() - t_start
+    summary.stages = {"read (summed over readers)": read_time, **job.pipeline_timings}
+    return summary
+
+
+def _stream(job: _Job, todo) -> float:
+    """Read ahead on a thread pool, pack, compute and write; returns the readers' time."""
+    s = job.s
+    packers, read_time = {}, 0.0
     pipeline = Pipeline(job.start, job.consume)
     try:
-        with concurrent.futures.ThreadPoolExecutor(settings.workers, thread_name_prefix="read") as pool:
-            def load(item):
+        with concurrent.futures.ThreadPoolExecutor(s.workers, thread_name_prefix="read") as pool:
+            def load(unit):
                 t0 = time.perf_counter()
-                path, out = item
-                seq = read_motion(path)
-                if settings.fps:
-                    seq = resample(seq, settings.fps)
-                return seq, out, time.perf_counter() - t0
+                try:
+                    return job.prepare(unit), time.perf_counter() - t0
+                except InputFailed as e:
+                    return e, time.perf_counter() - t0
 
-            ahead = 2 * settings.workers  # sequences read ahead: bounds reader memory
-            futures = [pool.submit(load, item) for item in todo[:ahead]]
+            ahead = 2 * s.workers  # sequences read ahead: bounds reader memory
+            futures = [pool.submit(load, u) for u in todo[:ahead]]
             for i in range(len(todo)):
                 if i + ahead < len(todo):
                     futures.append(pool.submit(load, todo[i + ahead]))
-                try:
-                    seq, out, seconds = futures[i].result()
-                    futures[i] = None
-                    read_time += seconds
-                    key, model = library.choose(seq.gender, seq.model_type)
-                    pose = pose_for_model(seq.pose, model.joint_names).astype(np.float32)
-                except (MotionError, ValueError) as e:
-                    summary.failures.append((todo[i][0], str(e).removeprefix(todo[i][0] + ": ")))
-                    bar.set_postfix(failed=len(summary.failures))
-                    if settings.strict:
-                        raise
+                result, seconds = futures[i].result()
+                futures[i] = None
+                read_time += seconds
+                if result is None:
                     continue
-                job.models[key] = model
-                betas = np.zeros(model.n_betas, np.float32)
-                n = min(model.n_betas, seq.betas.size)
-                betas[:n] = seq.betas[:n]
-                job.meta[i] = (todo[i][0], out, seq.n_frames, seq.fps, key)
-                if key not in packers:
-                    packers[key] = FramePacker(key, settings.batch, pose.shape[1], model.n_betas)
-                for batch in packers[key].add(i, pose, betas, seq.trans.astype(np.float32)):
+                if isinstance(result, InputFailed):
+                    job._input_failed(todo[i], result.reason)
+                    continue
+                prep, model = result
+                job.models[prep.key] = model
+                job.meta[prep.unit.index] = prep
+                if prep.key not in packers:
+                    packers[prep.key] = FramePacker(prep.key, s.batch, prep.pose.shape[1], model.n_betas)
+                for batch in packers[prep.key].add(prep.unit.index, prep.pose, prep.betas, prep.trans):
                     pipeline.submit(batch)
+                prep.pose = prep.betas = prep.trans = None  # packed: the writer needs no arrays
         for packer in packers.values():
             last = packer.flush()
             if last is not None:
                 pipeline.submit(last)
         pipeline.close()
-    except BaseException:
+    except BaseException as e:
         pipeline.error = pipeline.error or RuntimeError("stopped")
         try:
             pipeline.close()
         except BaseException:
             pass
         job.abort()
+        if is_disk_full(e):
+            raise JobError(_disk_full_message(job, e)) from None
         raise
-    finally:
-        bar.close()
-        manifest.close()
-    summary.seconds = time.perf_counter() - t_start
-    summary.stages = {"read (summed over readers)": read_time, **pipeline.timings()}
-    return summary
+    job.pipeline_timings = pipeline.timings()
+    return read_time
+
+
+def _disk_full_message(job, e) -> str:
+    remaining = job.bar.total - job.bar.n if job.bar.total else 0
+    model = next(iter(job.models.values()), None)
+    per_frame = model.n_verts * 3 * np.dtype(job.s.dtype).itemsize if model else 0
+    return (f"{'file-size limit' if getattr(e, 'errno', None) == errno.EFBIG else 'disk full'} while writing "
+            f"under {job.plan.outdir}: {free_bytes(job.plan.outdir) / 2**20:.0f} MiB free, the outputs "
+            f"still to write need about {remaining * per_frame / 2**20:.0f} MiB; this job's temporaries "
+            "are removed and a rerun finishes the rest")

@@ -2,7 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+
+from .cache_job import UP_CHOICES
+from .writers import FORMATS
 
 
 def _int_list(text):
@@ -57,7 +61,7 @@ def cmd_cache(args):
     settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
                              backend=args.backend, device=args.device, batch=args.batch,
                              dtype=args.dtype, workers=args.workers, strict=args.strict,
-                             progress=not args.quiet)
+                             progress=not args.quiet, up=args.up, verify=args.verify)
     summary = run_cache(args.motion, settings)
     print(summary.report())
     return 0 if summary.ok else 1
@@ -77,12 +81,9 @@ def cmd_synth(args):
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
                              dtype=args.dtype, backend=args.backend, device=args.device,
                              image_size=(args.width, args.height), progress=not args.quiet)
-    manifest = run_synth(settings)
-    seconds = manifest.pop("seconds")
-    done = sum(v["samples"] for v in manifest["shards"].values())
-    print(f"{done} samples in {len(manifest['shards'])} shards under {args.outdir} "
-          f"({seconds:.1f} s this run)")
-    return 0
+    summary = run_synth(settings, verify=args.verify)
+    print(summary.report(args.outdir))
+    return 1 if summary.failures else 0
 
 
 def build_parser():
@@ -104,7 +105,8 @@ def build_parser():
     cache.add_argument("--model", default="default",
                        help="model file, or a folder of models chosen per sequence by gender "
                        "and type (default: the built-in free body)")
-    cache.add_argument("--format", default="pc2", choices=["pc2", "mdd", "usd", "npy", "obj", "ply"])
+    cache.add_argument("--format", default="pc2", choices=list(FORMATS),
+                       help="obj/ply: a folder <sequence>.obj.d/ of one file per frame")
     cache.add_argument("--fps", type=float, help="resample to this rate (default: keep the source rate)")
     cache.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
     cache.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
@@ -113,6 +115,11 @@ def build_parser():
                        help="vertex dtype (float16 for --format npy)")
     cache.add_argument("--workers", type=int, default=4, help="reader threads")
     cache.add_argument("--strict", action="store_true", help="stop at the first bad file")
+    cache.add_argument("--up", default="source", choices=list(UP_CHOICES),
+                       help="source: keep the input's axes (AMASS is Z-up) and declare them in USD; "
+                       "y/z: rotate into that up axis")
+    cache.add_argument("--verify", action="store_true",
+                       help="on resume, check finished outputs' SHA-256 (size and frames are always checked)")
     cache.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     cache.set_defaults(func=cmd_cache)
 
@@ -144,6 +151,7 @@ def build_parser():
     synth.add_argument("--height", type=int, default=512)
     synth.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
     synth.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    synth.add_argument("--verify", action="store_true", help="on resume, check finished shards' SHA-256")
     synth.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=cmd_synth)
 
@@ -162,15 +170,27 @@ def build_parser():
     return p
 
 
+def _os_error(e: OSError) -> str:
+    where = f"{e.filename}: " if e.filename else ""
+    return f"{where}{e.strerror or e}"
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     if getattr(args, "batch", "unset") is None:
         from .benchmark import DEFAULT_BATCHES
         args.batch = list(DEFAULT_BATCHES)
+    # warnings (a skipped motion file, a damaged manifest line) as one line each on stderr
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter(f"smplgpu {args.command}: warning: %(message)s"))
+    logging.getLogger("smplgpu").addHandler(handler)
     try:
         return args.func(args)
     except (ValueError, TypeError, ImportError, RuntimeError) as e:
         print(f"smplgpu {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        print(f"smplgpu {args.command}: error: {_os_error(e)}", file=sys.stderr)
         return 2
 
 

@@ -1,11 +1,11 @@
 """Reading datasets written by `smplgpu synth`: shards are plain .npz files."""
 from __future__ import annotations
 
-import builtins
-import json
 import os
 
 import numpy as np
+
+from .manifest import Manifest
 
 
 class Dataset:
@@ -14,18 +14,20 @@ class Dataset:
 
     def __init__(self, outdir):
         self.outdir = os.fspath(outdir)
-        path = os.path.join(self.outdir, "manifest.json")
-        if not os.path.exists(path):
-            raise ValueError(f"{self.outdir}: no manifest.json (not an `smplgpu synth` output)")
-        with builtins.open(path) as f:
-            self.manifest = json.load(f)
+        if not os.path.isfile(os.path.join(self.outdir, "manifest.jsonl")):
+            raise ValueError(f"{self.outdir}: no manifest.jsonl (not an `smplgpu synth` output)")
+        manifest = Manifest(self.outdir, readonly=True)
+        manifest.close()
+        self.settings = manifest.get("settings")
+        self.shards = {unit: entry for unit, entry in manifest.entries.items()
+                       if entry.get("state") == "done" and unit.startswith("shard_")}
 
     @property
     def shard_files(self):
-        return [os.path.join(self.outdir, name) for name in sorted(self.manifest["shards"])]
+        return [os.path.join(self.outdir, name) for name in sorted(self.shards)]
 
     def __len__(self):
-        return sum(v["samples"] for v in self.manifest["shards"].values())
+        return sum(v["samples"] for v in self.shards.values())
 
     def __iter__(self):
         for path in self.shard_files:

@@ -23,7 +23,7 @@ import zipfile
 
 import numpy as np
 
-from .joint_names import SMPL_JOINT_NAMES
+from .families import SMPL_JOINT_NAMES
 from .model import SMPL_PARENTS, BodyModel
 
 ANNY_VERSION = "0.6.2"

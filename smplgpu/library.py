@@ -6,10 +6,12 @@ import hashlib
 import os
 import re
 
+from dataclasses import dataclass
+
+from .families import type_of
 from .loaders import load_model
 
 MODEL_EXTENSIONS = (".pkl", ".npz")
-TYPE_BY_JOINTS = {24: "smpl", 52: "smplh", 55: "smplx", 16: "mano"}
 
 
 def _gender_from_name(path: str) -> str:
@@ -19,6 +21,16 @@ def _gender_from_name(path: str) -> str:
         if aliases & set(tokens):
             return gender
     return "neutral"
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The model a sequence gets: `key` names it in outputs; `note` says why it is not
+    the sequence's own type and gender (empty when it is)."""
+
+    key: str
+    model: object
+    note: str = ""
 
 
 class ModelLibrary:
@@ -57,22 +69,30 @@ class ModelLibrary:
             for path in self.files:
                 model = self._load(path)
                 self._entries.append((path, _gender_from_name(os.path.relpath(path, self.spec)),
-                                      TYPE_BY_JOINTS.get(model.n_joints, "custom")))
+                                      type_of(model.n_joints)))
         return self._entries
 
-    def choose(self, gender: str, model_type: str):
-        """(key, BodyModel) for a sequence: same type and gender, else same type and
-        neutral, else same type, else the first neutral model."""
+    def choose(self, gender: str, model_type: str) -> Choice:
+        """The model for a `gender` `model_type` sequence, in this order: same type and
+        gender; same type, neutral; another type, same gender; another type, neutral;
+        then any model of the type, then any model (joints are mapped by name)."""
         if self.files is None:
-            return os.path.splitext(os.path.basename(self.spec))[0] or self.spec, self._load(self.spec)
+            key = os.path.splitext(os.path.basename(self.spec))[0] or self.spec
+            return Choice(key, self._load(self.spec))
         entries = self._folder_entries()
-        for want in ((model_type, gender), (model_type, "neutral"), (model_type, None),
-                     (None, "neutral"), (None, None)):
+        for same_type, want_gender in ((True, gender), (True, "neutral"), (False, gender),
+                                       (False, "neutral"), (True, None), (False, None)):
             for path, g, t in entries:
-                if (want[0] is None or t == want[0]) and (want[1] is None or g == want[1]):
+                if (t == model_type) == same_type and want_gender in (None, g):
                     key = os.path.splitext(os.path.relpath(path, self.spec))[0].replace(os.sep, "_")
-                    return key, self._load(path)
+                    notes = []
+                    if t != model_type:
+                        notes.append(f"a {t} model for a {model_type} sequence: its betas belong to "
+                                     "another shape space")
+                    if g != gender:
+                        notes.append(f"{g} model for a {gender} sequence")
+                    return Choice(key, self._load(path), "; ".join(notes))
         raise ValueError(f"no model in {self.spec!r} for a {gender} {model_type} sequence")
 
 
-__all__ = ["ModelLibrary"]
+__all__ = ["Choice", "ModelLibrary"]

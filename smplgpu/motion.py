@@ -1,4 +1,8 @@
-"""Motion sequences: AMASS `.npz`, Meshcapade `.smpl`, plain pose arrays; resampling."""
+"""Motion sequences: AMASS `.npz`, Meshcapade `.smpl`, plain pose arrays; resampling.
+
+Each reader states the up axis its files use: AMASS and MoSh++ `.npz` are Z-up by
+convention (unless the file has an `up_axis` entry, as the procedural motions do),
+`.smpl` and plain pose `.npy` are in the body model's own frame, Y-up."""
 from __future__ import annotations
 
 import os
@@ -7,24 +11,29 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .joint_names import default_joint_names
+from .families import FAMILIES, default_joint_names, family_by_width, normalize_gender, type_of
+from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_shapes
 from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
-# Pose widths of the SMPL family (3 × joints).
-MODEL_TYPE_BY_WIDTH = {72: "smpl", 156: "smplh", 165: "smplx", 48: "mano"}
-SMPLX_PARTS = (("root_orient", 3), ("pose_body", 63), ("pose_jaw", 3), ("pose_eye", 6),
-               ("pose_hand", 90))
 DEFAULT_FPS = 30.0
+# Files that hold a subject's shape but no motion (AMASS shape.npz, MoSh++ stage I).
+SHAPE_ONLY_NAMES = ("shape.npz",)
+SHAPE_ONLY_SUFFIXES = ("_stagei.npz",)
 
 
 class MotionError(ValueError):
     """A motion file that cannot be used; the message names the file and the problem."""
 
 
+class NotASequence(MotionError):
+    """A file that holds a shape but no motion: skipped, not failed."""
+
+
 @dataclass
 class MotionSequence:
     """One sequence: pose T×3J axis-angle (J = joints of its source model), trans T×3,
-    betas (n,), frames per second, gender ('male', 'female', 'neutral') and model type."""
+    betas (n,), frames per second, gender ('male', 'female', 'neutral'), model type and
+    the up axis ('y' or 'z') its world coordinates use."""
 
     path: str
     pose: np.ndarray
@@ -33,6 +42,7 @@ class MotionSequence:
     fps: float
     gender: str = "neutral"
     model_type: str = "smpl"
+    up: str = "y"
 
     @property
     def n_frames(self) -> int:
@@ -43,12 +53,14 @@ def _fail(path, msg):
     raise MotionError(f"{path}: {msg}")
 
 
-def _gender(value) -> str:
-    g = value.item() if isinstance(value, np.ndarray) else value
-    if isinstance(g, bytes):
-        g = g.decode("utf-8", "replace")
-    g = str(g).strip().lower()
-    return {"m": "male", "f": "female", "n": "neutral"}.get(g, g if g in ("male", "female") else "neutral")
+def is_shape_only_name(name: str) -> bool:
+    name = name.lower()
+    return name in SHAPE_ONLY_NAMES or name.endswith(SHAPE_ONLY_SUFFIXES)
+
+
+def tidy_fps(fps: float) -> float:
+    """Rates stored as float32 (120.00004577636719) back to the integer they mean."""
+    return float(round(fps)) if abs(fps - round(fps)) < 1e-4 else float(fps)
 
 
 def _check(path, pose, trans, betas, fps):
@@ -56,25 +68,40 @@ def _check(path, pose, trans, betas, fps):
         _fail(path, f"poses must be T×3J with T >= 1, got shape {pose.shape}")
     if trans.shape != (pose.shape[0], 3):
         _fail(path, f"trans must be ({pose.shape[0]}, 3), got shape {trans.shape}")
-    for name, arr in (("poses", pose), ("trans", trans), ("betas", betas)):
-        if not np.all(np.isfinite(arr)):
-            _fail(path, f"{name} holds NaN or Inf")
+    with np.errstate(over="ignore"):  # finite in float64 but not in float32: the kernels' type
+        for name, arr in (("poses", pose), ("trans", trans), ("betas", betas)):
+            if not np.all(np.isfinite(arr.astype(np.float32))):
+                _fail(path, f"{name} holds values that are NaN, Inf or beyond float32's range")
     if not (np.isfinite(fps) and fps > 0):
-        _fail(path, f"frame rate must be positive, got {fps}")
+        _fail(path, f"frame rate must be positive and finite, got {fps}")
+
+
+def _scalar(data, key):
+    value = data[key]
+    if value.size != 1 or value.dtype.kind not in "iuf":
+        raise ValueError(f"{key!r} must be one number, got {value.dtype} {value.shape}")
+    return float(value.reshape(()))
 
 
 def read_npz(path) -> MotionSequence:
     try:
+        shapes = npy_shapes(path)  # declared sizes checked before anything is decompressed
         with np.load(path, allow_pickle=False) as data:
             keys = set(data.files)
+            declared = data["surface_model_type"].item() if "surface_model_type" in keys else None
             if "poses" in keys:
                 pose = data["poses"]
             elif "root_orient" in keys and "pose_body" in keys:
-                frames = data["root_orient"].shape[0]
-                pose = np.concatenate([data[k] if k in keys else np.zeros((frames, w))
-                                       for k, w in SMPLX_PARTS], axis=1)
+                family = FAMILIES.get(str(declared).lower(), FAMILIES["smplx"] if declared is None else None)
+                if family is None:
+                    _fail(path, f"surface_model_type {declared!r} is not one of {sorted(FAMILIES)}")
+                frames = shapes["root_orient"][0]
+                pose = np.concatenate([data[k].reshape(frames, -1) if k in keys else np.zeros((frames, w))
+                                       for k, w in family.parts], axis=1)
             elif "pose" in keys:
                 pose = data["pose"]
+            elif "betas" in keys:
+                raise NotASequence(f"{path}: holds a shape (betas) but no motion")
             else:
                 _fail(path, f"no 'poses' (or root_orient/pose_body) array; keys are {sorted(keys)}")
             pose = np.asarray(pose, dtype=np.float64)
@@ -82,21 +109,28 @@ def read_npz(path) -> MotionSequence:
                 pose = pose.reshape(pose.shape[0], int(np.prod(pose.shape[1:])))
             trans = data["trans"] if "trans" in keys else np.zeros((len(pose), 3))
             betas = data["betas"].ravel() if "betas" in keys else np.zeros(0)
-            fps = next((float(data[k]) for k in ("mocap_framerate", "mocap_frame_rate", "fps")
+            fps = next((_scalar(data, k) for k in ("mocap_framerate", "mocap_frame_rate", "fps")
                         if k in keys), DEFAULT_FPS)
-            gender = _gender(data["gender"]) if "gender" in keys else "neutral"
+            gender = normalize_gender(data["gender"]) if "gender" in keys else "neutral"
+            up = str(data["up_axis"].item()).lower() if "up_axis" in keys else "z"
     except MotionError:
         raise
     except (OSError, zipfile.BadZipFile, EOFError, ValueError, KeyError, TypeError) as e:
         _fail(path, f"not a readable motion .npz ({type(e).__name__}: {e})")
+    if up not in ("y", "z"):
+        _fail(path, f"up_axis must be 'y' or 'z', got {up!r}")
     trans = np.asarray(trans, dtype=np.float64)
     _check(path, pose, trans, np.asarray(betas, dtype=np.float64), fps)
-    return MotionSequence(str(path), pose, trans, np.asarray(betas, np.float64), fps, gender,
-                          MODEL_TYPE_BY_WIDTH.get(pose.shape[1], "custom"))
+    model_type = type_of(pose.shape[1] // 3) if pose.shape[1] % 3 == 0 else "custom"
+    if declared is not None and str(declared).lower() in FAMILIES:
+        model_type = str(declared).lower()
+    return MotionSequence(str(path), pose, trans, np.asarray(betas, np.float64), tidy_fps(fps), gender,
+                          model_type, up)
 
 
 def read_npy(path) -> MotionSequence:
     try:
+        npy_shapes(path)
         pose = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as e:
         _fail(path, f"not a readable .npy ({e})")
@@ -105,8 +139,8 @@ def read_npy(path) -> MotionSequence:
     pose = pose.reshape(len(pose), -1).astype(np.float64)
     trans = np.zeros((len(pose), 3))
     _check(path, pose, trans, np.zeros(0), DEFAULT_FPS)
-    return MotionSequence(str(path), pose, trans, np.zeros(0), DEFAULT_FPS, "neutral",
-                          MODEL_TYPE_BY_WIDTH.get(pose.shape[1], "custom"))
+    model_type = type_of(pose.shape[1] // 3) if pose.shape[1] % 3 == 0 else "custom"
+    return MotionSequence(str(path), pose, trans, np.zeros(0), DEFAULT_FPS, "neutral", model_type, "y")
 
 
 def read_smpl(path) -> MotionSequence:
@@ -126,8 +160,8 @@ def read_smpl(path) -> MotionSequence:
     fps = float(codec.frame_rate or DEFAULT_FPS)
     trans, betas = np.asarray(trans, np.float64), np.asarray(betas, np.float64).ravel()
     _check(path, pose, trans, betas, fps)
-    return MotionSequence(str(path), pose, trans, betas, fps, codec.gender.name.lower(),
-                          codec.smpl_version.name.lower())
+    return MotionSequence(str(path), pose, trans, betas, tidy_fps(fps), normalize_gender(codec.gender.name),
+                          codec.smpl_version.name.lower(), "y")
 
 
 READERS = {".npz": read_npz, ".npy": read_npy, ".smpl": read_smpl}
@@ -147,9 +181,10 @@ def pose_for_model(pose: np.ndarray, joint_names) -> np.ndarray:
     n_src = pose.shape[1] // 3
     if n_src == len(joint_names):
         return pose
-    if n_src * 3 not in MODEL_TYPE_BY_WIDTH:
-        raise ValueError(f"poses are {pose.shape[1]} wide: not SMPL (72), SMPL-H (156), SMPL-X "
-                         f"(165), MANO (48), nor this model's {3 * len(joint_names)}")
+    if family_by_width(pose.shape[1]) is None:
+        widths = ", ".join(f"{f.name} {f.pose_width}" for f in FAMILIES.values())
+        raise ValueError(f"poses are {pose.shape[1]} wide: not a family's ({widths}), nor this "
+                         f"model's {3 * len(joint_names)}")
     src_names = default_joint_names(n_src)
     src = {name: i for i, name in enumerate(src_names)}
     out = np.zeros((pose.shape[0], len(joint_names), 3), dtype=pose.dtype)
@@ -169,8 +204,12 @@ def resample(seq: MotionSequence, fps: float) -> MotionSequence:
         raise ValueError(f"fps must be positive, got {fps}")
     if abs(fps - seq.fps) < 1e-9 or seq.n_frames == 1:
         return replace(seq, fps=fps) if seq.n_frames == 1 else seq
-    duration = (seq.n_frames - 1) / seq.fps
-    n_out = int(np.floor(duration * fps + 1e-9)) + 1
+    n_out = resampled_frames(seq.n_frames, seq.fps, fps)
+    check_frames(f"{seq.path} resampled from {seq.fps} to {fps} fps", n_out)
+    if n_out * seq.pose.shape[1] * 8 > MAX_ARRAY_BYTES:
+        raise MotionError(f"{seq.path}: resampled from {seq.fps} to {fps} fps its poses would take "
+                          f"{n_out * seq.pose.shape[1] * 8 / 2**30:.1f} GiB, over the limit of "
+                          f"{MAX_ARRAY_BYTES / 2**30:.0f} GiB")
     src_pos = np.arange(n_out) * (seq.fps / fps)
     i0 = np.minimum(np.floor(src_pos).astype(int), seq.n_frames - 1)
     i1 = np.minimum(i0 + 1, seq.n_frames - 1)
@@ -179,6 +218,11 @@ def resample(seq: MotionSequence, fps: float) -> MotionSequence:
     pose = axis_angle_from_quat(slerp(q[i0], q[i1], t[:, :, None])).reshape(n_out, -1)
     trans = seq.trans[i0] * (1 - t) + seq.trans[i1] * t
     return replace(seq, pose=pose, trans=trans, fps=float(fps))
+
+
+def resampled_frames(n_frames: int, src_fps: float, fps: float) -> int:
+    """Frames at `fps` covering n_frames at src_fps (the last at or before the source's)."""
+    return int(np.floor((n_frames - 1) / src_fps * fps + 1e-9)) + 1
 
 
 def _npy_shape(f):
@@ -209,7 +253,7 @@ def estimate_frames(path, fps: float | None = None) -> int:
                             src_fps = float(np.lib.format.read_array(f))
                         break
         if fps and frames:
-            return int(np.floor((frames - 1) / src_fps * fps + 1e-9)) + 1
-        return int(frames)
+            return min(resampled_frames(frames, src_fps, fps), MAX_FRAMES)
+        return min(int(frames), MAX_FRAMES)
     except Exception:  # a broken file is reported when it is read, not here
         return 0

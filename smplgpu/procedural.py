@@ -7,18 +7,15 @@ import os
 
 import numpy as np
 
-from .model import atomic_write
+from .families import SMPL_JOINT_NAMES
+from .jobfiles import atomic_write
 from .motion import MotionSequence
 from .rotations import axis_angle_from_matrix
 
 MOTIONS = ("walk", "run", "jump", "wave", "squat", "idle")
 # Height of the free body's pelvis above its soles at rest: trans that stands it on y = 0.
 STAND_HEIGHT = 1.11
-J = {name: i for i, name in enumerate((
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-    "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-    "left_wrist", "right_wrist", "left_hand", "right_hand"))}
+J = {name: i for i, name in enumerate(SMPL_JOINT_NAMES)}
 
 
 def _rot(axis, angle):
@@ -131,15 +128,16 @@ def generate(kind: str, seconds: float = 3.0, fps: float = 30.0, seed: int = 0) 
     trans[:, 0], trans[:, 2] = forward * np.sin(heading), forward * np.cos(heading)
     return MotionSequence(path=f"{kind}_{seed:03d}", pose=p.axis_angle(), trans=trans,
                           betas=rng.normal(0, 0.8, 10), fps=float(fps), gender="neutral",
-                          model_type="smpl")
+                          model_type="smpl", up="y")
 
 
 def write_amass_npz(seq: MotionSequence, path) -> None:
-    """Save as an AMASS-style .npz (poses, trans, betas, gender, mocap_framerate)."""
+    """Save as an AMASS-style .npz (poses, trans, betas, gender, mocap_framerate), with
+    `up_axis` saying which way is up (AMASS files have none: they are Z-up)."""
     atomic_write(os.fspath(path), lambda f: np.savez(
         f, poses=seq.pose.astype(np.float32), trans=seq.trans.astype(np.float32),
         betas=seq.betas.astype(np.float32), gender=np.array(seq.gender),
-        mocap_framerate=np.array(seq.fps)))
+        mocap_framerate=np.array(seq.fps), up_axis=np.array(seq.up)))
 
 
 def write_sample_motions(folder, count: int = 6, seconds: float = 3.0, fps: float = 30.0, seed: int = 0):

@@ -106,21 +106,27 @@ class _Stage(threading.Thread):
                 if self.pipeline.error is not None:
                     return
 
+    def _timed(self, call, *args):
+        """call(*args), its time added to `busy`: stage times count work, not waits on queues."""
+        t0 = time.perf_counter()
+        try:
+            return call(*args)
+        finally:
+            self.busy += time.perf_counter() - t0
+
     def run(self):
         pending = None  # with overlap: the started item not yet finished
         while True:
             item = self.inbox.get()
             stop = item is None or self.pipeline.error is not None
             try:
-                t0 = time.perf_counter()
-                started = None if stop else self.work(item)
+                started = None if stop else self._timed(self.work, item)
                 if self.overlap:
                     if pending is not None and self.pipeline.error is None:
-                        self._put(pending())
+                        self._put(self._timed(pending))
                     pending = started
                 elif not stop:
                     self._put(started)
-                self.busy += time.perf_counter() - t0
             except BaseException as e:  # noqa: BLE001 - handed to the main thread
                 self.pipeline.error = e
                 stop = True

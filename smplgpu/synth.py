@@ -3,27 +3,27 @@ NumPy arrays plus a manifest. Shard i depends only on (seed, i, settings): a run
 and rerun, or split across machines, gives byte-identical shards."""
 from __future__ import annotations
 
-import hashlib
-import json
+import logging
 import os
 import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .cache_job import find_motion_files
 from .engine import Engine
+from .fingerprint import compute_identity, digest
+from .jobfiles import (JobLock, atomic_write, file_hash, find_files, free_bytes, is_disk_full,
+                       prepare_output_folder)
 from .library import ModelLibrary
-from .model import atomic_write
-from .motion import MotionError, pose_for_model, read_motion
+from .manifest import Manifest
+from .motion import READERS, MotionError, is_shape_only_name, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
-from .reference import rodrigues
+from .rotations import rodrigues
 from .rotations import axis_angle_from_matrix
-from .writers import file_hash, remove_temporaries
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
-MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
+log = logging.getLogger("smplgpu")
+FORMAT_VERSION = 2  # of sampling and shard layout: a folder of another version is refused
 
 
 @dataclass
@@ -44,21 +44,40 @@ class SynthSettings:
     genders: tuple = ("female", "male")  # the mix when --model is a folder
     files_per_shard: int = 16  # motion files a shard draws its poses from
 
-    def fingerprint(self, library) -> str:
-        """What shard contents depend on (not where or how fast they are computed)."""
+    def fingerprint(self, library, engine) -> str:
+        """What shard contents depend on (not where or how fast they are computed), the
+        backend that computes them included: shards of equal fingerprints are
+        byte-identical, so a resumed or split run never mixes backends."""
         keep = {k: v for k, v in asdict(self).items()
                 if k not in ("outdir", "count", "backend", "device", "batch", "progress")}
         keep["model"] = library.fingerprint()
         keep["version"] = FORMAT_VERSION
+        keep["compute"] = compute_identity(engine)
         if self.motion:
-            keep["motion_files"] = [(os.path.relpath(p, self.motion), os.path.getsize(p))
-                                    for p, _ in find_motion_files([self.motion])]
-        return hashlib.sha256(json.dumps(keep, sort_keys=True, default=list).encode()).hexdigest()[:16]
+            keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
+        return digest(keep)
+
+
+def _motion_files(folder):
+    return find_files([folder], lambda name: name.lower().endswith(tuple(READERS)) and not name.startswith(".")
+                      and not is_shape_only_name(name))
+
+
+MAX_IMAGE_SIZE = 1 << 16
+MAX_SHARD_SIZE = 1 << 20
 
 
 def _check(s: SynthSettings):
-    if s.count < 1 or s.shard_size < 1:
-        raise ValueError(f"--count and --shard-size must be >= 1, got {s.count} and {s.shard_size}")
+    if s.count < 1:
+        raise ValueError(f"--count must be >= 1, got {s.count}")
+    if not 1 <= s.shard_size <= MAX_SHARD_SIZE:
+        raise ValueError(f"--shard-size must be between 1 and {MAX_SHARD_SIZE}, got {s.shard_size}")
+    if not 1 <= s.batch <= MAX_SHARD_SIZE:
+        raise ValueError(f"--batch must be between 1 and {MAX_SHARD_SIZE}, got {s.batch}")
+    width, height = s.image_size
+    if not (1 <= width <= MAX_IMAGE_SIZE and 1 <= height <= MAX_IMAGE_SIZE):
+        raise ValueError(f"--width and --height must be between 1 and {MAX_IMAGE_SIZE} pixels, "
+                         f"got {width} and {height}")
     bad = [o for o in s.outputs if o not in OUTPUTS]
     if bad:
         raise ValueError(f"--outputs must be among {OUTPUTS}, got {bad}")
@@ -79,6 +98,9 @@ def procedural_bank(seed: int, fps: float = 30.0, seconds: float = 4.0, per_kind
 _Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # -90° about X
 
 
+_warned: set = set()
+
+
 def _motion_frames(rng, files, n, joint_names, count):
     """n (pose, trans) frames drawn from `count` random motion files."""
     chosen = rng.choice(len(files), size=min(count, len(files)), replace=False)
@@ -86,8 +108,11 @@ def _motion_frames(rng, files, n, joint_names, count):
     for i in sorted(chosen):
         try:
             seq = read_motion(files[i])
-        except MotionError:
-            continue  # a bad file gives no frames; the choice of files stays the same
+        except MotionError as e:  # a bad file gives no frames; the choice of files stays the same
+            if files[i] not in _warned:
+                _warned.add(files[i])
+                log.warning("synth: skipped motion file %s", e)
+            continue
         pose = pose_for_model(seq.pose, joint_names)
         root = rodrigues(pose[:, :3].reshape(-1, 3))
         up = root[:, :, 1].mean(axis=0)  # where the body's up axis points in the world
@@ -170,11 +195,11 @@ class _Shards:
         self.s, self.library = s, library
         self.engines = {}
         self.bank = None if s.motion else procedural_bank(s.seed)
-        self.files = [p for p, _ in find_motion_files([s.motion])] if s.motion else None
+        self.files = [real for real, _, _ in _motion_files(s.motion)] if s.motion else None
         if self.files is not None and not self.files:
             raise ValueError(f"--motion {s.motion!r} holds no motion files")
 
-    def _engine(self, key, model):
+    def engine(self, key, model):
         if key not in self.engines:
             self.engines[key] = Engine(model, backend=self.s.backend, device=self.s.device)
         return self.engines[key]
@@ -184,7 +209,7 @@ class _Shards:
         n = min(s.shard_size, s.count - index * s.shard_size)
         rng = np.random.default_rng([s.seed, index])
         genders = rng.choice(s.genders, n) if self.library.files else np.full(n, "neutral")
-        chosen = {g: self.library.choose(g, "smpl") for g in sorted(set(genders))}
+        chosen = {g: (c.key, c.model) for g in sorted(set(genders)) for c in [self.library.choose(g, "smpl")]}
         out = {"index": np.arange(index * s.shard_size, index * s.shard_size + n),
                "gender": genders.astype("<U7")}
         first_model = next(iter(chosen.values()))[1]
@@ -211,7 +236,7 @@ class _Shards:
             rows = np.nonzero(genders == g)[0]
             b = rng.normal(0, 1, (len(rows), model.n_betas)).astype(np.float32)
             betas[rows, :model.n_betas] = b
-            eng = self._engine(key, model)
+            eng = self.engine(key, model)
             for lo in range(0, len(rows), s.batch):
                 r = rows[lo:lo + s.batch]
                 args = (pose[r].astype(np.float32), betas[r, :model.n_betas], trans[r].astype(np.float32))
@@ -242,42 +267,110 @@ def shard_name(index: int) -> str:
     return f"shard_{index:05d}.npz"
 
 
-def run_synth(s: SynthSettings, shards=None) -> dict:
+@dataclass
+class SynthSummary:
+    written: int = 0  # shards this run
+    samples: int = 0  # samples this run
+    skipped: int = 0  # shards complete from an earlier run
+    elsewhere: int = 0  # shards claimed by another job sharing the folder
+    failures: list = None  # (shard, reason)
+    seconds: float = 0.0
+
+    def report(self, outdir) -> str:
+        lines = [f"{self.samples} samples in {self.written} shards under {outdir} ({self.seconds:.1f} s); "
+                 f"{self.skipped} shards already complete, {self.elsewhere} done by another job, "
+                 f"{len(self.failures)} failed"]
+        return "\n".join(lines + [f"  FAILED {name}: {reason}" for name, reason in self.failures])
+
+
+def _shard_done(outdir, entry, fp, verify) -> bool:
+    if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
+        return False
+    path = os.path.join(outdir, entry["unit"])
+    try:
+        if os.path.getsize(path) != entry.get("size"):
+            return False
+        return not verify or file_hash(path) == entry.get("sha256")
+    except OSError:
+        return False
+
+
+def _settings_record(manifest, s, fp, outdir):
+    """The first record of a dataset: its settings; a rerun must match them."""
+    if os.path.exists(os.path.join(outdir, "manifest.json")):
+        raise ValueError(f"{outdir} holds a dataset of synth format version 1 (manifest.json); this "
+                         f"version writes format {FORMAT_VERSION} with other sampling: choose a new -o")
+    have = manifest.get("settings")
+    if have is None:
+        manifest.append("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
+                        shard_size=s.shard_size, fingerprint=fp,
+                        settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
+    elif have.get("fingerprint") != fp or have.get("count") != s.count:
+        raise ValueError(f"{outdir} holds a dataset made with other settings (or another backend, "
+                         "device or version); choose a new -o")
+
+
+def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSummary:
     """Write the dataset (or only the shard indices in `shards`, for splitting a run
-    across machines); returns the manifest."""
+    across jobs and machines: jobs may share one folder, each shard is claimed by one);
+    returns the summary. With `verify`, finished shards are hashed again."""
     from tqdm import tqdm
 
     _check(s)
-    os.makedirs(s.outdir, exist_ok=True)
-    remove_temporaries(s.outdir)  # what a killed run left half-written
     library = ModelLibrary(s.model)
-    fingerprint = s.fingerprint(library)
+    outdir = prepare_output_folder(s.outdir)
     n_shards = -(-s.count // s.shard_size)
-    path = os.path.join(s.outdir, MANIFEST)
-    manifest = {}
-    if os.path.exists(path):
-        with open(path) as f:
-            manifest = json.load(f)
-        if manifest.get("settings_hash") != fingerprint or manifest.get("count") != s.count:
-            raise ValueError(f"{s.outdir} holds a dataset made with other settings; choose a new -o")
-    manifest.update(version=FORMAT_VERSION, count=s.count, seed=s.seed, shard_size=s.shard_size,
-                    settings_hash=fingerprint, model_fingerprint=library.fingerprint(),
-                    settings={k: v for k, v in asdict(s).items() if k not in ("progress",)},
-                    shards=manifest.get("shards", {}))
-    todo = [i for i in (range(n_shards) if shards is None else shards)
-            if not (shard_name(i) in manifest["shards"] and os.path.exists(os.path.join(s.outdir, shard_name(i))))]
+    indices = list(range(n_shards) if shards is None else shards)
+    bad = [i for i in indices if not (isinstance(i, (int, np.integer)) and 0 <= i < n_shards)]
+    if bad:
+        raise ValueError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
     maker = _Shards(s, library)
-    bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
-               unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
+    first = library.choose("neutral", "smpl")
+    fp = s.fingerprint(library, maker.engine(first.key, first.model))
+    summary = SynthSummary(failures=[])
     t0 = time.perf_counter()
-    for i in todo:
-        arrays = maker.make(i)
-        target = os.path.join(s.outdir, shard_name(i))
-        atomic_write(target, lambda f, a=arrays: np.savez(f, **a))
-        manifest["shards"][shard_name(i)] = {"samples": int(len(arrays["index"])), "sha256": file_hash(target)}
-        manifest["shards"] = dict(sorted(manifest["shards"].items()))
-        atomic_write(path, lambda f: f.write(json.dumps(manifest, indent=1, default=list).encode()))
-        bar.update(len(arrays["index"]))
-    bar.close()
-    manifest["seconds"] = time.perf_counter() - t0
-    return manifest
+    with JobLock(outdir) as lock:
+        manifest = Manifest(outdir)
+        try:
+            _settings_record(manifest, s, fp, outdir)
+            lock.remove_dead_temporaries()
+            todo = []
+            for i in indices:
+                if _shard_done(outdir, manifest.get(shard_name(i)), fp, verify):
+                    summary.skipped += 1
+                else:
+                    todo.append(i)
+            bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
+                       unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
+            for i in todo:
+                name = shard_name(i)
+                if not lock.claim(name):
+                    summary.elsewhere += 1
+                    continue
+                manifest.refresh()
+                if _shard_done(outdir, manifest.get(name), fp, verify):
+                    summary.elsewhere += 1
+                    lock.release(name)
+                    continue
+                arrays = maker.make(i)
+                target = os.path.join(outdir, name)
+                try:
+                    atomic_write(target, lambda f, a=arrays: np.savez(f, **a), lock.id)
+                except OSError as e:
+                    if is_disk_full(e):
+                        raise ValueError(f"disk full writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
+                                         "free; a rerun finishes the rest") from None
+                    summary.failures.append((name, e.strerror or str(e)))
+                    lock.release(name)
+                    continue
+                manifest.append(name, state="done", settings=fp, samples=int(len(arrays["index"])),
+                                sha256=file_hash(target), size=os.path.getsize(target))
+                lock.release(name)
+                summary.written += 1
+                summary.samples += len(arrays["index"])
+                bar.update(len(arrays["index"]))
+            bar.close()
+        finally:
+            manifest.close()
+    summary.seconds = time.perf_counter() - t0
+    return summary

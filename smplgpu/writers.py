@@ -1,106 +1,20 @@
-"""Vertex-cache writers. Each output is written under a temporary name beside its final
-path, frames appended in order, and renamed into place only when complete."""
+"""Vertex-cache writers and the one table of output formats. A writer fills a temporary
+(named by the job that owns it), frames appended in order; `finish` makes it durable and
+returns its SHA-256; the job renames it into place (`jobfiles`), never the writer."""
 from __future__ import annotations
 
 import hashlib
+import io
 import os
-import queue
-import shutil
 import struct
-import threading
+from dataclasses import dataclass
 
 import numpy as np
 
-TMP_PREFIX = ".smplgpu-tmp-"
-FORMATS = ("pc2", "mdd", "usd", "npy", "obj", "ply")
-EXTENSIONS = {"pc2": ".pc2", "mdd": ".mdd", "usd": ".usd", "npy": ".npy", "obj": "", "ply": ""}
+from .jobfiles import BackgroundHash, file_hash, fsync_dir, remove_path
 
-
-def temporary_path(path: str) -> str:
-    head, tail = os.path.split(path)
-    return os.path.join(head, TMP_PREFIX + tail)
-
-
-def remove_temporaries(root: str) -> int:
-    """Remove what a killed run left half-written under `root`; returns how many."""
-    removed = 0
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in [d for d in dirnames if d.startswith(TMP_PREFIX)]:
-            shutil.rmtree(os.path.join(dirpath, name), ignore_errors=True)
-            dirnames.remove(name)
-            removed += 1
-        for name in filenames:
-            if name.startswith(TMP_PREFIX) or name.startswith(".tmp-"):
-                os.unlink(os.path.join(dirpath, name))
-                removed += 1
-    return removed
-
-
-class BackgroundHash:
-    """SHA-256 fed on its own thread, in order: hashing a cache costs about as much as
-    writing it, and both release the GIL, so the two overlap instead of adding up.
-    Buffers handed to `update` must not change afterwards."""
-
-    def __init__(self, depth=2):
-        self._hash = hashlib.sha256()
-        self._queue = queue.Queue(maxsize=depth)  # bounds the bytes waiting to be hashed
-        self._thread = threading.Thread(target=self._run, name="hash", daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        while (data := self._queue.get()) is not None:
-            self._hash.update(data)
-
-    def update(self, data):
-        self._queue.put(data)
-
-    def hexdigest(self) -> str:
-        self._queue.put(None)
-        self._thread.join()
-        return self._hash.hexdigest()
-
-
-class _StreamWriter:
-    """Base for single-file formats written as a header then frames."""
-
-    def __init__(self, path, n_frames, n_verts, fps, faces, dtype=np.float32):
-        self.path, self.tmp = path, temporary_path(path)
-        self.n_frames, self.n_verts, self.fps, self.faces = n_frames, n_verts, fps, faces
-        self.dtype = np.dtype(dtype)
-        self.written = 0
-        self.hash = BackgroundHash()
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        self.file = open(self.tmp, "wb")
-        self._put(self.header())
-
-    def _put(self, data: bytes):
-        self.file.write(data)
-        self.hash.update(data)
-
-    def write(self, frames: np.ndarray):
-        """Append frames (n × N × 3 float32) in order."""
-        if self.written + len(frames) > self.n_frames:
-            raise ValueError(f"{self.path}: more frames than the {self.n_frames} announced")
-        self._put(self.encode(frames))
-        self.written += len(frames)
-
-    def close(self) -> str:
-        if self.written != self.n_frames:
-            raise ValueError(f"{self.path}: {self.written} of {self.n_frames} frames written")
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
-        os.replace(self.tmp, self.path)
-        return self.hash.hexdigest()
-
-    def abort(self):
-        self.file.close()
-        self.hash.hexdigest()  # ends its thread
-        if os.path.exists(self.tmp):
-            os.unlink(self.tmp)
-
-    def encode(self, frames):
-        return _raw(frames, "<f4")
+# Up-axis conventions an output can declare or be rotated into (right-handed, metres).
+UP_AXES = ("y", "z")
 
 
 def _raw(frames, dtype):
@@ -108,8 +22,50 @@ def _raw(frames, dtype):
     return memoryview(np.ascontiguousarray(frames, dtype=dtype)).cast("B")
 
 
+class _StreamWriter:
+    """Base for single-file formats written as a header then frames."""
+
+    def __init__(self, tmp, n_frames, n_verts, fps, faces, dtype=np.float32, up="y"):
+        self.tmp = tmp
+        self.n_frames, self.n_verts, self.fps, self.faces = n_frames, n_verts, fps, faces
+        self.dtype = np.dtype(dtype)
+        self.written = 0
+        self.hash = BackgroundHash()
+        self.file = open(self.tmp, "xb")  # a job's temporaries are its own: never reuse one
+        self._put(self.header())
+
+    def _put(self, data):
+        self.file.write(data)
+        self.hash.update(data)
+
+    def write(self, frames: np.ndarray):
+        """Append frames (n × N × 3 float32) in order."""
+        if self.written + len(frames) > self.n_frames:
+            raise ValueError(f"{self.tmp}: more frames than the {self.n_frames} announced")
+        self._put(self.encode(frames))
+        self.written += len(frames)
+
+    def finish(self) -> str:
+        """Flush and fsync the temporary; returns the SHA-256 of its bytes."""
+        if self.written != self.n_frames:
+            raise ValueError(f"{self.tmp}: {self.written} of {self.n_frames} frames written")
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
+        return self.hash.hexdigest()
+
+    def abort(self):
+        self.file.close()
+        self.hash.hexdigest()  # ends its thread
+        remove_path(self.tmp)
+
+    def encode(self, frames):
+        return _raw(frames, "<f4")
+
+
 class PC2Writer(_StreamWriter):
-    """Blender/Houdini/3ds Max point cache: little-endian header, float32 xyz frames."""
+    """Blender/Houdini/3ds Max point cache: little-endian header, float32 xyz frames.
+    PC2 has no frame rate (the header's rate is samples per frame): the job reports it."""
 
     def header(self):
         return struct.pack("<12siiffi", b"POINTCACHE2\0", 1, self.n_verts, 0.0, 1.0, self.n_frames)
@@ -130,7 +86,6 @@ class NPYWriter(_StreamWriter):
     """T × N × 3 .npy (float32 or float16), memory-mappable with np.load(mmap_mode='r')."""
 
     def header(self):
-        import io
         buf = io.BytesIO()
         np.lib.format.write_array_header_1_0(buf, {
             "descr": np.lib.format.dtype_to_descr(self.dtype.newbyteorder("<")),
@@ -142,19 +97,17 @@ class NPYWriter(_StreamWriter):
 
 
 class USDWriter:
-    """A UsdGeomMesh with topology once and time-sampled points (usd-core)."""
+    """A UsdGeomMesh with topology once and time-sampled points (usd-core); the stage
+    declares the up axis of the coordinates it holds."""
 
-    def __init__(self, path, n_frames, n_verts, fps, faces, dtype=np.float32):
+    def __init__(self, tmp, n_frames, n_verts, fps, faces, dtype=np.float32, up="y"):
         from pxr import Sdf, Usd, UsdGeom, Vt
         self._Vt = Vt
-        self.path, self.tmp = path, temporary_path(path)
+        self.tmp = tmp
         self.n_frames, self.written = n_frames, 0
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        if os.path.exists(self.tmp):
-            os.unlink(self.tmp)
         self.layer = Sdf.Layer.CreateNew(self.tmp, args={"format": "usdc"})
         self.stage = Usd.Stage.Open(self.layer)
-        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z if up == "z" else UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(self.stage, 1.0)
         self.stage.SetTimeCodesPerSecond(fps)
         self.stage.SetFramesPerSecond(fps)
@@ -176,30 +129,31 @@ class USDWriter:
             self.extent.Set(self._Vt.Vec3fArray.FromNumpy(np.stack([frame.min(0), frame.max(0)])), t)
             self.written += 1
 
-    def close(self) -> str:
+    def finish(self) -> str:
         if self.written != self.n_frames:
-            raise ValueError(f"{self.path}: {self.written} of {self.n_frames} frames written")
-        self.layer.Save()
+            raise ValueError(f"{self.tmp}: {self.written} of {self.n_frames} frames written")
+        if not self.layer.Save():
+            raise OSError(f"{self.tmp}: USD could not save the layer")
         del self.stage, self.layer
-        os.replace(self.tmp, self.path)
-        return file_hash(self.path)
+        with open(self.tmp, "rb") as f:
+            os.fsync(f.fileno())
+        return file_hash(self.tmp)
 
     def abort(self):
         self.stage = self.layer = None
-        if os.path.exists(self.tmp):
-            os.unlink(self.tmp)
+        remove_path(self.tmp)
 
 
 class MeshFramesWriter:
-    """One OBJ or PLY per frame (trimesh) in a folder named after the sequence."""
+    """One OBJ or PLY per frame (trimesh) in a folder `<sequence>.<obj|ply>.d/`: a name
+    no other output (a file, or another sequence's folder) can take."""
 
-    def __init__(self, path, n_frames, n_verts, fps, faces, dtype=np.float32, file_type="obj"):
+    def __init__(self, tmp, n_frames, n_verts, fps, faces, dtype=np.float32, up="y", file_type="obj"):
         import trimesh
         self._trimesh = trimesh
-        self.path, self.tmp = path, temporary_path(path)
+        self.tmp = tmp
         self.n_frames, self.faces, self.file_type, self.written = n_frames, faces, file_type, 0
-        shutil.rmtree(self.tmp, ignore_errors=True)
-        os.makedirs(self.tmp)
+        os.mkdir(self.tmp)
         self.hash = hashlib.sha256()
 
     def write(self, frames):
@@ -207,56 +161,122 @@ class MeshFramesWriter:
             mesh = self._trimesh.Trimesh(vertices=frame, faces=self.faces, process=False)
             data = mesh.export(file_type=self.file_type)
             data = data.encode() if isinstance(data, str) else data
-            with open(os.path.join(self.tmp, f"frame_{self.written:06d}.{self.file_type}"), "wb") as f:
+            with open(os.path.join(self.tmp, frame_name(self.written, self.file_type)), "xb") as f:
                 f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
             self.hash.update(data)
             self.written += 1
 
-    def close(self) -> str:
+    def finish(self) -> str:
         if self.written != self.n_frames:
-            raise ValueError(f"{self.path}: {self.written} of {self.n_frames} frames written")
-        if os.path.exists(self.path):
-            shutil.rmtree(self.path)
-        os.replace(self.tmp, self.path)
+            raise ValueError(f"{self.tmp}: {self.written} of {self.n_frames} frames written")
+        fsync_dir(self.tmp)
         return self.hash.hexdigest()
 
     def abort(self):
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        remove_path(self.tmp)
 
 
-def file_hash(path):
-    h = hashlib.sha256()
+def frame_name(index: int, file_type: str) -> str:
+    return f"frame_{index:06d}.{file_type}"
+
+
+def _mesh_frames(file_type):
+    return lambda *args, **kw: MeshFramesWriter(*args, **kw, file_type=file_type)
+
+
+# --- reading back what a writer wrote: frame counts for the resume check ----------------
+
+def _stream_frames(offset, fmt):
+    def frames(path):
+        with open(path, "rb") as f:
+            head = f.read(offset + 4)
+        return struct.unpack(fmt, head[offset:offset + 4])[0] if len(head) == offset + 4 else -1
+    return frames
+
+
+def _npy_frames(path):
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+        major, _ = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        return read(f)[0][0]
+
+
+def _usd_frames(path):
+    from pxr import Sdf
+    layer = Sdf.Layer.FindOrOpen(path)
+    return -1 if layer is None else int(round(layer.endTimeCode - layer.startTimeCode)) + 1
+
+
+def _folder_frames(file_type):
+    return lambda path: sum(1 for n in os.listdir(path) if n.endswith("." + file_type))
+
+
+def output_size(path: str) -> int:
+    """Bytes of an output: a file's size, or the sum over a per-frame folder's files."""
+    if os.path.isdir(path):
+        return sum(os.path.getsize(os.path.join(path, n)) for n in os.listdir(path))
+    return os.path.getsize(path)
+
+
+def output_hash(path: str) -> str:
+    """SHA-256 as the writer computed it: of the file, or of a folder's frames in order."""
+    if not os.path.isdir(path):
+        return file_hash(path)
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(path)):
+        with open(os.path.join(path, name), "rb") as f:
+            h.update(f.read())
     return h.hexdigest()
 
 
-def open_writer(fmt, path, n_frames, n_verts, fps, faces, dtype=np.float32):
-    """A writer for `fmt` at `path` (the final name, extension included)."""
-    if fmt == "pc2":
-        return PC2Writer(path, n_frames, n_verts, fps, faces)
-    if fmt == "mdd":
-        return MDDWriter(path, n_frames, n_verts, fps, faces)
-    if fmt == "npy":
-        return NPYWriter(path, n_frames, n_verts, fps, faces, dtype)
-    if fmt == "usd":
-        return USDWriter(path, n_frames, n_verts, fps, faces)
-    if fmt in ("obj", "ply"):
-        return MeshFramesWriter(path, n_frames, n_verts, fps, faces, file_type=fmt)
-    raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
+@dataclass(frozen=True)
+class OutputFormat:
+    """One cache format: what `--format` names, the suffix of its outputs, its writer,
+    whether it needs the topology beside it (point-only formats), the vertex dtypes it
+    stores, and how to count the frames of a written output."""
+
+    name: str
+    suffix: str
+    writer: object
+    needs_topology: bool
+    dtypes: tuple
+    count_frames: object
+
+    def open(self, tmp, n_frames, n_verts, fps, faces, dtype, up):
+        return self.writer(tmp, n_frames, n_verts, fps, faces, np.dtype(dtype), up)
 
 
-def write_topology(folder, key, model):
-    """Rest mesh (OBJ) and faces (.npy) once per output folder, for formats that store
-    only points: import the OBJ, then apply the PC2/MDD cache to it."""
+FORMATS = {f.name: f for f in (
+    OutputFormat("pc2", ".pc2", PC2Writer, True, ("float32",), _stream_frames(28, "<i")),
+    OutputFormat("mdd", ".mdd", MDDWriter, True, ("float32",), _stream_frames(0, ">i")),
+    OutputFormat("usd", ".usd", USDWriter, False, ("float32",), _usd_frames),
+    OutputFormat("npy", ".npy", NPYWriter, True, ("float32", "float16"), _npy_frames),
+    OutputFormat("obj", ".obj.d", _mesh_frames("obj"), False, ("float32",), _folder_frames("obj")),
+    OutputFormat("ply", ".ply.d", _mesh_frames("ply"), False, ("float32",), _folder_frames("ply")),
+)}
+
+
+# Names in an output folder that belong to the job, never to a sequence's output.
+def topology_names(key: str) -> tuple:
+    return f"topology-{key}.obj", f"faces-{key}.npy"
+
+
+def is_reserved_name(name: str) -> bool:
+    """Output names a sequence may not take: the manifest, locks, temporaries and the
+    topology files of point-only formats."""
+    return (name in ("manifest.jsonl", "manifest.json") or name.startswith(".smplgpu")
+            or (name.startswith("topology-") and name.endswith(".obj"))
+            or (name.startswith("faces-") and name.endswith(".npy")))
+
+
+def topology_bytes(key: str, model) -> dict:
+    """The rest mesh (OBJ) and faces (.npy) written once per output folder for formats
+    that store only points: import the OBJ, then apply the PC2/MDD cache to it."""
     import trimesh
-
-    from .model import atomic_write
-    obj = os.path.join(folder, f"topology-{key}.obj")
-    faces = os.path.join(folder, f"faces-{key}.npy")
-    if not os.path.exists(obj):
-        data = trimesh.Trimesh(model.v_template, model.faces, process=False).export(file_type="obj")
-        atomic_write(obj, lambda f: f.write(data.encode()))
-    if not os.path.exists(faces):
-        atomic_write(faces, lambda f: np.save(f, model.faces))
+    obj_name, faces_name = topology_names(key)
+    buf = io.BytesIO()
+    np.save(buf, model.faces)
+    obj = trimesh.Trimesh(model.v_template, model.faces, process=False).export(file_type="obj")
+    return {obj_name: obj.encode(), faces_name: buf.getvalue()}

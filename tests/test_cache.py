@@ -125,20 +125,24 @@ def test_npy_memory_mappable(few, tmp_path, dtype):
         np.testing.assert_array_equal(faces, model.faces)
 
 
-def test_usd_read_back_with_pxr(few, tmp_path):
-    pxr = pytest.importorskip("pxr")
+@pytest.mark.parametrize("up", ["source", "y", "z"])
+def test_usd_read_back_with_pxr_declares_up_axis(few, tmp_path, up):
+    """AMASS input is Z-up: `source` keeps the coordinates and says Z; `y` rotates them
+    (x, y, z) -> (x, z, -y) and says Y."""
+    pytest.importorskip("pxr")
     from pxr import Usd, UsdGeom
-    root, good, model, out = _run(few, tmp_path, "usd")
+    root, good, model, out = _run(few, tmp_path, "usd", up=up)
     path, (frames, fps) = next(iter(good.items()))
     stage = Usd.Stage.Open(str(out / os.path.relpath(path, root).replace(".npz", ".usd")))
     assert stage.GetTimeCodesPerSecond() == fps and stage.GetFramesPerSecond() == fps
-    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
+    assert UsdGeom.GetStageUpAxis(stage) == (UsdGeom.Tokens.y if up == "y" else UsdGeom.Tokens.z)
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/Body/Mesh"))
     np.testing.assert_array_equal(np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3), model.faces)
     points = np.array([np.array(mesh.GetPointsAttr().Get(t)) for t in range(frames)])
-    np.testing.assert_allclose(points, expected_vertices(model, path, list(range(frames))),
-                               atol=TOLERANCE["vertices"], rtol=0)
-    assert pxr
+    expected = expected_vertices(model, path, list(range(frames)))
+    if up == "y":
+        expected = np.stack([expected[..., 0], expected[..., 2], -expected[..., 1]], axis=-1)
+    np.testing.assert_allclose(points, expected, atol=TOLERANCE["vertices"], rtol=0)
 
 
 @pytest.mark.parametrize("fmt", ["obj", "ply"])
@@ -146,7 +150,7 @@ def test_mesh_per_frame(few, tmp_path, fmt):
     import trimesh
     root, good, model, out = _run(few, tmp_path, fmt)
     path, (frames, _) = next(iter(good.items()))
-    folder = out / os.path.relpath(path, root).replace(".npz", "")
+    folder = out / os.path.relpath(path, root).replace(".npz", f".{fmt}.d")
     files = sorted(os.listdir(folder))
     assert len(files) == frames
     mesh = trimesh.load(folder / files[-1], process=False, maintain_order=True, file_type=fmt)
@@ -166,7 +170,7 @@ def test_strict_stops_and_exit_status(tmp_path, few):
     r = subprocess.run(cmd + ["--strict"], capture_output=True, text=True)
     assert r.returncode == 2 and "broken.npz" in r.stderr
     r = subprocess.run(cmd[:-1] + ["--format", "pc2", "--dtype", "float16"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--dtype float16 is for --format npy" in r.stderr
+    assert r.returncode == 2 and "float16 is for --format npy" in r.stderr
 
 
 def test_kill_and_resume_gives_identical_outputs(tmp_path, model_folder):

@@ -8,7 +8,7 @@ from conftest import TOLERANCE
 
 import smplgpu
 from smplgpu import procedural
-from smplgpu.joint_names import SMPL_JOINT_NAMES
+from smplgpu.families import SMPL_JOINT_NAMES
 from smplgpu.model import SMPL_PARENTS
 
 

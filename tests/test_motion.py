@@ -2,9 +2,12 @@
 import numpy as np
 import pytest
 
-from smplgpu.joint_names import SMPL_JOINT_NAMES, SMPLH_JOINT_NAMES, SMPLX_JOINT_NAMES
+from smplgpu.families import FAMILIES, SMPL_JOINT_NAMES
+
+SMPLH_JOINT_NAMES = FAMILIES["smplh"].joint_names
+SMPLX_JOINT_NAMES = FAMILIES["smplx"].joint_names
 from smplgpu.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
-from smplgpu.reference import rodrigues
+from smplgpu.rotations import rodrigues
 
 
 def test_amass_npz(tmp_path):

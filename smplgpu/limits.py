@@ -1,0 +1,73 @@
+"""Size limits checked before anything is allocated: a small file must not make a job
+allocate gigabytes. An array read from a file may declare at most MAX_ARRAY_BYTES, and
+at most MAX_EXPANSION times the bytes it takes in the file (plus SLACK_BYTES, so small
+arrays of zeros stay fine); a motion sequence holds at most MAX_FRAMES frames, also
+after resampling."""
+from __future__ import annotations
+
+import os
+import zipfile
+
+import numpy as np
+
+MAX_ARRAY_BYTES = 2 << 30  # 2 GiB: AMASS's longest SMPL-X sequences are ~100 MB
+MAX_EXPANSION = 100  # deflate of real mocap floats gains < 3x; only runs of zeros gain more
+SLACK_BYTES = 1 << 20
+MAX_FRAMES = 10_000_000  # about 23 hours at 120 fps
+
+
+def _header(f):
+    """(shape, dtype, header length) of an open .npy stream, without reading its data."""
+    major, _ = np.lib.format.read_magic(f)
+    read = {1: np.lib.format.read_array_header_1_0, 2: np.lib.format.read_array_header_2_0}.get(major)
+    if read is None:
+        raise ValueError(f"unsupported .npy format version {major}")
+    shape, _, dtype = read(f)
+    return shape, dtype, f.tell()
+
+
+def _declared_bytes(what, shape, dtype):
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if dtype.itemsize else 0
+    if nbytes > MAX_ARRAY_BYTES:
+        raise ValueError(f"{what} declares {shape} {dtype} ({nbytes / 2**30:.1f} GiB), over the "
+                         f"limit of {MAX_ARRAY_BYTES / 2**30:.0f} GiB per array")
+    return nbytes
+
+
+def npy_shapes(path) -> dict:
+    """{name: shape} of the arrays in a .npy or .npz file, from headers alone; ValueError
+    if an array's declared size breaks the limits or is larger than the data the file
+    holds for it (a file that lies about its size)."""
+    path = os.fspath(path)
+    shapes = {}
+    if path.lower().endswith(".npy"):
+        with open(path, "rb") as f:
+            shape, dtype, head = _header(f)
+        nbytes = _declared_bytes("the array", shape, dtype)
+        if dtype.hasobject:
+            raise ValueError("holds Python objects, which are never loaded")
+        if nbytes != os.path.getsize(path) - head:
+            raise ValueError(f"its header declares {shape} {dtype} ({nbytes} bytes) but the file holds "
+                             f"{os.path.getsize(path) - head} bytes of data")
+        return {"": shape}
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                continue
+            name = info.filename[:-4]
+            if info.file_size > MAX_EXPANSION * info.compress_size + SLACK_BYTES:
+                raise ValueError(f"array {name!r} expands from {info.compress_size} to {info.file_size} "
+                                 f"bytes, more than {MAX_EXPANSION}x: refused before decompressing")
+            with z.open(info) as f:
+                shape, dtype, head = _header(f)
+            nbytes = _declared_bytes(f"array {name!r}", shape, dtype)
+            if nbytes > info.file_size - head:
+                raise ValueError(f"array {name!r} declares {shape} {dtype} ({nbytes} bytes) but the "
+                                 f"file holds {info.file_size - head} bytes for it")
+            shapes[name] = shape
+    return shapes
+
+
+def check_frames(what: str, frames: int) -> None:
+    if frames > MAX_FRAMES:
+        raise ValueError(f"{what} would have {frames} frames, over the limit of {MAX_FRAMES}")

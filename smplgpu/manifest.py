@@ -1,0 +1,97 @@
+"""The job manifest: OUTDIR/manifest.jsonl, one JSON record per line, appended by every
+job that shares the folder. A unit (sequence, shard) is recorded twice: "writing" before
+its output is renamed into place (so a rerun knows the file at that path is a project
+output it may replace) and "done" with its size, frames and SHA-256 after. A damaged
+line (torn by a kill, garbage, not UTF-8, absurdly nested) is skipped with a warning and
+its unit is redone."""
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import os
+
+log = logging.getLogger("smplgpu")
+
+LAYOUT = 2  # of outputs and records; folders written by another layout are refused
+NAME = "manifest.jsonl"
+
+
+class Manifest:
+    """Records by unit name, last one wins; `refresh` reads what other jobs appended."""
+
+    def __init__(self, outdir: str, name: str = NAME, readonly: bool = False):
+        self.path = os.path.join(outdir, name)
+        if os.path.isdir(self.path):
+            raise ValueError(f"{self.path} is a folder; the manifest must be a file (move it away)")
+        self.entries: dict = {}
+        self._offset = 0
+        try:
+            flags = os.O_RDONLY if readonly else os.O_RDWR | os.O_APPEND | os.O_CREAT
+            self._fd = os.open(self.path, flags, 0o666)
+        except OSError as e:
+            raise ValueError(f"{self.path}: cannot open the manifest ({e.strerror})") from None
+        self.refresh()
+
+    def refresh(self) -> None:
+        size = os.fstat(self._fd).st_size
+        if size <= self._offset:
+            return
+        data = os.pread(self._fd, size - self._offset, self._offset)
+        end = data.rfind(b"\n") + 1  # a last line without its newline may still be being written
+        for number, line in enumerate(data[:end].splitlines()):
+            self._parse(line, number)
+        self._offset += end
+
+    def _parse(self, line: bytes, number: int) -> None:
+        if not line.strip():
+            return
+        try:
+            record = json.loads(line.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError, RecursionError) as e:
+            log.warning("%s: skipped a damaged line (%s); its unit will be redone",
+                        self.path, type(e).__name__)
+            return
+        if not isinstance(record, dict) or not isinstance(record.get("unit"), str):
+            if isinstance(record, dict) and "output" in record and "layout" not in record:
+                raise ValueError(f"{self.path} was written by an older smplgpu (output layout 1); "
+                                 f"this version writes layout {LAYOUT}: choose a new -o or move "
+                                 "the old outputs away")
+            log.warning("%s: skipped a line that is not a record; its unit will be redone", self.path)
+            return
+        if record.get("layout") != LAYOUT:
+            raise ValueError(f"{self.path} holds records of output layout {record.get('layout')}; "
+                             f"this version writes layout {LAYOUT}: choose a new -o")
+        self.entries[record["unit"]] = record
+
+    def get(self, unit: str):
+        return self.entries.get(unit)
+
+    def append(self, unit: str, **record) -> dict:
+        """Append one record, durably; a line torn by a killed job is ended first so
+        this one is not glued onto it."""
+        record = {"layout": LAYOUT, "unit": unit, **record}
+        line = (json.dumps(record, sort_keys=True, default=_plain) + "\n").encode()
+        fcntl.flock(self._fd, fcntl.LOCK_EX)  # appends of jobs sharing the folder never interleave
+        try:
+            size = os.fstat(self._fd).st_size
+            if size and os.pread(self._fd, 1, size - 1) != b"\n":
+                line = b"\n" + line
+            os.write(self._fd, line)
+            os.fsync(self._fd)
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        self.entries[unit] = record
+        return record
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def _plain(value):
+    """JSON for NumPy scalars and tuples in records."""
+    if hasattr(value, "item"):
+        return value.item()
+    return list(value)
