@@ -8,6 +8,7 @@ NumPy reference, at the batch sizes that fill a GPU. Writes JSON rows and prints
 """
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -33,8 +34,9 @@ def main(argv=None):
     if args.cache:
         wp.config.kernel_cache_dir = args.cache
     wp.init()
-    from smplgpu import benchmark, reference, synthetic_model
     from smplgpu.kernels import warp_lbs
+
+    from smplgpu import benchmark, reference, synthetic_model
 
     shapes = SHAPES
     if args.only:
@@ -52,26 +54,25 @@ def main(argv=None):
 
     from smplgpu.engine import Engine
     model = synthetic_model()
-    engine = Engine(model, backend="warp", device="cuda:0")
-    backend = engine._backend
     check = benchmark.random_inputs(8, model.n_joints, model.n_betas, seed=1)
     expected = reference.forward(model, *check).vertices
     rows = []
     for tile, block_dim in shapes:
-        backend.skin_tile, backend.block_dim = tile, block_dim
+        os.environ["SMPLGPU_WARP_TILE"] = ",".join(map(str, (*tile, block_dim)))
+        engine = Engine(model, backend="warp", device="cuda:0")
         try:
             error = float(np.abs(engine.forward(*check).vertices - expected).max())
         except Exception as e:  # a shape this card cannot run (shared memory): the others still run
             print(f"tile {tile} threads {block_dim}: {e}", flush=True)
             continue
         for batch in map(int, args.batch.split(",")):
-            inputs = [wp.array(a, device=backend.device)
+            inputs = [wp.array(a, device=engine.device)
                       for a in benchmark.random_inputs(batch, model.n_joints, model.n_betas, seed=batch)]
-            seconds, reps = benchmark.time_call(lambda: engine.forward(*inputs),
-                                                lambda: wp.synchronize_device(backend.device))
+            seconds, reps = benchmark.time_call(lambda e=engine, x=inputs: e.forward(*x),
+                                                lambda e=engine: wp.synchronize_device(e.device))
             rows.append({"tile": tile, "block_dim": block_dim, "batch": batch, "seconds": seconds,
                          "bodies_per_s": batch / seconds, "max_error_m": error,
-                         "device_name": backend._device.name, "reps": reps})
+                         "device_name": engine.device_info["name"], "reps": reps})
             print(f"tile {tile} threads {block_dim:4d} B={batch:6d} {batch / seconds / 1e3:9.1f}k bodies/s"
                   f"  max error {error:.2e} m", flush=True)
     if args.json:

@@ -43,19 +43,18 @@ class EngineRunner:
     def __init__(self, model, backend, device):
         self.engine = Engine(model, backend=backend, device=device)
         self.label = f"{backend}-{self.engine.device}" if backend != "numpy" else "numpy"
-        self.device_name = _device_name(self.engine)
+        self.device_name = self.engine.device_info["name"]
 
     def prepare(self, pose, betas, trans):
-        be = self.engine._backend
+        native = self.engine.native_device
         if self.engine.backend == "warp":
             import warp as wp
-            dev = be.device
-            args = [wp.array(a, dtype=float, device=dev) for a in (pose, betas, trans)]
-            self.sync = lambda: wp.synchronize_device(dev)
+            args = [wp.array(a, dtype=float, device=native) for a in (pose, betas, trans)]
+            self.sync = lambda: wp.synchronize_device(native)
         elif self.engine.backend == "opencl":
             import pyopencl.array as cla
-            args = [cla.to_device(be.queue, a) for a in (pose, betas, trans)]
-            self.sync = be.queue.finish
+            args = [cla.to_device(native, a) for a in (pose, betas, trans)]
+            self.sync = native.finish
         else:
             args, self.sync = [pose, betas, trans], lambda: None
         return lambda: self.engine.forward(*args)
@@ -105,15 +104,6 @@ def copy_bandwidth(device: str, nbytes: int = 1 << 30) -> float:
     seconds, _ = time_call(lambda: wp.copy(dst, src), lambda: wp.synchronize_device(device),
                            min_time=0.0, max_reps=10)
     return 2 * nbytes / seconds
-
-
-def _device_name(engine):
-    be = engine._backend
-    if engine.backend == "warp":
-        return be._device.name
-    if engine.backend == "opencl":
-        return be._dev.name.strip()
-    return platform.processor() or "cpu"
 
 
 def time_call(run, sync, min_time=0.3, max_reps=50, warmup=2):

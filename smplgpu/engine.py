@@ -6,9 +6,9 @@ import dataclasses
 import numpy as np
 
 from .backends import Ready, auto_choice, backend_class
-from .inputs import check_forward_inputs
+from .inputs import check_forward_inputs, nonfinite_message
 from .loaders import load_model
-from .reference import ForwardOutput
+from .outputs import ForwardOutput
 
 
 class Engine:
@@ -48,6 +48,33 @@ class Engine:
     @property
     def device(self) -> str:
         return self._backend.device
+
+    @property
+    def native_device(self):
+        """The backend's own handle for making arrays to pass to `forward`: a Warp
+        device ("warp"), a pyopencl.CommandQueue ("opencl"; its `.context` is the
+        engine's), or None ("numpy")."""
+        return self._backend.native_device
+
+    @property
+    def device_info(self) -> dict:
+        """What the engine runs on: {"name": ..., "type": "cuda" | "cpu" | "gpu" | ...}
+        and, per backend, "arch" (CUDA compute capability) or "compute_units" (OpenCL)."""
+        return self._backend.device_info
+
+    @property
+    def tile(self):
+        """The skinning kernel's tile: Warp (bodies, vertices, K chunk, threads) per
+        block (SMPLGPU_WARP_TILE sets it); OpenCL (vertices, bodies) per work-item
+        tile; None for numpy."""
+        return self._backend.tile
+
+    @property
+    def workspaces(self) -> tuple:
+        """Keys (smplgpu.backends.WorkspaceKey) of the per-call device buffers held now,
+        least recently used first; at most smplgpu.backends.WORKSPACE_LIMIT."""
+        held = getattr(self._backend, "workspaces", None)
+        return () if held is None else held.keys()
 
     def forward(self, pose, betas=None, trans=None) -> ForwardOutput:
         """Pose a batch of B bodies.
@@ -98,7 +125,7 @@ class Engine:
                      if getattr(inputs, n) is not None}
             bad = self._backend.nonfinite(named)
             if bad:
-                raise ValueError(f"{bad[0]} holds NaN or Inf")
+                raise ValueError(nonfinite_message(bad[0]))
         out = self._backend.forward(inputs, skin=skin)
         convert = self._backend.to_numpy if inputs.kind == "numpy" else \
             lambda a: self._backend.wrap_output(a, inputs.kind)

@@ -85,7 +85,18 @@ def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int) -> For
     return ForwardInputs(pose, betas, trans, batch, is_matrix, shared, kind)
 
 
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def nonfinite_message(name) -> str:
+    return (f"{name} holds NaN or Inf as float32 (every value must be finite and within "
+            f"±{FLOAT32_MAX:.3g}, float32's range, which the kernels compute in)")
+
+
 def _as_array(name, x):
+    """`x` checked for a floating dtype; NumPy input comes back as C-contiguous float32
+    (the one cast every backend needs), and NumPy and torch input is checked to be
+    finite after that cast: 1e300 in float64 is Inf in float32."""
     if array_kind(x) == "numpy" and not isinstance(x, np.ndarray):
         try:
             x = np.asarray(x)
@@ -94,10 +105,13 @@ def _as_array(name, x):
     if _dtype_kind(x) != "f":
         raise TypeError(f"{name} must have a floating dtype (float32 is native), got "
                         f"{_dtype_kind(x)}")
-    if isinstance(x, np.ndarray) and not np.all(np.isfinite(x)):
-        raise ValueError(f"{name} holds NaN or Inf")
-    if array_kind(x) == "torch":
+    if isinstance(x, np.ndarray):
+        with np.errstate(over="ignore"):  # overflow is what the check below reports
+            x = np.ascontiguousarray(x, dtype=np.float32)
+        if not np.all(np.isfinite(x)):
+            raise ValueError(nonfinite_message(name))
+    elif array_kind(x) == "torch":
         import torch
-        if not bool(torch.isfinite(x).all()):
-            raise ValueError(f"{name} holds NaN or Inf")
+        if not bool(torch.isfinite(x.float()).all()):
+            raise ValueError(nonfinite_message(name))
     return x

@@ -1,5 +1,5 @@
 """BodyModel: the static data of an SMPL-family body model, validated and
-prepared for the kernels (float32, precomputed joint regression, top-k skin weights)."""
+prepared for the kernels (float32, precomputed joint regression, sparse skin weights)."""
 from __future__ import annotations
 
 import os
@@ -12,8 +12,6 @@ from .families import default_joint_names
 
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
-# A vertex keeps at most this many joint influences; SMPL-family models need 4 or fewer.
-MAX_INFLUENCES = 8
 WEIGHT_SUM_TOLERANCE = 1e-3
 
 
@@ -33,8 +31,9 @@ class BodyModel:
     Derived at construction:
         J_template   K×3        J_regressor @ v_template
         J_shapedirs  K×3×S      J_regressor @ shapedirs
-        skin_joints  N×T int32  top-T influencing joints per vertex
-        skin_weights N×T        their weights (renormalised to sum to 1)
+        skin_joints  N×T int32  the joints influencing each vertex, T = the most
+                                non-zero weights any vertex has (SMPL: 4; dense: K)
+        skin_weights N×T        their weights, exactly as in `weights` (0 in padding)
     """
 
     v_template: np.ndarray
@@ -53,8 +52,8 @@ class BodyModel:
     skin_weights: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
-        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
-        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)
+        set_ = lambda k, v: object.__setattr__(self, k, v)
         for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
             set_(key, f32(getattr(self, key)))
         set_("parents", np.ascontiguousarray(self.parents, dtype=np.int32))
@@ -71,7 +70,7 @@ class BodyModel:
         reg = self.J_regressor.astype(np.float64)
         set_("J_template", f32(reg @ self.v_template))
         set_("J_shapedirs", f32(np.einsum("kn,ncs->kcs", reg, self.shapedirs)))
-        joints, weights = top_k_weights(self.weights)
+        joints, weights = sparse_weights(self.weights)
         set_("skin_joints", joints)
         set_("skin_weights", weights)
 
@@ -157,16 +156,15 @@ def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights,
         fail(f"weights of each vertex must sum to 1; vertex {worst} sums to {sums[worst]:g}")
 
 
-def top_k_weights(weights: np.ndarray, max_influences: int = MAX_INFLUENCES):
-    """Sparse skinning: the T largest weights per vertex, T = the most non-zeros any
-    vertex has (at most `max_influences`), renormalised to sum to 1."""
-    nonzero = int((weights > 0).sum(axis=1).max())
-    t = max(1, min(nonzero, max_influences))
-    order = np.argsort(-weights, axis=1, kind="stable")[:, :t]
-    w = np.take_along_axis(weights, order, axis=1).astype(np.float64)
-    w = np.clip(w, 0, None)
-    w /= w.sum(axis=1, keepdims=True)
-    return np.ascontiguousarray(order, dtype=np.int32), np.ascontiguousarray(w, dtype=np.float32)
+def sparse_weights(weights: np.ndarray):
+    """Skinning weights per vertex as (joint indices, weights), N×T each, T the most
+    non-zero weights any vertex has: every non-zero weight is kept unchanged, so
+    skinning with them is exact (never a truncation); a vertex with fewer is padded
+    with joints it does not depend on, at weight 0. Largest weight first."""
+    t = max(1, int((weights != 0).sum(axis=1).max()))
+    order = np.argsort(-np.abs(weights), axis=1, kind="stable")[:, :t]
+    return (np.ascontiguousarray(order, dtype=np.int32),
+            np.ascontiguousarray(np.take_along_axis(weights, order, axis=1), dtype=np.float32))
 
 
 _UMASK = os.umask(0)

@@ -4,34 +4,11 @@ Short and direct, loops over joints allowed. Same outputs as `Engine.forward`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .model import BodyModel
-
-
-@dataclass
-class ForwardOutput:
-    """vertices B×N×3, joints B×K×3 (posed, translated), transforms B×K×3×4 (skinning
-    transforms G'_k with the rest pose removed; `trans` is not included)."""
-
-    vertices: object
-    joints: object
-    transforms: object
-
-
-def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
-    """...×3 axis-angle to ...×3×3 rotation matrices, exact at and near zero angle."""
-    w = np.asarray(axis_angle, dtype=np.float64)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    # sin(θ)/θ and (1 - cos θ)/θ² = 2 sin²(θ/2)/θ², with their limits at θ = 0
-    a = np.sinc(theta / np.pi)
-    b = 0.5 * np.sinc(theta / (2 * np.pi)) ** 2
-    x, y, z = w[..., 0], w[..., 1], w[..., 2]
-    zero = np.zeros_like(x)
-    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(w.shape[:-1] + (3, 3))
-    return np.eye(3) + a * skew + b * (skew @ skew)
+from .outputs import ForwardOutput
+from .rotations import rodrigues
 
 
 def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:

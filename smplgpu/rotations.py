@@ -1,7 +1,18 @@
-"""Rotation conversions (NumPy, float64) for motion data: quaternions, slerp, matrices."""
+"""Rotation conversions (NumPy, float64): axis-angle, quaternions, slerp, matrices."""
 import numpy as np
 
-from .reference import rodrigues
+
+def rodrigues(axis_angle: np.ndarray) -> np.ndarray:
+    """...×3 axis-angle to ...×3×3 rotation matrices, exact at and near zero angle."""
+    w = np.asarray(axis_angle, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    # sin(θ)/θ and (1 - cos θ)/θ² = 2 sin²(θ/2)/θ², with their limits at θ = 0
+    a = np.sinc(theta / np.pi)
+    b = 0.5 * np.sinc(theta / (2 * np.pi)) ** 2
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    zero = np.zeros_like(x)
+    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(w.shape[:-1] + (3, 3))
+    return np.eye(3) + a * skew + b * (skew @ skew)
 
 
 def quat_from_axis_angle(aa):

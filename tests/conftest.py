@@ -57,7 +57,12 @@ def engine(request, smpl_model):
 
 
 def assert_matches_reference(out, ref):
+    """Every output within TOLERANCE of the reference's; vertices None in `ref` (forward
+    kinematics) must be None in `out`."""
     for key, tol in TOLERANCE.items():
+        if getattr(ref, key) is None:
+            assert getattr(out, key) is None, key
+            continue
         np.testing.assert_allclose(np.asarray(getattr(out, key)), getattr(ref, key),
                                    rtol=0, atol=tol, err_msg=key)
 

@@ -4,7 +4,7 @@ import pytest
 from conftest import TOLERANCE, assert_matches_reference
 
 import smplgpu
-from smplgpu.reference import rodrigues
+from smplgpu.rotations import rodrigues
 
 
 def random_inputs(rng, b, scale=1.0, n_betas=10):

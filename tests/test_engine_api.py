@@ -88,6 +88,101 @@ def test_warp_tile_setting_changes_the_tiles_not_the_result(monkeypatch, small_m
     ref = smplgpu.reference.forward(small_model, pose, betas)
     monkeypatch.setenv("SMPLGPU_WARP_TILE", "2,8,16,32")
     engine = smplgpu.Engine(small_model, backend="warp", device="cpu")
-    assert engine._backend.skin_tile == (2, 8, 16)
+    assert engine.tile == (2, 8, 16, 32)
     np.testing.assert_allclose(engine.forward(pose, betas).vertices, ref.vertices,
                                atol=TOLERANCE["vertices"], rtol=0)
+
+
+def _host(a):
+    return a.numpy() if hasattr(a, "numpy") else a.get() if hasattr(a, "get") else np.asarray(a)
+
+
+def test_forward_kinematics_matches_reference(engine, smpl_model, rng):
+    pose = rng.normal(0, 1.5, (4, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, (4, 10)).astype(np.float32)
+    trans = rng.normal(0, 1, (4, 3)).astype(np.float32)
+    ref = smplgpu.reference.forward(smpl_model, pose, betas, trans)
+    out = engine.forward_kinematics(pose, betas, trans)
+    assert out.vertices is None and out.transforms.shape == (4, 24, 3, 4)
+    for key in ("joints", "transforms"):
+        np.testing.assert_allclose(getattr(out, key), getattr(ref, key), atol=TOLERANCE[key],
+                                   rtol=0, err_msg=key)
+    # the skinning transforms are rigid, and the rest pose maps to the identity
+    rot = out.transforms[..., :3]
+    np.testing.assert_allclose(rot @ rot.swapaxes(-1, -2), np.broadcast_to(np.eye(3), rot.shape),
+                               atol=TOLERANCE["transforms"], rtol=0)
+    rest = engine.forward_kinematics(np.zeros((1, 72)), betas[:1]).transforms[0]
+    np.testing.assert_allclose(rest, np.broadcast_to(np.eye(3, 4), rest.shape),
+                               atol=TOLERANCE["transforms"], rtol=0)
+
+
+@pytest.fixture(scope="module")
+def opencl_engine(smpl_model):
+    pytest.importorskip("pyopencl")
+    try:
+        return smplgpu.Engine(smpl_model, backend="opencl")
+    except RuntimeError as e:  # no OpenCL platform here
+        pytest.skip(str(e))
+
+
+def test_opencl_arrays_in_opencl_arrays_out(opencl_engine, smpl_model, rng):
+    import pyopencl.array as cla
+    queue = opencl_engine.native_device
+    pose = rng.normal(0, 1, (3, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, (3, 10)).astype(np.float32)
+    trans = rng.normal(0, 1, (3, 3)).astype(np.float32)
+    ref = smplgpu.reference.forward(smpl_model, pose, betas, trans)
+    args = [cla.to_device(queue, a) for a in (pose, betas, trans)]
+    first = opencl_engine.forward(*args)
+    second = opencl_engine.forward(*args)
+    for out in (first, second):
+        assert isinstance(out.vertices, cla.Array) and out.vertices.shape == (3, 6890, 3)
+        assert out.vertices.context == queue.context
+        for key, tol in TOLERANCE.items():
+            np.testing.assert_allclose(getattr(out, key).get(), getattr(ref, key), atol=tol, rtol=0)
+    assert first.vertices.data.int_ptr != second.vertices.data.int_ptr  # no aliasing
+    fk = opencl_engine.forward_kinematics(*args)
+    assert fk.vertices is None and isinstance(fk.joints, cla.Array)
+    nan_pose = pose.copy()
+    nan_pose[2, 7] = np.nan
+    with pytest.raises(ValueError, match="pose holds NaN"):
+        opencl_engine.forward(cla.to_device(queue, nan_pose))
+    import pyopencl as cl
+    other = cl.CommandQueue(cl.Context([queue.device]))
+    with pytest.raises(ValueError, match="pose belongs to another OpenCL context"):
+        opencl_engine.forward(cla.to_device(other, pose))
+
+
+class DLPackOnly:
+    """An array of a library smplgpu does not know (JAX, CuPy, ...): shape, dtype and
+    the DLPack protocol, nothing else."""
+
+    def __init__(self, array):
+        self._array, self.shape, self.dtype = array, array.shape, array.dtype
+
+    def __dlpack__(self, **kwargs):
+        return self._array.__dlpack__(**kwargs)
+
+    def __dlpack_device__(self):
+        return self._array.__dlpack_device__()
+
+
+def test_dlpack_input(engine, smpl_model, rng):
+    if engine.device.startswith("cuda"):
+        pytest.skip("the DLPack stand-in holds host memory")
+    pose = rng.normal(0, 1, (2, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, (2, 10)).astype(np.float32)
+    args = (DLPackOnly(pose), DLPackOnly(betas))
+    if engine.backend == "opencl":
+        with pytest.raises(TypeError, match="pose: the opencl backend takes NumPy or pyopencl"):
+            engine.forward(*args)
+        return
+    out = engine.forward(*args)
+    ref = smplgpu.reference.forward(smpl_model, pose, betas)
+    for key, tol in TOLERANCE.items():
+        np.testing.assert_allclose(_host(getattr(out, key)).reshape(getattr(ref, key).shape),
+                                   getattr(ref, key), atol=tol, rtol=0, err_msg=key)
+    nan_pose = pose.copy()
+    nan_pose[1, 1] = np.inf
+    with pytest.raises(ValueError, match="pose holds NaN"):
+        engine.forward(DLPackOnly(nan_pose))

@@ -32,3 +32,26 @@ def test_engine_matches_smplx(engine, smplx_model, rng):
     out = engine.forward(pose, betas, trans)
     np.testing.assert_allclose(out.vertices, ref.vertices.numpy(), atol=PEER_TOLERANCE["vertices"], rtol=0)
     np.testing.assert_allclose(out.joints, ref.joints[:, :24].numpy(), atol=PEER_TOLERANCE["joints"], rtol=0)
+
+
+def test_transforms_and_joints_match_smplx_A(engine, smplx_model, rng):
+    """Our skinning transforms are smplx's `A` (lbs.batch_rigid_transform: the world
+    transforms with the rest pose removed), 3×4 of its 4×4."""
+    from smplx.lbs import (
+        batch_rigid_transform,
+        batch_rodrigues,
+        blend_shapes,
+        vertices2joints,
+    )
+    b = 3
+    pose = rng.normal(0, 1, (b, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, (b, 10)).astype(np.float32)
+    with torch.no_grad():
+        v_shaped = smplx_model.v_template + blend_shapes(torch.from_numpy(betas), smplx_model.shapedirs)
+        rest_joints = vertices2joints(smplx_model.J_regressor, v_shaped)
+        rot = batch_rodrigues(torch.from_numpy(pose).view(-1, 3)).view(b, -1, 3, 3)
+        posed_joints, A = batch_rigid_transform(rot, rest_joints, smplx_model.parents)
+    out = engine.forward_kinematics(pose, betas)
+    np.testing.assert_allclose(out.transforms, A[:, :, :3].numpy(),
+                               atol=PEER_TOLERANCE["transforms"], rtol=0)
+    np.testing.assert_allclose(out.joints, posed_joints.numpy(), atol=PEER_TOLERANCE["joints"], rtol=0)

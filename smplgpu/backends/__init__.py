@@ -2,11 +2,15 @@
 
 A backend is built as `Backend(model, device)` and offers
     name, device                      strings
+    native_device                     its own handle for making arrays (or None)
+    tile                              its skinning kernel's tile shape (or None)
+    device_info                       {"name", "type", ...} of its device
     forward(inputs: ForwardInputs, skin=True) -> ForwardOutput of its own device arrays
                                       (skin=False: joints and transforms only)
     to_numpy(array) -> np.ndarray     a copy on the host
     nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)
+    workspaces                        the `Workspaces` of its per-call buffers
 and may offer
     submit(inputs) -> object with result() -> ForwardOutput of NumPy arrays
                                       (NumPy in: start a batch, finish it later)
@@ -14,6 +18,8 @@ and may offer
 from __future__ import annotations
 
 import importlib
+from collections import OrderedDict
+from typing import NamedTuple
 
 # name: (module, class, what to install when it is missing)
 REGISTRY = {
@@ -22,6 +28,51 @@ REGISTRY = {
                "pip install 'smplgpu[opencl]' (pyopencl with PoCL for the CPU)"),
     "numpy": ("smplgpu.backends.numpy_backend", "NumpyBackend", "pip install numpy"),
 }
+
+
+# Workspaces kept per backend: enough for a few shapes in alternation (forward and
+# forward_kinematics, two batch sizes), few enough that old ones are freed.
+WORKSPACE_LIMIT = 4
+
+
+class WorkspaceKey(NamedTuple):
+    """Everything that shapes a call's device buffers."""
+
+    batch: int
+    pose_is_matrix: bool
+    n_betas: int  # 0: no betas given
+    shared_betas: bool
+    has_trans: bool  # False: the kernels read a zeroed trans buffer
+    host: bool  # NumPy in and out: inputs staged and outputs kept in the workspace
+    skin: bool  # False: forward kinematics only
+
+    @classmethod
+    def of(cls, inputs, skin: bool) -> WorkspaceKey:
+        n_betas = 0 if inputs.betas is None else int(inputs.betas.shape[-1])
+        return cls(inputs.batch, inputs.pose_is_matrix, n_betas, inputs.shared_betas and n_betas > 0,
+                   inputs.trans is not None, inputs.kind == "numpy", skin)
+
+
+class Workspaces:
+    """Workspaces built by `build(key)` on first use, the WORKSPACE_LIMIT most recently
+    used kept: a new shape evicts the oldest, so memory stays bounded whatever callers
+    alternate."""
+
+    def __init__(self, build, limit: int = WORKSPACE_LIMIT):
+        self._build, self._limit, self._held = build, limit, OrderedDict()
+
+    def get(self, key):
+        ws = self._held.pop(key, None)
+        if ws is None:
+            ws = self._build(key)
+        self._held[key] = ws
+        while len(self._held) > self._limit:
+            self._held.popitem(last=False)
+        return ws
+
+    def keys(self) -> tuple:
+        """Keys held, least recently used first."""
+        return tuple(self._held)
 
 
 class Ready:

@@ -7,13 +7,13 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from ..reference import ForwardOutput
+from ..outputs import ForwardOutput
+from . import WorkspaceKey, Workspaces
 
 # Skinning tile: VERTEX_TILE vertices (3·16 floats, three float16 vectors) by BODY_TILE
 # bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).
 VERTEX_TILE = 16
 BODY_TILE = 4
-_programs = {}  # (context, options) -> (forward_kinematics, skin_vertices)
 
 
 def _source():
@@ -21,16 +21,16 @@ def _source():
 
 
 def build_kernels(ctx, options):
-    """Build lbs.cl once per context and options; keep the Kernel objects."""
-    key = (ctx.int_ptr, tuple(options))
-    if key not in _programs:
-        try:
-            prg = cl.Program(ctx, _source()).build(options=list(options))
-        except cl.RuntimeError as e:
-            path = importlib.resources.files("smplgpu.kernels").joinpath("lbs.cl")
-            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-        _programs[key] = (cl.Kernel(prg, "forward_kinematics"), cl.Kernel(prg, "skin_vertices"))
-    return _programs[key]
+    """lbs.cl built for `ctx` with `options`: (forward_kinematics, skin_vertices). The
+    caller keeps them as long as its context; nothing here holds either, and PyOpenCL's
+    binary cache (on disk, keyed by source, options and device) makes the build of an
+    engine after the first take milliseconds."""
+    try:
+        prg = cl.Program(ctx, _source()).build(options=list(options))
+    except cl.RuntimeError as e:
+        path = importlib.resources.files("smplgpu.kernels").joinpath("lbs.cl")
+        raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
+    return cl.Kernel(prg, "forward_kinematics"), cl.Kernel(prg, "skin_vertices")
 
 
 def find_device(device):
@@ -57,17 +57,27 @@ def find_device(device):
     return platforms[p].get_devices()[d]
 
 
+def _device_type(dev) -> str:
+    # some runtimes (PoCL) report CPU | DEFAULT | ALL bits together
+    for bit, name in ((cl.device_type.GPU, "gpu"), (cl.device_type.CPU, "cpu")):
+        if dev.type & bit:
+            return name
+    return "accelerator"
+
+
 class OpenCLBackend:
     name = "opencl"
 
     def __init__(self, model, device=None):
         self._dev = find_device(device)
         self.ctx = cl.Context([self._dev])
-        self.queue = cl.CommandQueue(self.ctx)
+        self.queue = self.native_device = cl.CommandQueue(self.ctx)
         platforms = cl.get_platforms()
         pi = platforms.index(self._dev.platform)
         self.device = f"opencl:{pi}:{platforms[pi].get_devices().index(self._dev)}"
-        self.model = model
+        self.model, self.tile = model, (VERTEX_TILE, BODY_TILE)
+        self.device_info = {"name": self._dev.name.strip(), "type": _device_type(self._dev),
+                            "compute_units": self._dev.max_compute_units}
         self.n_chunks = -(-model.n_verts // VERTEX_TILE)
         npad = self.n_chunks * VERTEX_TILE
         options = [f"-DK={model.n_joints}", f"-DN={model.n_verts}", f"-DNPAD={npad}",
@@ -77,8 +87,8 @@ class OpenCLBackend:
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
-        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))  # noqa: E731
+        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))
+        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))
         self.v_template = up(np.pad(model.v_template, ((0, npad - model.n_verts), (0, 0))))
         self.shapedirs = up(rows(model.shapedirs))  # S×NPAD×3
         self.posedirs = up(rows(model.posedirs))  # P×NPAD×3
@@ -87,63 +97,51 @@ class OpenCLBackend:
         self.parents = up(model.parents, np.int32)
         self.skin_joints = up(model.skin_joints, np.int32)
         self.skin_weights = up(model.skin_weights)
-        self._buffers = {}
+        self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
+        self.workspaces = Workspaces(lambda key: _Workspace(self, key))
 
-    def _buffer(self, name, shape):
-        buf = self._buffers.get(name)
-        if buf is None or buf.shape != shape:
-            buf = self._buffers[name] = cla.empty(self.queue, shape, np.float32)
-        return buf
-
-    def _device_array(self, name, x, size):
-        """`x` (NumPy or a PyOpenCL array of this context) as float32 device memory."""
+    def _device_array(self, name, x, ws):
+        """Input `name` (NumPy or a PyOpenCL array of this context) as float32 device
+        memory: NumPy is copied into the workspace's staging buffer."""
         if isinstance(x, np.ndarray):
-            buf = self._buffer(name, (max(size, 1),))
-            if size:
-                cl.enqueue_copy(self.queue, buf.data, np.ascontiguousarray(x, dtype=np.float32).ravel())
-            return buf
-        if not isinstance(x, cla.Array):
-            raise TypeError(f"{name}: the opencl backend takes NumPy or pyopencl arrays, got "
-                            f"{type(x).__name__}")
-        if x.context != self.ctx:
-            raise ValueError(f"{name} belongs to another OpenCL context than the engine's")
+            cl.enqueue_copy(self.queue, ws.staging[name].data, x)
+            return ws.staging[name]
+        x = self._own_array(name, x)
         if x.dtype != np.float32 or not x.flags.c_contiguous:
             x = x.astype(np.float32).copy() if x.flags.c_contiguous else cla.to_device(
                 self.queue, np.ascontiguousarray(x.get(), dtype=np.float32))
         return x
 
+    def _own_array(self, name, x):
+        if not isinstance(x, cla.Array):
+            raise TypeError(f"{name}: the opencl backend takes NumPy or pyopencl arrays, got "
+                            f"{type(x).__name__}")
+        if x.context != self.ctx:
+            raise ValueError(f"{name} belongs to another OpenCL context than the engine's "
+                             "(make it with engine.native_device)")
+        return x
+
     def forward(self, inputs, skin=True):
-        m, b = self.model, inputs.batch
-        k, n = m.n_joints, m.n_verts
-        pose = self._device_array("pose", inputs.pose, b * k * (9 if inputs.pose_is_matrix else 3))
-        n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
-        betas = self._buffer("no_betas", (1,)) if n_betas == 0 else self._device_array(
-            "betas", inputs.betas, n_betas * (1 if inputs.shared_betas else b))
-        if inputs.trans is None:
-            trans = self._buffers.get(("zero_trans", b))
-            if trans is None:
-                trans = self._buffers[("zero_trans", b)] = cla.zeros(self.queue, (b, 3), np.float32)
-        else:
-            trans = self._device_array("trans", inputs.trans, b * 3)
-        numpy_out = inputs.kind == "numpy"
-        alloc = self._buffer if numpy_out else (lambda name, shape: cla.empty(self.queue, shape, np.float32))
-        transforms = alloc("transforms", (b, k, 3, 4))
-        joints = alloc("joints", (b, k, 3))
-        pose_feature = self._buffer("pose_feature", (b, max(m.n_pose_features, 1)))
-        shared = np.int32(inputs.shared_betas)
+        b = inputs.batch
+        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin))
+        pose = self._device_array("pose", inputs.pose, ws)
+        n_betas = ws.key.n_betas
+        betas = self._no_betas if n_betas == 0 else self._device_array("betas", inputs.betas, ws)
+        trans = ws.zero_trans if inputs.trans is None else self._device_array("trans", inputs.trans, ws)
+        out = ws.outputs if ws.key.host else ws.new_outputs()
+        shared = np.int32(ws.key.shared_betas)
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
-                 self.parents.data, transforms.data, joints.data, pose_feature.data, np.int32(b))
-        if not skin:
-            return ForwardOutput(vertices=None, joints=joints, transforms=transforms)
-        vertices = alloc("vertices", (b, n, 3))
-        per_item = self._bodies_per_item(b)
-        self._skin(self.queue, (self.n_chunks, -(-b // per_item)), (1, 1), self.v_template.data,
-                   self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
-                   self.skin_weights.data, betas.data, np.int32(n_betas), shared,
-                   pose_feature.data, transforms.data, trans.data, vertices.data,
-                   np.int32(per_item), np.int32(b))
-        return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
+                 self.parents.data, out.transforms.data, out.joints.data, ws.pose_feature.data,
+                 np.int32(b))
+        if skin:
+            per_item = self._bodies_per_item(b)
+            self._skin(self.queue, (self.n_chunks, -(-b // per_item)), (1, 1), self.v_template.data,
+                       self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
+                       self.skin_weights.data, betas.data, np.int32(n_betas), shared,
+                       ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
+                       np.int32(per_item), np.int32(b))
+        return out
 
     def _bodies_per_item(self, batch):
         if not self._cpu:
@@ -161,10 +159,36 @@ class OpenCLBackend:
         return host
 
     def nonfinite(self, named):
-        # inputs are small (B×3K at most): checking them on the host is cheaper than a kernel
-        return [n for n, a in named.items() if not np.all(np.isfinite(self.to_numpy(a)))]
+        # inputs are small (B×3K at most): checking them on the host is cheaper than a
+        # kernel; after the cast to float32, as the kernels read them (1e300 is Inf)
+        with np.errstate(over="ignore"):
+            return [n for n, a in named.items()
+                    if not np.all(np.isfinite(self.to_numpy(self._own_array(n, a)).astype(np.float32)))]
 
     def wrap_output(self, array, kind):
         return array
 
 
+class _Workspace:
+    """The device buffers of one call shape (a WorkspaceKey): staging for NumPy inputs,
+    a zeroed trans when none is given, the pose features, and the outputs when they are
+    copied back to NumPy (device callers get new arrays)."""
+
+    def __init__(self, backend, key):
+        b, k, q = key.batch, backend.model.n_joints, backend.queue
+        self.key, self._backend = key, backend
+        sizes = {"pose": b * k * (9 if key.pose_is_matrix else 3),
+                 "betas": key.n_betas * (1 if key.shared_betas else b), "trans": 3 * b}
+        given = {"pose": True, "betas": key.n_betas > 0, "trans": key.has_trans}
+        self.staging = {name: cla.empty(q, (size,), np.float32) for name, size in sizes.items()
+                        if key.host and given[name]}
+        self.zero_trans = None if key.has_trans else cla.zeros(q, (b, 3), np.float32)
+        self.pose_feature = cla.empty(q, (b, max(backend.model.n_pose_features, 1)), np.float32)
+        self.outputs = self.new_outputs() if key.host else None
+
+    def new_outputs(self):
+        m, b, q = self._backend.model, self.key.batch, self._backend.queue
+        return ForwardOutput(
+            vertices=cla.empty(q, (b, m.n_verts, 3), np.float32) if self.key.skin else None,
+            joints=cla.empty(q, (b, m.n_joints, 3), np.float32),
+            transforms=cla.empty(q, (b, m.n_joints, 3, 4), np.float32))

@@ -1,4 +1,5 @@
-"""Warp backend: model data uploaded once per device, buffers reused across calls."""
+"""Warp backend: model data uploaded once per device; per-call buffers in workspaces
+keyed by everything that shapes them."""
 from __future__ import annotations
 
 import os
@@ -7,8 +8,8 @@ import numpy as np
 import warp as wp
 
 from ..kernels import warp_lbs
-from ..reference import ForwardOutput
-from . import Ready
+from ..outputs import ForwardOutput
+from . import Ready, WorkspaceKey, Workspaces
 
 
 class WarpBackend:
@@ -24,51 +25,52 @@ class WarpBackend:
             available = [d.alias for d in wp.get_devices()]
             raise ValueError(f"device {device!r} is not available to Warp ({e}); "
                              f"available: {available}") from None
-        self.device = self._device.alias
+        self.device, self.native_device = self._device.alias, self._device
+        self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
+        if self._device.is_cuda:
+            self.device_info["arch"] = self._device.arch
         self.model = model
         up = self._upload
-        self._blend = {}  # betas given -> the skinning GEMM's right operand
+        # the skinning GEMM's right operand per number of betas callers pass
+        self._blends = Workspaces(self._build_blend)
         self.skin_tile, self.block_dim = _skin_tile_setting()
+        self.tile = (*self.skin_tile, self.block_dim)
         self.J_template = up(model.J_template, wp.vec3)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
         self.parents = up(model.parents, int)
         self.skin_joints = up(model.skin_joints, int)
         self.skin_weights = up(model.skin_weights, float)
-        self._buffers = {}
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
-        self._zero_trans = {}
+        self.workspaces = Workspaces(lambda key: _Workspace(self, key))
 
     def _upload(self, a, dtype):
         return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)
 
+    def _zeros(self, shape, dtype):
+        # zeroed, not empty: padding rows of features are never written, and garbage
+        # there could be denormals, which cost the CPU a hundredfold
+        return wp.zeros(shape, dtype=dtype, device=self._device)
+
     # -- inputs ---------------------------------------------------------------------
 
-    def _buffer(self, name, shape, dtype):
-        buf = self._buffers.get(name)
-        if buf is None or buf.shape != shape:
-            # zeroed once: padding rows of features are never written, and garbage
-            # there could be denormals, which cost the CPU a hundredfold
-            buf = wp.zeros(shape, dtype=dtype, device=self._device)
-            self._buffers[name] = buf
-        return buf
-
-    def _device_array(self, name, x, shape, dtype):
-        """`x` as a Warp array of `dtype` and `shape` on this device: NumPy is copied
-        into a reused buffer; Warp, torch and DLPack arrays are viewed without copies
-        when float32, contiguous and on this device."""
+    def _device_array(self, name, x, ws):
+        """Input `name` as a Warp array on this device, shaped and typed as workspace
+        `ws` lays it out: NumPy is copied into the workspace's staging buffer; Warp,
+        torch and DLPack arrays are viewed without copies when float32, contiguous and
+        on this device."""
         if isinstance(x, np.ndarray):
-            buf = self._buffer(name, shape, dtype)
-            buf.assign(np.ascontiguousarray(x, dtype=np.float32).reshape(_scalar_shape(buf)))
-            return buf
+            staging = ws.staging[name]
+            staging.assign(x.reshape(_scalar_shape(staging)))
+            return staging
         arr = self._as_warp(name, x)
         if arr.device != self._device:
             raise ValueError(f"{name} is on {arr.device} but the engine runs on {self.device}")
         if arr.dtype != wp.float32 or not arr.is_contiguous:
             # rare path (float64 or strided Warp arrays): one conversion through the host
             arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
-        return _view(arr, shape, dtype)
+        return _view(arr, *ws.layout[name])
 
     @staticmethod
     def _as_warp(name, x):
@@ -84,31 +86,18 @@ class WarpBackend:
     # -- the two kernels ------------------------------------------------------------
 
     def forward(self, inputs, skin=True):
-        m, b, k = self.model, inputs.batch, self.model.n_joints
+        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin))
+        rot, aa = self._empty_rot, self._empty_aa
         if inputs.pose_is_matrix:
-            rot, aa = self._device_array("pose", inputs.pose, (b, k), wp.mat33), self._empty_aa
+            rot = self._device_array("pose", inputs.pose, ws)
         else:
-            rot, aa = self._empty_rot, self._device_array("pose", inputs.pose, (b, k), wp.vec3)
-        if inputs.betas is None:
-            betas = self._no_betas
-        else:
-            n = inputs.betas.shape[-1]
-            betas = self._device_array("betas", inputs.betas, (1 if inputs.shared_betas else b, n), float)
-        if inputs.trans is None:
-            trans = self._zero_trans.get(b)
-            if trans is None:
-                trans = self._zero_trans[b] = wp.zeros(b, dtype=wp.vec3, device=self._device)
-        else:
-            trans = self._device_array("trans", inputs.trans, (b,), wp.vec3)
-        numpy_out = inputs.kind == "numpy"
-        alloc = self._buffer if numpy_out else (lambda name, shape, dtype: wp.empty(shape, dtype=dtype, device=self._device))
-        transforms = alloc("transforms", (b, k), warp_lbs.mat34)
-        joints = alloc("joints", (b, k), wp.vec3)
-        features = self._buffer("features", self.features_shape(b, betas.shape[1]), float)
-        vertices = alloc("vertices", (b, m.n_verts), wp.vec3) if skin else None
-        self._launch(rot, aa, inputs.pose_is_matrix, betas, inputs.shared_betas, trans, transforms,
-                     joints, features, vertices)
-        return ForwardOutput(vertices=vertices, joints=joints, transforms=transforms)
+            aa = self._device_array("pose", inputs.pose, ws)
+        betas = self._no_betas if inputs.betas is None else self._device_array("betas", inputs.betas, ws)
+        trans = ws.zero_trans if inputs.trans is None else self._device_array("trans", inputs.trans, ws)
+        out = ws.outputs if ws.key.host else ws.new_outputs()
+        self._launch(rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans,
+                     out.transforms, out.joints, ws.features, out.vertices)
+        return out
 
     def feature_width(self, n_betas):
         return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
@@ -121,21 +110,21 @@ class WarpBackend:
 
     def blend(self, n_betas):
         """F×3N: posedirs, the first `n_betas` shapedirs, v_template, zero rows to F;
-        built once per number of betas callers pass, so unused components cost nothing.
+        built per number of betas callers pass, so unused components cost nothing.
         Rows are padded to whole vertex tiles: every tile load is in bounds and 16-byte
         aligned, so it is copied in vector loads."""
-        key = (n_betas, self.skin_tile)
-        if key not in self._blend:
-            m = self.model
-            cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
-            rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
-            p = m.n_pose_features
-            n = 3 * m.n_verts
-            rows[:p, :n] = m.posedirs.reshape(n, p).T
-            rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
-            rows[p + n_betas, :n] = m.v_template.reshape(-1)
-            self._blend[key] = self._upload(rows, float)
-        return self._blend[key]
+        return self._blends.get(n_betas)
+
+    def _build_blend(self, n_betas):
+        m = self.model
+        cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
+        rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
+        p = m.n_pose_features
+        n = 3 * m.n_verts
+        rows[:p, :n] = m.posedirs.reshape(n, p).T
+        rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
+        rows[p + n_betas, :n] = m.v_template.reshape(-1)
+        return self._upload(rows, float)
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
                 features, vertices, stream=None):
@@ -182,7 +171,8 @@ class WarpBackend:
         for slot, (name, array) in enumerate(named.items()):
             arr = self._as_warp(name, array)
             if arr.dtype != wp.float32 or not arr.is_contiguous or arr.device != self._device:
-                arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
+                with np.errstate(over="ignore"):  # overflow to Inf is what is counted
+                    arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
             flat = _view(arr, (arr.size,), float)
             wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, counts, slot], device=self._device)
         return [name for name, c in zip(named, counts.numpy()) if c]
@@ -221,6 +211,32 @@ def _view(arr, shape, dtype):
     return view
 
 
+class _Workspace:
+    """The device buffers of one call shape (a WorkspaceKey): staging for NumPy inputs,
+    a zeroed trans when none is given, the skinning GEMM's feature rows, and the
+    outputs when they are copied back to NumPy (device callers get new arrays)."""
+
+    def __init__(self, backend, key):
+        b, k = key.batch, backend.model.n_joints
+        self.key, self._backend = key, backend
+        self.layout = {"pose": ((b, k), wp.mat33 if key.pose_is_matrix else wp.vec3),
+                       "betas": ((1 if key.shared_betas else b, key.n_betas), float),
+                       "trans": ((b,), wp.vec3)}
+        given = {"pose": True, "betas": key.n_betas > 0, "trans": key.has_trans}
+        self.staging = {name: backend._zeros(*self.layout[name]) for name in self.layout
+                        if key.host and given[name]}
+        self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
+        self.features = backend._zeros(backend.features_shape(b, key.n_betas), float)
+        self.outputs = self.new_outputs() if key.host else None
+
+    def new_outputs(self):
+        m, b, dev = self._backend.model, self.key.batch, self._backend._device
+        return ForwardOutput(
+            vertices=wp.empty((b, m.n_verts), dtype=wp.vec3, device=dev) if self.key.skin else None,
+            joints=wp.empty((b, m.n_joints), dtype=wp.vec3, device=dev),
+            transforms=wp.empty((b, m.n_joints), dtype=warp_lbs.mat34, device=dev))
+
+
 class _Slot:
     """Device and pinned host buffers for one batch in flight, and its events."""
 
@@ -229,7 +245,7 @@ class _Slot:
 
     def _allocate(self, backend, capacity, n_betas, vertex_dtype):
         m, k, dev = backend.model, backend.model.n_joints, backend._device
-        pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
+        pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
         if n_betas:  # without betas the kernels read the backend's 1×0 array
