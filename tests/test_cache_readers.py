@@ -1,0 +1,117 @@
+"""Vertex caches written by smplgpu.writers read back by smplgpu.cache_readers."""
+import os
+import struct
+
+import numpy as np
+import pytest
+
+from smplgpu.cache_readers import read_cache
+from smplgpu.writers import FORMATS
+
+N_VERTS, N_FRAMES, FPS = 40, 5, 24.0
+FACES = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]], dtype=np.int32)
+# Formats with a frame rate of their own; the others give None.
+HAS_FPS = {"mdd", "usd"}
+
+
+def _frames(rng):
+    return rng.normal(0, 0.5, (N_FRAMES, N_VERTS, 3)).astype(np.float32)
+
+
+def _write(tmp_path, fmt, frames, dtype=np.float32, fps=FPS):
+    """Write as the cache job does (the writer fills the path it is given; the job's
+    rename into place is not the reader's concern)."""
+    path = os.path.join(tmp_path, "seq" + FORMATS[fmt].suffix)
+    writer = FORMATS[fmt].open(path, len(frames), frames.shape[1], fps, FACES, dtype, "y")
+    writer.write(frames[:2])  # in two pieces, as the cache job appends
+    writer.write(frames[2:])
+    writer.finish()
+    return path
+
+
+@pytest.mark.parametrize("fmt", ["npy", "pc2", "mdd", "usd", "obj", "ply"])
+def test_round_trip(tmp_path, rng, fmt):
+    if fmt == "usd":
+        pytest.importorskip("pxr")
+    frames = _frames(rng)
+    cache = read_cache(_write(tmp_path, fmt, frames), n_verts=N_VERTS)
+    assert cache.vertices.dtype == np.float32 and cache.vertices.shape == frames.shape
+    # OBJ/PLY text keeps fewer digits than float32 (trimesh writes 8 decimals)
+    tol = 1e-7 if fmt in ("obj", "ply") else 0
+    np.testing.assert_allclose(cache.vertices, frames, rtol=0, atol=tol)
+    assert cache.fps == (FPS if fmt in HAS_FPS else None)
+
+
+def test_npy_float16(tmp_path, rng):
+    frames = _frames(rng)
+    cache = read_cache(_write(tmp_path, "npy", frames, np.float16))
+    assert cache.vertices.dtype == np.float32
+    np.testing.assert_array_equal(cache.vertices, frames.astype(np.float16).astype(np.float32))
+
+
+def test_mdd_fps_at_odd_rate(tmp_path, rng):
+    path = _write(tmp_path, "mdd", _frames(rng), fps=29.97)
+    assert read_cache(path).fps == pytest.approx(29.97, abs=1e-3)
+
+
+def test_vertex_count_checked(tmp_path, rng):
+    path = _write(tmp_path, "pc2", _frames(rng))
+    with pytest.raises(ValueError, match=f"{N_VERTS} vertices per frame, the model has 41"):
+        read_cache(path, n_verts=41)
+
+
+@pytest.mark.parametrize("fmt", ["npy", "pc2", "mdd"])
+def test_truncated_file_named(tmp_path, rng, fmt):
+    path = _write(tmp_path, fmt, _frames(rng))
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) - 12)
+    with pytest.raises(ValueError, match=rf"{path}: .*needs \d+ bytes, the file has"):
+        read_cache(path)
+
+
+@pytest.mark.parametrize("fmt,offset,fields", [
+    ("pc2", 16, "<i"),  # vertex count
+    ("pc2", 28, "<i"),  # frame count
+    ("mdd", 0, ">i"),   # frame count
+    ("mdd", 4, ">i"),   # vertex count
+])
+def test_header_lying_about_size(tmp_path, rng, fmt, offset, fields):
+    """A header claiming 2^30 frames or vertices is refused before any allocation."""
+    path = _write(tmp_path, fmt, _frames(rng))
+    with open(path, "r+b") as f:
+        f.seek(offset)
+        f.write(struct.pack(fields, 1 << 30))
+    with pytest.raises(ValueError, match="needs .* bytes, the file has"):
+        read_cache(path)
+
+
+def test_npy_header_lying_about_shape(tmp_path):
+    path = os.path.join(tmp_path, "big.npy")
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "<f4", "fortran_order": False, "shape": (1 << 30, 6890, 3)})
+        f.write(b"\0" * 64)
+    with pytest.raises(ValueError, match="big.npy: a .* array needs"):
+        read_cache(path)
+
+
+def test_wrong_contents_refused(tmp_path):
+    bad_npy = os.path.join(tmp_path, "ints.npy")
+    np.save(bad_npy, np.zeros((2, 4, 3), dtype=np.int32))
+    with pytest.raises(ValueError, match="float32 or float16"):
+        read_cache(bad_npy)
+    flat = os.path.join(tmp_path, "flat.npy")
+    np.save(flat, np.zeros((2, 4), dtype=np.float32))
+    with pytest.raises(ValueError, match="T×N×3"):
+        read_cache(flat)
+    not_pc2 = os.path.join(tmp_path, "x.pc2")
+    with open(not_pc2, "wb") as f:
+        f.write(b"\0" * 40)
+    with pytest.raises(ValueError, match="not a PC2 file"):
+        read_cache(not_pc2)
+    with pytest.raises(ValueError, match="unknown vertex-cache extension '.abc'"):
+        read_cache(os.path.join(tmp_path, "x.abc"))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="no .obj or .ply frames"):
+        read_cache(empty)
