@@ -1,0 +1,180 @@
+"""smplgpu.fit against known parameters: meshes posed by the float64 reference from
+procedural motion and random shapes, fitted back, compared as meshes."""
+import numpy as np
+import pytest
+
+import smplgpu
+from smplgpu import procedural, reference
+from smplgpu.fitting import fit
+
+MM = 1e-3
+# The issue's targets: noise-free mean ≤ 0.1 mm and max ≤ 1 mm; with 5 mm noise, mean
+# error to the clean mesh ≤ 1 mm.
+CLEAN_MEAN, CLEAN_MAX, NOISY_MEAN = 0.1 * MM, 1 * MM, 1 * MM
+
+
+def motion(model, rng, frames_each=5, kinds=procedural.MOTIONS):
+    """Sequences of every motion kind, each with its own random β: (pose, betas per
+    frame, trans, start/count table, vertices)."""
+    poses, betas, trans = [], [], []
+    for kind in kinds:
+        seq = procedural.generate(kind, seconds=1.0, fps=30, seed=int(rng.integers(1 << 30)))
+        # frames spread over the motion's second, not only its start
+        pick = np.sort(rng.choice(seq.n_frames, frames_each, replace=False))
+        poses.append(seq.pose[pick])
+        trans.append(seq.trans[pick])
+        betas.append(np.tile(rng.normal(0, 1, model.n_betas), (frames_each, 1)))
+    counts = np.array([len(p) for p in poses])
+    table = np.stack([np.cumsum(counts) - counts, counts], axis=1)
+    pose, betas, trans = np.concatenate(poses), np.concatenate(betas), np.concatenate(trans)
+    return pose, betas, trans, table, reference.forward(model, pose, betas, trans).vertices
+
+
+def mesh_error(model, result, truth):
+    """Per-vertex distance of the fitted mesh (posed by the reference) to `truth`."""
+    fitted = reference.forward(model, result.pose, result.betas, result.trans).vertices
+    return np.linalg.norm(fitted - truth, axis=-1)
+
+
+def test_recovers_shared_shape(smpl_model, rng):
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=3)
+    result = fit(smpl_model, verts, sequences=table)
+    err = mesh_error(smpl_model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX, (err.mean(), err.max())
+    np.testing.assert_allclose(result.betas, betas, atol=1e-2)
+    # one β per sequence, the same in each of its frames
+    for start, count in table:
+        assert np.all(result.betas[start:start + count] == result.betas[start])
+    # the reported error is the fitted mesh's distance to the input
+    np.testing.assert_allclose(result.error, err.mean(axis=1), atol=1e-9)
+    np.testing.assert_allclose(result.max_error, err.max(axis=1), atol=1e-9)
+    assert result.pose.shape == (len(verts), 3 * smpl_model.n_joints)
+
+
+def test_noise(smpl_model, rng):
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=3,
+                                              kinds=("walk", "squat", "wave"))
+    noisy = verts + rng.normal(0, 5 * MM, verts.shape)
+    result = fit(smpl_model, noisy, sequences=table)
+    assert mesh_error(smpl_model, result, verts).mean() <= NOISY_MEAN
+    # the fit explains the mesh, not the noise: its residual is about the noise's size
+    assert 5 * MM < result.error.mean() < 10 * MM
+
+
+def test_more_iterations_fit_closer(smpl_model, rng):
+    *_, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("run", "jump"))
+    errors = [fit(smpl_model, verts, sequences=table, iterations=n).error.mean() for n in (0, 1, 3)]
+    assert errors[0] > errors[1] > errors[2]
+
+
+def test_list_of_sequences_is_the_table(smpl_model, rng):
+    *_, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "idle"))
+    by_table = fit(smpl_model, verts, sequences=table, iterations=1)
+    by_list = fit(smpl_model, [verts[s:s + c] for s, c in table], iterations=1)
+    np.testing.assert_array_equal(by_list.sequences, table)
+    np.testing.assert_allclose(by_list.pose, by_table.pose, atol=1e-12)
+    np.testing.assert_allclose(by_list.betas, by_table.betas, atol=1e-12)
+
+
+def test_per_frame_shape(smpl_model, rng):
+    """share_betas=False: every frame its own β (here every frame a different body)."""
+    pose, _, trans, _, _ = motion(smpl_model, rng, frames_each=2, kinds=("walk", "jump", "wave"))
+    betas = rng.normal(0, 1, (len(pose), smpl_model.n_betas))
+    verts = reference.forward(smpl_model, pose, betas, trans).vertices
+    result = fit(smpl_model, verts, share_betas=False)
+    err = mesh_error(smpl_model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX
+    np.testing.assert_allclose(result.betas, betas, atol=1e-2)
+    # shared across the one sequence instead, no single β explains the frames
+    shared = fit(smpl_model, verts, iterations=1)
+    assert shared.error.mean() > 10 * result.error.mean()
+
+
+def test_fixed_shape(smpl_model, rng):
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2,
+                                              kinds=("squat", "run", "idle"))
+    result = fit(smpl_model, verts, betas=betas)
+    np.testing.assert_array_equal(result.betas, betas)
+    err = mesh_error(smpl_model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX
+    # held fixed at a wrong shape, pose and trans absorb what they can and no more
+    wrong = fit(smpl_model, verts, betas=np.zeros(smpl_model.n_betas), iterations=1)
+    assert np.all(wrong.betas == 0) and wrong.error.mean() > 1 * MM
+
+
+def test_markers(smpl_model, rng):
+    """A subset of vertices (markers) fits the whole mesh."""
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=3,
+                                              kinds=("walk", "squat", "wave", "jump"))
+    markers = rng.choice(smpl_model.n_verts, 400, replace=False)
+    result = fit(smpl_model, verts[:, markers], sequences=table, vertex_indices=markers,
+                 iterations=12)
+    err = mesh_error(smpl_model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX, (err.mean(), err.max())
+
+
+def test_vertex_weights_ignore_outliers(smpl_model, rng):
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "run"))
+    bad = rng.choice(smpl_model.n_verts, 200, replace=False)
+    corrupted = verts.copy()
+    corrupted[:, bad] += rng.normal(0, 0.2, (len(verts), len(bad), 3))
+    weights = np.ones(smpl_model.n_verts)
+    weights[bad] = 0
+    result = fit(smpl_model, corrupted, sequences=table, vertex_weights=weights)
+    err = mesh_error(smpl_model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX
+    unweighted = fit(smpl_model, corrupted, sequences=table, iterations=1)
+    assert mesh_error(smpl_model, unweighted, verts).mean() > 1 * MM
+
+
+def test_free_body(rng):
+    model = smplgpu.load_model("default")
+    pose, betas, trans, table, verts = motion(model, rng, frames_each=2, kinds=("walk", "squat"))
+    result = fit(model, verts, sequences=table)
+    err = mesh_error(model, result, verts)
+    assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX
+    np.testing.assert_allclose(result.betas, betas, atol=1e-3)
+
+
+def test_single_frame_rest_pose(small_model):
+    verts = reference.forward(small_model, np.zeros((1, 3 * small_model.n_joints))).vertices
+    result = fit(small_model, verts)
+    assert result.error[0] < 1e-9
+    np.testing.assert_allclose(result.pose, 0, atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(vertices=np.zeros((2, 59, 3))), r"vertices must be B×60×3, got shape \(2, 59, 3\)"),
+    (dict(vertices=np.zeros((0, 60, 3))), "vertices is empty"),
+    (dict(vertices=[]), "vertices is an empty list"),
+    (dict(vertices=[np.zeros((2, 60, 3)), np.zeros((1, 61, 3))]), r"vertices\[1\] must be T×60×3"),
+    (dict(vertices=np.full((2, 60, 3), np.nan)), "vertices holds NaN or Inf"),
+    (dict(sequences=[[0, 1], [0, 2]]), "sequences must cover every frame exactly once; frame 0"),
+    (dict(sequences=[[0, 1]]), "frame 1 is in 0"),
+    (dict(sequences=[[1, 5]]), r"sequences\[0\] = \(1, 5\)"),
+    (dict(sequences=np.zeros((1, 3), int)), "sequences must be a non-empty C×2 integer table"),
+    (dict(betas=np.zeros(5)), r"betas must be n or 2×n with 1 <= n <= 4, got shape \(5,\)"),
+    (dict(betas=np.full(4, np.inf)), "betas holds NaN or Inf"),
+    (dict(vertex_weights=-np.ones(60)), "vertex_weights must be non-negative"),
+    (dict(vertex_weights=np.ones(59)), "vertex_weights must be 60 or 2×60, got shape"),
+    (dict(vertex_weights=np.zeros(60)), "vertex_weights are all zero in frame 0"),
+    (dict(vertex_indices=[0, 60]), r"vertex_indices must lie in 0..59"),
+    (dict(vertex_indices=[3, 3]), "vertex_indices must not repeat a vertex"),
+    (dict(iterations=-1), "iterations must be an integer >= 0, got -1"),
+    (dict(backend="cuda"), "backend must be one of"),
+    (dict(device="cuda:0"), "device must be None for the NumPy fitter"),
+])
+def test_bad_inputs_refused_by_name(small_model, kwargs, match):
+    args = dict(vertices=np.zeros((2, small_model.n_verts, 3)))
+    args.update(kwargs)
+    if "vertex_indices" in kwargs:
+        args["vertices"] = np.zeros((2, len(kwargs["vertex_indices"]), 3))
+    with pytest.raises(ValueError, match=match):
+        fit(small_model, **args)
+
+
+def test_wrong_types_refused(small_model):
+    with pytest.raises(TypeError, match="vertices must hold real numbers"):
+        fit(small_model, np.full((1, small_model.n_verts, 3), "x"))
+    with pytest.raises(ValueError, match="sequences must be None when vertices is a list"):
+        fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
