@@ -1,0 +1,182 @@
+"""Fitting benchmark: fits/s and error against iterations at several batch sizes, for
+smplgpu.fit and (when installed) smplfitter's PyTorch fitter on the same model and the
+same inputs, in one process. Writes JSON rows and a picture of the worst frame.
+
+    python bench/fit.py --batch 64 256 --iterations 0 1 2 3 --json fit.json --plot fit.png
+    python bench/fit.py --backend warp --device cuda:0 --batch 4096 ...   (on a GPU host)
+
+Inputs: the SMPL-size synthetic model, procedural motion (every kind), a random β per
+sequence of 32 frames, posed by the float64 reference; `--noise` adds Gaussian noise
+(metres, per axis). Errors are to the clean meshes: mean and max vertex distance.
+smplfitter gets the model through its published-file loader (the SMPL v1.1.0 pickle
+name and an all-zero kid_template.npy), share_beta off (it shares over the whole batch
+only), its default beta_regularizer, and the same float32 inputs as ours.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+
+import numpy as np
+
+import smplgpu
+from smplgpu import procedural, reference
+from smplgpu.fitting import fit
+from smplgpu.synthetic import write_published_pkl
+
+SEQUENCE_FRAMES = 32
+
+
+def inputs(model, batch, seed):
+    """(clean vertices B×N×3, start/count table, true pose, betas, trans)."""
+    rng = np.random.default_rng(seed)
+    poses, betas, trans = [], [], []
+    n_seq = -(-batch // SEQUENCE_FRAMES)
+    for i in range(n_seq):
+        seq = procedural.generate(procedural.MOTIONS[i % len(procedural.MOTIONS)], seconds=2.0,
+                                  fps=30, seed=seed * 1000 + i)
+        start = int(rng.integers(0, seq.n_frames - SEQUENCE_FRAMES))
+        poses.append(seq.pose[start:start + SEQUENCE_FRAMES])
+        trans.append(seq.trans[start:start + SEQUENCE_FRAMES])
+        betas.append(np.tile(rng.normal(0, 1, model.n_betas), (SEQUENCE_FRAMES, 1)))
+    pose, betas, trans = (np.concatenate(a)[:batch] for a in (poses, betas, trans))
+    starts = np.arange(0, batch, SEQUENCE_FRAMES)
+    table = np.stack([starts, np.minimum(SEQUENCE_FRAMES, batch - starts)], axis=1)
+    verts = reference.forward(model, pose, betas, trans).vertices
+    return verts, table, pose, betas, trans
+
+
+def mesh_errors(model, pose, betas, trans, clean):
+    fitted = reference.forward(model, pose, betas, trans).vertices
+    dist = np.linalg.norm(fitted - clean, axis=-1)
+    return dist, fitted
+
+
+class Smplfitter:
+    """smplfitter's PyTorch BodyFitter on our model, through its own file loader."""
+
+    def __init__(self, model, device):
+        import torch
+        from smplfitter.pt import BodyFitter, BodyModel
+        self.torch = torch
+        self.root = tempfile.mkdtemp(prefix="smplfitter-model-")
+        write_published_pkl(model, os.path.join(self.root, "basicmodel_neutral_lbs_10_207_0_v1.1.0.pkl"),
+                            version="1.1.0")
+        np.save(os.path.join(self.root, "kid_template.npy"), np.zeros((model.n_verts, 3)))
+        self.device = torch.device(device)
+        body = BodyModel("smpl", "neutral", model_root=self.root).to(self.device)
+        self.fitter = BodyFitter(body).to(self.device)
+
+    def fit(self, verts, iterations):
+        torch = self.torch
+        target = torch.as_tensor(verts, dtype=torch.float32, device=self.device)
+        out = self.fitter.fit(target, num_iter=iterations,
+                              requested_keys=["pose_rotvecs", "shape_betas", "trans"])
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        return [out[k].detach().cpu().numpy().astype(np.float64)
+                for k in ("pose_rotvecs", "shape_betas", "trans")]
+
+
+def timed(run, repeat):
+    run()  # warm-up: compilation, caches, first-touch
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        result = run()
+        best = min(best, time.perf_counter() - start)
+    return best, result
+
+
+def plot_worst(model, target, fitted, dist, path, title):
+    """Fitted mesh (error as colour) beside the input mesh, for one frame."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig = plt.figure(figsize=(10, 6))
+    for i, (pts, colour, name) in enumerate(((target, None, "input"), (fitted, dist, "fitted"))):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        # the body's Y is up; matplotlib's Z is
+        x, y, z = pts[:, 0], pts[:, 2], pts[:, 1]
+        if colour is None:
+            ax.scatter(x, y, z, s=1, c="0.5")
+        else:
+            sc = ax.scatter(x, y, z, s=1, c=colour * 1e3, cmap="inferno")
+            fig.colorbar(sc, ax=ax, shrink=0.6, label="vertex error (mm)")
+        ax.set_title(name)
+        ax.set_box_aspect((np.ptp(x), np.ptp(y), np.ptp(z)))
+        ax.set_axis_off()
+    fig.suptitle(title)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[32, 128])
+    parser.add_argument("--iterations", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--smplfitter-iterations", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--backend", default="numpy")
+    parser.add_argument("--device", default=None,
+                        help="our fitter's device; smplfitter runs on cuda:N when this is one, "
+                             "else on the CPU")
+    parser.add_argument("--noise", type=float, default=0.0, help="Gaussian noise, metres per axis")
+    parser.add_argument("--repeat", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-smplfitter", action="store_true")
+    parser.add_argument("--json", help="append JSON rows here")
+    parser.add_argument("--plot", help="PNG of the worst frame of our largest run")
+    args = parser.parse_args(argv)
+
+    model = smplgpu.synthetic_model(seed=0)
+    peer = None
+    if not args.no_smplfitter:
+        try:
+            peer = Smplfitter(model, args.device if (args.device or "").startswith("cuda") else "cpu")
+        except ImportError as e:
+            print(f"smplfitter not run: {e}")
+    common = dict(model=model.name, n_verts=model.n_verts, noise_m=args.noise,
+                  host=platform.node(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
+    rows, worst = [], None
+    for batch in args.batch:
+        clean, table, *_ = inputs(model, batch, args.seed)
+        rng = np.random.default_rng(args.seed + 1)
+        target = (clean + rng.normal(0, args.noise, clean.shape)) if args.noise else clean
+        target = target.astype(np.float32)  # what a vertex cache holds
+        runs = [("smplgpu", n, lambda n=n: fit(model, target, sequences=table, iterations=n,
+                                               backend=args.backend, device=args.device))
+                for n in args.iterations]
+        if peer is not None:
+            runs += [("smplfitter", n, lambda n=n: peer.fit(target, n))
+                     for n in args.smplfitter_iterations]
+        for name, n, run in runs:
+            seconds, out = timed(run, args.repeat)
+            pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
+            dist, fitted = mesh_errors(model, pose, betas, trans, clean)
+            row = dict(common, fitter=name, batch=batch, iterations=n,
+                       backend=args.backend if name == "smplgpu" else "torch",
+                       device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
+                       mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
+            rows.append(row)
+            print(f"{name:10s} batch {batch:5d} iterations {n}: {row['fits_per_s']:9.1f} fits/s, "
+                  f"error mean {row['mean_error_mm']:.4f} mm, max {row['max_error_mm']:.4f} mm")
+            if name == "smplgpu" and n == max(args.iterations):
+                frame = int(np.argmax(dist.mean(axis=1)))
+                worst = (target[frame], fitted[frame], dist[frame],
+                         f"smplgpu.fit, batch {batch}, {n} iterations: worst frame {frame}, "
+                         f"mean {dist[frame].mean() * 1e3:.3f} mm")
+    if args.json:
+        with open(args.json, "a") as f:
+            for row in rows:
+                f.write(json.dumps(row) + "\n")
+    if args.plot and worst is not None:
+        plot_worst(model, *worst[:3], args.plot, worst[3])
+    return rows
+
+
+if __name__ == "__main__":
+    main()
