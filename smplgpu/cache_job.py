@@ -27,7 +27,7 @@ import numpy as np
 
 from .engine import Engine
 from .fingerprint import compute_identity, digest
-from .jobfiles import (JobLock, atomic_write, find_files, free_bytes, fsync_dir, is_disk_full,
+from .jobfiles import (JobLock, atomic_write, file_hash, find_files, free_bytes, fsync_dir, is_disk_full,
                        is_inside, prepare_output_folder, remove_path, resolve_output)
 from .library import ModelLibrary
 from .manifest import Manifest
@@ -215,7 +215,7 @@ class _Plan:
                 if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
                     raise ValueError(f"its output {out} collides with a folder or file of another "
                                      "input's output")
-                if os.path.lexists(out) and self.manifest.get(rel_out) is None:
+                if os.path.lexists(out) and not self.is_ours(rel_out):
                     raise ValueError(f"{out} exists and was not written by smplgpu: it is not replaced")
             except ValueError as e:
                 self._fail(real, str(e))
@@ -223,6 +223,12 @@ class _Plan:
             claimed[out] = real
             folders |= {os.path.join(self.outdir, p) for p in parents if p}
             self.units.append(Unit(len(self.units), real, rel_out, out))
+
+    def is_ours(self, rel_out: str) -> bool:
+        """Whether a file at output `rel_out` was written by a job of this project: the
+        manifest records it, or has lost records to damage (then the job's own planned
+        outputs are taken to be its own, and are redone)."""
+        return self.manifest.get(rel_out) is not None or self.manifest.damaged > 0
 
     def is_done(self, unit: Unit, fp: str) -> bool:
         """The manifest says the unit is done with these settings and this input, and the
@@ -401,10 +407,10 @@ class _Job:
             with self.mutex:
                 entry = self.manifest.get(rel)
             if os.path.lexists(path):
-                if entry is not None and entry.get("sha256") == digest and os.path.isfile(path) \
-                        and os.path.getsize(path) == len(data):
+                if os.path.isfile(path) and os.path.getsize(path) == len(data) \
+                        and (entry or {}).get("sha256", digest) == digest and file_hash(path) == digest:
                     continue
-                if entry is None:
+                if not self.plan.is_ours(rel):
                     raise ValueError(f"{path} exists and was not written by smplgpu: it is not replaced")
             atomic_write(path, lambda f, d=data: f.write(d), self.lock.id)
             with self.mutex:
@@ -419,8 +425,7 @@ class _Job:
         del self.open[unit.index]
         st = os.stat(unit.path)
         with self.mutex:
-            entry = self.manifest.get(unit.rel)
-            if os.path.lexists(unit.out) and entry is None:
+            if os.path.lexists(unit.out) and not self.plan.is_ours(unit.rel):
                 remove_path(writer.tmp)
                 raise ValueError(f"{unit.out} appeared and was not written by smplgpu: it is not replaced")
             self.manifest.append(unit.rel, output=unit.rel, state="writing", job=self.lock.id)

@@ -47,8 +47,10 @@ class ModelLibrary:
             if not self.files:
                 raise ValueError(f"--model folder {self.spec!r} holds no .pkl/.npz model files")
             self._entries = None
+            self._folder_entries()  # every model is checked before a job touches anything
         else:
             self.files = None
+            self._load(self.spec)
 
     def fingerprint(self) -> str:
         """Changes when any model file that may be used changes (for resume)."""

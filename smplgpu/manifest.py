@@ -25,6 +25,7 @@ class Manifest:
         if os.path.isdir(self.path):
             raise ValueError(f"{self.path} is a folder; the manifest must be a file (move it away)")
         self.entries: dict = {}
+        self.damaged = 0  # lines skipped: records lost, so outputs may exist without one
         self._offset = 0
         try:
             flags = os.O_RDONLY if readonly else os.O_RDWR | os.O_APPEND | os.O_CREAT
@@ -49,6 +50,7 @@ class Manifest:
         try:
             record = json.loads(line.decode("utf-8"))
         except (UnicodeDecodeError, ValueError, RecursionError) as e:
+            self.damaged += 1
             log.warning("%s: skipped a damaged line (%s); its unit will be redone",
                         self.path, type(e).__name__)
             return
@@ -57,6 +59,7 @@ class Manifest:
                 raise ValueError(f"{self.path} was written by an older smplgpu (output layout 1); "
                                  f"this version writes layout {LAYOUT}: choose a new -o or move "
                                  "the old outputs away")
+            self.damaged += 1
             log.warning("%s: skipped a line that is not a record; its unit will be redone", self.path)
             return
         if record.get("layout") != LAYOUT:

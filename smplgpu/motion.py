@@ -71,7 +71,7 @@ def _check(path, pose, trans, betas, fps):
     with np.errstate(over="ignore"):  # finite in float64 but not in float32: the kernels' type
         for name, arr in (("poses", pose), ("trans", trans), ("betas", betas)):
             if not np.all(np.isfinite(arr.astype(np.float32))):
-                _fail(path, f"{name} holds values that are NaN, Inf or beyond float32's range")
+                _fail(path, f"{name} holds NaN or Inf as float32 (NaN, Inf or beyond float32's range)")
     if not (np.isfinite(fps) and fps > 0):
         _fail(path, f"frame rate must be positive and finite, got {fps}")
 

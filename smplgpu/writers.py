@@ -32,7 +32,11 @@ class _StreamWriter:
         self.written = 0
         self.hash = BackgroundHash()
         self.file = open(self.tmp, "xb")  # a job's temporaries are its own: never reuse one
-        self._put(self.header())
+        try:
+            self._put(self.header())
+        except BaseException:
+            self.abort()
+            raise
 
     def _put(self, data):
         self.file.write(data)
@@ -55,7 +59,10 @@ class _StreamWriter:
         return self.hash.hexdigest()
 
     def abort(self):
-        self.file.close()
+        try:
+            self.file.close()  # may fail again flushing onto a full disk
+        except OSError:
+            pass
         self.hash.hexdigest()  # ends its thread
         remove_path(self.tmp)
 
@@ -106,6 +113,8 @@ class USDWriter:
         self.tmp = tmp
         self.n_frames, self.written = n_frames, 0
         self.layer = Sdf.Layer.CreateNew(self.tmp, args={"format": "usdc"})
+        if self.layer is None:
+            raise OSError(f"{self.tmp}: USD could not create the layer")
         self.stage = Usd.Stage.Open(self.layer)
         UsdGeom.SetStageUpAxis(self.stage, UsdGeom.Tokens.z if up == "z" else UsdGeom.Tokens.y)
         UsdGeom.SetStageMetersPerUnit(self.stage, 1.0)
@@ -153,8 +162,8 @@ class MeshFramesWriter:
         self._trimesh = trimesh
         self.tmp = tmp
         self.n_frames, self.faces, self.file_type, self.written = n_frames, faces, file_type, 0
-        os.mkdir(self.tmp)
         self.hash = hashlib.sha256()
+        os.mkdir(self.tmp)
 
     def write(self, frames):
         for frame in frames:
@@ -164,7 +173,7 @@ class MeshFramesWriter:
             with open(os.path.join(self.tmp, frame_name(self.written, self.file_type)), "xb") as f:
                 f.write(data)
                 f.flush()
-                os.fsync(f.fileno())
+                os.fsync(f.fileno())  # durable before the folder is renamed into place
             self.hash.update(data)
             self.written += 1
 

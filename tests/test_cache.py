@@ -215,3 +215,45 @@ def test_two_inputs_for_one_output_are_reported(few, tmp_path):
         assert summary.sequences == len(good)
     finally:
         os.unlink(path.replace(".npz", ".npy"))
+
+
+@pytest.fixture(scope="module")
+def gendered_folders(tmp_path_factory):
+    """SMPL male/female/neutral in one folder; SMPL-H male/female in another."""
+    root = tmp_path_factory.mktemp("library")
+    small = dict(n_verts=64, n_betas=10)
+    for folder, joints, genders in (("smpl", 24, ("male", "female", "neutral")), ("smplh", 52, ("male", "female"))):
+        (root / folder).mkdir()
+        for seed, g in enumerate(genders):
+            smplgpu.synthetic_model(n_joints=joints, seed=seed, **small).save_npz(
+                root / folder / f"{folder.upper()}_{g.upper()}.npz")
+    return root
+
+
+@pytest.mark.parametrize("folder, gender, model_type, expect, other_type", [
+    ("smpl", "male", "smplh", "SMPL_MALE", True),  # another type, same gender, before neutral
+    ("smpl", "female", "smpl", "SMPL_FEMALE", False),
+    ("smplh", "male", "smplx", "SMPLH_MALE", True),  # not the first file (female)
+    ("smplh", "neutral", "smplh", "SMPLH_FEMALE", False),  # no neutral: any model of the type
+])
+def test_model_choice_keeps_gender(gendered_folders, folder, gender, model_type, expect, other_type):
+    from smplgpu.library import ModelLibrary
+    choice = ModelLibrary(gendered_folders / folder).choose(gender, model_type)
+    assert choice.key == expect
+    assert ("another shape space" in choice.note) == other_type
+
+
+def test_stage_one_files_are_listed_as_skipped_not_failed(tmp_path, gendered_folders):
+    root = tmp_path / "amass" / "subject"
+    root.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    np.savez(root / "male_stagei.npz", betas=np.zeros(16), gender=np.array("male"))
+    np.savez(root / "walk_stageii.npz", poses=rng.normal(0, 0.3, (3, 165)), trans=np.zeros((3, 3)),
+             betas=np.zeros(16), gender=np.array("male"), surface_model_type=np.array("smplx"),
+             mocap_frame_rate=np.array(120.0))
+    for strict in (False, True):
+        summary = run_cache([tmp_path / "amass"], CacheSettings(
+            outdir=str(tmp_path / f"o{strict}"), model=str(gendered_folders / "smplh"), backend="numpy",
+            strict=strict, progress=False))
+        assert summary.ok and summary.sequences == 1 and len(summary.shape_only) == 1
+        assert "SMPLH_MALE" in summary.report() and "another shape space" in summary.report()

@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 
 from smplgpu.families import FAMILIES, SMPL_JOINT_NAMES
+from smplgpu.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
+from smplgpu.rotations import rodrigues
 
 SMPLH_JOINT_NAMES = FAMILIES["smplh"].joint_names
 SMPLX_JOINT_NAMES = FAMILIES["smplx"].joint_names
-from smplgpu.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
-from smplgpu.rotations import rodrigues
 
 
 def test_amass_npz(tmp_path):
@@ -103,3 +103,44 @@ def test_resample_slerps_rotations_and_lerps_translation():
     same = resample(_seq(pose, trans, 10.0), 10.0)
     np.testing.assert_array_equal(same.pose, pose)
     assert resample(_seq(pose, trans, 10.0), 4.0).n_frames == 1  # 0.2 s at 4 fps: one frame
+
+
+def test_stage_one_and_shape_files_hold_no_motion(tmp_path):
+    """MoSh++ writes {gender}_stagei.npz (shape only) into every AMASS SMPL-X subject."""
+    from smplgpu.motion import NotASequence, is_shape_only_name
+    np.savez(tmp_path / "female_stagei.npz", betas=np.zeros(16), gender=np.array("female"),
+             surface_model_type=np.array("smplx"))
+    with pytest.raises(NotASequence):
+        read_motion(tmp_path / "female_stagei.npz")
+    assert is_shape_only_name("female_stagei.npz") and is_shape_only_name("shape.npz")
+    assert not is_shape_only_name("walk_stageii.npz")
+
+
+@pytest.mark.parametrize("model_type, width", [("smplh", 156), ("smplx", 165), ("smpl", 72)])
+def test_parts_only_files_are_typed_by_surface_model_type(tmp_path, model_type, width):
+    rng = np.random.default_rng(0)
+    parts = {"root_orient": rng.normal(size=(4, 3)), "pose_body": rng.normal(size=(4, 63)),
+             "pose_hand": rng.normal(size=(4, 90 if model_type != "smpl" else 6))}
+    np.savez(tmp_path / "p.npz", trans=np.zeros((4, 3)), surface_model_type=np.array(model_type),
+             mocap_frame_rate=np.array(120.00004577636719, np.float64), **parts)
+    seq = read_motion(tmp_path / "p.npz")
+    assert seq.model_type == model_type and seq.pose.shape == (4, width)
+    np.testing.assert_array_equal(seq.pose[:, -parts["pose_hand"].shape[1]:], parts["pose_hand"])
+    assert seq.fps == 120.0 and seq.up == "z"  # a float32 rate read back as the integer it means
+
+
+def test_values_finite_in_float64_but_not_in_float32_are_refused(tmp_path):
+    np.savez(tmp_path / "big.npz", poses=np.full((2, 72), 1e300), trans=np.zeros((2, 3)))
+    with pytest.raises(MotionError, match="big.npz: poses holds NaN or Inf as float32"):
+        read_motion(tmp_path / "big.npz")
+
+
+def test_declared_sizes_are_checked_before_reading(tmp_path):
+    header = tmp_path / "h.npy"
+    with open(header, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (10**9, 72)})
+    with pytest.raises(MotionError, match="h.npy.*(declares|limit)"):
+        read_motion(header)
+    np.savez_compressed(tmp_path / "zeros.npz", poses=np.zeros((20000, 156)), trans=np.zeros((20000, 3)))
+    with pytest.raises(MotionError, match="expands"):
+        read_motion(tmp_path / "zeros.npz")

@@ -1,0 +1,380 @@
+"""Jobs that lose nothing: two jobs on one folder, paths that resolve elsewhere, files the
+project did not write, name collisions, link loops, damaged outputs and manifests, one
+bad input among good ones, and clean one-line errors. A small model keeps these fast."""
+import json
+import os
+import resource
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import smplgpu
+import smplgpu.dataset
+from smplgpu.cache_job import CacheSettings, JobError, run_cache
+from smplgpu.jobfiles import JobLock, temporary_path
+from smplgpu.synth import SynthSettings, run_synth
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("model") / "small.npz"
+    smplgpu.synthetic_model(n_verts=200, n_joints=52, n_betas=16, seed=4).save_npz(path)
+    return path
+
+
+def motion(path, frames=5, seed=0, **extra):
+    rng = np.random.default_rng(seed)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    arrays = dict(poses=rng.normal(0, 0.3, (frames, 156)), trans=rng.normal(0, 0.5, (frames, 3)),
+                  betas=rng.normal(0, 1, 16), gender=np.array("male"), mocap_framerate=np.array(30.0))
+    arrays.update(extra)
+    np.savez(path, **arrays)
+    return path
+
+
+def corpus(root, n=6):
+    return [motion(os.path.join(root, f"s{i % 2}", f"m{i}.npz"), frames=3 + i, seed=i) for i in range(n)]
+
+
+def cache(specs, out, model_path, **kw):
+    kw.setdefault("backend", "numpy")
+    return run_cache([str(s) for s in specs], CacheSettings(outdir=str(out), model=str(model_path),
+                                                            progress=False, **kw))
+
+
+def cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "smplgpu", *map(str, args)], capture_output=True,
+                          text=True, **kw)
+
+
+def tree(root):
+    """{relative path: bytes} of the files a user sees (not the manifest or locks)."""
+    out = {}
+    for d, dirs, files in os.walk(root):
+        dirs[:] = [x for x in dirs if x != ".smplgpu-locks"]
+        for f in files:
+            if f != "manifest.jsonl":
+                out[os.path.relpath(os.path.join(d, f), root)] = open(os.path.join(d, f), "rb").read()
+    return out
+
+
+def leftovers(root):
+    return [os.path.join(d, f) for d, ds, fs in os.walk(root) for f in fs + ds if f.startswith(".smplgpu-tmp")]
+
+
+# --- two jobs on one folder -----------------------------------------------------------
+
+def test_unit_locks_exclude_and_live_jobs_temporaries_survive(tmp_path):
+    a, b = JobLock(str(tmp_path)), JobLock(str(tmp_path))
+    assert a.claim("x.pc2") and not b.claim("x.pc2") and b.claim("y.pc2")
+    live = temporary_path(str(tmp_path / "x.pc2"), a.id)
+    open(live, "wb").close()
+    assert b.remove_dead_temporaries() == 0 and os.path.exists(live)  # a is alive
+    a.close()
+    assert b.claim("x.pc2")  # released with its job
+    open(live, "wb").close()  # as if a had been killed with it half-written
+    assert b.remove_dead_temporaries() == 1 and not os.path.exists(live)
+    b.close()
+
+
+def test_two_cache_jobs_on_one_folder_share_the_work(tmp_path, model_path):
+    inputs = corpus(tmp_path / "in", n=24)
+    cache([tmp_path / "in"], tmp_path / "clean", model_path)
+    args = ["cache", tmp_path / "in", "-o", tmp_path / "shared", "--model", model_path, "--backend", "numpy",
+            "--batch", "4", "-q"]
+    procs = [subprocess.Popen([sys.executable, "-m", "smplgpu", *map(str, args)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=300) + (p.returncode,) for p in procs]
+    assert [r[2] for r in results] == [0, 0], results
+    assert tree(tmp_path / "shared") == tree(tmp_path / "clean")
+    assert not leftovers(tmp_path / "shared")
+    done = [json.loads(line) for line in open(tmp_path / "shared" / "manifest.jsonl")]
+    done = [r["unit"] for r in done if r["state"] == "done" and r.get("kind") != "topology"]
+    assert sorted(done) == sorted(set(done)) and len(done) == len(inputs)  # each unit computed once
+
+
+def test_split_synth_runs_share_one_folder(tmp_path):
+    kw = dict(count=40, shard_size=10, backend="numpy", progress=False)
+    run_synth(SynthSettings(outdir=str(tmp_path / "clean"), **kw))
+    run_synth(SynthSettings(outdir=str(tmp_path / "split"), **kw), shards=[0, 2])
+    run_synth(SynthSettings(outdir=str(tmp_path / "split"), **kw), shards=[1, 2, 3])
+    assert tree(tmp_path / "split") == tree(tmp_path / "clean")
+    assert len(smplgpu.dataset.open(tmp_path / "split")) == 40
+
+
+# --- nothing outside -o, inputs never overwritten ----------------------------------------
+
+def test_output_folder_linked_to_the_inputs_is_refused(tmp_path, model_path):
+    np.save(tmp_path / "p.npy", np.zeros((3, 156), np.float32))
+    before = (tmp_path / "p.npy").read_bytes()
+    os.symlink(tmp_path, tmp_path.parent / (tmp_path.name + "-link"))
+    r = cli("cache", tmp_path / "p.npy", "-o", str(tmp_path) + "-link", "--format", "npy",
+            "--model", model_path, "--backend", "numpy", "-q")
+    assert r.returncode == 2 and "lies in the input tree" in r.stderr
+    assert (tmp_path / "p.npy").read_bytes() == before
+
+
+def test_glob_with_dotdot_writes_nothing_outside(tmp_path, model_path):
+    motion(tmp_path / "in" / "w.npz")
+    (tmp_path / "x" / "a").mkdir(parents=True)
+    os.chdir(tmp_path)
+    r = cli("cache", "x/[a]/../../in/*.npz", "-o", "x", "--model", model_path, "--backend", "numpy", "-q")
+    assert r.returncode == 2 and "'..' after a wildcard" in r.stderr
+    assert sorted(os.listdir(tmp_path / "in")) == ["w.npz"]
+
+
+def test_output_inside_the_input_tree_is_refused_when_inputs_lie_under_it(tmp_path, model_path):
+    corpus(tmp_path / "in", n=2)
+    motion(tmp_path / "in" / "out" / "stray.npz")
+    with pytest.raises(JobError, match="lies in the input tree"):
+        cache([tmp_path / "in"], tmp_path / "in" / "out", model_path)
+    os.unlink(tmp_path / "in" / "out" / "stray.npz")  # outputs of its own are not inputs
+    assert cache([tmp_path / "in"], tmp_path / "in" / "out", model_path, format="npy").ok
+    assert cache([tmp_path / "in"], tmp_path / "in" / "out", model_path, format="npy").skipped == 2
+
+
+def test_a_link_inside_the_output_folder_cannot_take_an_output_outside(tmp_path, model_path):
+    corpus(tmp_path / "in", n=2)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    os.symlink(tmp_path / "elsewhere", tmp_path / "out" / "s0")
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert [os.path.basename(p) for p, _ in summary.failures] == ["m0.npz"]
+    assert "outside the output folder" in summary.failures[0][1]
+    assert os.listdir(tmp_path / "elsewhere") == [] and summary.sequences == 1
+
+
+# --- start-up cleanup --------------------------------------------------------------------
+
+def test_cleanup_removes_only_dead_jobs_temporaries_after_validation(tmp_path, model_path):
+    corpus(tmp_path / "in", n=1)
+    out = tmp_path / "out"
+    out.mkdir()
+    user = [out / ".tmp-notes.txt", out / ".smplgpu-tmp-mine.txt", out / "s0.tmp-x"]
+    for f in user:
+        f.write_text("mine")
+    dead = temporary_path(str(out / "m0.pc2"), "j1-deadbeef")
+    open(dead, "w").close()
+    with pytest.raises(ValueError):  # an unusable model: nothing is touched
+        cache([tmp_path / "in"], out, tmp_path / "missing.npz")
+    assert os.path.exists(dead)
+    assert cache([tmp_path / "in"], out, model_path).ok
+    assert not os.path.exists(dead) and all(f.read_text() == "mine" for f in user)
+
+
+# --- name collisions ---------------------------------------------------------------------
+
+def test_per_frame_folders_cannot_collide_with_a_sequence_folder(tmp_path, model_path):
+    motion(tmp_path / "in" / "a.npz", frames=2)
+    motion(tmp_path / "in" / "a" / "b.npz", frames=3)
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path, format="obj")
+    assert summary.ok and summary.sequences == 2
+    assert len(os.listdir(tmp_path / "out" / "a.obj.d")) == 2
+    assert len(os.listdir(tmp_path / "out" / "a" / "b.obj.d")) == 3
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path, format="obj").skipped == 2
+
+
+def test_reserved_names_and_files_smplgpu_did_not_write_are_never_replaced(tmp_path, model_path):
+    motion(tmp_path / "in" / "faces-small.npz")
+    motion(tmp_path / "in" / "mine.npz")
+    motion(tmp_path / "in" / "ok.npz")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "mine.npy").write_bytes(b"a user's file")
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path, format="npy")
+    reasons = {os.path.basename(p): r for p, r in summary.failures}
+    assert "reserves" in reasons["faces-small.npz"] and "not written by smplgpu" in reasons["mine.npz"]
+    assert (tmp_path / "out" / "mine.npy").read_bytes() == b"a user's file"
+    np.testing.assert_array_equal(np.load(tmp_path / "out" / "faces-small.npy"),
+                                  smplgpu.load_model(model_path).faces)
+    assert summary.sequences == 1
+
+
+def test_a_folder_of_an_older_layout_is_refused(tmp_path, model_path):
+    corpus(tmp_path / "in", n=1)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "manifest.jsonl").write_text(json.dumps({"output": "s0/m0.pc2", "sha256": "x"}) + "\n")
+    with pytest.raises(ValueError, match="older smplgpu"):
+        cache([tmp_path / "in"], tmp_path / "out", model_path)
+
+
+# --- link loops ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("form", ["folder", "glob"])
+def test_link_loops_visit_each_real_folder_once(tmp_path, model_path, form):
+    inputs = corpus(tmp_path / "in", n=3)
+    os.symlink("..", tmp_path / "in" / "s0" / "loop")
+    spec = tmp_path / "in" if form == "folder" else str(tmp_path / "in") + "/**/*.npz"
+    summary = cache([spec], tmp_path / "out", model_path)
+    assert summary.ok and summary.sequences == len(inputs)
+    assert len([f for f in tree(tmp_path / "out") if f.endswith(".pc2")]) == len(inputs)
+
+
+# --- resume checks what is there ---------------------------------------------------------
+
+def test_resume_redoes_truncated_or_altered_outputs(tmp_path, model_path):
+    corpus(tmp_path / "in", n=3)
+    out = tmp_path / "out"
+    cache([tmp_path / "in"], out, model_path)
+    clean = tree(out)
+    with open(out / "s0" / "m0.pc2", "r+b") as f:
+        f.truncate(100)
+    summary = cache([tmp_path / "in"], out, model_path)
+    assert summary.sequences == 1 and summary.skipped == 2 and tree(out) == clean
+    data = bytearray((out / "s1" / "m1.pc2").read_bytes())
+    data[-1] ^= 0xFF  # same size, same frame count: only the hash tells
+    (out / "s1" / "m1.pc2").write_bytes(bytes(data))
+    assert cache([tmp_path / "in"], out, model_path).skipped == 3
+    assert cache([tmp_path / "in"], out, model_path, verify=True).sequences == 1 and tree(out) == clean
+
+
+def test_another_backend_is_another_fingerprint(tmp_path, model_path):
+    pytest.importorskip("pyopencl")
+    corpus(tmp_path / "in", n=2)
+    cache([tmp_path / "in"], tmp_path / "out", model_path)
+    try:
+        again = cache([tmp_path / "in"], tmp_path / "out", model_path, backend="opencl")
+    except RuntimeError:
+        pytest.skip("no OpenCL platform")
+    assert again.sequences == 2 and again.skipped == 0
+    run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=4, shard_size=2, backend="numpy", progress=False))
+    with pytest.raises(ValueError, match="other settings"):
+        run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=4, shard_size=2, backend="opencl",
+                                progress=False))
+
+
+# --- one bad file fails alone ------------------------------------------------------------
+
+def test_bad_files_fail_alone_and_named(tmp_path, model_path):
+    good = corpus(tmp_path / "in", n=3)
+    motion(tmp_path / "in" / "huge.npz", poses=np.full((5, 156), 1e300))
+    motion(tmp_path / "in" / "slow.npz", frames=50, mocap_framerate=np.array(1e-4))
+    (tmp_path / "in" / "tiny.npz").write_bytes(_lying_npz())
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "s1").write_text("a file where a folder is needed")
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path, fps=30.0)
+    failed = {os.path.basename(p): r for p, r in summary.failures}
+    assert set(failed) == {"huge.npz", "slow.npz", "tiny.npz", "m1.npz"}, failed
+    assert "float32" in failed["huge.npz"] and "over the limit" in failed["slow.npz"]
+    assert "declares" in failed["tiny.npz"] or "expands" in failed["tiny.npz"]
+    assert "writing" in failed["m1.npz"]
+    assert summary.sequences == len(good) - 1
+    with pytest.raises(JobError, match="huge.npz"):
+        cache([tmp_path / "in"], tmp_path / "out2", model_path, fps=30.0, strict=True)
+
+
+def _lying_npz() -> bytes:
+    """A 344-byte-class .npz whose `poses` header claims 10^9 × 72 float64 frames."""
+    import io
+    import zipfile
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10**9, 72)})
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        z.writestr("poses.npy", header.getvalue() + bytes(64))
+        z.writestr("trans.npy", header.getvalue())
+    return buf.getvalue()
+
+
+def test_synth_names_skipped_motion_files_and_goes_on(tmp_path, caplog):
+    motion_dir = tmp_path / "motion"
+    for i in range(3):
+        motion(motion_dir / f"m{i}.npz", frames=10, seed=i)
+    (motion_dir / "broken.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with caplog.at_level("WARNING", logger="smplgpu"):
+        summary = run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=20, shard_size=10, backend="numpy",
+                                          motion=str(motion_dir), progress=False))
+    assert summary.written == 2
+    assert "broken.npz" in caplog.text
+
+
+# --- clean errors ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["outdir-file", "manifest-dir", "batch", "fps", "width", "height"])
+def test_clean_one_line_errors(tmp_path, model_path, case):
+    corpus(tmp_path / "in", n=1)
+    out = tmp_path / "out"
+    base = ["cache", tmp_path / "in", "-o", out, "--model", model_path, "--backend", "numpy", "-q"]
+    if case == "outdir-file":
+        out.write_text("x")
+        args, expect = base, "is a file"
+    elif case == "manifest-dir":
+        (out / "manifest.jsonl").mkdir(parents=True)
+        args, expect = base, "manifest must be a file"
+    elif case == "batch":
+        args, expect = base + ["--batch", "100000000"], "--batch"
+    elif case == "fps":
+        args, expect = base + ["--fps", "inf"], "--fps"
+    else:
+        args = ["synth", "-o", out, "--count", "3", "--backend", "numpy", "-q",
+                "--width" if case == "width" else "--height", "0"]
+        expect = "--width and --height"
+    r = cli(*args)
+    assert r.returncode == 2 and expect in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path):
+    corpus(tmp_path / "in", n=4)
+    cache([tmp_path / "in"], tmp_path / "clean", model_path)
+    out = tmp_path / "out"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (6000, 6000))
+
+    args = ["cache", tmp_path / "in", "-o", out, "--model", model_path, "--backend", "numpy", "-q"]
+    r = cli(*args, preexec_fn=limit)
+    assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not leftovers(out)
+    assert cli(*args).returncode == 0
+    assert tree(out) == tree(tmp_path / "clean")
+
+
+def test_disk_full_on_a_small_tmpfs(tmp_path, model_path):
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here (the RLIMIT_FSIZE test covers the path)")
+    try:
+        corpus(tmp_path / "in", n=6)
+        r = cli("cache", tmp_path / "in", "-o", mnt / "out", "--model", model_path, "--backend", "numpy", "-q")
+        assert r.returncode == 2 and "disk full" in r.stderr and "MiB" in r.stderr, r.stderr
+        assert not leftovers(mnt / "out")
+    finally:
+        subprocess.run(["umount", str(mnt)])
+
+
+# --- damaged manifests ---------------------------------------------------------------
+
+def test_damaged_manifest_lines_are_skipped_and_their_units_redone(tmp_path, model_path, caplog):
+    corpus(tmp_path / "in", n=4)
+    out = tmp_path / "out"
+    cache([tmp_path / "in"], out, model_path)
+    clean = tree(out)
+    lines = open(out / "manifest.jsonl", "rb").read().splitlines(keepends=True)
+    damaged = [b"garbage that is not json\n", b"\xff\xfe not utf-8\n", b"[" * 100000 + b"\n"]
+    # keep the topology records and two units; the last kept line is torn (a kill mid-append)
+    kept = [ln for ln in lines if b"topology" in ln] + [ln for ln in lines if b'"done"' in ln and b"m0" in ln]
+    (out / "manifest.jsonl").write_bytes(b"".join(damaged + kept) + lines[-1][:30])
+    with caplog.at_level("WARNING", logger="smplgpu"):
+        summary = cache([tmp_path / "in"], out, model_path)
+    assert summary.skipped == 1 and summary.sequences == 3 and tree(out) == clean
+    assert caplog.text.count("damaged line") >= 3
+    records = open(out / "manifest.jsonl", "rb").read().splitlines()
+    parsed = 0
+    for line in records[len(damaged):]:
+        try:
+            json.loads(line)
+            parsed += 1
+        except ValueError:
+            assert line == lines[-1][:30]  # the torn line stays alone: nothing glued onto it
+    assert parsed >= 3 + 2 * 3
+
+
+def test_synth_appends_one_manifest_line_per_shard(tmp_path):
+    run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=30, shard_size=1, backend="numpy",
+                            outputs=("joints",), progress=False))
+    lines = open(tmp_path / "d" / "manifest.jsonl").read().splitlines()
+    assert len(lines) == 31 and json.loads(lines[0])["state"] == "settings"
