@@ -75,6 +75,8 @@ class _Prepared:
     J_shapedirs: np.ndarray  # K×3×S
     parents: np.ndarray      # K
     weights: np.ndarray      # M×K dense skinning weights
+    weights32: np.ndarray    # the same in float32
+    shapedirs32: np.ndarray  # M×3×S in float32
     skin_joints: np.ndarray  # M×T
     skin_weights: np.ndarray  # M×T, the model's weights unchanged
     scatter: np.ndarray      # M×T×3 flat index of (joint, axis, vertex) in a K×3×M array
@@ -136,6 +138,8 @@ def _prepare(model, indices) -> _Prepared:
         posedirs32=posedirs.reshape(-1, posedirs.shape[-1]).astype(np.float32),
         posedirs_gram=gram.reshape(k - 1, 9, k - 1, 9), J_template=full["J_template"],
         J_shapedirs=full["J_shapedirs"], parents=parents, weights=take(full["weights"]),
+        weights32=take(full["weights"]).astype(np.float32),
+        shapedirs32=take(full["shapedirs"]).astype(np.float32),
         skin_joints=joints,
         skin_weights=weights, scatter=scatter,
         descend_sum=(below.T[joints] * weights[..., None]).sum(axis=1).astype(np.float32),
@@ -292,8 +296,8 @@ class _Posed:
         # float32: the Jacobian only steers the steps (the residual stays float64), and
         # this array is the fit's main memory traffic.
         a = np.zeros((b, k, 3, m), dtype=np.float32)
-        tk = self.transforms[:, prep.skin_joints]  # b×M×T×3×4
-        rest = self.rest[:, :, None]
+        tk = self.transforms.astype(np.float32)[:, prep.skin_joints]  # b×M×T×3×4
+        rest = self.rest.astype(np.float32)[:, :, None]
         x = (tk[..., 0] * rest[..., 0, None] + tk[..., 1] * rest[..., 1, None]
              + tk[..., 2] * rest[..., 2, None] + tk[..., 3])
         a.reshape(b, -1)[:, prep.scatter] = prep.skin_weights[None, :, :, None] * x
@@ -336,7 +340,7 @@ class _Posed:
         return (self.world_rot[:, 1:] @ u[..., None])[..., 0]
 
     def shape_jacobian(self):
-        """C_i (b×M×3×S): d vertex_i / d β."""
+        """C_i (b×M×3×S, float32): d vertex_i / d β."""
         prep = self.prep
         # Joint positions' β-derivative, down the tree: dP_k = dP_p + R_p (JS_k - JS_p).
         b, k = self.world_rot.shape[:2]
@@ -346,9 +350,10 @@ class _Posed:
             p = prep.parents[j]
             dpos[:, j] = js[j] if p < 0 else dpos[:, p] + self.world_rot[:, p] @ (js[j] - js[p])
         per_joint = dpos - self.world_rot @ js  # b×K×3×S
-        skinned = (prep.weights @ per_joint.transpose(1, 0, 2, 3).reshape(k, -1))
+        skinned = (prep.weights32 @ per_joint.transpose(1, 0, 2, 3).reshape(k, -1).astype(np.float32))
         skinned = skinned.reshape(-1, b, 3, js.shape[2]).transpose(1, 0, 2, 3)
-        rb, sd = self.blend[..., None], prep.shapedirs[None, :, None]
+        # float32 like the lever arms: it steers steps and never enters the residual
+        rb, sd = self.blend.astype(np.float32)[..., None], prep.shapedirs32[None, :, None]
         return (rb[..., 0, :] * sd[..., 0, :] + rb[..., 1, :] * sd[..., 1, :]
                 + rb[..., 2, :] * sd[..., 2, :] + skinned)
 
@@ -361,8 +366,9 @@ def _normal_equations(posed: _Posed, target, sqrt_w, with_pose: bool, with_shape
     from Σ_i a_i C_iᵀ and Σ_i a_i r_iᵀ through the cross product."""
     resid = (posed.vertices - target) * sqrt_w[..., None]  # b×M×3
     b, m = resid.shape[:2]
+    sw32 = sqrt_w.astype(np.float32)
     if with_pose:
-        a = posed.lever_arms() * sqrt_w[:, None, None, :]  # b×K×3×M
+        a = posed.lever_arms() * sw32[:, None, None, :]  # b×K×3×M
         k = a.shape[1]
         flat = a.reshape(b, 3 * k, m)
         q = (flat @ flat.transpose(0, 2, 1)).reshape(b, k, 3, k, 3)
@@ -388,7 +394,7 @@ def _normal_equations(posed: _Posed, target, sqrt_w, with_pose: bool, with_shape
         h_ff, g_f = h_tt, g_t
     if not with_shape:
         return h_ff, None, None, g_f, None
-    c = posed.shape_jacobian() * sqrt_w[:, :, None, None]  # b×M×3×S
+    c = posed.shape_jacobian() * sw32[:, :, None, None]  # b×M×3×S
     s = c.shape[-1]
     c_flat = c.reshape(b, m * 3, s)
     h_ss = c_flat.transpose(0, 2, 1) @ c_flat
