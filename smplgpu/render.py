@@ -68,14 +68,14 @@ def contact_sheet(images, columns):
 def save_png(image, path):
     from PIL import Image
 
-    from .model import atomic_write
+    from .jobfiles import atomic_write
     atomic_write(str(path), lambda f: Image.fromarray(image).save(f, format="PNG"))
 
 
 def save_gif(frames, path, fps=15.0):
     from PIL import Image
 
-    from .model import atomic_write
+    from .jobfiles import atomic_write
     images = [Image.fromarray(f) for f in frames]
     atomic_write(str(path), lambda f: images[0].save(f, format="GIF", save_all=True,
                                                      append_images=images[1:], loop=0,

@@ -378,3 +378,41 @@ def test_synth_appends_one_manifest_line_per_shard(tmp_path):
                             outputs=("joints",), progress=False))
     lines = open(tmp_path / "d" / "manifest.jsonl").read().splitlines()
     assert len(lines) == 31 and json.loads(lines[0])["state"] == "settings"
+
+
+@pytest.mark.parametrize("fmt", ["usd", "obj", "pc2"])
+def test_outputs_are_fsynced_before_the_manifest_records_them(tmp_path, model_path, monkeypatch, fmt):
+    if fmt == "usd":
+        pytest.importorskip("pxr")
+    corpus(tmp_path / "in", n=1)
+    synced = []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        return real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path, format=fmt).ok
+    out = str(tmp_path / "out" / "s0")
+    output = [p for p in synced if ".smplgpu-tmp-" in p and p.startswith(out)]
+    assert output, synced  # the temporary (or each frame file in it) before the rename
+    assert out in synced  # the folder, after the rename
+    manifest = str(tmp_path / "out" / "manifest.jsonl")
+    assert synced.index(out) < len(synced) - 1 - synced[::-1].index(manifest)
+
+
+def test_read_only_output_folder_is_one_clean_line(tmp_path, model_path):
+    mnt = tmp_path / "ro"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(mnt)],
+                      capture_output=True).returncode:
+        pytest.skip("cannot mount a read-only tmpfs here")
+    try:
+        corpus(tmp_path / "in", n=1)
+        for target in (mnt, mnt / "sub"):
+            r = cli("cache", tmp_path / "in", "-o", target, "--model", model_path, "--backend", "numpy", "-q")
+            assert r.returncode == 2 and "Traceback" not in r.stderr and str(target) in r.stderr, r.stderr
+            assert len(r.stderr.strip().splitlines()) == 1
+    finally:
+        subprocess.run(["umount", str(mnt)])
