@@ -27,12 +27,31 @@ import numpy as np
 
 from .engine import Engine
 from .fingerprint import compute_identity, digest
-from .jobfiles import (JobLock, atomic_write, file_hash, find_files, free_bytes, fsync_dir, is_disk_full,
-                       is_inside, prepare_output_folder, remove_path, resolve_output)
+from .jobfiles import (
+    JobLock,
+    atomic_write,
+    file_hash,
+    find_files,
+    free_bytes,
+    fsync_dir,
+    is_disk_full,
+    is_inside,
+    prepare_output_folder,
+    remove_path,
+    resolve_output,
+)
 from .library import ModelLibrary
 from .manifest import Manifest
-from .motion import (READERS, MotionError, NotASequence, estimate_frames, is_shape_only_name,
-                     pose_for_model, read_motion, resample)
+from .motion import (
+    READERS,
+    MotionError,
+    NotASequence,
+    estimate_frames,
+    is_shape_only_name,
+    pose_for_model,
+    read_motion,
+    resample,
+)
 from .rotations import axis_angle_from_matrix, rodrigues
 from .scheduler import FramePacker, Pipeline
 from .writers import FORMATS, UP_AXES, is_reserved_name, output_hash, output_size, topology_bytes

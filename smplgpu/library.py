@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-
 from dataclasses import dataclass
 
 from .families import type_of

@@ -91,7 +91,8 @@ def generate(kind: str, seconds: float = 3.0, fps: float = 30.0, seed: int = 0) 
     elif kind == "jump":
         period = 1.2 / tempo
         u = (t / period) % 1.0  # crouch 0..0.35, flight 0.35..0.75, land 0.75..1
-        crouch = np.where(u < 0.35, np.sin(np.pi * u / 0.35), 0) + np.where(u > 0.75, np.sin(np.pi * (u - 0.75) / 0.25), 0)
+        crouch = (np.where(u < 0.35, np.sin(np.pi * u / 0.35), 0)
+                  + np.where(u > 0.75, np.sin(np.pi * (u - 0.75) / 0.25), 0))
         crouch *= amp
         p.arms_down(angle=np.radians(70) - np.radians(140) * np.clip((u - 0.3) / 0.2, 0, 1) * (u < 0.75),
                     elbow=np.radians(10))

@@ -12,14 +12,12 @@ import numpy as np
 
 from .engine import Engine
 from .fingerprint import compute_identity, digest
-from .jobfiles import (JobLock, atomic_write, file_hash, find_files, free_bytes, is_disk_full,
-                       prepare_output_folder)
+from .jobfiles import JobLock, atomic_write, file_hash, find_files, free_bytes, is_disk_full, prepare_output_folder
 from .library import ModelLibrary
 from .manifest import Manifest
 from .motion import READERS, MotionError, is_shape_only_name, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
-from .rotations import rodrigues
-from .rotations import axis_angle_from_matrix
+from .rotations import axis_angle_from_matrix, rodrigues
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
 log = logging.getLogger("smplgpu")
