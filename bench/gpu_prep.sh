@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Here, before a device-tool session: stage Warp (../shared/tools/device-warp-prep) and
 # the pure-Python packages the device image lacks into .device/py (git-ignored).
-# It also compiles the skinning kernels for sm_90 into a Warp kernel cache, .device/kc
+# It also compiles the skinning kernels (every precision mode, both vertex types, the
+# tile shapes bench/skin_tiles.py sweeps) for sm_90 into a Warp kernel cache, .device/kc
 # (cuBLASDx compiles take minutes here, device time there).
 # Then: call 1 carries .device/a; call 2 carries .device/b, .device/py and .device/kc and
 # runs `bash .device/b/install.sh && bash bench/gpu_session.sh kernels`; call 3 carries
@@ -11,6 +12,8 @@
 # tests do not need it.
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
+mkdir -p "$(git rev-parse --git-dir)/info"  # device-warp-prep adds /.device/ to its exclude file
+export PATH="$PWD/.venv/bin:$PATH"
 ../shared/tools/device-warp-prep "$(python -c 'import warp; print(warp.__version__)')"
 site=$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 rm -rf .device/py && mkdir -p .device/py

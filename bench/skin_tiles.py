@@ -1,10 +1,11 @@
-"""Tile shapes of the Warp skinning kernel: bodies/s for each, checked against the
-NumPy reference, at the batch sizes that fill a GPU. Writes JSON rows and prints a table.
+"""Tile shapes and precision modes of the Warp skinning kernel: bodies/s for each,
+checked against the NumPy reference, at the batch sizes that fill a GPU. Writes JSON
+rows and prints a table.
 
     python bench/skin_tiles.py --json bench/out/skin_tiles.json          # on a GPU
     python bench/skin_tiles.py --compile-only --arch 90 --cache DIR     # here, no GPU:
-        compile every shape for sm_90 into Warp kernel cache DIR (cuBLASDx compiles
-        take tens of seconds each), so a short GPU session only runs them
+        compile every (shape, mode) for sm_90 into Warp kernel cache DIR (cuBLASDx
+        compiles take tens of seconds each), so a short GPU session only runs them
 """
 import argparse
 import json
@@ -13,16 +14,30 @@ import sys
 
 import numpy as np
 
-# (bodies, vertices, K chunk) per block, threads per block
-SHAPES = [((64, 32, 32), 128), ((64, 32, 16), 128), ((32, 32, 32), 128), ((64, 32, 32), 256),
-          ((128, 32, 16), 256), ((64, 64, 16), 256), ((32, 64, 32), 128),
-          ((128, 32, 16), 128), ((64, 64, 16), 128), ((64, 32, 16), 64), ((128, 64, 16), 256),
-          ((32, 32, 16), 64), ((64, 32, 8), 128)]
+SHIPPED = ((64, 32, 16), 128)
+# (bodies, vertices, K chunk) per block, threads per block: the shipped shape and the
+# runner-up of the earlier fp32 sweeps (bench/RESULTS.md), with more bodies a block
+SHAPES = [SHIPPED, ((128, 32, 16), 128)]
+PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
+
+
+def variants(shapes, precisions, vertex_dtypes):
+    """(tile, threads, precision, vertex dtype): every mode at every shape asked for,
+    and float16 vertices at the shipped shape only."""
+    out = []
+    for tile, threads in shapes:
+        for precision in precisions:
+            for dtype in vertex_dtypes:
+                if dtype == "float32" or (tile, threads) == SHIPPED:
+                    out.append((tile, threads, precision, dtype))
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", default="4096,16384", help="comma-separated batch sizes")
+    ap.add_argument("--precision", default=",".join(PRECISIONS), help="comma-separated modes")
+    ap.add_argument("--vertex-dtype", default="float32,float16", help="comma-separated")
     ap.add_argument("--json", help="write rows here")
     ap.add_argument("--cache", help="Warp kernel cache directory")
     ap.add_argument("--compile-only", action="store_true")
@@ -42,10 +57,11 @@ def main(argv=None):
     if args.only:
         *tile, threads = map(int, args.only.split(","))
         shapes = [(tuple(tile), threads)]
+    jobs = variants(shapes, args.precision.split(","), args.vertex_dtype.split(","))
     if args.compile_only:
-        jobs = [(wp.get_module(warp_lbs.__name__), 256)]
-        jobs += [(warp_lbs.skin_kernel(*tile).module, block_dim) for tile, block_dim in shapes]
-        for module, block_dim in jobs:
+        modules = [(wp.get_module(warp_lbs.__name__), 256)]
+        modules += [(warp_lbs.skin_kernel(*tile, p, d).module, threads) for tile, threads, p, d in jobs]
+        for module, block_dim in modules:
             module.options["block_dim"] = block_dim  # what launch_tiled(block_dim=...) hashes
             for use_ptx in (False, True):
                 wp.compile_aot_module(module, arch=args.arch, use_ptx=use_ptx)
@@ -57,24 +73,27 @@ def main(argv=None):
     check = benchmark.random_inputs(8, model.n_joints, model.n_betas, seed=1)
     expected = reference.forward(model, *check).vertices
     rows = []
-    for tile, block_dim in shapes:
+    for tile, block_dim, precision, dtype in jobs:
         os.environ["SMPLGPU_WARP_TILE"] = ",".join(map(str, (*tile, block_dim)))
-        engine = Engine(model, backend="warp", device="cuda:0")
+        engine = Engine(model, backend="warp", device="cuda:0", precision=precision)
         try:
-            error = float(np.abs(engine.forward(*check).vertices - expected).max())
-        except Exception as e:  # a shape this card cannot run (shared memory): the others still run
-            print(f"tile {tile} threads {block_dim}: {e}", flush=True)
+            got = engine.forward(*check, vertex_dtype=dtype).vertices.astype(np.float64)
+        except Exception as e:  # noqa: BLE001 (a shape this card cannot run: the others still run)
+            print(f"tile {tile} threads {block_dim} {precision}: {e}", flush=True)
             continue
+        error = float(np.abs(got - expected).max())
         for batch in map(int, args.batch.split(",")):
             inputs = [wp.array(a, device=engine.device)
                       for a in benchmark.random_inputs(batch, model.n_joints, model.n_betas, seed=batch)]
-            seconds, reps = benchmark.time_call(lambda e=engine, x=inputs: e.forward(*x),
-                                                lambda e=engine: wp.synchronize_device(e.device))
-            rows.append({"tile": tile, "block_dim": block_dim, "batch": batch, "seconds": seconds,
+            seconds, reps = benchmark.time_call(
+                lambda e=engine, x=inputs, d=dtype: e.forward(*x, vertex_dtype=d, check_inputs=False),
+                lambda e=engine: wp.synchronize_device(e.device))
+            rows.append({"tile": tile, "block_dim": block_dim, "precision": precision,
+                         "vertex_dtype": dtype, "batch": batch, "seconds": seconds,
                          "bodies_per_s": batch / seconds, "max_error_m": error,
                          "device_name": engine.device_info["name"], "reps": reps})
-            print(f"tile {tile} threads {block_dim:4d} B={batch:6d} {batch / seconds / 1e3:9.1f}k bodies/s"
-                  f"  max error {error:.2e} m", flush=True)
+            print(f"tile {tile} threads {block_dim:4d} {precision} {dtype} B={batch:6d} "
+                  f"{batch / seconds / 1e6:7.3f}M bodies/s  max error {error:.2e} m", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -1,4 +1,4 @@
-// smplgpu OpenCL kernels (OpenCL C 1.2, float32).
+// smplgpu OpenCL kernels (OpenCL C 1.2, float32; float16 vertices as storage only).
 // Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
 // pose features, T influences per vertex, S shape components in the model, VB vertices
 // and BT bodies per skinning tile.
@@ -108,8 +108,9 @@ __kernel void skin_vertices(
     __global const float *pose_feature, // B×P
     __global const float *transforms,   // B×K×12
     __global const float *trans,        // B×3
-    __global float *vertices,           // out B×N×3
-    int bodies_per_item, int batch) {
+    __global float *vertices,           // out B×N×3 float32, when !half_out
+    __global half *vertices_half,       // out B×N×3 float16 (round to nearest even), when half_out
+    int half_out, int bodies_per_item, int batch) {
     int chunk = get_global_id(0);
     int col = chunk * CH;  // in float16 units
     int first = get_global_id(1) * bodies_per_item;
@@ -154,8 +155,14 @@ __kernel void skin_vertices(
                             oy += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
                             oz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);
                         }
-                        __global float *o = vertices + 3 * (b * N + v);
-                        o[0] = ox; o[1] = oy; o[2] = oz;
+                        size_t o = 3 * ((size_t)b * N + v);
+                        if (half_out) {  // storage-only half: no cl_khr_fp16 needed
+                            vstore_half_rte(ox, o, vertices_half);
+                            vstore_half_rte(oy, o + 1, vertices_half);
+                            vstore_half_rte(oz, o + 2, vertices_half);
+                        } else {
+                            vertices[o] = ox; vertices[o + 1] = oy; vertices[o + 2] = oz;
+                        }
                     }
                 }
             }

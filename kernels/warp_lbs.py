@@ -1,11 +1,23 @@
 """Warp kernels: forward kinematics (a thread per body) and fused shape blend + pose
 blend + sparse LBS (a block per tile of bodies and vertices). Sizes come from array
-shapes, so one compiled module serves every model."""
+shapes, so one compiled module serves every model.
+
+Precision modes of the blend GEMM (the template is added in fp32 outside it in every
+mode): "fp32", three TF32 tensor-core products on hi/lo splits of both operands (hi
+exact in TF32, lo the rest: a·b ≈ ah·bh + ah·bl + al·bh); "tf32" one TF32 product;
+"fp16"/"bf16" operands stored in that type. All accumulate in fp32."""
 import functools
+from typing import Any
 
 import warp as wp
 
-wp.set_module_options({"enable_backward": False})
+# fuse_fp off: the TF32 split below must not be contracted into an FMA, which would
+# compute x·8192 exactly instead of rounding x·8193 and leave hi inexact in TF32
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+
+PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
+# the GEMM operands' storage type per mode
+OPERAND_DTYPE = {"fp32": wp.float32, "tf32": wp.float32, "fp16": wp.float16, "bf16": wp.bfloat16}
 
 mat34 = wp.types.matrix(shape=(3, 4), dtype=wp.float32)
 
@@ -36,6 +48,19 @@ def rest_joint(J_template: wp.array(dtype=wp.vec3), J_shapedirs: wp.array2d(dtyp
     return j
 
 
+@wp.func
+def store_feature(hi: wp.array2d(dtype=Any), lo: wp.array2d(dtype=Any), b: int, c: int, value: float):
+    """features[b, c] = value in the operand type; with a lo array (fp32 mode) as
+    hi + lo, hi rounded to TF32's 11 significant bits by Veltkamp's split (2^13 + 1)."""
+    if lo.shape[0] > 0:
+        scaled = value * 8193.0
+        high = scaled - (scaled - value)
+        hi[b, c] = hi.dtype(high)
+        lo[b, c] = lo.dtype(value - high)
+    else:
+        hi[b, c] = hi.dtype(value)
+
+
 @wp.kernel
 def forward_kinematics(
     rotations: wp.array2d(dtype=wp.mat33),  # B×K, read when pose_is_matrix != 0
@@ -49,21 +74,20 @@ def forward_kinematics(
     parents: wp.array(dtype=int),  # K, parent < child
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
-    features: wp.array2d(dtype=float),  # out B×F: [R_k - I for k >= 1 | betas | 1 | 0...]
+    features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
+    features_lo: wp.array2d(dtype=Any),  # out B×F, the TF32 residual (fp32 mode), else 0×0
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
     row = b * (1 - shared_betas)
-    # the skinning GEMM's left operand beyond the pose features: betas, then the
-    # template's weight 1, then zeros up to the padded width
+    # the skinning GEMM's left operand beyond the pose features: betas, then zeros up
+    # to the padded width
     n_pose = 9 * (parents.shape[0] - 1)
     for c in range(n_pose, features.shape[1]):
         value = float(0.0)
         if c < n_pose + betas.shape[1]:
             value = betas[row, c - n_pose]
-        elif c == n_pose + betas.shape[1]:
-            value = 1.0
-        features[b, c] = value
+        store_feature(features, features_lo, b, c, value)
     for k in range(parents.shape[0]):
         R = wp.identity(n=3, dtype=float)
         if pose_is_matrix != 0:
@@ -87,7 +111,7 @@ def forward_kinematics(
                     identity = float(0.0)
                     if r == c:
                         identity = 1.0
-                    features[b, (k - 1) * 9 + r * 3 + c] = R[r, c] - identity
+                    store_feature(features, features_lo, b, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -97,32 +121,56 @@ def forward_kinematics(
         joints[b, k] = joints[b, k] + trans[b]
 
 
+# one compiled forward_kinematics per operand type (declared, so ahead-of-time
+# compilation builds them all)
+for _dtype in (wp.float32, wp.float16, wp.bfloat16):
+    wp.overload(forward_kinematics, {"features": wp.array2d(dtype=_dtype),
+                                     "features_lo": wp.array2d(dtype=_dtype)})
+
+
 def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
-    """Width of the skinning GEMM: pose features, betas and the template's 1, padded
-    to whole K chunks."""
-    return -(-(n_pose + n_betas + 1) // tile_k) * tile_k
+    """Width of the skinning GEMM: pose features and betas, padded to whole K chunks."""
+    return -(-(n_pose + n_betas) // tile_k) * tile_k
+
+
+def tf32_split(x):
+    """float32 NumPy x as (hi, lo): hi rounded to TF32 (10 stored mantissa bits), lo =
+    x - hi exactly; the host-side twin of store_feature."""
+    import numpy as np
+    bits = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
+    hi = ((bits + np.uint32(0x1000)) & np.uint32(0xFFFFE000)).view(np.float32)
+    return hi, (x - hi).astype(np.float32)
 
 
 @functools.cache
-def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
-    """The fused skinning kernel for one tile shape, launched with `wp.launch_tiled`
-    over (vertex tiles, body tiles).
+def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str = "fp32",
+                vertex_dtype: str = "float32"):
+    """The fused skinning kernel for one tile shape, precision mode and vertex type,
+    launched with `wp.launch_tiled` over (vertex tiles, body tiles).
 
     Shape and pose blend are one GEMM per block, features (B×F) @ blend (F×3N), with
-    blend = [posedirs; shapedirs; v_template; 0] and columns x,y,z per vertex, so the
-    rest-pose vertices come out of cuBLASDx in shared memory; each thread then skins
-    vertices of that tile with its few joints and writes only the final vertex."""
+    blend = [posedirs; shapedirs; 0] and columns x,y,z per vertex, so the blend offsets
+    come out of cuBLASDx in shared memory (fp32); each thread then adds the template
+    in fp32, skins vertices of that tile with their joints and writes only the final
+    vertex, as float32 or float16."""
     tile_cols = 3 * tile_verts
+    operand = OPERAND_DTYPE[precision]
+    split = precision == "fp32"
+    tf32 = precision == "tf32"
+    out_vec = wp.vec3 if vertex_dtype == "float32" else wp.vec3h
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(module="unique", module_options={"enable_backward": False, "fuse_fp": True})
     def skin_vertices(
-        features: wp.array2d(dtype=float),  # B×F, from forward_kinematics
-        blend: wp.array2d(dtype=float),  # F×3N
+        features: wp.array2d(dtype=operand),  # B×F, from forward_kinematics
+        features_lo: wp.array2d(dtype=operand),  # B×F TF32 residual (fp32 mode), else 0×0
+        blend: wp.array2d(dtype=operand),  # F×3N
+        blend_lo: wp.array2d(dtype=operand),  # F×3N TF32 residual (fp32 mode), else 0×0
+        v_template: wp.array(dtype=wp.vec3),  # N
         skin_joints: wp.array2d(dtype=int),  # N×T
         skin_weights: wp.array2d(dtype=float),  # N×T
         transforms: wp.array2d(dtype=mat34),  # B×K
         trans: wp.array(dtype=wp.vec3),  # B
-        vertices: wp.array2d(dtype=wp.vec3),  # out B×N
+        vertices: wp.array2d(dtype=out_vec),  # out B×N
     ):
         vertex_tile, body_tile, lane = wp.tid()
         b0 = body_tile * tile_bodies
@@ -131,7 +179,16 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
         for k0 in range(0, features.shape[1], tile_k):
             a = wp.tile_load(features, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
             d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
-            wp.tile_matmul(a, d, rest)
+            if wp.static(split):
+                a_lo = wp.tile_load(features_lo, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
+                d_lo = wp.tile_load(blend_lo, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
+                wp.tile_matmul(a_lo, d, rest, precision="tf32")
+                wp.tile_matmul(a, d_lo, rest, precision="tf32")
+                wp.tile_matmul(a, d, rest, precision="tf32")
+            elif wp.static(tf32):
+                wp.tile_matmul(a, d, rest, precision="tf32")
+            else:
+                wp.tile_matmul(a, d, rest)
         # vertex fastest across threads: neighbouring threads write neighbouring vertices
         for e in range(lane, tile_bodies * tile_verts, wp.block_dim()):
             i = e // tile_verts
@@ -139,17 +196,18 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
             b = b0 + i
             v = v0 + j
             if b < vertices.shape[0] and v < vertices.shape[1]:
-                x = rest[i, 3 * j]
-                y = rest[i, 3 * j + 1]
-                z = rest[i, 3 * j + 2]
+                t = v_template[v]
+                x = rest[i, 3 * j] + t[0]
+                y = rest[i, 3 * j + 1] + t[1]
+                z = rest[i, 3 * j + 2] + t[2]
                 out = wp.vec3(0.0)
-                for t in range(skin_joints.shape[1]):
-                    M = transforms[b, skin_joints[v, t]]
-                    out += skin_weights[v, t] * wp.vec3(
+                for s in range(skin_joints.shape[1]):
+                    M = transforms[b, skin_joints[v, s]]
+                    out += skin_weights[v, s] * wp.vec3(
                         M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
                         M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
                         M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])
-                vertices[b, v] = out + trans[b]
+                vertices[b, v] = out_vec(out + trans[b])
 
     return skin_vertices
 
@@ -159,7 +217,6 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int):
 # 1.21M to 1.39M bodies/s
 SKIN_TILE = (64, 32, 16)
 SKIN_BLOCK_DIM = 128
-skin_vertices = skin_kernel(*SKIN_TILE)
 
 
 @wp.kernel
@@ -168,10 +225,3 @@ def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot:
     i = wp.tid()
     if not wp.isfinite(x[i]):
         wp.atomic_add(counts, slot, 1)
-
-
-@wp.kernel
-def to_float16(src: wp.array(dtype=float), dst: wp.array(dtype=wp.float16)):
-    # thread per element; halves the bytes copied back when float16 is what is stored
-    i = wp.tid()
-    dst[i] = wp.float16(src[i])

@@ -1,11 +1,9 @@
 """Engine: the public entry point that checks inputs and runs a backend."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
-from .backends import Ready, auto_choice, backend_class
+from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_choice, backend_class
 from .inputs import check_forward_inputs, nonfinite_message
 from .loaders import load_model
 from .outputs import ForwardOutput
@@ -18,18 +16,28 @@ class Engine:
              "opencl" or "numpy".
     device:  Warp: "cuda:N" or "cpu"; OpenCL: "opencl:P:D" (platform, device index);
              None picks the backend's default.
+    precision: the blend GEMM's mode on Warp CUDA: "fp32" (default; three TF32
+             tensor-core passes on hi/lo splits, float32 accuracy), "tf32" (one pass),
+             "fp16" or "bf16" (operands in that type); all accumulate in fp32 and add
+             the template in fp32. Warp CPU computes the same modes in software
+             (fp16/bf16 operands rounded as on the GPU; TF32 as fp32); OpenCL and
+             numpy accept every mode and compute in fp32 / float64.
     Model data is uploaded once, at construction.
     """
 
-    def __init__(self, model, backend: str = "auto", device: str | None = None):
+    def __init__(self, model, backend: str = "auto", device: str | None = None,
+                 precision: str = "fp32"):
         self.model = load_model(model)
         if not isinstance(backend, str):
             raise TypeError(f"backend must be a string, got {type(backend).__name__}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.precision = precision
         if backend == "auto":
             errors = []
             for name, dev in auto_choice() if device is None else []:
                 try:
-                    self._backend = backend_class(name)(self.model, dev)
+                    self._backend = backend_class(name)(self.model, dev, precision)
                     break
                 except (ImportError, RuntimeError, ValueError) as e:
                     errors.append(f"{name}: {e}")
@@ -39,7 +47,7 @@ class Engine:
                                      f"backend to choose a device, got device={device!r}")
                 raise RuntimeError("no backend could start: " + "; ".join(errors))
         else:
-            self._backend = backend_class(backend)(self.model, device)
+            self._backend = backend_class(backend)(self.model, device, precision)
 
     @property
     def backend(self) -> str:
@@ -76,61 +84,115 @@ class Engine:
         held = getattr(self._backend, "workspaces", None)
         return () if held is None else held.keys()
 
-    def forward(self, pose, betas=None, trans=None) -> ForwardOutput:
+    def forward(self, pose, betas=None, trans=None, *, vertex_dtype="float32",
+                check_inputs=True, out=None) -> ForwardOutput:
         """Pose a batch of B bodies.
 
-        pose:  B×3K axis-angle (radians) or B×K×3×3 rotation matrices
+        pose:  B×3K axis-angle (radians), B×K×3, or B×K×3×3 rotation matrices
         betas: B×n per body or n shared by all, n <= model.n_betas; missing
                components (and None) mean zeros
         trans: B×3 root translation in metres, or None
         All inputs come from one array library: NumPy (outputs are NumPy), torch
         (outputs are torch on the same device) or the backend's own device arrays
         (Warp, PyOpenCL; outputs are the same kind, without host copies).
+        vertex_dtype: "float32" or "float16", as the skinning kernel writes them.
+        check_inputs: False skips the NaN/Inf check (for callers who vouch for their
+               data; on device arrays the check costs a reduction and a 4-byte read-back).
+        out:   a ForwardOutput of arrays of the inputs' library to write into (shapes
+               and dtypes as returned); returned itself. Without it every call returns
+               new arrays; with the same inputs and `out` again, a CUDA engine replays
+               a captured graph instead of launching from Python.
         Returns vertices B×N×3, joints B×K×3 (translated), transforms B×K×3×4
-        (skinning transforms [R | t] with the rest pose removed, before `trans`),
-        all float32.
+        (skinning transforms [R | t] with the rest pose removed, before `trans`).
         """
-        return self._run(pose, betas, trans, skin=True)
+        return self._run(pose, betas, trans, True, vertex_dtype, check_inputs, out)
+
+    def forward_kinematics(self, pose, betas=None, trans=None, *, check_inputs=True,
+                           out=None) -> ForwardOutput:
+        """Like `forward` without skinning: joints and transforms only (vertices None);
+        for joint-only datasets, at a small fraction of the cost."""
+        return self._run(pose, betas, trans, False, "float32", check_inputs, out)
 
     def submit(self, pose, betas=None, trans=None, vertex_dtype="float32"):
         """Start `forward` without waiting for it; NumPy in, NumPy out, vertices as
-        `vertex_dtype` ("float32" or "float16"). Returns an object whose `result()`
-        gives the ForwardOutput. On CUDA, batches go through pinned staging buffers on
-        separate copy and compute streams, so the copies of one batch overlap the
-        kernels of the next (two batches in flight at most), and float16 is converted
-        on the device; elsewhere the work is done at once."""
+        `vertex_dtype` ("float32" or "float16", written so by the kernel). Returns an
+        object whose `result()` gives the ForwardOutput. On CUDA, batches go through
+        pinned staging buffers on separate copy and compute streams, so the copies of
+        one batch overlap the kernels of the next (two batches in flight at most);
+        elsewhere the work is done at once."""
         inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
         if inputs.kind != "numpy":
             raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
-        try:
-            dtype = np.dtype(vertex_dtype)
-        except TypeError:
-            dtype = None
-        if dtype not in (np.float32, np.float16):
-            raise ValueError(f"vertex_dtype must be 'float32' or 'float16', got {vertex_dtype!r}")
+        dtype = _vertex_dtype(vertex_dtype)
         if hasattr(self._backend, "submit"):
             return self._backend.submit(inputs, dtype)
-        out = self._run(inputs.pose, inputs.betas, inputs.trans, skin=True)
-        return Ready(dataclasses.replace(out, vertices=out.vertices.astype(dtype, copy=False)))
+        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, True, dtype, False, None))
 
-    def forward_kinematics(self, pose, betas=None, trans=None) -> ForwardOutput:
-        """Like `forward` without skinning: joints and transforms only (vertices None);
-        for joint-only datasets, at a small fraction of the cost."""
-        return self._run(pose, betas, trans, skin=False)
-
-    def _run(self, pose, betas, trans, skin) -> ForwardOutput:
-        inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
-        if inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
+    def _run(self, pose, betas, trans, skin, vertex_dtype, check_inputs, out) -> ForwardOutput:
+        m = self.model
+        inputs = check_forward_inputs(pose, betas, trans, m.n_joints, m.n_betas, check_finite=check_inputs)
+        vertex_dtype = _vertex_dtype(vertex_dtype)
+        if check_inputs and inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
             named = {n: getattr(inputs, n) for n in ("pose", "betas", "trans")
                      if getattr(inputs, n) is not None}
             bad = self._backend.nonfinite(named)
             if bad:
                 raise ValueError(nonfinite_message(bad[0]))
-        out = self._backend.forward(inputs, skin=skin)
-        convert = self._backend.to_numpy if inputs.kind == "numpy" else \
-            lambda a: self._backend.wrap_output(a, inputs.kind)
-        return ForwardOutput(vertices=convert(out.vertices) if skin else None,
-                             joints=convert(out.joints), transforms=convert(out.transforms))
+        if out is not None:
+            _check_out(out, inputs, m, skin, vertex_dtype)
+        if inputs.kind == "numpy":
+            result = self._backend.forward(inputs, skin=skin, vertex_dtype=vertex_dtype)
+            into = out or ForwardOutput(None, None, None)
+            host = ForwardOutput(
+                vertices=self._backend.to_numpy(result.vertices, into.vertices) if skin else None,
+                joints=self._backend.to_numpy(result.joints, into.joints),
+                transforms=self._backend.to_numpy(result.transforms, into.transforms))
+            return host if out is None else out
+        result = self._backend.forward(inputs, skin=skin, vertex_dtype=vertex_dtype, out=out)
+        if out is not None:
+            return out
+        wrap = lambda a: self._backend.wrap_output(a, inputs.kind)  # noqa: E731
+        return ForwardOutput(vertices=wrap(result.vertices) if skin else None,
+                             joints=wrap(result.joints), transforms=wrap(result.transforms))
 
     def __repr__(self):
         return f"Engine({self.model!r}, backend={self.backend!r}, device={self.device!r})"
+
+
+def _vertex_dtype(value) -> str:
+    try:
+        name = np.dtype(value).name
+    except TypeError:
+        name = None
+    if name not in VERTEX_DTYPES:
+        raise ValueError(f"vertex_dtype must be one of {VERTEX_DTYPES}, got {value!r}")
+    return name
+
+
+def _check_out(out, inputs, model, skin, vertex_dtype) -> None:
+    """`out` must hold arrays of the inputs' library with the output shapes and dtypes."""
+    from .inputs import array_kind
+    b, n, k = inputs.batch, model.n_verts, model.n_joints
+    want = {"vertices": ((b, n, 3), vertex_dtype) if skin else None,
+            "joints": ((b, k, 3), "float32"), "transforms": ((b, k, 3, 4), "float32")}
+    for name, spec in want.items():
+        x = getattr(out, name, None)
+        if spec is None:
+            if x is not None:
+                raise ValueError(f"out.vertices must be None for forward_kinematics, got {type(x).__name__}")
+            continue
+        if x is None:
+            raise TypeError(f"out.{name} must be an array, got None")
+        if array_kind(x) != inputs.kind:
+            raise TypeError(f"out.{name} is a {array_kind(x)} array but the inputs are {inputs.kind}")
+        shape, dtype = spec
+        got_dtype = str(getattr(x, "dtype", "")).replace("torch.", "").split(".")[-1].strip("<>'")
+        got_shape = _scalar_shape(x)
+        if got_shape != shape or dtype not in got_dtype:
+            raise ValueError(f"out.{name} must be {shape} {dtype}, got {got_shape} {got_dtype}")
+
+
+def _scalar_shape(x) -> tuple:
+    """Shape counting vector/matrix elements (Warp vec3 arrays B×N are B×N×3)."""
+    inner = tuple(getattr(getattr(x, "dtype", None), "_shape_", ()))
+    return tuple(x.shape) + inner

@@ -45,10 +45,13 @@ class ForwardInputs:
     kind: str  # array kind of `pose`: the kind of the outputs
 
 
-def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int) -> ForwardInputs:
-    """Raise TypeError/ValueError naming the argument unless the inputs match the contract."""
+def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int,
+                         check_finite: bool = True) -> ForwardInputs:
+    """Raise TypeError/ValueError naming the argument unless the inputs match the
+    contract; NumPy and torch values are checked finite unless `check_finite` is False
+    (device arrays are checked by the backend)."""
     kind = array_kind(pose)
-    pose = _as_array("pose", pose)
+    pose = _as_array("pose", pose, check_finite)
     shape = tuple(pose.shape)
     k = n_joints
     if len(shape) == 2 and shape[1] == 3 * k:
@@ -65,7 +68,7 @@ def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int) -> For
         raise ValueError(f"pose must hold at least one body, got shape {shape}")
     shared = False
     if betas is not None:
-        betas = _as_array("betas", betas)
+        betas = _as_array("betas", betas, check_finite)
         bshape = tuple(betas.shape)
         if len(bshape) == 1:
             shared = True
@@ -75,7 +78,7 @@ def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int) -> For
         if bshape[-1] > n_betas:
             raise ValueError(f"betas has {bshape[-1]} components but the model has {n_betas}")
     if trans is not None:
-        trans = _as_array("trans", trans)
+        trans = _as_array("trans", trans, check_finite)
         if tuple(trans.shape) != (batch, 3):
             raise ValueError(f"trans must be ({batch}, 3), got shape {tuple(trans.shape)}")
     for name, x in (("pose", pose), ("betas", betas), ("trans", trans)):
@@ -93,7 +96,7 @@ def nonfinite_message(name) -> str:
             f"±{FLOAT32_MAX:.3g}, float32's range, which the kernels compute in)")
 
 
-def _as_array(name, x):
+def _as_array(name, x, check_finite):
     """`x` checked for a floating dtype; NumPy input comes back as C-contiguous float32
     (the one cast every backend needs), and NumPy and torch input is checked to be
     finite after that cast: 1e300 in float64 is Inf in float32."""
@@ -108,9 +111,9 @@ def _as_array(name, x):
     if isinstance(x, np.ndarray):
         with np.errstate(over="ignore"):  # overflow is what the check below reports
             x = np.ascontiguousarray(x, dtype=np.float32)
-        if not np.all(np.isfinite(x)):
+        if check_finite and not np.all(np.isfinite(x)):
             raise ValueError(nonfinite_message(name))
-    elif array_kind(x) == "torch":
+    elif check_finite and array_kind(x) == "torch":
         import torch
         if not bool(torch.isfinite(x.float()).all()):
             raise ValueError(nonfinite_message(name))

@@ -52,8 +52,8 @@ class BodyModel:
     skin_weights: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
-        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)
-        set_ = lambda k, v: object.__setattr__(self, k, v)
+        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
         for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
             set_(key, f32(getattr(self, key)))
         set_("parents", np.ascontiguousarray(self.parents, dtype=np.int32))

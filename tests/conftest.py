@@ -9,6 +9,12 @@ import smplgpu
 # float32 kernels against the float64 reference, in metres (vertices, joints) and
 # unitless (transform entries). About 1e-5 m is float32 rounding through the chain.
 TOLERANCE = {"vertices": 2e-5, "joints": 1e-5, "transforms": 1e-5}
+# The fast precision modes' GEMM operands are rounded to 11 (fp16) or 8 (bf16)
+# significant bits; on Warp CPU with random poses and betas ~N(0, 1.5) the vertices
+# came within 1.1e-4 m (fp16) and 7.2e-4 m (bf16) of the reference; tf32 rounds as
+# fp16 does (11 bits) on CUDA and computes in fp32 on the CPU. fp32 mode is held to
+# TOLERANCE. Each mode's measured error on CUDA is in bench/RESULTS.md.
+MODE_VERTEX_TOLERANCE = {"fp32": TOLERANCE["vertices"], "tf32": 5e-4, "fp16": 5e-4, "bf16": 3e-3}
 # float32 against another float32 implementation (smplx): both sides round.
 PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
 

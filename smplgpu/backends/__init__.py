@@ -1,18 +1,20 @@
 """Backends: one small protocol, found through a registry of lazy imports.
 
-A backend is built as `Backend(model, device)` and offers
+A backend is built as `Backend(model, device, precision)` and offers
     name, device                      strings
     native_device                     its own handle for making arrays (or None)
     tile                              its skinning kernel's tile shape (or None)
     device_info                       {"name", "type", ...} of its device
-    forward(inputs: ForwardInputs, skin=True) -> ForwardOutput of its own device arrays
-                                      (skin=False: joints and transforms only)
+    forward(inputs: ForwardInputs, skin=True, vertex_dtype="float32", out=None)
+                                      -> ForwardOutput of its own device arrays (skin=False:
+                                      joints and transforms only); `out`: a ForwardOutput of
+                                      its arrays to write into (device inputs only)
     to_numpy(array) -> np.ndarray     a copy on the host
     nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)
     workspaces                        the `Workspaces` of its per-call buffers
 and may offer
-    submit(inputs) -> object with result() -> ForwardOutput of NumPy arrays
+    submit(inputs, vertex_dtype) -> object with result() -> ForwardOutput of NumPy arrays
                                       (NumPy in: start a batch, finish it later)
 """
 from __future__ import annotations
@@ -30,6 +32,9 @@ REGISTRY = {
 }
 
 
+PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
+VERTEX_DTYPES = ("float32", "float16")
+
 # Workspaces kept per backend: enough for a few shapes in alternation (forward and
 # forward_kinematics, two batch sizes), few enough that old ones are freed.
 WORKSPACE_LIMIT = 4
@@ -45,12 +50,14 @@ class WorkspaceKey(NamedTuple):
     has_trans: bool  # False: the kernels read a zeroed trans buffer
     host: bool  # NumPy in and out: inputs staged and outputs kept in the workspace
     skin: bool  # False: forward kinematics only
+    vertex_dtype: str  # "float32" | "float16", as the kernel writes them
+    precision: str  # the engine's precision mode
 
     @classmethod
-    def of(cls, inputs, skin: bool) -> WorkspaceKey:
+    def of(cls, inputs, skin: bool, vertex_dtype: str, precision: str) -> WorkspaceKey:
         n_betas = 0 if inputs.betas is None else int(inputs.betas.shape[-1])
         return cls(inputs.batch, inputs.pose_is_matrix, n_betas, inputs.shared_betas and n_betas > 0,
-                   inputs.trans is not None, inputs.kind == "numpy", skin)
+                   inputs.trans is not None, inputs.kind == "numpy", skin, vertex_dtype, precision)
 
 
 class Workspaces:
@@ -62,13 +69,24 @@ class Workspaces:
         self._build, self._limit, self._held = build, limit, OrderedDict()
 
     def get(self, key):
-        ws = self._held.pop(key, None)
-        if ws is None:
-            ws = self._build(key)
-        self._held[key] = ws
+        """The value for `key`, built on first use."""
+        value = self.find(key)
+        return self.put(key, self._build(key)) if value is None else value
+
+    def find(self, key):
+        """The value held for `key` (now the most recently used), or None."""
+        value = self._held.pop(key, None)
+        if value is not None:
+            self._held[key] = value
+        return value
+
+    def put(self, key, value):
+        """Hold `value` for `key`, evicting the least recently used beyond the limit."""
+        self._held.pop(key, None)
+        self._held[key] = value
         while len(self._held) > self._limit:
             self._held.popitem(last=False)
-        return ws
+        return value
 
     def keys(self) -> tuple:
         """Keys held, least recently used first."""

@@ -10,21 +10,32 @@ from ..outputs import ForwardOutput
 class NumpyBackend:
     name = "numpy"
 
-    def __init__(self, model, device=None):
+    def __init__(self, model, device=None, precision="fp32"):
         if device not in (None, "cpu"):
             raise ValueError(f"device for the numpy backend must be None or 'cpu', got {device!r}")
         self.model, self.device, self.native_device, self.tile = model, "cpu", None, None
         self.device_info = {"name": platform.processor() or "cpu", "type": "cpu"}
 
-    def forward(self, inputs, skin=True):
+    def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
+        """The reference in float64 (whatever the precision mode), outputs rounded to
+        their dtypes; `out` (torch CPU or DLPack arrays) gets a copy."""
         host = [None if a is None else _host(a) for a in (inputs.pose, inputs.betas, inputs.trans)]
-        out = reference.forward(self.model, *host)
-        return ForwardOutput(vertices=out.vertices.astype(np.float32) if skin else None,
-                             joints=out.joints.astype(np.float32),
-                             transforms=out.transforms.astype(np.float32))
+        ref = reference.forward(self.model, *host)
+        # float16 from the float32 values, as the kernels round them
+        result = ForwardOutput(vertices=ref.vertices.astype(np.float32).astype(vertex_dtype) if skin else None,
+                               joints=ref.joints.astype(np.float32),
+                               transforms=ref.transforms.astype(np.float32))
+        if out is not None:
+            for name in ("vertices", "joints", "transforms"):
+                if getattr(result, name) is not None:
+                    np.copyto(_host(getattr(out, name)), getattr(result, name))
+        return result
 
-    def to_numpy(self, array):
-        return np.asarray(array)
+    def to_numpy(self, array, into=None):
+        if into is None:
+            return np.asarray(array)
+        np.copyto(into, array)
+        return into
 
     def nonfinite(self, named):
         with np.errstate(over="ignore"):  # as float32, what every other backend computes in

@@ -68,7 +68,8 @@ def _device_type(dev) -> str:
 class OpenCLBackend:
     name = "opencl"
 
-    def __init__(self, model, device=None):
+    def __init__(self, model, device=None, precision="fp32"):
+        # every precision mode computes in fp32 here: OpenCL has no portable tensor cores
         self._dev = find_device(device)
         self.ctx = cl.Context([self._dev])
         self.queue = self.native_device = cl.CommandQueue(self.ctx)
@@ -87,8 +88,8 @@ class OpenCLBackend:
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
-        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))
-        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))
+        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
+        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))  # noqa: E731
         self.v_template = up(np.pad(model.v_template, ((0, npad - model.n_verts), (0, 0))))
         self.shapedirs = up(rows(model.shapedirs))  # S×NPAD×3
         self.posedirs = up(rows(model.posedirs))  # P×NPAD×3
@@ -121,14 +122,19 @@ class OpenCLBackend:
                              "(make it with engine.native_device)")
         return x
 
-    def forward(self, inputs, skin=True):
+    def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         b = inputs.batch
-        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin))
+        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, "fp32"))
         pose = self._device_array("pose", inputs.pose, ws)
         n_betas = ws.key.n_betas
         betas = self._no_betas if n_betas == 0 else self._device_array("betas", inputs.betas, ws)
         trans = ws.zero_trans if inputs.trans is None else self._device_array("trans", inputs.trans, ws)
-        out = ws.outputs if ws.key.host else ws.new_outputs()
+        if out is not None:
+            out = ForwardOutput(*(None if a is None else self._own_array(f"out.{name}", a)
+                                  for name, a in zip(("vertices", "joints", "transforms"),
+                                                     (out.vertices, out.joints, out.transforms))))
+        else:
+            out = ws.outputs if ws.key.host else ws.new_outputs()
         shared = np.int32(ws.key.shared_betas)
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
@@ -140,7 +146,8 @@ class OpenCLBackend:
                        self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
                        self.skin_weights.data, betas.data, np.int32(n_betas), shared,
                        ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
-                       np.int32(per_item), np.int32(b))
+                       out.vertices.data, np.int32(vertex_dtype == "float16"), np.int32(per_item),
+                       np.int32(b))
         return out
 
     def _bodies_per_item(self, batch):
@@ -151,10 +158,10 @@ class OpenCLBackend:
         runs = max(1, -(-items_wanted // self.n_chunks))
         return max(BODY_TILE, -(-batch // runs // BODY_TILE) * BODY_TILE)
 
-    def to_numpy(self, array):
+    def to_numpy(self, array, into=None):
         # not array.get(): it files its copy event, which holds the host array, on the
         # (reused) device array, so a dozen old outputs would stay alive
-        host = np.empty(array.shape, array.dtype)
+        host = np.empty(array.shape, array.dtype) if into is None else into
         cl.enqueue_copy(self.queue, host, array.data, wait_for=array.events, is_blocking=True)
         return host
 
@@ -189,6 +196,6 @@ class _Workspace:
     def new_outputs(self):
         m, b, q = self._backend.model, self.key.batch, self._backend.queue
         return ForwardOutput(
-            vertices=cla.empty(q, (b, m.n_verts, 3), np.float32) if self.key.skin else None,
+            vertices=cla.empty(q, (b, m.n_verts, 3), self.key.vertex_dtype) if self.key.skin else None,
             joints=cla.empty(q, (b, m.n_joints, 3), np.float32),
             transforms=cla.empty(q, (b, m.n_joints, 3, 4), np.float32))

@@ -1,5 +1,5 @@
 """Warp backend: model data uploaded once per device; per-call buffers in workspaces
-keyed by everything that shapes them."""
+keyed by everything that shapes them; repeated calls on CUDA replay a captured graph."""
 from __future__ import annotations
 
 import os
@@ -11,17 +11,20 @@ from ..kernels import warp_lbs
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
 
+# graphs kept per workspace, one per set of caller arrays seen twice in a row
+GRAPHS_PER_WORKSPACE = 2
+
 
 class WarpBackend:
     name = "warp"
 
-    def __init__(self, model, device=None):
+    def __init__(self, model, device=None, precision="fp32"):
         wp.init()
         if device is None:
             device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
         try:
             self._device = wp.get_device(device)
-        except Exception as e:  # Warp raises RuntimeError/ValueError for unknown devices
+        except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
             available = [d.alias for d in wp.get_devices()]
             raise ValueError(f"device {device!r} is not available to Warp ({e}); "
                              f"available: {available}") from None
@@ -29,21 +32,27 @@ class WarpBackend:
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
-        self.model = model
+        self.model, self.precision = model, precision
+        self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
-        # the skinning GEMM's right operand per number of betas callers pass
-        self._blends = Workspaces(self._build_blend)
         self.skin_tile, self.block_dim = _skin_tile_setting()
         self.tile = (*self.skin_tile, self.block_dim)
         self.J_template = up(model.J_template, wp.vec3)
         self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
         self.parents = up(model.parents, int)
+        self.v_template = up(model.v_template, wp.vec3)
         self.skin_joints = up(model.skin_joints, int)
         self.skin_weights = up(model.skin_weights, float)
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
+        self._no_lo = wp.empty((0, 0), dtype=self._operand, device=self._device)
+        # the skinning GEMM's right operand per number of betas callers pass
+        self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
+        if self._device.is_cuda:  # for the input check's 4-byte read-back
+            self._flags = wp.zeros(3, dtype=int, device=self._device)
+            self._flags_host = wp.zeros(3, dtype=int, device="cpu", pinned=True)
 
     def _upload(self, a, dtype):
         return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)
@@ -64,29 +73,34 @@ class WarpBackend:
             staging = ws.staging[name]
             staging.assign(x.reshape(_scalar_shape(staging)))
             return staging
+        return _view(self._on_device(name, x), *ws.layout[name])
+
+    def _on_device(self, name, x, dtype=wp.float32):
+        """`x` (Warp, torch or DLPack) as a contiguous Warp array of `dtype` on this device."""
         arr = self._as_warp(name, x)
         if arr.device != self._device:
             raise ValueError(f"{name} is on {arr.device} but the engine runs on {self.device}")
-        if arr.dtype != wp.float32 or not arr.is_contiguous:
+        if arr.dtype != dtype or not arr.is_contiguous:
             # rare path (float64 or strided Warp arrays): one conversion through the host
-            arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
-        return _view(arr, *ws.layout[name])
+            with np.errstate(over="ignore"):  # overflow to Inf is what the input check reports
+                arr = wp.array(arr.numpy().astype(wp.dtype_to_numpy(dtype)), device=self._device)
+        return arr
 
     @staticmethod
     def _as_warp(name, x):
         if isinstance(x, wp.array):
             return x
         if type(x).__module__.split(".")[0] == "torch":
-            return wp.from_torch(x.float().contiguous())
+            return wp.from_torch(x.contiguous())
         try:
             return wp.from_dlpack(x)
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001 (libraries raise what they like)
             raise TypeError(f"{name}: cannot view a {type(x).__name__} as a Warp array ({e})") from None
 
     # -- the two kernels ------------------------------------------------------------
 
-    def forward(self, inputs, skin=True):
-        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin))
+    def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
+        ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, self.precision))
         rot, aa = self._empty_rot, self._empty_aa
         if inputs.pose_is_matrix:
             rot = self._device_array("pose", inputs.pose, ws)
@@ -94,9 +108,16 @@ class WarpBackend:
             aa = self._device_array("pose", inputs.pose, ws)
         betas = self._no_betas if inputs.betas is None else self._device_array("betas", inputs.betas, ws)
         trans = ws.zero_trans if inputs.trans is None else self._device_array("trans", inputs.trans, ws)
-        out = ws.outputs if ws.key.host else ws.new_outputs()
-        self._launch(rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans,
-                     out.transforms, out.joints, ws.features, out.vertices)
+        if out is not None:
+            out = ws.view_outputs(out)
+        elif ws.key.host:
+            out = ws.outputs
+        else:
+            out = ws.new_outputs()
+        arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
+        ws.replay_or_launch(arrays, lambda: self._launch(
+            rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
+            out.joints, ws.features, out.vertices, blend=ws.blend))
         return out
 
     def feature_width(self, n_betas):
@@ -108,11 +129,17 @@ class WarpBackend:
         tile_bodies = self.skin_tile[0]
         return -(-batch // tile_bodies) * tile_bodies, self.feature_width(n_betas)
 
+    def new_features(self, batch, n_betas):
+        """The GEMM's left operand in the operand type: (features, TF32 residual or 0×0)."""
+        shape = self.features_shape(batch, n_betas)
+        lo = self._zeros(shape, self._operand) if self.precision == "fp32" else self._no_lo
+        return self._zeros(shape, self._operand), lo
+
     def blend(self, n_betas):
-        """F×3N: posedirs, the first `n_betas` shapedirs, v_template, zero rows to F;
-        built per number of betas callers pass, so unused components cost nothing.
-        Rows are padded to whole vertex tiles: every tile load is in bounds and 16-byte
-        aligned, so it is copied in vector loads."""
+        """(F×3N, its TF32 residual or 0×0): posedirs, the first `n_betas` shapedirs,
+        zero rows to F, in the operand type; built per number of betas callers pass, so
+        unused components cost nothing. Rows are padded to whole vertex tiles: every
+        tile load is in bounds and 16-byte aligned, so it is copied in vector loads."""
         return self._blends.get(n_betas)
 
     def _build_blend(self, n_betas):
@@ -123,63 +150,81 @@ class WarpBackend:
         n = 3 * m.n_verts
         rows[:p, :n] = m.posedirs.reshape(n, p).T
         rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
-        rows[p + n_betas, :n] = m.v_template.reshape(-1)
-        return self._upload(rows, float)
+        if self.precision == "fp32":
+            hi, lo = warp_lbs.tf32_split(rows)
+            return self._upload(hi, float), self._upload(lo, float)
+        return self._upload(rows, self._operand), self._no_lo
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                features, vertices, stream=None):
-        """The two kernels on one batch; vertices None: forward kinematics only."""
+                features, vertices, blend, stream=None):
+        """The two kernels on one batch; vertices None: forward kinematics only;
+        `features` and `blend` are (operand, TF32 residual or 0×0)."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, features])
+            self.J_shapedirs, self.parents, transforms, joints, *features])
         if vertices is not None:
             tile_bodies, tile_verts, _ = self.skin_tile
             grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
-            wp.launch_tiled(warp_lbs.skin_kernel(*self.skin_tile), dim=grid, block_dim=self.block_dim,
-                            **where, inputs=[features, self.blend(betas.shape[1]), self.skin_joints,
-                                             self.skin_weights, transforms, trans, vertices])
+            dtype = "float16" if vertices.dtype == wp.vec3h else "float32"
+            kernel = warp_lbs.skin_kernel(*self.skin_tile, self.precision, dtype)
+            wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where, inputs=[
+                *features, *blend, self.v_template, self.skin_joints,
+                self.skin_weights, transforms, trans, vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
-    def submit(self, inputs, vertex_dtype=np.float32):
+    def submit(self, inputs, vertex_dtype="float32"):
         """Start a NumPy batch; `result()` gives NumPy outputs, vertices as
-        `vertex_dtype` (float32 or float16). On CUDA, pinned staging buffers and three
-        streams (upload, compute, download) let one batch's copies overlap another's
-        kernels; two slots alternate, so two batches are in flight; float16 vertices
-        are converted on the device, halving the bytes copied back."""
+        `vertex_dtype` ("float32" or "float16", written so by the skinning kernel). On
+        CUDA, pinned staging buffers and three streams (upload, compute, download) let
+        one batch's copies overlap another's kernels; two slots alternate, so two
+        batches are in flight."""
         if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas:
-            out = self.forward(inputs)
-            return Ready(ForwardOutput(self.to_numpy(out.vertices).astype(vertex_dtype, copy=False),
-                                       self.to_numpy(out.joints), self.to_numpy(out.transforms)))
+            out = self.forward(inputs, vertex_dtype=vertex_dtype)
+            return Ready(ForwardOutput(*(self.to_numpy(a) for a in (out.vertices, out.joints, out.transforms))))
         if not hasattr(self, "_slots"):
             self._streams = [wp.Stream(self._device) for _ in range(3)]
             self._slots, self._turn = [_Slot(), _Slot()], 0
         slot = self._slots[self._turn]
         self._turn ^= 1
         slot.release()  # its previous batch is copied out before the buffers are reused
-        return slot.start(self, inputs, np.dtype(vertex_dtype))
+        return slot.start(self, inputs, vertex_dtype)
 
     # -- outputs --------------------------------------------------------------------
 
-    def to_numpy(self, array):
-        return np.array(array.numpy(), copy=True)  # a CPU array's numpy() is a view
+    def to_numpy(self, array, into=None):
+        """A host copy of `array` (as scalars: B×N×3 etc.), or the copy written into
+        the NumPy array `into`."""
+        host = array.numpy().reshape(_scalar_shape(array))
+        if into is None:
+            return np.array(host, copy=True)  # a CPU array's numpy() is a view
+        np.copyto(into, host)
+        return into
 
     def nonfinite(self, named):
-        """Names of the arrays holding NaN or Inf: one kernel each, one read-back for all."""
-        counts = wp.zeros(len(named), dtype=int, device=self._device)
+        """Names of the arrays holding NaN or Inf (after a cast to float32): one kernel
+        each, one 4-byte read-back each for all."""
+        cuda = self._device.is_cuda
+        flags = self._flags if cuda else wp.zeros(len(named), dtype=int, device=self._device)
+        if cuda:
+            flags.zero_()
         for slot, (name, array) in enumerate(named.items()):
-            arr = self._as_warp(name, array)
-            if arr.dtype != wp.float32 or not arr.is_contiguous or arr.device != self._device:
-                with np.errstate(over="ignore"):  # overflow to Inf is what is counted
-                    arr = wp.array(arr.numpy().astype(np.float32), device=self._device)
+            arr = self._on_device(name, array)
             flat = _view(arr, (arr.size,), float)
-            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, counts, slot], device=self._device)
-        return [name for name, c in zip(named, counts.numpy()) if c]
+            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, flags, slot], device=self._device)
+        if cuda:
+            wp.copy(self._flags_host, flags)
+            wp.synchronize_stream(self._device.stream)
+            counts = self._flags_host.numpy()
+        else:
+            counts = flags.numpy()
+        return [name for name, c in zip(named, counts) if c]
 
     def wrap_output(self, array, kind):
-        """Outputs as scalar float32 Warp arrays (B×N×3 etc.), or torch tensors."""
-        flat = _view(array, _scalar_shape(array), float)
+        """Outputs as scalar Warp arrays (B×N×3 etc.), or torch tensors."""
+        scalar = wp.float16 if array.dtype == wp.vec3h else wp.float32
+        flat = _view(array, _scalar_shape(array), scalar)
         return wp.to_torch(flat) if kind == "torch" else flat
 
 
@@ -213,8 +258,9 @@ def _view(arr, shape, dtype):
 
 class _Workspace:
     """The device buffers of one call shape (a WorkspaceKey): staging for NumPy inputs,
-    a zeroed trans when none is given, the skinning GEMM's feature rows, and the
-    outputs when they are copied back to NumPy (device callers get new arrays)."""
+    a zeroed trans when none is given, the skinning GEMM's feature rows, the outputs
+    when they are copied back to NumPy (device callers get new arrays or pass their
+    own), and on CUDA the graphs captured for repeated calls."""
 
     def __init__(self, backend, key):
         b, k = key.batch, backend.model.n_joints
@@ -226,15 +272,56 @@ class _Workspace:
         self.staging = {name: backend._zeros(*self.layout[name]) for name in self.layout
                         if key.host and given[name]}
         self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
-        self.features = backend._zeros(backend.features_shape(b, key.n_betas), float)
+        self.features = backend.new_features(b, key.n_betas)
+        # held here too: a graph holds its address, which must outlive the blend LRU
+        self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
+        self._graphs = Workspaces(None, limit=GRAPHS_PER_WORKSPACE)
+        self._seen = None
+
+    def _vertex_type(self):
+        return wp.vec3h if self.key.vertex_dtype == "float16" else wp.vec3
 
     def new_outputs(self):
         m, b, dev = self._backend.model, self.key.batch, self._backend._device
         return ForwardOutput(
-            vertices=wp.empty((b, m.n_verts), dtype=wp.vec3, device=dev) if self.key.skin else None,
+            vertices=wp.empty((b, m.n_verts), dtype=self._vertex_type(), device=dev) if self.key.skin else None,
             joints=wp.empty((b, m.n_joints), dtype=wp.vec3, device=dev),
             transforms=wp.empty((b, m.n_joints), dtype=warp_lbs.mat34, device=dev))
+
+    def view_outputs(self, out):
+        """The caller's arrays (shapes and dtypes checked by the engine; Warp, torch or
+        DLPack, contiguous, on this device) viewed as the kernels' types."""
+        be, m, b = self._backend, self._backend.model, self.key.batch
+
+        def view(name, x, shape, dtype):
+            if x is None:
+                return None
+            arr = be._as_warp(f"out.{name}", x)
+            if arr.device != be._device or not arr.is_contiguous:
+                raise ValueError(f"out.{name} must be contiguous on {be.device}, got "
+                                 f"{'strided' if not arr.is_contiguous else 'an array'} on {arr.device}")
+            return _view(arr, shape, dtype)
+
+        return ForwardOutput(vertices=view("vertices", out.vertices, (b, m.n_verts), self._vertex_type()),
+                             joints=view("joints", out.joints, (b, m.n_joints), wp.vec3),
+                             transforms=view("transforms", out.transforms, (b, m.n_joints), warp_lbs.mat34))
+
+    def replay_or_launch(self, arrays, launch):
+        """Launch, or replay the graph captured for these arrays: a graph is captured
+        the second time in a row the same arrays come (their addresses are in it), so
+        callers that pass new arrays every call never pay for a capture."""
+        pointers = tuple(a.ptr for a in arrays if a is not None and a.ptr is not None)
+        graph = self._graphs.find(pointers)
+        if graph is None and pointers == self._seen:
+            with wp.ScopedCapture(device=self._backend._device) as capture:
+                launch()
+            graph = self._graphs.put(pointers, capture.graph)
+        if graph is None:
+            launch()
+        else:
+            wp.capture_launch(graph)
+        self._seen = pointers
 
 
 class _Slot:
@@ -245,21 +332,19 @@ class _Slot:
 
     def _allocate(self, backend, capacity, n_betas, vertex_dtype):
         m, k, dev = backend.model, backend.model.n_joints, backend._device
-        pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)
+        pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
         if n_betas:  # without betas the kernels read the backend's 1×0 array
             self.host_in["betas"] = pinned((capacity, n_betas), float)
         self.dev_in = {name: wp.empty(a.shape, dtype=a.dtype, device=dev) for name, a in self.host_in.items()}
-        self.vertices32 = wp.empty((capacity, m.n_verts), dtype=wp.vec3, device=dev)
-        # what is copied back: the kernel's output, or its float16 conversion on the device
-        vertices_out = self.vertices32 if vertex_dtype == np.float32 else \
-            wp.empty((capacity, 3 * m.n_verts), dtype=wp.float16, device=dev)
-        self.dev_out = {"vertices": vertices_out,
+        vertex_type = wp.vec3h if vertex_dtype == "float16" else wp.vec3
+        self.dev_out = {"vertices": wp.empty((capacity, m.n_verts), dtype=vertex_type, device=dev),
                         "joints": wp.empty((capacity, k), dtype=wp.vec3, device=dev),
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
-        self.features = wp.zeros(backend.features_shape(capacity, n_betas), dtype=float, device=dev)
+        self.features = backend.new_features(capacity, n_betas)
+        self.blend = backend.blend(n_betas)
 
     def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
@@ -273,19 +358,16 @@ class _Slot:
         if n_betas:
             host["betas"].numpy()[:] = inputs.betas
         host["trans"].numpy()[:] = 0 if inputs.trans is None else inputs.trans
-        for name in host:
-            wp.copy(dev[name], host[name], stream=upload)
+        for name, array in host.items():
+            wp.copy(dev[name], array, stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         betas = dev["betas"] if n_betas else backend._no_betas
-        features = self.features[:backend.features_shape(b, n_betas)[0]]
-        vertices = self.vertices32[:b]
+        rows = backend.features_shape(b, n_betas)[0]
+        features = tuple(f[:rows] if f.size else f for f in self.features)
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
-                        out["transforms"], out["joints"], features, vertices, stream=compute)
-        if vertex_dtype == np.float16:
-            n = out["vertices"].size
-            wp.launch(warp_lbs.to_float16, dim=n, stream=compute,
-                      inputs=[_view(vertices, (n,), float), _view(out["vertices"], (n,), wp.float16)])
+                        out["transforms"], out["joints"], features, out["vertices"], self.blend,
+                        stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
@@ -306,9 +388,12 @@ class _Pending:
         if self.value is None:
             wp.synchronize_event(self.slot.done)
             h, b = self.slot.host_out, self.batch
-            vertices = h["vertices"].numpy()[:b].reshape(b, -1, 3)
-            self.value = ForwardOutput(vertices=vertices.copy(),
-                                       joints=h["joints"].numpy()[:b].copy(),
-                                       transforms=h["transforms"].numpy()[:b].copy())
+            self.value = ForwardOutput(*(_host_scalars(h[name])[:b].copy()
+                                         for name in ("vertices", "joints", "transforms")))
             self.slot.pending = None
         return self.value
+
+
+def _host_scalars(array):
+    """A host Warp array's NumPy view as scalars (B×N×3 etc.)."""
+    return array.numpy().reshape(_scalar_shape(array))
