@@ -1,5 +1,5 @@
 """smplgpu: batch skinning of SMPL-family body models on GPUs and CPUs."""
-from . import reference
+from . import dataset, reference
 from .engine import Engine
 from .loaders import load_model
 from .model import BodyModel
@@ -8,4 +8,4 @@ from .synthetic import synthetic_model, write_published_pkl
 
 __version__ = "0.1.0"
 __all__ = ["Engine", "BodyModel", "ForwardOutput", "load_model", "synthetic_model",
-           "write_published_pkl", "reference", "__version__"]
+           "write_published_pkl", "dataset", "reference", "__version__"]

@@ -2,9 +2,12 @@
 and smplx-layout `.npz`. Loading never executes code from the file."""
 from __future__ import annotations
 
+import math
 import os
 import pickle
+import re
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -15,6 +18,48 @@ REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"
 # Kept on BodyModel.extras: MANO's PCA pose space and mean hand pose.
 EXTRA_KEYS = ("hands_components", "hands_mean", "hands_componentsl", "hands_meanl",
               "hands_componentsr", "hands_meanr")
+MODEL_KEYS = REQUIRED_KEYS + EXTRA_KEYS + ("joint_names",)
+
+# What a body model can be, checked against the sizes a file declares before anything is
+# decompressed or densified, so that a bogus file fails in milliseconds instead of
+# taking the machine's memory. Each is several times the largest published model.
+MAX_VERTICES = 100_000      # SMPL-X 10,475; SMPL and SMPL-H 6,890; MANO 778
+MAX_JOINTS = 256            # SMPL-X 55; SUPR 75; SMPL-H 52; SMPL 24
+MAX_COMPONENTS = 1_024      # shape (+ expression) components; SMPL-X ships 300 + 100
+MAX_FACES = 4 * MAX_VERTICES  # a closed triangle mesh has about two faces a vertex
+MAX_MODEL_BYTES = 2 << 30   # all model arrays of one file; SMPL-X in float64 is 0.25 GB
+# Blend shapes barely compress; a model's zeros (an unused pose space, sparse weights)
+# do, so a small model may expand freely and a large one at most MAX_EXPANSION times.
+MAX_EXPANSION = 50
+EXPANSION_FREE_BYTES = 256 << 20
+
+_POSE_FEATURES = 9 * (MAX_JOINTS - 1)
+# The most values each model array can hold, and how that follows from the limits.
+_MAX_VALUES = {
+    "v_template": (3 * MAX_VERTICES, "3 × MAX_VERTICES"),
+    "shapedirs": (3 * MAX_VERTICES * MAX_COMPONENTS, "3 × MAX_VERTICES × MAX_COMPONENTS"),
+    "posedirs": (3 * MAX_VERTICES * _POSE_FEATURES, "3 × MAX_VERTICES × 9(MAX_JOINTS - 1)"),
+    "J_regressor": (MAX_JOINTS * MAX_VERTICES, "MAX_JOINTS × MAX_VERTICES"),
+    "weights": (MAX_VERTICES * MAX_JOINTS, "MAX_VERTICES × MAX_JOINTS"),
+    "kintree_table": (2 * MAX_JOINTS, "2 × MAX_JOINTS"),
+    "f": (3 * MAX_FACES, "3 × MAX_FACES"),
+    "joint_names": (MAX_JOINTS, "MAX_JOINTS"),
+    **{key: (MAX_COMPONENTS * 3 * MAX_JOINTS, "MAX_COMPONENTS × 3 × MAX_JOINTS")
+       for key in EXTRA_KEYS if key.startswith("hands_components")},
+    **{key: (3 * MAX_JOINTS, "3 × MAX_JOINTS") for key in EXTRA_KEYS if key.startswith("hands_mean")},
+}
+# Every sparse matrix in a body model file is a joint regressor (K×N).
+_MAX_SPARSE_VALUES = _MAX_VALUES["J_regressor"][0]
+
+
+def check_declared_size(name: str, key: str, shape, n_values: int) -> None:
+    """Raise ValueError naming `name`, `key` and the limit if an array of `n_values`
+    values (of `shape`) is more than a body model's `key` can hold."""
+    limit, how = _MAX_VALUES.get(key, (None, ""))
+    if limit is not None and n_values > limit:
+        values = ", ".join(f"{n}={globals()[n]}" for n in dict.fromkeys(re.findall(r"MAX_[A-Z]+", how)))
+        raise ValueError(f"{name}: array {key!r} declares shape {tuple(shape)}, {n_values} values; "
+                         f"a body model's {key} holds at most {limit} ({how}, {values})")
 
 
 class _Pickled:
@@ -50,10 +95,21 @@ class SparseMatrix(_Pickled):
 
     def to_numpy(self):
         s = self.state
-        shape = tuple(s.get("_shape", s.get("shape")))
+        shape = tuple(int(n) for n in s.get("_shape", s.get("shape")))
+        if len(shape) != 2 or min(shape) < 0:
+            raise ValueError(f"sparse matrix: shape must be two sizes >= 0, got {shape}")
+        # the dense copy is what costs memory: a 100-byte file may declare any shape
+        if shape[0] * shape[1] > _MAX_SPARSE_VALUES:
+            raise ValueError(f"sparse matrix of shape {shape}: {shape[0] * shape[1]} values densely, "
+                             f"a body model's joint regressor holds at most {_MAX_SPARSE_VALUES} "
+                             f"(MAX_JOINTS={MAX_JOINTS} × MAX_VERTICES={MAX_VERTICES})")
         data, indices, indptr = (np.asarray(s[k]) for k in ("data", "indices", "indptr"))
         if indptr.shape != (shape[self._major] + 1,) or indices.shape != data.shape:
             raise ValueError(f"sparse matrix of shape {shape}: inconsistent index arrays")
+        # np.repeat below expands indptr's steps: they must add up to the stored entries
+        if indptr.size and (indptr[0] != 0 or indptr[-1] != data.size or np.any(np.diff(indptr) < 0)):
+            raise ValueError(f"sparse matrix of shape {shape}: indptr must rise from 0 to "
+                             f"{data.size} (the stored entries), got {indptr[0]} to {indptr[-1]}")
         if indices.size and (indices.min() < 0 or indices.max() >= shape[1 - self._major]):
             raise ValueError(f"sparse matrix of shape {shape}: index out of range")
         dense = np.zeros(shape, dtype=np.float64)
@@ -80,20 +136,58 @@ def _reconstructor(cls, base, state):
     return cls.__new__(cls)
 
 
+def _latin1_encode(text, encoding):
+    """_codecs.encode as Python 3 pickles bytes at protocol <= 2: str(data, 'latin1'),
+    'latin1'. Other codecs (zlib, bz2, base64...) are work no model file asks for."""
+    if encoding not in ("latin1", "latin-1") or not isinstance(text, str):
+        raise pickle.UnpicklingError(f"_codecs.encode: only latin1 text to bytes, got "
+                                     f"{type(text).__name__} with {encoding!r}")
+    return text.encode("latin1")
+
+
+def _empty_bytes(*args):
+    """bytes() as Python 3 pickles b'' at protocol <= 2; bytes(n) would allocate n bytes."""
+    if args:
+        raise pickle.UnpicklingError(f"bytes: only bytes() (an empty byte string), got "
+                                     f"{len(args)} arguments")
+    return b""
+
+
+def _frombuffer(buffer, dtype, shape, order):
+    """NumPy's array constructor at pickle protocol 5 (Python 3.14's default)."""
+    if order not in ("C", "F"):
+        raise pickle.UnpicklingError(f"array order must be 'C' or 'F', got {order!r}")
+    return np.frombuffer(buffer, dtype=dtype).reshape(shape, order=order)
+
+
+# NumPy's own reconstructors, reached through its public pickling (NumPy 2 moved the
+# private module that holds them; files name either home).
+_reconstruct = np.empty(0).__reduce__()[0]
+_scalar = np.float64(0).__reduce__()[0]
+
 _ALLOWED = {
-    ("numpy.core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
-    ("numpy._core.multiarray", "_reconstruct"): np._core.multiarray._reconstruct,
-    ("numpy.core.multiarray", "scalar"): np._core.multiarray.scalar,
-    ("numpy._core.multiarray", "scalar"): np._core.multiarray.scalar,
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
     ("copy_reg", "_reconstructor"): _reconstructor,
     ("copyreg", "_reconstructor"): _reconstructor,
-    ("__builtin__", "object"): object,
-    ("builtins", "object"): object,
+    ("_codecs", "encode"): _latin1_encode,
     ("chumpy.ch", "Ch"): ChumpyArray,
     ("chumpy.reordering", "Select"): ChumpySelect,
 }
+for _module in ("numpy.core", "numpy._core"):
+    _ALLOWED[(f"{_module}.multiarray", "_reconstruct")] = _reconstruct
+    _ALLOWED[(f"{_module}.multiarray", "scalar")] = _scalar
+    _ALLOWED[(f"{_module}.numeric", "_frombuffer")] = _frombuffer
+# Python 2 names builtins `__builtin__`, Python 3 `builtins` (protocol <= 2 writes the
+# former unless fix_imports=False). Only constructors of plain values, which run nothing
+# of the file's. Needed: set, since chumpy's Ch pickles `_dirty_vars = set()`, so every
+# published SMPL, SMPL-H and MANO file names it. Harmless, for state that holds them:
+# frozenset, slice and complex (the pickle docs' safe builtins, less range, which no
+# model needs). Never getattr, eval, exec, __import__ or any other function.
+for _module in ("__builtin__", "builtins"):
+    for _type in (object, set, frozenset, slice, complex):
+        _ALLOWED[(_module, _type.__name__)] = _type
+    _ALLOWED[(_module, "bytes")] = _empty_bytes
 for _module in ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse.compressed"):
     _ALLOWED[(_module, "csc_matrix")] = CscMatrix
 for _module in ("scipy.sparse.csr", "scipy.sparse._csr"):
@@ -115,6 +209,18 @@ def _to_numpy(value):
     return value.to_numpy() if isinstance(value, _Pickled) else value
 
 
+def _nested_values(value, memo) -> int:
+    """How many values np.asarray(value) would hold. A pickled list may name one object
+    a million times (a memo reference is two bytes), so each object is counted once."""
+    if isinstance(value, np.ndarray):
+        return value.size
+    if not isinstance(value, (list, tuple)):
+        return 1
+    if id(value) not in memo:
+        memo[id(value)] = sum(_nested_values(item, memo) for item in value)
+    return memo[id(value)]
+
+
 def read_pickle(path: str) -> dict:
     """Unpickle an SMPL-family .pkl (Python 2, latin1) into a dict of NumPy arrays."""
     with open(path, "rb") as f:
@@ -131,21 +237,70 @@ def read_pickle(path: str) -> dict:
     for key, value in data.items():
         try:
             out[key] = _to_numpy(value)
+            if key in MODEL_KEYS and isinstance(value, (list, tuple)):
+                check_declared_size(path, key, (len(value),), _nested_values(value, {}))
+        except ValueError as e:
+            raise ValueError(str(e) if str(e).startswith(path) else f"{path}: key {key!r}: {e}") from None
         except Exception as e:
             raise ValueError(f"{path}: key {key!r} cannot be read ({e})") from None
     return out
 
 
+# What zipfile and zlib raise on a damaged archive, besides ValueError.
+_ZIP_ERRORS = (OSError, zipfile.BadZipFile, EOFError, KeyError, zlib.error, NotImplementedError,
+               RuntimeError)
+
+
+def check_npz_sizes(path: str, keys=MODEL_KEYS) -> None:
+    """Check the sizes that the model arrays of an .npz declare, from the zip directory
+    and each .npy header (a few hundred bytes decompressed), before np.load allocates
+    and decompresses them: each against a body model's limits (MAX_VERTICES,
+    MAX_JOINTS, MAX_COMPONENTS, MAX_FACES), all together against MAX_MODEL_BYTES and,
+    beyond EXPANSION_FREE_BYTES, against MAX_EXPANSION times the file's size."""
+    total = 0
+    with zipfile.ZipFile(path) as archive:
+        for info in archive.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            if key not in keys:
+                continue  # np.load decompresses a member only when it is read
+            declared = info.file_size
+            with archive.open(info) as member:
+                if member.read(6) == b"\x93NUMPY":  # else np.load reads the member as raw bytes
+                    version = (member.read(1)[0], member.read(1)[0])
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _, dtype = read_header(member)
+                    n_values = math.prod(shape)
+                    check_declared_size(path, key, shape, n_values)
+                    declared = max(declared, n_values * dtype.itemsize)
+            total += declared
+    size = os.path.getsize(path)
+    if total > MAX_MODEL_BYTES:
+        raise ValueError(f"{path}: its model arrays declare {total} bytes; a body model holds "
+                         f"at most MAX_MODEL_BYTES={MAX_MODEL_BYTES}")
+    if total > max(EXPANSION_FREE_BYTES, MAX_EXPANSION * size):
+        raise ValueError(f"{path}: its model arrays declare {total} bytes, {total / size:.0f} times "
+                         f"the {size}-byte file; beyond EXPANSION_FREE_BYTES={EXPANSION_FREE_BYTES} "
+                         f"a body model expands at most MAX_EXPANSION={MAX_EXPANSION} times "
+                         "(blend shapes barely compress)")
+
+
 def read_npz(path: str) -> dict:
-    """Read the model keys of a smplx-layout .npz, with allow_pickle=False."""
+    """Read the model keys of a smplx-layout .npz, with allow_pickle=False, after
+    `check_npz_sizes`."""
+    try:
+        check_npz_sizes(path)
+    except ValueError as e:
+        raise ValueError(str(e) if str(e).startswith(path) else f"{path}: not a readable .npz ({e})") from None
+    except _ZIP_ERRORS as e:
+        raise ValueError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
     try:
         with np.load(path, allow_pickle=False) as npz:
-            return {key: npz[key] for key in npz.files
-                    if key in REQUIRED_KEYS + EXTRA_KEYS or key == "joint_names"}
+            return {key: npz[key] for key in npz.files if key in MODEL_KEYS}
     except ValueError as e:
         raise ValueError(f"{path}: {e} (object arrays are refused: re-save the model "
                          "with plain arrays, e.g. BodyModel.save_npz)") from None
-    except (OSError, zipfile.BadZipFile, EOFError, KeyError) as e:
+    except _ZIP_ERRORS as e:
         raise ValueError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
 
 
@@ -205,7 +360,9 @@ def load_model(path_or_name) -> BodyModel:
     `path_or_name`: an SMPL/SMPL-H/MANO `.pkl` as published (chumpy objects need not be
     installed), a smplx-layout `.npz` (SMPL, SMPL-H as in AMASS, SMPL-X, MANO),
     "default" (the free body shipped with the package, CC0, SMPL's 24 joints),
-    "synthetic" (`synthetic_model(seed=0)`), or a BodyModel (returned as is). Raises ValueError naming the file and the problem.
+    "synthetic" (`synthetic_model(seed=0)`), or a BodyModel (returned as is).
+    Raises ValueError naming the file and the problem; a file that declares more than a
+    body model can hold (see MAX_VERTICES and the other limits) fails before it is read.
     """
     if isinstance(path_or_name, BodyModel):
         return path_or_name
@@ -235,4 +392,6 @@ def load_model(path_or_name) -> BodyModel:
     return model_from_arrays(data, os.path.basename(path))
 
 
-__all__ = ["load_model", "read_pickle", "read_npz", "model_from_arrays", "RestrictedUnpickler"]
+__all__ = ["load_model", "read_pickle", "read_npz", "check_npz_sizes", "model_from_arrays",
+           "RestrictedUnpickler", "MAX_VERTICES", "MAX_JOINTS", "MAX_COMPONENTS", "MAX_FACES",
+           "MAX_MODEL_BYTES", "MAX_EXPANSION", "EXPANSION_FREE_BYTES"]

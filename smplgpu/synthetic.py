@@ -87,24 +87,33 @@ class _Global:
 
 
 class _Py2Pickler(pickle._Pickler):
-    """Writes what Python 2's cPickle wrote at protocol 2: byte strings as STRING opcodes,
-    numpy under `numpy.core`, and classes of modules that need not be installed."""
+    """Writes what Python 2's cPickle wrote at protocol 2: `str` (keys, names, array
+    data) as STRING opcodes, sets as `__builtin__.set(list)`, numpy under `numpy.core`,
+    and classes of modules that need not be installed."""
 
     dispatch = pickle._Pickler.dispatch.copy()
 
     def save_py2_str(self, obj):
-        n = len(obj)
+        data = obj
+        if isinstance(obj, str):
+            try:  # Python 2's str was bytes; its unicode (non-latin1 text) stays unicode
+                data = obj.encode("latin1")
+            except UnicodeEncodeError:
+                return self.save_str(obj)
+        n = len(data)
         if n < 256:
-            self.write(pickle.SHORT_BINSTRING + bytes([n]) + obj)
+            self.write(pickle.SHORT_BINSTRING + bytes([n]) + data)
         else:
-            self.write(pickle.BINSTRING + n.to_bytes(4, "little") + obj)
+            self.write(pickle.BINSTRING + n.to_bytes(4, "little") + data)
         self.memoize(obj)
 
-    dispatch[bytes] = save_py2_str
+    dispatch[bytes] = dispatch[str] = save_py2_str
 
     def save_global(self, obj, name=None):
-        if obj is np._core.multiarray._reconstruct:
-            self.write(pickle.GLOBAL + b"numpy.core.multiarray\n_reconstruct\n")
+        module = getattr(obj, "__module__", None) or ""
+        if module.startswith("numpy._core."):  # NumPy 2's home of NumPy 1's numpy.core
+            self.write(pickle.GLOBAL + f"numpy.core.{module[len('numpy._core.'):]}\n"
+                       f"{name or obj.__qualname__}\n".encode())
             self.memoize(obj)
         else:
             super().save_global(obj, name)
@@ -132,8 +141,17 @@ def _new_instance(module, name):  # marker only; never called
     raise RuntimeError("marker")
 
 
+def _chumpy_state(**terms):
+    """The pickled state of an evaluated chumpy object, as chumpy 0.70 writes it:
+    Ch.__getstate__ is the __dict__ less the weak `_parents` and `_cache`, so what
+    Ch.__new__ set stays (`_dirty_vars`, a set, emptied by evaluation, which also sets
+    `_status`), then the terms (`x` of a Ch; `a`, `idxs`, `preferred_shape` of a Select)."""
+    return {"_dirty_vars": set(), "_itr": None, "_make_dense": False, "_make_sparse": False,
+            "_depends_on_deps": {}, "_status": "new", **terms}
+
+
 def _ch(array):
-    return _Global("chumpy.ch", "Ch", {"x": np.asarray(array)})
+    return _Global("chumpy.ch", "Ch", _chumpy_state(x=np.asarray(array, dtype=np.float64)))
 
 
 def _csc(dense):
@@ -150,7 +168,9 @@ def _csc(dense):
 def write_published_pkl(model: BodyModel, path, version: str = "1.0.0", extra=None) -> None:
     """Write `model` as SMPL's published pickle: v1.0.0 (shapedirs a chumpy Select,
     v_template/weights chumpy Ch) or v1.1.0 (shapedirs a Ch, the rest plain arrays);
-    both with a scipy csc J_regressor, uint32 kintree_table and the extra keys.
+    both with a scipy csc J_regressor, uint32 kintree_table and the extra keys. chumpy
+    objects carry chumpy's own pickled state (`_dirty_vars`, a set, among it), so the
+    file names `__builtin__.set` as the published ones do, and chumpy itself reads it.
     `extra`: more keys to store, e.g. MANO's hands_components and hands_mean."""
     if version not in ("1.0.0", "1.1.0"):
         raise ValueError(f"version must be '1.0.0' or '1.1.0', got {version!r}")
@@ -158,8 +178,8 @@ def write_published_pkl(model: BodyModel, path, version: str = "1.0.0", extra=No
     shapedirs = f64(model.shapedirs)
     if version == "1.0.0":
         flat = _ch(shapedirs.ravel())
-        shapedirs_obj = _Global("chumpy.reordering", "Select", {
-            "a": flat, "idxs": np.arange(shapedirs.size), "preferred_shape": shapedirs.shape})
+        shapedirs_obj = _Global("chumpy.reordering", "Select", _chumpy_state(
+            a=flat, idxs=np.arange(shapedirs.size), preferred_shape=shapedirs.shape))
         v_template, weights = _ch(f64(model.v_template)), _ch(f64(model.weights))
     else:
         shapedirs_obj = _ch(shapedirs)

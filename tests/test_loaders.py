@@ -99,7 +99,8 @@ def test_bad_models_name_the_problem(tmp_path, small_model):
         (r"missing model keys \['f'\]", dict(f=None)),
         ("v_template holds NaN", dict(v_template=np.full_like(small_model.v_template, np.nan))),
         ("faces index vertices outside", dict(f=small_model.faces + 100)),
-        ("parents must form a tree with parent < child; joint 2 has parent 3", dict(kintree_table=np.array([[2**32 - 1, 0, 3, 1, 1], [0, 1, 2, 3, 4]]))),
+        ("parents must form a tree with parent < child; joint 2 has parent 3",
+         dict(kintree_table=np.array([[2**32 - 1, 0, 3, 1, 1], [0, 1, 2, 3, 4]]))),
     ]
     for message, change in cases:
         with pytest.raises(ValueError, match="bad.npz: " + message):
@@ -165,3 +166,141 @@ def test_mano_and_smplh_pkl(tmp_path):
     smplgpu.write_published_pkl(smplh, tmp_path / "SMPLH_male.pkl")
     loaded = smplgpu.load_model(tmp_path / "SMPLH_male.pkl")
     assert (loaded.n_joints, loaded.n_betas) == (52, 16) and loaded.joint_names[22] == "left_index1"
+
+
+# --- chumpy state as chumpy writes it, and Python 3 pickles of it -----------------------
+
+def _globals_in(raw):
+    """The (module, name) globals a pickle stream references, in order."""
+    import pickletools
+    found, strings = [], []
+    for op, arg, _ in pickletools.genops(raw):
+        if op.name in ("SHORT_BINUNICODE", "BINUNICODE", "UNICODE", "SHORT_BINSTRING",
+                       "BINSTRING", "STRING"):
+            strings.append(arg)
+        elif op.name == "GLOBAL":
+            found.append(tuple(arg.split(" ", 1)))
+        elif op.name == "STACK_GLOBAL":
+            found.append((strings[-2], strings[-1]))
+    return found
+
+
+def test_published_pkl_holds_chumpy_state_with_its_set(small_model, tmp_path):
+    """chumpy's Ch pickles its __dict__ (less the weak caches): `_dirty_vars` is a set, so
+    every published SMPL/SMPL-H/MANO file references Python 2's __builtin__.set."""
+    path = tmp_path / "m.pkl"
+    smplgpu.write_published_pkl(small_model, path, version="1.0.0")
+    raw = path.read_bytes()
+    assert ("__builtin__", "set") in _globals_in(raw)
+
+    with open(path, "rb") as f:  # the stand-ins keep the state exactly as the file holds it
+        data = RestrictedUnpickler(f, encoding="latin1").load()
+    # chumpy 0.70's Ch.__getstate__ of an evaluated object: its __dict__ less the weak caches
+    chumpy = {"_dirty_vars": set(), "_itr": None, "_make_dense": False, "_make_sparse": False,
+              "_depends_on_deps": {}, "_status": "new"}
+    for key in ("v_template", "weights"):
+        state = data[key].state
+        assert {k: state[k] for k in chumpy} == chumpy and set(state) == {*chumpy, "x"}
+        assert isinstance(state["_dirty_vars"], set)
+    select = data["shapedirs"].state
+    assert set(select) == {*chumpy, "a", "idxs", "preferred_shape"}
+    assert tuple(select["preferred_shape"]) == small_model.shapedirs.shape
+    assert b"U\x0b_dirty_vars" in raw  # a Python 2 str, as cPickle wrote dict keys
+    assert isinstance(data["bs_style"], str)  # Python 2 str, read back with latin1
+    assert_same_model(smplgpu.load_model(path), small_model)
+
+
+def test_py2_set_opcodes_load():
+    """The bytes Python 2's cPickle writes for `{'_dirty_vars': set([])}` and a frozenset."""
+    raw = (b"\x80\x02}q\x00(U\x0b_dirty_varsq\x01c__builtin__\nset\nq\x02]q\x03\x85q\x04Rq\x05"
+           b"U\x01fq\x06c__builtin__\nfrozenset\nq\x07]q\x08U\x01xq\ta\x85q\nRq\x0bu.")
+    data = RestrictedUnpickler(io.BytesIO(raw), encoding="latin1").load()
+    assert data == {"_dirty_vars": set(), "f": frozenset({"x"})}
+
+
+@pytest.mark.parametrize("value", [set(), {1, 2}, frozenset({"a"}), slice(1, 9, 2), complex(1, -2),
+                                   b"", b"\x00\xffbytes"])
+@pytest.mark.parametrize("protocol,fix_imports", [(0, True), (2, True), (2, False), (4, True), (5, True)])
+def test_plain_values_chumpy_state_may_hold_load(value, protocol, fix_imports):
+    raw = pickle.dumps({"v": value}, protocol=protocol, fix_imports=fix_imports)
+    assert RestrictedUnpickler(io.BytesIO(raw), encoding="latin1").load() == {"v": value}
+
+
+@pytest.mark.parametrize("raw,refused", [
+    (b"c__builtin__\ngetattr\n(c__builtin__\nobject\nS'__subclasses__'\ntR.", "__builtin__.getattr"),
+    (b"cbuiltins\nexec\n(S'1'\ntR.", "builtins.exec"),
+    (b"c_codecs\ndecode\n(S'x'\nS'zlib'\ntR.", "_codecs.decode"),
+    (b"cbuiltins\nrange\n(I9\ntR.", "builtins.range"),
+])
+def test_code_and_other_builtins_stay_refused(raw, refused):
+    with pytest.raises(ValueError, match=f"refusing to load global {refused}"):
+        RestrictedUnpickler(io.BytesIO(raw)).load()
+
+
+@pytest.mark.parametrize("raw,message", [
+    # _codecs.encode is how Python 3 writes bytes at protocol <= 2, always with latin1: any
+    # other codec (zlib, bz2, base64...) is work a model file never asks for.
+    (b"c_codecs\nencode\n(Vx\nVzlib\ntR.", "_codecs.encode: only latin1"),
+    (b"c_codecs\nencode\n(Vx\nVrot13\ntR.", "_codecs.encode: only latin1"),
+    # bytes() is how Python 3 writes b'' at protocol <= 2; bytes(n) would allocate n bytes.
+    (b"c__builtin__\nbytes\n(I1000000000000\ntR.", "bytes: only bytes()"),
+])
+def test_codec_and_bytes_calls_are_only_what_pickle_writes(raw, message):
+    with pytest.raises(pickle.UnpicklingError, match=message):
+        RestrictedUnpickler(io.BytesIO(raw)).load()
+
+
+def _install_chumpy_stand_ins(monkeypatch):
+    """Stand-in `chumpy.ch.Ch` / `chumpy.reordering.Select` modules, so that the standard
+    pickler writes the globals and state a Python 3 chumpy would (chumpy is not needed)."""
+    import sys
+    import types
+    import weakref
+
+    class Ch:
+        def __init__(self, **terms):
+            # what chumpy's Ch.__new__ sets before the terms; `r` evaluated clears the set
+            self.__dict__.update(_dirty_vars=set(), _itr=None, _parents=weakref.WeakKeyDictionary(),
+                                 _cache={"r": None, "drs": weakref.WeakKeyDictionary()},
+                                 _make_dense=False, _make_sparse=False, _depends_on_deps={},
+                                 _status="new", **terms)
+
+        def __getstate__(self):  # chumpy drops its weak caches from the pickled __dict__
+            state = dict(self.__dict__)
+            del state["_parents"], state["_cache"]
+            return state
+
+    class Select(Ch):
+        pass
+
+    for module, cls in (("chumpy.ch", Ch), ("chumpy.reordering", Select)):
+        cls.__module__, cls.__qualname__ = module, cls.__name__
+        monkeypatch.setitem(sys.modules, module, types.ModuleType(module))
+        setattr(sys.modules[module], cls.__name__, cls)
+    monkeypatch.setitem(sys.modules, "chumpy", types.ModuleType("chumpy"))
+    return Ch, Select
+
+
+@pytest.mark.parametrize("protocol,fix_imports", [(2, True), (2, False), (4, True), (5, True)])
+@pytest.mark.parametrize("version", ["1.0.0", "1.1.0"])
+def test_python3_pickles_of_published_models_load(small_model, tmp_path, monkeypatch, protocol,
+                                                   fix_imports, version):
+    """A published model loaded in Python 3 (chumpy, scipy, NumPy 2) and saved again with
+    pickle.dump: at protocol 2, bytes are `_codecs.encode(str, 'latin1')` calls."""
+    import scipy.sparse
+    Ch, Select = _install_chumpy_stand_ins(monkeypatch)
+    m = small_model
+    shapedirs = (Select(a=Ch(x=m.shapedirs.astype(np.float64).ravel()), idxs=np.arange(m.shapedirs.size),
+                        preferred_shape=m.shapedirs.shape) if version == "1.0.0" else Ch(x=m.shapedirs))
+    data = {"v_template": Ch(x=m.v_template.astype(np.float64)), "shapedirs": shapedirs,
+            "posedirs": m.posedirs.astype(np.float64), "weights": Ch(x=m.weights.astype(np.float64)),
+            "J_regressor": scipy.sparse.csc_matrix(m.J_regressor.astype(np.float64)),
+            "kintree_table": m.kintree_table(), "f": m.faces.astype(np.uint32), "bs_style": "lbs",
+            "J": np.float64(1.5) * np.ones((m.n_joints, 3)), "scale": np.float64(2.0)}
+    path = tmp_path / "py3.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=protocol, fix_imports=fix_imports))
+    found = _globals_in(path.read_bytes())
+    if protocol == 2:
+        assert ("_codecs", "encode") in found
+        assert (("__builtin__", "set") if fix_imports else ("builtins", "set")) in found
+    assert_same_model(smplgpu.load_model(path), m)
