@@ -39,6 +39,7 @@ from .jobfiles import (
     prepare_output_folder,
     remove_path,
     resolve_output,
+    temporary_path,
 )
 from .library import ModelLibrary
 from .manifest import Manifest
@@ -80,6 +81,9 @@ class CacheSettings:
     progress: bool = True
     up: str = "source"  # "source" keeps the input's axes; "y"/"z" rotate into that convention
     verify: bool = False  # resume checks the SHA-256 of finished outputs, not only size and frames
+    precision: str = "fp32"
+    ray: str | None = None  # "local", "auto" or a cluster address: units run on Ray workers
+    devices: tuple = ()  # several devices of this host, a worker process each
 
 
 class JobError(ValueError):
@@ -106,9 +110,19 @@ class CacheSummary:
     seconds: float = 0.0
     stages: dict = field(default_factory=dict)
 
+    workers: dict = field(default_factory=dict)  # worker -> (frames, busy seconds), distributed runs
+
     @property
     def ok(self) -> bool:
         return not self.failures
+
+    def merge(self, other: "CacheSummary") -> None:
+        """Add what another part of the job (a worker, a chunk) did."""
+        for name in ("sequences", "frames", "elsewhere"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+        self.shape_only += other.shape_only
+        self.failures += other.failures
+        self.written += other.written
 
     def report(self) -> str:
         rate = self.frames / self.seconds if self.seconds else 0.0
@@ -116,6 +130,8 @@ class CacheSummary:
                  f"({rate:.0f} frames/s); {self.skipped} already complete; "
                  f"{self.elsewhere} done by another job; {len(self.shape_only)} shape-only files "
                  f"skipped; {len(self.failures)} failed"]
+        lines += [f"  worker {name}: {frames} frames in {busy:.1f} s ({frames / busy if busy else 0:.0f} frames/s)"
+                  for name, (frames, busy) in sorted(self.workers.items())]
         if self.stages:
             lines.append("time in stages (s, work only): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stages.items()))
         lines += [f"  {out}: {frames} frames at {fps:g} fps, model {key}" + (f" ({note})" if note else "")
@@ -149,6 +165,8 @@ def _check_settings(s: CacheSettings):
         raise JobError(f"--fps must be a finite rate in (0, 10000], got {s.fps}")
     if s.up not in UP_CHOICES:
         raise JobError(f"--up must be one of {UP_CHOICES}, got {s.up!r}")
+    if s.devices and s.device:
+        raise JobError(f"--devices and --device exclude each other, got --device {s.device}")
 
 
 def _check_memory(s: CacheSettings, model):
@@ -162,10 +180,11 @@ def _check_memory(s: CacheSettings, model):
                        f"machine's {total / 2**30:.0f} GiB")
 
 
-def fingerprint(s: CacheSettings, library: ModelLibrary, engine) -> str:
-    """Everything that changes an output's bytes; a resume redoes units made otherwise."""
+def fingerprint(s: CacheSettings, library: ModelLibrary, identity: dict) -> str:
+    """Everything that changes an output's bytes (`identity`: what computes them, see
+    smplgpu.fingerprint); a resume redoes units made otherwise."""
     return digest({"format": s.format, "fps": s.fps, "dtype": s.dtype, "up": s.up,
-                   "model": library.fingerprint(), "compute": compute_identity(engine)})
+                   "model": library.fingerprint(), "compute": identity})
 
 
 def output_rel(path_rel: str, fmt: str) -> str:
@@ -303,40 +322,73 @@ def _reorient(pose, trans, betas, model, rotation):
     return pose, (trans + j0) @ rotation.T - j0
 
 
+class LocalLedger:
+    """Where a job on this machine claims units and records them: its locks and the
+    manifest, shared with other jobs on the folder."""
+
+    def __init__(self, plan: _Plan, fp: str):
+        self.plan, self.fp, self.job_id = plan, fp, plan.lock.id
+        self.mutex = threading.Lock()  # manifest and locks are shared by the job's threads
+
+    def claim(self, unit: Unit) -> str:
+        """"ok", or why the unit is not this job's to do: "elsewhere" (another job has
+        it or finished it since the plan)."""
+        with self.mutex:
+            if not self.plan.lock.claim(unit.rel):
+                return "elsewhere"
+            self.plan.manifest.refresh()
+            if self.plan.is_done(unit, self.fp):
+                self.plan.lock.release(unit.rel)
+                return "elsewhere"
+            return "ok"
+
+    def release(self, unit: Unit) -> None:
+        with self.mutex:
+            self.plan.lock.release(unit.rel)
+
+    def may_replace(self, rel: str) -> bool:
+        with self.mutex:
+            return self.plan.is_ours(rel)
+
+    def recorded(self, rel: str):
+        with self.mutex:
+            return self.plan.manifest.get(rel)
+
+    def record(self, rel: str, **record) -> None:
+        with self.mutex:
+            self.plan.manifest.append(rel, **record)
+
+
 class _Job:
     """The state one run shares between its reader threads, its compute thread (through
-    the pipeline) and its writer thread."""
+    the pipeline) and its writer thread. `ledger` claims and records units: the local
+    locks and manifest, or (on a worker of a distributed run) the driver's."""
 
-    def __init__(self, plan: _Plan, fp: str, bar, engines):
-        self.plan, self.s, self.fp, self.bar = plan, plan.s, fp, bar
-        self.summary, self.lock, self.manifest = plan.summary, plan.lock, plan.manifest
+    def __init__(self, s: CacheSettings, outdir: str, library: ModelLibrary, fp: str, ledger, bar, engines):
+        self.s, self.outdir, self.library, self.fp, self.ledger, self.bar = s, outdir, library, fp, ledger, bar
+        self.summary = CacheSummary()
         self.engines = engines  # key -> Engine
         self.models = {}
         self.meta = {}  # unit index -> its _Prepared (arrays dropped once packed)
-        self.pipeline_timings = {}
         self.open = {}  # unit index -> writer
         self.failed = set()
         self.topology_done = set()
-        self.mutex = threading.Lock()  # manifest, summary and locks are shared by threads
+        self.pipeline_timings = {}
+        self.mutex = threading.Lock()  # the summary is shared by the threads
 
     # --- read ---------------------------------------------------------------------
 
     def prepare(self, unit: Unit):
         """Claim, read, resample and map one sequence; None if there is nothing to do."""
-        with self.mutex:
-            if not self.lock.claim(unit.rel):
+        if self.ledger.claim(unit) != "ok":
+            with self.mutex:
                 self.summary.elsewhere += 1
-                return None
-            self.manifest.refresh()  # another job may have finished it since the plan
-            if self.plan.is_done(unit, self.fp):
-                self.lock.release(unit.rel)
-                self.summary.elsewhere += 1
-                return None
+            return None
         try:
             seq = read_motion(unit.path)
             if self.s.fps:
                 seq = resample(seq, self.s.fps)
-            choice = self.plan.library.choose(seq.gender, seq.model_type)
+            choice = self.library.choose(seq.gender, seq.model_type)
             model = choice.model
             betas = np.zeros(model.n_betas)
             n = min(model.n_betas, seq.betas.size)
@@ -348,20 +400,20 @@ class _Job:
             return _Prepared(unit, pose.astype(np.float32), betas.astype(np.float32),
                              trans.astype(np.float32), seq.fps, choice.key, choice.note, target), model
         except NotASequence:
+            self.ledger.release(unit)
             with self.mutex:
-                self.lock.release(unit.rel)
                 self.summary.shape_only.append(unit.path)
             return None
         except (MotionError, ValueError) as e:
-            with self.mutex:
-                self.lock.release(unit.rel)
+            self.ledger.release(unit)
             raise InputFailed(unit.path, str(e).removeprefix(unit.path + ": ")) from None
 
     # --- compute --------------------------------------------------------------------
 
     def engine(self, key):
         if key not in self.engines:
-            self.engines[key] = Engine(self.models[key], backend=self.s.backend, device=self.s.device)
+            self.engines[key] = Engine(self.models[key], backend=self.s.backend, device=self.s.device,
+                                       precision=self.s.precision)
         return self.engines[key]
 
     def start(self, batch):
@@ -392,27 +444,28 @@ class _Job:
                 if is_disk_full(e) or not isinstance(e, (OSError, ValueError)):
                     raise
                 self.failed.add(seg.seq)
-                self._input_failed(prep.unit, f"writing {prep.unit.out}: {_os_reason(e)}")
+                self.input_failed(prep.unit, f"writing {prep.unit.out}: {_os_reason(e)}")
 
-    def _input_failed(self, unit, reason):
+    def input_failed(self, unit, reason):
+        self.ledger.release(unit)
+        if self.s.strict:
+            raise JobError(f"{unit.path}: {reason}")
         with self.mutex:
-            self.lock.release(unit.rel)
-            if self.s.strict:
-                raise JobError(f"{unit.path}: {reason}")
             self.summary.failures.append((unit.path, reason))
         self.bar.set_postfix(failed=len(self.summary.failures))
 
     def _open(self, prep):
         folder = os.path.dirname(prep.unit.out)
         os.makedirs(folder, exist_ok=True)
-        resolve_output(self.plan.outdir, prep.unit.rel)  # a link made since the plan
+        resolve_output(self.outdir, prep.unit.rel)  # a link made since the plan
         model = self.models[prep.key]
         fmt = FORMATS[self.s.format]
         if fmt.needs_topology and (folder, prep.key) not in self.topology_done:
             self._write_topology(folder, prep.key, model)
             self.topology_done.add((folder, prep.key))
-        writer = fmt.open(self.lock.temporary(prep.unit.out), prep.n_frames, model.n_verts, prep.fps,
-                          model.faces, self.s.dtype, prep.up)
+        tmp = temporary_path(prep.unit.out, self.ledger.job_id)
+        remove_path(tmp)  # left by an attempt of this job that died (a retried task): the unit is ours
+        writer = fmt.open(tmp, prep.n_frames, model.n_verts, prep.fps, model.faces, self.s.dtype, prep.up)
         self.open[prep.unit.index] = writer
         return writer
 
@@ -421,20 +474,17 @@ class _Job:
         job of this project wrote is left alone and fails the input."""
         for name, data in topology_bytes(key, model).items():
             path = os.path.join(folder, name)
-            rel = os.path.relpath(path, self.plan.outdir)
+            rel = os.path.relpath(path, self.outdir)
             digest = hashlib.sha256(data).hexdigest()
-            with self.mutex:
-                entry = self.manifest.get(rel)
+            entry = self.ledger.recorded(rel)
             if os.path.lexists(path):
                 if os.path.isfile(path) and os.path.getsize(path) == len(data) \
                         and (entry or {}).get("sha256", digest) == digest and file_hash(path) == digest:
                     continue
-                if not self.plan.is_ours(rel):
+                if not self.ledger.may_replace(rel):
                     raise ValueError(f"{path} exists and was not written by smplgpu: it is not replaced")
-            atomic_write(path, lambda f, d=data: f.write(d), self.lock.id)
-            with self.mutex:
-                self.manifest.append(rel, output=rel, state="done", kind="topology", sha256=digest,
-                                     size=len(data))
+            atomic_write(path, lambda f, d=data: f.write(d), self.ledger.job_id)
+            self.ledger.record(rel, output=rel, state="done", kind="topology", sha256=digest, size=len(data))
 
     def _commit(self, prep, writer):
         """Make the finished temporary the output: recorded as being written (so a rerun
@@ -443,18 +493,16 @@ class _Job:
         digest = writer.finish()
         del self.open[unit.index]
         st = os.stat(unit.path)
+        if os.path.lexists(unit.out) and not self.ledger.may_replace(unit.rel):
+            remove_path(writer.tmp)
+            raise ValueError(f"{unit.out} appeared and was not written by smplgpu: it is not replaced")
+        self.ledger.record(unit.rel, output=unit.rel, state="writing", job=self.ledger.job_id)
+        _replace(writer.tmp, unit.out, temporary_path(unit.out + ".old", self.ledger.job_id))
+        self.ledger.record(unit.rel, output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
+                           input_mtime_ns=st.st_mtime_ns, settings=self.fp, sha256=digest,
+                           size=output_size(unit.out), frames=prep.n_frames, fps=prep.fps, model=prep.key)
+        self.ledger.release(unit)
         with self.mutex:
-            if os.path.lexists(unit.out) and not self.plan.is_ours(unit.rel):
-                remove_path(writer.tmp)
-                raise ValueError(f"{unit.out} appeared and was not written by smplgpu: it is not replaced")
-            self.manifest.append(unit.rel, output=unit.rel, state="writing", job=self.lock.id)
-        _replace(writer.tmp, unit.out, self.lock.temporary(unit.out + ".old"))
-        record = dict(output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
-                      input_mtime_ns=st.st_mtime_ns, settings=self.fp, sha256=digest,
-                      size=output_size(unit.out), frames=prep.n_frames, fps=prep.fps, model=prep.key)
-        with self.mutex:
-            self.manifest.append(unit.rel, **record)
-            self.lock.release(unit.rel)
             self.summary.sequences += 1
             self.summary.frames += prep.n_frames
             self.summary.written.append((unit.rel, prep.n_frames, prep.fps, prep.key, prep.note))
@@ -484,7 +532,8 @@ def _os_reason(e) -> str:
 
 
 def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
-    """Write one cache per motion sequence; returns the summary (failures listed)."""
+    """Write one cache per motion sequence; returns the summary (failures listed). With
+    `settings.ray` or `settings.devices`, units run on workers (smplgpu.distributed)."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -493,8 +542,16 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     try:
         first = plan.library.choose("neutral", "smpl")
         _check_memory(settings, first.model)
-        engines = {first.key: Engine(first.model, backend=settings.backend, device=settings.device)}
-        fp = fingerprint(settings, plan.library, engines[first.key])
+        pool = engines = None
+        if settings.ray or settings.devices:
+            from .distributed import start_pool
+            pool = start_pool(settings.ray, settings.devices, settings.backend)
+            identity = pool.identity(settings, first)
+        else:
+            engines = {first.key: Engine(first.model, backend=settings.backend, device=settings.device,
+                                         precision=settings.precision)}
+            identity = compute_identity(engines[first.key])
+        fp = fingerprint(settings, plan.library, identity)
         todo = []
         for unit in plan.units:
             if plan.is_done(unit, fp):
@@ -504,21 +561,30 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
         bar = tqdm(total=sum(estimate_frames(u.path, settings.fps) for u in todo), unit="frame",
                    unit_scale=True, desc="cache", disable=None if settings.progress else True,
                    dynamic_ncols=True)
-        job = _Job(plan, fp, bar, engines)
         try:
-            read_time = _stream(job, todo)
+            ledger = LocalLedger(plan, fp)
+            if pool is not None:
+                stages = pool.run_cache(plan, ledger, todo, bar)
+            else:
+                job = _Job(settings, plan.outdir, plan.library, fp, ledger, bar, engines)
+                try:
+                    stages = _stream(job, todo)
+                finally:
+                    summary.merge(job.summary)
         finally:
             bar.close()
+            if pool is not None:
+                pool.close()
     finally:
         plan.manifest.close()
         plan.lock.close()
     summary.seconds = time.perf_counter() - t_start
-    summary.stages = {"read (summed over readers)": read_time, **job.pipeline_timings}
+    summary.stages = stages
     return summary
 
 
-def _stream(job: _Job, todo) -> float:
-    """Read ahead on a thread pool, pack, compute and write; returns the readers' time."""
+def _stream(job: _Job, todo) -> dict:
+    """Read ahead on a thread pool, pack, compute and write; returns the stage times."""
     s = job.s
     packers, read_time = {}, 0.0
     pipeline = Pipeline(job.start, job.consume)
@@ -542,7 +608,7 @@ def _stream(job: _Job, todo) -> float:
                 if result is None:
                     continue
                 if isinstance(result, InputFailed):
-                    job._input_failed(todo[i], result.reason)
+                    job.input_failed(todo[i], result.reason)
                     continue
                 prep, model = result
                 job.models[prep.key] = model
@@ -565,17 +631,16 @@ def _stream(job: _Job, todo) -> float:
             pass
         job.abort()
         if is_disk_full(e):
-            raise JobError(_disk_full_message(job, e)) from None
+            raise JobError(disk_full_message(job.outdir, e, job.bar, job.models.values(), job.s.dtype)) from None
         raise
-    job.pipeline_timings = pipeline.timings()
-    return read_time
+    return {"read (summed over readers)": read_time, **pipeline.timings()}
 
 
-def _disk_full_message(job, e) -> str:
-    remaining = job.bar.total - job.bar.n if job.bar.total else 0
-    model = next(iter(job.models.values()), None)
-    per_frame = model.n_verts * 3 * np.dtype(job.s.dtype).itemsize if model else 0
+def disk_full_message(outdir, e, bar, models, dtype) -> str:
+    remaining = bar.total - bar.n if bar.total else 0
+    model = next(iter(models), None)
+    per_frame = model.n_verts * 3 * np.dtype(dtype).itemsize if model else 0
     return (f"{'file-size limit' if getattr(e, 'errno', None) == errno.EFBIG else 'disk full'} while writing "
-            f"under {job.plan.outdir}: {free_bytes(job.plan.outdir) / 2**20:.0f} MiB free, the outputs "
+            f"under {outdir}: {free_bytes(outdir) / 2**20:.0f} MiB free, the outputs "
             f"still to write need about {remaining * per_frame / 2**20:.0f} MiB; this job's temporaries "
             "are removed and a rerun finishes the rest")

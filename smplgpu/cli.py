@@ -6,6 +6,7 @@ import logging
 import sys
 
 from .cache_job import UP_CHOICES
+from .engine import PRECISIONS
 from .writers import FORMATS
 
 
@@ -61,7 +62,8 @@ def cmd_cache(args):
     settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
                              backend=args.backend, device=args.device, batch=args.batch,
                              dtype=args.dtype, workers=args.workers, strict=args.strict,
-                             progress=not args.quiet, up=args.up, verify=args.verify)
+                             progress=not args.quiet, up=args.up, verify=args.verify,
+                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()))
     summary = run_cache(args.motion, settings)
     print(summary.report())
     return 0 if summary.ok else 1
@@ -80,10 +82,30 @@ def cmd_synth(args):
     settings = SynthSettings(outdir=args.outdir, count=args.count, seed=args.seed, model=args.model,
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
                              dtype=args.dtype, backend=args.backend, device=args.device,
-                             image_size=(args.width, args.height), progress=not args.quiet)
+                             image_size=(args.width, args.height), progress=not args.quiet,
+                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()))
     summary = run_synth(settings, verify=args.verify)
     print(summary.report(args.outdir))
     return 1 if summary.failures else 0
+
+
+def _devices(text):
+    devices = [d.strip() for d in text.split(",") if d.strip()]
+    if not devices:
+        raise argparse.ArgumentTypeError(f"expected 'all' or comma-separated devices, got {text!r}")
+    return devices
+
+
+def _scale_out(parser):
+    """--ray / --devices / --precision, shared by cache and synth."""
+    parser.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
+                        help="the blend product's mode on CUDA (see README)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--ray", metavar="ADDRESS", help="run units on a Ray cluster: 'local' starts one "
+                       "here, 'auto' joins the running one, or a cluster address (pip install 'smplgpu[ray]')")
+    where.add_argument("--devices", type=_devices, metavar="LIST",
+                       help="every device of this host, a worker each: 'all' (every CUDA device) or "
+                       "e.g. cuda:0,cuda:1 (with --backend)")
 
 
 def build_parser():
@@ -121,6 +143,7 @@ def build_parser():
     cache.add_argument("--verify", action="store_true",
                        help="on resume, check finished outputs' SHA-256 (size and frames are always checked)")
     cache.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _scale_out(cache)
     cache.set_defaults(func=cmd_cache)
 
     demo = sub.add_parser("demo", help="the whole main job on the built-in free body",
@@ -153,6 +176,7 @@ def build_parser():
     synth.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
     synth.add_argument("--verify", action="store_true", help="on resume, check finished shards' SHA-256")
     synth.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _scale_out(synth)
     synth.set_defaults(func=cmd_synth)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")

@@ -41,16 +41,19 @@ class SynthSettings:
     progress: bool = True
     genders: tuple = ("female", "male")  # the mix when --model is a folder
     files_per_shard: int = 16  # motion files a shard draws its poses from
+    precision: str = "fp32"
+    ray: str | None = None  # "local", "auto" or a cluster address: shards run on Ray workers
+    devices: tuple = ()  # several devices of this host, a worker process each
 
-    def fingerprint(self, library, engine) -> str:
+    def fingerprint(self, library, identity: dict) -> str:
         """What shard contents depend on (not where or how fast they are computed), the
         backend that computes them included: shards of equal fingerprints are
         byte-identical, so a resumed or split run never mixes backends."""
         keep = {k: v for k, v in asdict(self).items()
-                if k not in ("outdir", "count", "backend", "device", "batch", "progress")}
+                if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices")}
         keep["model"] = library.fingerprint()
         keep["version"] = FORMAT_VERSION
-        keep["compute"] = compute_identity(engine)
+        keep["compute"] = identity
         if self.motion:
             keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
         return digest(keep)
@@ -81,6 +84,8 @@ def _check(s: SynthSettings):
         raise ValueError(f"--outputs must be among {OUTPUTS}, got {bad}")
     if s.dtype not in ("float16", "float32"):
         raise ValueError(f"--dtype must be float16 or float32, got {s.dtype!r}")
+    if s.devices and s.device:
+        raise ValueError(f"--devices and --device exclude each other, got --device {s.device}")
     if s.motion and not os.path.isdir(s.motion):
         raise ValueError(f"--motion must be a folder of motion files, got {s.motion!r}")
 
@@ -199,7 +204,8 @@ class _Shards:
 
     def engine(self, key, model):
         if key not in self.engines:
-            self.engines[key] = Engine(model, backend=self.s.backend, device=self.s.device)
+            self.engines[key] = Engine(model, backend=self.s.backend, device=self.s.device,
+                                       precision=self.s.precision)
         return self.engines[key]
 
     def make(self, index: int) -> dict:
@@ -308,10 +314,28 @@ def _settings_record(manifest, s, fp, outdir):
                          "device or version); choose a new -o")
 
 
+def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str) -> dict:
+    """Compute shard `index` and write it atomically; returns its manifest record. A full
+    disk stops the job (ValueError); another write error is returned as the shard's
+    failure ({"error": reason})."""
+    arrays = maker.make(index)
+    target = os.path.join(outdir, shard_name(index))
+    try:
+        atomic_write(target, lambda f: np.savez(f, **arrays), job_id)
+    except OSError as e:
+        if is_disk_full(e):
+            raise ValueError(f"disk full writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
+                             "free; a rerun finishes the rest") from None
+        return {"error": e.strerror or str(e)}
+    return {"state": "done", "samples": int(len(arrays["index"])), "sha256": file_hash(target),
+            "size": os.path.getsize(target)}
+
+
 def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSummary:
     """Write the dataset (or only the shard indices in `shards`, for splitting a run
     across jobs and machines: jobs may share one folder, each shard is claimed by one);
-    returns the summary. With `verify`, finished shards are hashed again."""
+    returns the summary. With `verify`, finished shards are hashed again. With `s.ray`
+    or `s.devices`, shards are computed on workers (smplgpu.distributed)."""
     from tqdm import tqdm
 
     _check(s)
@@ -322,53 +346,67 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
     bad = [i for i in indices if not (isinstance(i, (int, np.integer)) and 0 <= i < n_shards)]
     if bad:
         raise ValueError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
-    maker = _Shards(s, library)
     first = library.choose("neutral", "smpl")
-    fp = s.fingerprint(library, maker.engine(first.key, first.model))
+    pool = maker = None
+    if s.ray or s.devices:
+        from .distributed import start_pool
+        pool = start_pool(s.ray, s.devices, s.backend)
+        identity = pool.identity(s, first)
+    else:
+        maker = _Shards(s, library)
+        identity = compute_identity(maker.engine(first.key, first.model))
+    fp = s.fingerprint(library, identity)
     summary = SynthSummary(failures=[])
     t0 = time.perf_counter()
-    with JobLock(outdir) as lock:
-        manifest = Manifest(outdir)
-        try:
-            _settings_record(manifest, s, fp, outdir)
-            lock.remove_dead_temporaries()
-            todo = []
-            for i in indices:
-                if _shard_done(outdir, manifest.get(shard_name(i)), fp, verify):
-                    summary.skipped += 1
+    try:
+        with JobLock(outdir) as lock:
+            manifest = Manifest(outdir)
+            try:
+                _settings_record(manifest, s, fp, outdir)
+                lock.remove_dead_temporaries()
+                todo = []
+                for i in indices:
+                    if _shard_done(outdir, manifest.get(shard_name(i)), fp, verify):
+                        summary.skipped += 1
+                    else:
+                        todo.append(i)
+                bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
+                           unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
+
+                def claim(i):
+                    name = shard_name(i)
+                    if not lock.claim(name):
+                        return False
+                    manifest.refresh()
+                    if _shard_done(outdir, manifest.get(name), fp, verify):
+                        lock.release(name)
+                        return False
+                    return True
+
+                def finished(i, record):
+                    name = shard_name(i)
+                    if "error" in record:
+                        summary.failures.append((name, record["error"]))
+                    else:
+                        manifest.append(name, settings=fp, **record)
+                        summary.written += 1
+                        summary.samples += record["samples"]
+                        bar.update(record["samples"])
+                    lock.release(name)
+
+                if pool is not None:
+                    summary.elsewhere = pool.run_synth(s, outdir, fp, lock.id, todo, claim, finished)
                 else:
-                    todo.append(i)
-            bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
-                       unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
-            for i in todo:
-                name = shard_name(i)
-                if not lock.claim(name):
-                    summary.elsewhere += 1
-                    continue
-                manifest.refresh()
-                if _shard_done(outdir, manifest.get(name), fp, verify):
-                    summary.elsewhere += 1
-                    lock.release(name)
-                    continue
-                arrays = maker.make(i)
-                target = os.path.join(outdir, name)
-                try:
-                    atomic_write(target, lambda f, a=arrays: np.savez(f, **a), lock.id)
-                except OSError as e:
-                    if is_disk_full(e):
-                        raise ValueError(f"disk full writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
-                                         "free; a rerun finishes the rest") from None
-                    summary.failures.append((name, e.strerror or str(e)))
-                    lock.release(name)
-                    continue
-                manifest.append(name, state="done", settings=fp, samples=int(len(arrays["index"])),
-                                sha256=file_hash(target), size=os.path.getsize(target))
-                lock.release(name)
-                summary.written += 1
-                summary.samples += len(arrays["index"])
-                bar.update(len(arrays["index"]))
-            bar.close()
-        finally:
-            manifest.close()
+                    for i in todo:
+                        if claim(i):
+                            finished(i, write_shard(maker, outdir, i, lock.id))
+                        else:
+                            summary.elsewhere += 1
+                bar.close()
+            finally:
+                manifest.close()
+    finally:
+        if pool is not None:
+            pool.close()
     summary.seconds = time.perf_counter() - t0
     return summary
