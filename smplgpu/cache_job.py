@@ -187,20 +187,24 @@ def fingerprint(s: CacheSettings, library: ModelLibrary, identity: dict) -> str:
                    "model": library.fingerprint(), "compute": identity})
 
 
-def output_rel(path_rel: str, fmt: str) -> str:
-    return os.path.splitext(path_rel)[0] + FORMATS[fmt].suffix
+def find_motion_files(specs):
+    """(real path, real root, path relative to root) of the motion files `specs` name."""
+    return find_files(specs, lambda name: name.lower().endswith(MOTION_EXTENSIONS) and not name.startswith("."))
 
 
 class _Plan:
-    """Resolved paths, locks, manifest and the units still to do."""
+    """Resolved paths, locks, manifest and the units still to do, for a job that makes
+    one output per input sequence (cache, fit): `discover(specs)` finds the inputs,
+    `output_rel(rel)` names each one's output, `count_frames(path)` reads an output's
+    frame count back for the resume check."""
 
-    def __init__(self, specs, s: CacheSettings):
-        self.s = s
-        _check_settings(s)
+    def __init__(self, specs, s, discover=find_motion_files, output_rel=None, count_frames=None):
+        self.s, self.specs = s, specs
         self.outdir = prepare_output_folder(s.outdir)
         self.library = ModelLibrary(s.model)  # models are checked before anything is touched
-        found = find_files(specs, lambda name: name.lower().endswith(MOTION_EXTENSIONS)
-                           and not name.startswith("."))
+        self.output_rel = output_rel or (lambda rel: os.path.splitext(rel)[0] + FORMATS[s.format].suffix)
+        self.count_frames = count_frames or FORMATS[s.format].count_frames
+        found = discover(specs)
         self.summary = CacheSummary()
         self.lock = JobLock(self.outdir)
         try:
@@ -228,7 +232,7 @@ class _Plan:
                                "under it; choose an output folder that holds no inputs")
             inputs.add(real)
         if not inputs and not any(is_shape_only_name(os.path.basename(r)) for r, _, _ in found):
-            raise JobError("MOTION: no motion files (" + ", ".join(MOTION_EXTENSIONS) + ") found")
+            raise JobError("no input files found in " + ", ".join(map(str, self.specs)))
         self.lock.remove_dead_temporaries()
         self.units, claimed, folders = [], {}, set()
         for real, root, rel in found:
@@ -237,7 +241,7 @@ class _Plan:
             if is_shape_only_name(os.path.basename(real)):
                 self.summary.shape_only.append(real)
                 continue
-            rel_out = output_rel(rel, self.s.format)
+            rel_out = self.output_rel(rel)
             parents = {os.path.dirname(rel_out)} | {p for p in _parents(rel_out)}
             try:
                 if rel_out.startswith(".."):
@@ -280,7 +284,7 @@ class _Plan:
                 return False
             if output_size(unit.out) != entry.get("size"):
                 return False
-            if FORMATS[self.s.format].count_frames(unit.out) != entry.get("frames"):
+            if self.count_frames(unit.out) != entry.get("frames"):
                 return False
             return not self.s.verify or output_hash(unit.out) == entry.get("sha256")
         except (OSError, ValueError):
@@ -537,6 +541,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     from tqdm import tqdm
 
     t_start = time.perf_counter()
+    _check_settings(settings)
     plan = _Plan(motion_specs, settings)
     summary = plan.summary
     try:

@@ -69,6 +69,16 @@ def cmd_cache(args):
     return 0 if summary.ok else 1
 
 
+def cmd_fit(args):
+    from .fit_job import FitSettings, run_fit
+    settings = FitSettings(outdir=args.outdir, model=args.model, fps=args.fps, iterations=args.iterations,
+                           backend=args.backend, device=args.device, up=args.up, strict=args.strict,
+                           progress=not args.quiet, verify=args.verify)
+    summary = run_fit(args.caches, settings)
+    print(summary.report())
+    return 0 if summary.ok else 1
+
+
 def cmd_demo(args):
     from .demo import run_demo
     written = run_demo(args.outdir, backend=args.backend, device=args.device, progress=not args.quiet)
@@ -145,6 +155,25 @@ def build_parser():
     cache.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _scale_out(cache)
     cache.set_defaults(func=cmd_cache)
+
+    fitp = sub.add_parser("fit", help="vertex caches back to pose and shape (AMASS-style .npz)",
+                          description="Vertex caches (NPY, PC2, MDD, USD, folders of OBJ/PLY frames) in the "
+                          "model's topology to AMASS-style .npz that `smplgpu cache` reads, one per "
+                          "sequence, mirroring the input tree; betas shared per sequence. Resumable; "
+                          "exit status 1 if any sequence failed.")
+    fitp.add_argument("caches", nargs="+", metavar="CACHE", help="files, folders (recursive) or globs")
+    fitp.add_argument("-o", "--outdir", required=True, help="output folder")
+    fitp.add_argument("--model", default="default", help="the model the caches were made with")
+    fitp.add_argument("--fps", type=float, default=30.0, help="rate of caches that store none (NPY, PC2, OBJ/PLY)")
+    fitp.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations after the closed-form start")
+    fitp.add_argument("--backend", default="auto")
+    fitp.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    fitp.add_argument("--up", default="z", choices=["y", "z"],
+                      help="the caches' up axis, written as up_axis (AMASS convention: z)")
+    fitp.add_argument("--strict", action="store_true", help="stop at the first bad cache")
+    fitp.add_argument("--verify", action="store_true", help="on resume, check finished outputs' SHA-256")
+    fitp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    fitp.set_defaults(func=cmd_fit)
 
     demo = sub.add_parser("demo", help="the whole main job on the built-in free body",
                           description="Writes sample motions, vertex caches in every format "

@@ -10,12 +10,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from .cache_job import find_motion_files
 from .engine import Engine
 from .fingerprint import compute_identity, digest
-from .jobfiles import JobLock, atomic_write, file_hash, find_files, free_bytes, is_disk_full, prepare_output_folder
+from .jobfiles import JobLock, atomic_write, file_hash, free_bytes, is_disk_full, prepare_output_folder
 from .library import ModelLibrary
 from .manifest import Manifest
-from .motion import READERS, MotionError, is_shape_only_name, pose_for_model, read_motion
+from .motion import MotionError, is_shape_only_name, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
 from .rotations import axis_angle_from_matrix, rodrigues
 
@@ -60,8 +61,7 @@ class SynthSettings:
 
 
 def _motion_files(folder):
-    return find_files([folder], lambda name: name.lower().endswith(tuple(READERS)) and not name.startswith(".")
-                      and not is_shape_only_name(name))
+    return [f for f in find_motion_files([folder]) if not is_shape_only_name(os.path.basename(f[0]))]
 
 
 MAX_IMAGE_SIZE = 1 << 16

@@ -1,0 +1,74 @@
+"""`smplgpu fit` end to end: motion -> cache -> fit -> cache through float32 caches gives
+the same meshes; resume, bad caches and reruns as the cache job does."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import smplgpu
+from smplgpu.cache_job import CacheSettings, run_cache
+from smplgpu.fit_job import FitSettings, run_fit
+from smplgpu.procedural import generate, write_amass_npz
+
+
+@pytest.fixture(scope="module")
+def round_trip(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fitjob")
+    model = smplgpu.synthetic_model(n_verts=400, n_joints=24, n_betas=10, seed=7)
+    model.save_npz(root / "SMPL_NEUTRAL.npz")
+    for i, kind in enumerate(("walk", "wave")):
+        seq = generate(kind, seconds=0.5, fps=20.0, seed=i)
+        write_amass_npz(seq, root / "motion" / f"sub{i}" / f"{kind}.npz")
+    return root, model
+
+
+@pytest.mark.parametrize("fmt", ["pc2", "npy", "mdd", "obj"])
+def test_motion_cache_fit_cache_round_trip(round_trip, tmp_path, fmt):
+    root, model = round_trip
+    base = dict(model=str(root / "SMPL_NEUTRAL.npz"), backend="numpy", progress=False)
+    assert run_cache([root / "motion"], CacheSettings(outdir=str(tmp_path / "c1"), format=fmt, **base)).ok
+    summary = run_fit([tmp_path / "c1"], FitSettings(outdir=str(tmp_path / "fit"), fps=20.0, iterations=10, **base))
+    assert summary.ok and summary.sequences == 2, summary.report()
+    assert "error mean" in summary.report()
+    for sub, kind in (("sub0", "walk"), ("sub1", "wave")):
+        with np.load(tmp_path / "fit" / sub / f"{kind}.npz") as d:
+            assert d["poses"].shape[1] == 72 and float(d["mocap_framerate"]) == 20.0
+            assert d["fit_error"].max() < 1e-4  # float32 caches: the fit is exact to rounding
+    assert run_cache([tmp_path / "fit"], CacheSettings(outdir=str(tmp_path / "c2"), format="npy", **base)).ok
+    ref = smplgpu.reference
+    for sub, kind in (("sub0", "walk"), ("sub1", "wave")):
+        seq = smplgpu.motion.read_motion(root / "motion" / sub / f"{kind}.npz")
+        truth = ref.forward(model, seq.pose, np.tile(seq.betas[:10], (seq.n_frames, 1)), seq.trans).vertices
+        again = np.load(tmp_path / "c2" / sub / f"{kind}.npy")
+        np.testing.assert_allclose(again, truth, atol=2e-4)
+
+
+def test_rerun_resumes_and_gives_identical_outputs(round_trip, tmp_path):
+    root, model = round_trip
+    base = dict(model=str(root / "SMPL_NEUTRAL.npz"), backend="numpy", progress=False)
+    run_cache([root / "motion"], CacheSettings(outdir=str(tmp_path / "c"), format="pc2", **base))
+    run_fit([tmp_path / "c"], FitSettings(outdir=str(tmp_path / "a"), **base))
+    first = (tmp_path / "a" / "sub0" / "walk.npz").read_bytes()
+    assert run_fit([tmp_path / "c"], FitSettings(outdir=str(tmp_path / "a"), **base)).skipped == 2
+    os.unlink(tmp_path / "a" / "sub0" / "walk.npz")
+    again = run_fit([tmp_path / "c"], FitSettings(outdir=str(tmp_path / "a"), **base))
+    assert again.sequences == 1 and (tmp_path / "a" / "sub0" / "walk.npz").read_bytes() == first
+
+
+def test_bad_caches_fail_alone_and_named(round_trip, tmp_path):
+    root, model = round_trip
+    (tmp_path / "in").mkdir()
+    np.save(tmp_path / "in" / "wrong_count.npy", np.zeros((3, 17, 3), np.float32))
+    np.save(tmp_path / "in" / "nan.npy", np.full((3, 400, 3), np.nan, np.float32))
+    (tmp_path / "in" / "short.pc2").write_bytes(b"POINTCACHE2\0" + bytes(8))
+    np.save(tmp_path / "in" / "good.npy", smplgpu.reference.forward(model, np.zeros((2, 72))).vertices
+            .astype(np.float32))
+    r = subprocess.run([sys.executable, "-m", "smplgpu", "fit", str(tmp_path / "in"), "-o", str(tmp_path / "o"),
+                        "--model", str(root / "SMPL_NEUTRAL.npz"), "--backend", "numpy", "-q"],
+                       capture_output=True, text=True)
+    assert r.returncode == 1, r.stderr
+    for name in ("wrong_count.npy", "nan.npy", "short.pc2"):
+        assert f"FAILED {tmp_path / 'in' / name}" in r.stdout
+    assert (tmp_path / "o" / "good.npz").exists()
