@@ -15,7 +15,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-timeout 200 python bench/skin_tiles.py --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -30
+timeout 200 python bench/skin_tiles.py --only 64,32,16,128 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -30
 timeout 90 python bench/latency.py --json "$OUT/latency.json" 2>&1 | quiet | tail -12
 timeout 150 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py \
