@@ -29,7 +29,7 @@ def cmd_info(args):
     print(f"joints       {m.n_joints}")
     print(f"betas        {m.n_betas}")
     print(f"pose blends  {m.n_pose_features}")
-    print(f"influences   {m.n_influences} per vertex (top-k skinning)")
+    print(f"influences   {m.n_influences} per vertex (exact sparse skinning)")
     height = m.v_template[:, 1].max() - m.v_template[:, 1].min()
     print(f"rest height  {height:.3f} m (Y extent)")
     for k, (name, parent) in enumerate(zip(m.joint_names, m.parents)):

@@ -106,7 +106,7 @@ def test_demo_end_to_end(tmp_path):
     assert r.returncode == 0, r.stderr
     for fmt, ext in (("pc2", ".pc2"), ("mdd", ".mdd"), ("usd", ".usd"), ("npy", ".npy")):
         assert len(list((out / "caches" / fmt).glob("*_0*" + ext))) == 6
-    assert len(list((out / "caches" / "obj" / "wave_short").glob("*.obj"))) == 10
+    assert len(list((out / "caches" / "obj" / "wave_short.obj.d").glob("*.obj"))) == 10
     assert (out / "caches" / "npy" / "faces-default.npy").exists()
     assert (out / "caches" / "pc2" / "topology-default.obj").exists()
     sheet = np.asarray(Image.open(out / "contact_sheet.png").convert("RGB"))
