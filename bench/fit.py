@@ -3,7 +3,9 @@ smplgpu.fit and (when installed) smplfitter's PyTorch fitter on the same model a
 same inputs, in one process. Writes JSON rows and a picture of the worst frame.
 
     python bench/fit.py --batch 64 256 --iterations 0 1 2 3 --json fit.json --plot fit.png
-    python bench/fit.py --backend warp --device cuda:0 --batch 4096 ...   (on a GPU host)
+    python bench/fit.py --backend numpy opencl --batch 64 256 --iterations 3 4
+
+Each backend in --backend is timed beside smplfitter in the same process.
 
 Inputs: the SMPL-size synthetic model, procedural motion (every kind), a random β per
 sequence of 32 frames, posed by the float64 reference; `--noise` adds Gaussian noise
@@ -120,7 +122,7 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, nargs="+", default=[32, 128])
     parser.add_argument("--iterations", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--smplfitter-iterations", type=int, nargs="+", default=[1, 2, 3])
-    parser.add_argument("--backend", default="numpy")
+    parser.add_argument("--backend", nargs="+", default=["opencl"])
     parser.add_argument("--device", default=None,
                         help="our fitter's device; smplfitter runs on cuda:N when this is one, "
                              "else on the CPU")
@@ -147,22 +149,22 @@ def main(argv=None):
         rng = np.random.default_rng(args.seed + 1)
         target = (clean + rng.normal(0, args.noise, clean.shape)) if args.noise else clean
         target = target.astype(np.float32)  # what a vertex cache holds
-        runs = [("smplgpu", n, lambda n=n: fit(model, target, sequences=table, iterations=n,
-                                               backend=args.backend, device=args.device))
-                for n in args.iterations]
+        runs = [(("smplgpu", backend), n, lambda n=n, backend=backend: fit(
+                    model, target, sequences=table, iterations=n, backend=backend, device=args.device))
+                for backend in args.backend for n in args.iterations]
         if peer is not None:
-            runs += [("smplfitter", n, lambda n=n: peer.fit(target, n))
+            runs += [(("smplfitter", "torch"), n, lambda n=n: peer.fit(target, n))
                      for n in args.smplfitter_iterations]
-        for name, n, run in runs:
+        for (name, backend), n, run in runs:
             seconds, out = timed(run, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
             dist, fitted = mesh_errors(model, pose, betas, trans, clean)
             row = dict(common, fitter=name, batch=batch, iterations=n,
-                       backend=args.backend if name == "smplgpu" else "torch",
+                       backend=backend,
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
-            print(f"{name:10s} batch {batch:5d} iterations {n}: {row['fits_per_s']:9.1f} fits/s, "
+            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {n}: {row['fits_per_s']:9.1f} fits/s, "
                   f"error mean {row['mean_error_mm']:.4f} mm, max {row['max_error_mm']:.4f} mm")
             if name == "smplgpu" and n == max(args.iterations):
                 frame = int(np.argmax(dist.mean(axis=1)))

@@ -1,24 +1,38 @@
 """Fitting: vertex positions back to pose, shape and translation (`smplgpu.fit`).
 
-Two stages, both batched over frames (the only Python loops run over joints along the
-kinematic tree, or over chunks of frames to bound memory):
+Two stages, both batched over frames (Python loops run over joints along the kinematic
+tree, over joint pairs once per call, or over chunks of frames to bound memory):
 
 1. Closed form (smplfitter-style): each body part's world rotation by weighted Kabsch
    between its rest vertices and the targets, then shape and translation by linear
    least squares given those rotations (the mesh is affine in β and trans once the
    rotations are fixed, so that step is exact). Done twice, so the second Kabsch sees
    the fitted shape and pose blend shapes.
-2. Gauss-Newton on all parameters, float64, with the analytic Jacobian of linear blend
-   skinning: rotating joint j by δ about its posed position moves vertex i by
-   δ × a_ij, a_ij = Σ_{k ∈ desc(j)} w_ik (x_ik − p_j), x_ik the vertex as transform k
-   places it. Its normal equations come from one Gram matrix of the a_ij per frame (a
-   BLAS product); shape is shared per sequence through a Schur complement, so frames
-   are solved independently and a sequence costs one small solve for its β. The pose
-   blend shapes' derivative is left out of the Jacobian (a few per cent of it); the
-   residual is exact, so the iteration still converges to the exact fit.
+2. Gauss-Newton on all parameters with the analytic Jacobian of linear blend skinning:
+   rotating joint j by δ about its posed position moves vertex i by δ × a_ij,
+   a_ij = Σ_{k ∈ desc(j)} w_ik (G_k x̂_i − p_j), x̂_i = [rest vertex; 1]. No per-vertex
+   Jacobian is formed:
+   - the gradient needs per-joint moments E_k = Σ_i w_ik ρ_i x̂_iᵀ (ρ the weighted
+     residual) plus the pose and shape blend shapes' transposed products (one GEMM);
+     it is exact, so the iteration converges to the exact least-squares fit;
+   - the Gauss-Newton matrix (it only steers the steps) is assembled from moments of
+     joint pairs that share a vertex, Γ_kl = Σ_i ω_i w_ik w_il a_i a_iᵀ with
+     a_i = [shape blend shapes_i, template_i, 1]: constants of the model, computed once
+     per call; each step contracts them with β (per shape group) and then with the
+     frames' transforms, and sums them up the tree. It leaves out the pose blend
+     shapes' share of the lever arms (a few per cent of it), adds their own curvature,
+     and uses one set of vertex weights for all frames (their mean).
+   Shape is shared per sequence through a Schur complement, so frames are solved
+   independently and a sequence costs one small solve for its β.
+
+The per-vertex passes (rest meshes, residuals, moments) run on a backend: "numpy"
+(float64, the specification) or "opencl" (kernels/fit.cl, float32, the blend-shape
+GEMMs on the host's BLAS); the small per-frame systems are assembled and solved in
+float64 NumPy for both.
 """
 from __future__ import annotations
 
+import importlib.resources
 import weakref
 from dataclasses import dataclass
 
@@ -28,10 +42,8 @@ from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
 
-# Per-chunk working set of the Gauss-Newton pass (the a_ij array dominates), in bytes.
-CHUNK_BYTES = 32 << 20
-# Rest meshes computed at once (one pass over the pose blend shapes per block).
-REST_BYTES = 256 << 20
+# Working set of one chunk of frames in the per-vertex passes, in bytes.
+CHUNK_BYTES = 128 << 20
 # Marquardt damping relative to the diagonal, plus an absolute floor: keeps steps of
 # joints that no vertex constrains (a marker subset, a part without vertices) at zero.
 DAMPING = 1e-9
@@ -39,7 +51,7 @@ DAMPING_FLOOR = 1e-12
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
-BACKENDS = ("auto", "numpy")
+BACKENDS = ("auto", "numpy", "opencl")
 
 
 @dataclass
@@ -64,24 +76,25 @@ class FitResult:
 
 @dataclass(frozen=True, eq=False)
 class _Prepared:
-    """Float64 model data for fitting, restricted to the fitted vertices."""
+    """Float64 model data for fitting, restricted to the fitted vertices (M of them)."""
 
     v_template: np.ndarray   # M×3
     shapedirs: np.ndarray    # M×3×S
-    posedirs: np.ndarray     # 3M×P (rows vertex-major, for one matmul per chunk)
-    posedirs32: np.ndarray   # the same in float32, for the gradient
+    blend_dirs: np.ndarray   # (P+S)×3M: pose then shape blend shapes, rows vertex-major
+    blend_dirs_t: np.ndarray  # 3M×(P+S), the same transposed (contiguous)
     posedirs_gram: np.ndarray  # (K-1)×9×(K-1)×9: Σ_i P_iᵀ P_i
     J_template: np.ndarray   # K×3
     J_shapedirs: np.ndarray  # K×3×S
     parents: np.ndarray      # K
-    weights: np.ndarray      # M×K dense skinning weights
-    weights32: np.ndarray    # the same in float32
-    shapedirs32: np.ndarray  # M×3×S in float32
+    below: np.ndarray        # K×K: 1 where joint k (column) is j (row) or below it
+    weights: np.ndarray      # M×K dense skinning weights, the model's exactly
+    weights_t: np.ndarray    # K×M, the same transposed (contiguous, for BLAS)
     skin_joints: np.ndarray  # M×T
-    skin_weights: np.ndarray  # M×T, the model's weights unchanged
-    scatter: np.ndarray      # M×T×3 flat index of (joint, axis, vertex) in a K×3×M array
-    descend_sum: np.ndarray  # M×K float32: s_ij, the weight vertex i puts on joint j's subtree
-    parts: np.ndarray        # K×M Kabsch weights: w_ik for vertices that k dominates
+    skin_weights: np.ndarray  # M×T
+    parts: np.ndarray        # M×K Kabsch weights: w_ik for vertices that k dominates
+    parts_t: np.ndarray      # K×M
+    enough: np.ndarray       # K: the part has its own Kabsch rotation
+    pairs: np.ndarray        # Pn×2 joint pairs (k <= l) that share a vertex
 
     @property
     def n_verts(self):
@@ -90,6 +103,10 @@ class _Prepared:
     @property
     def n_joints(self):
         return self.parents.shape[0]
+
+    @property
+    def n_betas(self):
+        return self.shapedirs.shape[2]
 
 
 _full_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -102,8 +119,6 @@ def _prepare(model, indices) -> _Prepared:
         f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
         reg = f64(model.J_regressor)
         v_template, shapedirs = f64(model.v_template), f64(model.shapedirs)
-        # Gather the exact weights at the sparse joints (not a renormalised copy), so
-        # the fit's skinning is the reference's.
         joints = model.skin_joints.astype(np.int64)
         weights = np.take_along_axis(f64(model.weights), joints, axis=1)
         full = dict(v_template=v_template, shapedirs=shapedirs,
@@ -117,35 +132,85 @@ def _prepare(model, indices) -> _Prepared:
     below = np.eye(k, dtype=bool)  # below[j, k]: joint k is j or a descendant of j
     for j in range(k - 1, 0, -1):
         below[parents[j]] |= below[j]
-    joints, weights = take(full["skin_joints"]), take(full["skin_weights"])
+    joints, weights, dense = take(full["skin_joints"]), take(full["skin_weights"]), take(full["weights"])
     m = len(joints)
-    scatter = (joints[:, :, None] * 3 + np.arange(3)) * m + np.arange(m)[:, None, None]
     dominant = np.take_along_axis(joints, np.argmax(weights, axis=1)[:, None], 1)[:, 0]
-    parts = np.zeros((k, m))
-    parts[dominant, np.arange(m)] = weights.max(axis=1)
+    parts = np.zeros((m, k))
+    parts[np.arange(m), dominant] = weights.max(axis=1)
+    used = dense != 0
+    share = (used.T.astype(np.int64) @ used) > 0
+    pairs = np.argwhere(np.triu(share))
     posedirs = take(full["posedirs"])
+    flat = posedirs.transpose(2, 0, 1).reshape(posedirs.shape[-1], -1)
     if indices is None:
         if "posedirs_gram" not in full:
-            flat = full["posedirs"].reshape(-1, posedirs.shape[-1])
-            full["posedirs_gram"] = flat.T @ flat
+            full["posedirs_gram"] = flat @ flat.T
         gram = full["posedirs_gram"]
     else:
-        flat = posedirs.reshape(-1, posedirs.shape[-1])
-        gram = flat.T @ flat
+        gram = flat @ flat.T
+    shapedirs = take(full["shapedirs"])
+    dirs = np.concatenate([flat, shapedirs.transpose(2, 0, 1).reshape(shapedirs.shape[2], -1)])
     return _Prepared(
-        v_template=take(full["v_template"]), shapedirs=take(full["shapedirs"]),
-        posedirs=posedirs.reshape(-1, posedirs.shape[-1]),
-        posedirs32=posedirs.reshape(-1, posedirs.shape[-1]).astype(np.float32),
+        v_template=take(full["v_template"]), shapedirs=shapedirs, blend_dirs=dirs,
+        blend_dirs_t=np.ascontiguousarray(dirs.T),
         posedirs_gram=gram.reshape(k - 1, 9, k - 1, 9), J_template=full["J_template"],
-        J_shapedirs=full["J_shapedirs"], parents=parents, weights=take(full["weights"]),
-        weights32=take(full["weights"]).astype(np.float32),
-        shapedirs32=take(full["shapedirs"]).astype(np.float32),
-        skin_joints=joints,
-        skin_weights=weights, scatter=scatter,
-        descend_sum=(below.T[joints] * weights[..., None]).sum(axis=1).astype(np.float32),
-        parts=parts)
+        J_shapedirs=full["J_shapedirs"], parents=parents, below=below.astype(np.float64),
+        weights=dense, weights_t=np.ascontiguousarray(dense.T), skin_joints=joints,
+        skin_weights=weights, parts=parts, parts_t=np.ascontiguousarray(parts.T),
+        enough=(parts > 0).sum(axis=0) >= MIN_PART_VERTICES, pairs=pairs)
 
 
+@dataclass(frozen=True, eq=False)
+class _Moments:
+    """Weighted vertex moments of the model (ω the vertex weights, a_i the vertex's
+    shape features [S_i (3S, row-major), template_i (3), 1], D = 3S + 4):
+    pair   Pn×D×D  Σ_i ω_i w_ik w_il a_i a_iᵀ for each joint pair (k, l)
+    single K×D     Σ_i ω_i w_ik a_i
+    mass           Σ_i ω_i"""
+
+    pair: np.ndarray
+    single: np.ndarray
+    mass: float
+
+
+def _moments(prep: _Prepared, omega) -> _Moments:
+    m, s = prep.n_verts, prep.n_betas
+    a = np.concatenate([prep.shapedirs.reshape(m, 3 * s), prep.v_template, np.ones((m, 1))], axis=1)
+    pair = np.empty((len(prep.pairs), a.shape[1], a.shape[1]))
+    for p, (j, k) in enumerate(prep.pairs):
+        c = prep.weights[:, j] * prep.weights[:, k] * omega
+        rows = np.flatnonzero(c)
+        pair[p] = (a[rows] * c[rows, None]).T @ a[rows]
+    return _Moments(pair=pair, single=(prep.weights * omega[:, None]).T @ a, mass=float(omega.sum()))
+
+
+def _shaped(x, betas):
+    """x (G×...×D) applied to the shaped rest vertex [T + S β; 1] of each of G shapes
+    (betas G×S): (G×...×4), out[..., c] = Σ_s x[..., cS+s] β_s + x[..., 3S+c]."""
+    s = betas.shape[1]
+    head = x[..., :3 * s].reshape(x.shape[:-1] + (3, s))
+    lin = np.einsum("g...cs,gs->g...c", head, betas) + x[..., 3 * s:3 * s + 3]
+    return np.concatenate([lin, x[..., 3 * s + 3:]], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class _ShapeMoments:
+    """_Moments contracted with the shaped rest vertices of G shapes:
+    Z      G×Pn×4×4     Σ ω w_k w_l x̂ x̂ᵀ (x̂ = [T + Sβ; 1])
+    Y      G×Pn×4×3×S   Σ ω w_k w_l x̂ ⊗ S_i
+    single G×K×4        Σ ω w_k x̂"""
+
+    Z: np.ndarray
+    Y: np.ndarray
+    single: np.ndarray
+
+
+def _shape_moments(mom: _Moments, betas) -> _ShapeMoments:
+    g, s = betas.shape
+    left = _shaped(np.broadcast_to(mom.pair, (g,) + mom.pair.shape), betas)  # G×Pn×D×4
+    z = _shaped(np.swapaxes(left, -1, -2), betas)
+    y = left[:, :, :3 * s].reshape(g, -1, 3, s, 4).transpose(0, 1, 4, 2, 3)
+    return _ShapeMoments(Z=z, Y=y, single=_shaped(np.broadcast_to(mom.single, (g,) + mom.single.shape), betas))
 # --- input checks ---------------------------------------------------------------------
 
 def _as_float_array(name, x, ndim_desc):
@@ -262,149 +327,164 @@ def _check_vertex_weights(vertex_weights, n_frames, n_verts):
     return arr
 
 
-# --- the model and its Jacobian --------------------------------------------------------
+# --- kinematics and the normal equations -----------------------------------------------
 
-def _skew_sum(e):
-    """Σ_cd ε_ecd E[..., c, d, ...] for E of shape (..., 3, 3, ...) on axes -2-r, -1-r:
-    the cross-product part shared by the rotation rows of the normal equations."""
-    return np.stack([e[..., 1, 2, :] - e[..., 2, 1, :], e[..., 2, 0, :] - e[..., 0, 2, :],
-                     e[..., 0, 1, :] - e[..., 1, 0, :]], axis=-2)
+def _vee(m):
+    """(..., 3, 3) -> (..., 3): twice the axial vector of m's antisymmetric part; for
+    m = a bᵀ it is b × a."""
+    return np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                     m[..., 1, 0] - m[..., 0, 1]], axis=-1)
 
 
-class _Posed:
-    """One chunk of frames posed in float64, with what the Jacobian needs."""
+def _skew(v):
+    """(..., 3) -> (..., 3, 3): [v]×."""
+    z = np.zeros_like(v[..., 0])
+    return np.stack([z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0],
+                     -v[..., 1], v[..., 0], z], axis=-1).reshape(v.shape + (3,))
 
-    def __init__(self, prep: _Prepared, rest, rot, betas, trans):
-        b = rot.shape[0]
+
+def _features(rot, betas):
+    """The blend shapes' coefficients per frame, [R_k - I for k >= 1 | β] (b×(P+S))."""
+    b = len(rot)
+    return np.concatenate([(rot[:, 1:] - np.eye(3)).reshape(b, -1), betas], axis=1)
+
+
+class _Kinematics:
+    """Posed joints of a chunk of frames and their shape derivative."""
+
+    def __init__(self, prep: _Prepared, rot, betas):
         joints = prep.J_template + (prep.J_shapedirs @ betas.T).transpose(2, 0, 1)
-        self.world_rot, self.world_pos, transforms = forward_kinematics(prep.parents, rot, joints)
-        # Blended transforms per vertex through one product with the dense weights
-        # (columns: every frame's 3×4 entries), as the reference skins.
-        flat = transforms.transpose(1, 0, 2, 3).reshape(prep.n_joints, -1)
-        self.blend = (prep.weights @ flat).reshape(-1, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
-        rb = self.blend
-        self.vertices = (rb[..., 0] * rest[..., 0, None] + rb[..., 1] * rest[..., 1, None]
-                         + rb[..., 2] * rest[..., 2, None] + rb[..., 3] + trans[:, None])
-        self.rest, self.transforms, self.rot, self.prep, self.batch = rest, transforms, rot, prep, b
-
-    def lever_arms(self):
-        """a_ij laid out b×K×3×M: vertex i moves by δ × a_ij when joint j turns by δ.
-        Built sparse: each vertex's weighted positions go to its own joints, then are
-        summed up the tree (a joint collects its subtree), then the pivot is removed."""
-        prep, b = self.prep, self.batch
-        m, k = prep.n_verts, prep.n_joints
-        # float32: the Jacobian only steers the steps (the residual stays float64), and
-        # this array is the fit's main memory traffic.
-        a = np.zeros((b, k, 3, m), dtype=np.float32)
-        tk = self.transforms.astype(np.float32)[:, prep.skin_joints]  # b×M×T×3×4
-        rest = self.rest.astype(np.float32)[:, :, None]
-        x = (tk[..., 0] * rest[..., 0, None] + tk[..., 1] * rest[..., 1, None]
-             + tk[..., 2] * rest[..., 2, None] + tk[..., 3])
-        a.reshape(b, -1)[:, prep.scatter] = prep.skin_weights[None, :, :, None] * x
-        pivot = self.world_pos.astype(np.float32)[..., None] * prep.descend_sum.T[None, :, None, :]
-        for j in range(k - 1, 0, -1):  # children before parents: a joint collects its subtree
-            a[:, prep.parents[j]] += a[:, j]
-            a[:, j] -= pivot[:, j]
-        a[:, 0] -= pivot[:, 0]
-        return a
-
-    def turn_features(self):
-        """F_j (b×(K-1)×9×3): d vec(R_j) / dδ_j, the pose features' turn derivative."""
-        rot = self.rot[:, 1:]
-        gen = np.zeros((3, 3, 3))  # [e_a]×
-        gen[0, 2, 1], gen[0, 1, 2], gen[1, 0, 2], gen[1, 2, 0], gen[2, 1, 0], gen[2, 0, 1] = 1, -1, 1, -1, 1, -1
-        by_axis = np.stack([(rot @ g).reshape(rot.shape[:2] + (9,)) for g in gen], axis=-1)
-        return by_axis @ np.swapaxes(self.world_rot[:, 1:], -1, -2)
-
-    def pose_blend_curvature(self):
-        """FᵀGF (b×(K-1)×3×(K-1)×3), G the pose blend shapes' Gram: their part of the
-        Gauss-Newton matrix when the blended rotations are near orthogonal (its cross
-        terms with the lever arms are left out). Without it the exact gradient above
-        would take steps the matrix does not expect."""
-        f = self.turn_features()
-        return np.einsum("bjfe,jflg,blgh->bjelh", f, self.prep.posedirs_gram, f, optimize=True)
-
-    def pose_blend_gradient(self, resid):
-        """Σ_i (d pose-blend_i / dδ_j)ᵀ resid_i for joints j >= 1 (b×(K-1)×3): the part
-        of the gradient the lever arms leave out. Kept exact (not the Gram) so the fit
-        stops where the true gradient vanishes: the exact least-squares fit.
-        Turning joint j by δ changes its local rotation by R_j [R_world_jᵀ δ]×."""
-        prep, b = self.prep, self.batch
-        rb = self.blend[..., :3]
-        local = (rb[..., 0, :] * resid[..., 0, None] + rb[..., 1, :] * resid[..., 1, None]
-                 + rb[..., 2, :] * resid[..., 2, None])  # B_iᵀ r_i
-        q = (local.reshape(b, -1).astype(np.float32) @ prep.posedirs32).reshape(b, -1, 3, 3)
-        z = np.swapaxes(self.rot[:, 1:], -1, -2) @ q
-        u = np.stack([z[..., 2, 1] - z[..., 1, 2], z[..., 0, 2] - z[..., 2, 0],
-                      z[..., 1, 0] - z[..., 0, 1]], axis=-1)
-        return (self.world_rot[:, 1:] @ u[..., None])[..., 0]
-
-    def shape_jacobian(self):
-        """C_i (b×M×3×S, float32): d vertex_i / d β."""
-        prep = self.prep
-        # Joint positions' β-derivative, down the tree: dP_k = dP_p + R_p (JS_k - JS_p).
-        b, k = self.world_rot.shape[:2]
+        self.world_rot, self.world_pos, self.transforms = forward_kinematics(prep.parents, rot, joints)
+        # d t_k / d β of the skinning transforms [R_k | t_k], t_k = p_k - R_k j_k, with
+        # the joints' derivative down the tree: dp_k = dp_p + R_p (JS_k - JS_p)
         js = prep.J_shapedirs
-        dpos = np.empty((b, k) + js.shape[1:])
-        for j in range(k):
+        dpos = np.empty(rot.shape[:2] + js.shape[1:])
+        for j in range(prep.n_joints):
             p = prep.parents[j]
             dpos[:, j] = js[j] if p < 0 else dpos[:, p] + self.world_rot[:, p] @ (js[j] - js[p])
-        per_joint = dpos - self.world_rot @ js  # b×K×3×S
-        skinned = (prep.weights32 @ per_joint.transpose(1, 0, 2, 3).reshape(k, -1).astype(np.float32))
-        skinned = skinned.reshape(-1, b, 3, js.shape[2]).transpose(1, 0, 2, 3)
-        # float32 like the lever arms: it steers steps and never enters the residual
-        rb, sd = self.blend.astype(np.float32)[..., None], prep.shapedirs32[None, :, None]
-        return (rb[..., 0, :] * sd[..., 0, :] + rb[..., 1, :] * sd[..., 1, :]
-                + rb[..., 2, :] * sd[..., 2, :] + skinned)
+        self.shape_d = dpos - self.world_rot @ js  # b×K×3×S
+        self.rot = rot
 
 
-def _normal_equations(posed: _Posed, target, sqrt_w, with_pose: bool, with_shape: bool):
+def _below(prep, x):
+    """Σ over each joint's subtree along axis 1 of x (b×K×...)."""
+    return (prep.below @ x.reshape(x.shape[:2] + (-1,))).reshape(x.shape)
+
+
+def _pose_blend_gradient(kin, q):
+    """Σ_i (d pose-blend_i / dδ_j)ᵀ ρ_i for joints j >= 1 (b×(K-1)×3) from
+    q = Σ_i P_iᵀ B_iᵀ ρ_i (b×P): the part of the gradient the lever arms leave out.
+    Turning joint j by δ changes its local rotation by R_j [R_world_jᵀ δ]×."""
+    q = q.reshape(len(q), -1, 3, 3)
+    u = _vee(np.swapaxes(kin.rot[:, 1:], -1, -2) @ q)
+    return (kin.world_rot[:, 1:] @ u[..., None])[..., 0]
+
+
+def _pose_blend_curvature(prep, kin):
+    """FᵀGF (b×(K-1)×3×(K-1)×3), F_j = d vec(R_j) / dδ_j and G the pose blend shapes'
+    Gram: their part of the Gauss-Newton matrix when the blended rotations are near
+    orthogonal (its cross terms with the lever arms are left out)."""
+    rot = kin.rot[:, 1:]
+    gen = np.zeros((3, 3, 3))  # [e_a]×
+    gen[0, 2, 1], gen[0, 1, 2], gen[1, 0, 2], gen[1, 2, 0], gen[2, 1, 0], gen[2, 0, 1] = 1, -1, 1, -1, 1, -1
+    by_axis = np.stack([(rot @ g).reshape(rot.shape[:2] + (9,)) for g in gen], axis=-1)
+    f = by_axis @ np.swapaxes(kin.world_rot[:, 1:], -1, -2)  # b×(K-1)×9×3
+    b, n = f.shape[:2]
+    # G F column block by column block, then F_jᵀ on each row block (F is block diagonal)
+    gf = np.matmul(prep.posedirs_gram.reshape(9 * n, n, 9).transpose(1, 0, 2)[None], f)  # b×l×9n×3
+    gf = gf.reshape(b, n, n, 9, 3).transpose(0, 2, 3, 1, 4).reshape(b, n, 9, 3 * n)
+    return (np.swapaxes(f, -1, -2) @ gf).reshape(b, n, 3, n, 3)
+
+
+def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
+                      with_pose: bool, with_shape: bool):
     """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
     only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s.
-    With J_ij = -[a_ij]× the rotation rows need only the Gram Q = Σ_i a_i a_iᵀ:
-    H_jl = tr(Q_jl) I - Q_jlᵀ, and the rotation-shape and gradient rows likewise come
-    from Σ_i a_i C_iᵀ and Σ_i a_i r_iᵀ through the cross product."""
-    resid = (posed.vertices - target) * sqrt_w[..., None]  # b×M×3
-    b, m = resid.shape[:2]
-    sw32 = sqrt_w.astype(np.float32)
+    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass.
+    With J_ij = -[a_ij]× the rotation rows need Q_jl = Σ_i ω a_ij a_ilᵀ:
+    H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik (G_k x̂_i - p_j), so Q is the
+    pair moments carried through the transforms and summed over both subtrees."""
+    G, R, p, D = kin.transforms, kin.world_rot, kin.world_pos, kin.shape_d
+    b, k = G.shape[:2]
+    s = D.shape[-1]
+    n = ev.E[..., 3]  # Σ_i w_ik ρ_i
+    g_t = ev.sum_rho
+    mass = mom.mass * np.eye(3)
+    single = sm.single  # b×K×4
+    h_ts = (np.einsum("bkcd,kds->bcs", R, mom.single[:, :3 * s].reshape(k, 3, s))
+            + np.einsum("bk,bkcs->bcs", single[..., 3], D)) if with_shape else None
     if with_pose:
-        a = posed.lever_arms() * sw32[:, None, None, :]  # b×K×3×M
-        k = a.shape[1]
-        flat = a.reshape(b, 3 * k, m)
-        q = (flat @ flat.transpose(0, 2, 1)).reshape(b, k, 3, k, 3)
-        trace = np.einsum("bjclc->bjl", q)
-        h_pp = trace[:, :, None, :, None] * np.eye(3)[None, None, :, None, :] - q.transpose(0, 1, 4, 3, 2)
-        a_sum = (flat @ sqrt_w[..., None]).reshape(b, k, 3)
-        zero = np.zeros_like(a_sum[..., 0])
-        skew = np.stack([zero, -a_sum[..., 2], a_sum[..., 1], a_sum[..., 2], zero,
-                         -a_sum[..., 0], -a_sum[..., 1], a_sum[..., 0], zero], -1).reshape(b, 3 * k, 3)
-        g_p = _skew_sum((flat @ resid).reshape(b, k, 3, 3, 1))[..., 0]
-        g_p[:, 1:] += posed.pose_blend_gradient(resid * sqrt_w[..., None])
-        h_pp[:, 1:, :, 1:] += posed.pose_blend_curvature()
-    h_tt = (sqrt_w ** 2).sum(axis=1)[:, None, None] * np.eye(3)
-    g_t = np.einsum("bm,bmc->bc", sqrt_w, resid)
-    if with_pose:
+        pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+        off = pk != pl
+        # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
+        lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
+        g_p = -_vee(lever)
+        g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
+        # rotation block from the pair moments through both joints' transforms
+        gk, gl, Z = G[:, pk], G[:, pl], sm.Z
+        zc = Z[..., 3]  # b×Pn×4
+        t2 = gk @ Z @ np.swapaxes(gl, -1, -2)
+        tl, tr = (gk @ zc[..., None])[..., 0], (gl @ zc[..., None])[..., 0]
+        zeta = Z[..., 3, 3, None]
+        x = np.zeros((b, k, k, 16))
+        x[:, pk, pl] = np.concatenate([t2.reshape(b, -1, 9), tl, tr, zeta], axis=-1)
+        x[:, pl[off], pk[off]] = np.concatenate([np.swapaxes(t2[:, off], -1, -2).reshape(b, -1, 9),
+                                                 tr[:, off], tl[:, off], zeta[:, off]], axis=-1)
+        for j in range(k - 1, 0, -1):  # children before parents: both subtrees summed
+            x[:, prep.parents[j]] += x[:, j]
+        for j in range(k - 1, 0, -1):
+            x[:, :, prep.parents[j]] += x[:, :, j]
+        pj, pm = p[:, :, None, :, None], p[:, None, :, None, :]
+        q = (x[..., :9].reshape(b, k, k, 3, 3) - x[..., 9:12, None] * pm - pj * x[..., None, 12:15]
+             + x[..., 15, None, None] * pj * pm)
+        trace = np.einsum("bjlcc->bjl", q)
+        h_pp = trace[:, :, None, :, None] * np.eye(3)[:, None, :] - q.transpose(0, 1, 4, 2, 3)
+        h_pp[:, 1:, :, 1:] += _pose_blend_curvature(prep, kin)
+        # rotation-translation: [Σ_i ω a_ij]×
+        a_sum = _below(prep, (G @ single[..., None])[..., 0]) - p * _below(prep, single[..., 3])[..., None]
         h_ff = np.zeros((b, 3 * k + 3, 3 * k + 3))
         h_ff[:, :3 * k, :3 * k] = h_pp.reshape(b, 3 * k, 3 * k)
-        h_ff[:, :3 * k, 3 * k:] = skew
-        h_ff[:, 3 * k:, :3 * k] = skew.transpose(0, 2, 1)
-        h_ff[:, 3 * k:, 3 * k:] = h_tt
+        h_ff[:, :3 * k, 3 * k:] = _skew(a_sum).reshape(b, 3 * k, 3)
+        h_ff[:, 3 * k:, :3 * k] = np.swapaxes(h_ff[:, :3 * k, 3 * k:], 1, 2)
+        h_ff[:, 3 * k:, 3 * k:] = mass
         g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
     else:
-        h_ff, g_f = h_tt, g_t
+        h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
     if not with_shape:
         return h_ff, None, None, g_f, None
-    c = posed.shape_jacobian() * sw32[:, :, None, None]  # b×M×3×S
-    s = c.shape[-1]
-    c_flat = c.reshape(b, m * 3, s)
-    h_ss = c_flat.transpose(0, 2, 1) @ c_flat
-    h_ts = np.einsum("bm,bmcs->bcs", sqrt_w, c)
-    g_s = (c_flat.transpose(0, 2, 1) @ resid.reshape(b, m * 3, 1))[..., 0]
-    if with_pose:
-        e = (flat @ c.reshape(b, m, 3 * s)).reshape(b, k, 3, 3, s)
-        h_fs = np.concatenate([_skew_sum(e).reshape(b, 3 * k, s), h_ts], axis=1)
-    else:
-        h_fs = h_ts
+    # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
+    g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    off = pk != pl
+    ns = 3 * s
+    phi = mom.pair[:, :ns, :ns].reshape(-1, 3, s, 3, s)
+    psi = mom.pair[:, ns + 3, :ns].reshape(-1, 3, s)  # Σ ω w_k w_l S_i
+    zeta = sm.Z[..., 3, 3]
+    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
+    npair = len(pk)
+    turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair, 9).transpose(1, 0, 2)
+    phi_turn = np.matmul(turn, phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s))
+    term = (phi_turn.transpose(1, 0, 2).reshape(b, npair, s, s)
+            + np.swapaxes(rk @ psi, -1, -2) @ dl + np.swapaxes(dk, -1, -2) @ (rl @ psi)
+            + zeta[..., None, None] * (np.swapaxes(dk, -1, -2) @ dl))
+    h_ss = np.einsum("p,bpst->bst", np.where(off, 2.0, 1.0), term)
+    h_ss = 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
+    if not with_pose:
+        return h_ff, h_ts, h_ss, g_f, g_s
+    # rotation-shape: Σ_i ω a_ij ⊗ C_i through the pairs, then the tree
+    zc = sm.Z[..., 3]
+    row_k = rl[:, :, None] @ sm.Y + zc[..., None, None] * dl[:, :, None]
+    row_l = rk[:, off, None] @ sm.Y[:, off] + zc[:, off, :, None, None] * dk[:, off, None]
+    inc_k = np.zeros((k, len(pk)))
+    inc_k[pk, np.arange(len(pk))] = 1
+    inc_l = np.zeros((k, int(off.sum())))
+    inc_l[pl[off], np.arange(int(off.sum()))] = 1
+    per_joint = (inc_k @ row_k.reshape(b, len(pk), -1)
+                 + inc_l @ row_l.reshape(b, int(off.sum()), -1)).reshape(b, k, 4, 3, s)
+    e = (_below(prep, (G @ per_joint.reshape(b, k, 4, 3 * s)).reshape(b, k, 3, 3, s))
+         - p[..., :, None, None] * _below(prep, per_joint[:, :, 3])[:, :, None])
+    h_rs = -_vee(np.moveaxis(e, -1, -3))  # b×K×S×3
+    h_fs = np.concatenate([np.swapaxes(h_rs, -1, -2).reshape(b, 3 * k, s), h_ts], axis=1)
     return h_ff, h_fs, h_ss, g_f, g_s
 
 
@@ -413,99 +493,266 @@ def _damped(h):
     return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
 
 
+# --- the per-vertex passes -------------------------------------------------------------
+
+@dataclass
+class _Residual:
+    """One chunk's per-vertex pass (b frames): E b×K×3×4 Σ_i w_ik ρ_i x̂_iᵀ (ρ_i =
+    ω_i (v_i - y_i)); sum_rho b×3; q b×P Σ_i P_iᵀ B_iᵀ ρ_i (None unless asked; B_i the
+    blended rotation); shape_grad b×S Σ_i S_iᵀ B_iᵀ ρ_i; dist_sum, dist_max b: Σ and
+    max of |v_i - y_i|."""
+
+    E: np.ndarray
+    sum_rho: np.ndarray
+    q: np.ndarray | None
+    shape_grad: np.ndarray
+    dist_sum: np.ndarray
+    dist_max: np.ndarray
+
+
+def _transposed_product(dirs, dirs_t, n_pose, local, with_q):
+    """local (b×3M) times the blend shapes' transpose: all rows (with_q) or the shape
+    rows only, each in the operand order that OpenBLAS runs fast (the other order of
+    these long, thin products measured 10-40× slower)."""
+    return (dirs @ local.T).T if with_q else local @ dirs_t[:, n_pose:]
+
+
+class _NumpyPass:
+    """The per-vertex passes in float64 NumPy: the specification of the kernels."""
+
+    name = "numpy"
+
+    def __init__(self, prep: _Prepared, target, weights, device=None):
+        self.prep, self.target, self.weights = prep, target, weights
+
+    def rest(self, feats):
+        """Rest meshes b×M×3 with the blend shapes of `feats` (b×(P+S))."""
+        prep = self.prep
+        return (feats @ prep.blend_dirs).reshape(len(feats), -1, 3) + prep.v_template
+
+    def part_moments(self, sl, feats):
+        """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
+        with c the part weights."""
+        x = self.rest(feats)
+        b, m = x.shape[:2]
+        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1) * self.weights[sl, :, None]
+        cols = np.concatenate([(self.target[sl][..., :, None] * xh[..., None, :]).reshape(b, m, 12), xh], axis=-1)
+        mom = self.prep.parts_t @ cols
+        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+
+    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
+        prep = self.prep
+        x = self.rest(feats)
+        b, m = x.shape[:2]
+        k = prep.n_joints
+        flat = transforms.transpose(1, 0, 2, 3).reshape(k, -1)
+        blend = (prep.weights @ flat).reshape(m, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
+        rb = blend[..., :3]
+        diff = (rb @ x[..., None])[..., 0] + blend[..., 3] + trans[:, None] - self.target[sl]
+        dist = np.linalg.norm(diff, axis=-1)
+        rho = diff * self.weights[sl, :, None]
+        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1)
+        e = prep.weights_t @ (rho[..., :, None] * xh[..., None, :]).reshape(b, m, 12)
+        local = np.einsum("bmcd,bmc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i
+        n_pose = prep.blend_dirs.shape[0] - prep.n_betas
+        grad = _transposed_product(prep.blend_dirs, prep.blend_dirs_t, n_pose, local, with_q)
+        return _Residual(E=e.reshape(b, k, 3, 4), sum_rho=rho.sum(axis=1),
+                         q=grad[:, :n_pose] if with_q else None, shape_grad=grad[:, -prep.n_betas:],
+                         dist_sum=dist.sum(axis=1), dist_max=dist.max(axis=1))
+
+
+def _csr(dense):
+    """M×K weights as rows per joint: (start K+1, vertex, coefficient) of the non-zeros."""
+    vertex, joint = np.nonzero(dense.T)[::-1]
+    order = np.lexsort((vertex, joint))
+    vertex, joint = vertex[order], joint[order]
+    start = np.searchsorted(joint, np.arange(dense.shape[1] + 1))
+    return start, vertex, dense[vertex, joint]
+
+
+class _Float32Pass:
+    """What the float32 backends share: the blend-shape GEMMs in float32 NumPy BLAS
+    (rest meshes in, the transposed product out) and the conversion of their moments."""
+
+    def __init__(self, prep: _Prepared):
+        self.prep = prep
+        self.dirs = prep.blend_dirs.astype(np.float32)
+        self.dirs_t = np.ascontiguousarray(self.dirs.T)  # the transposed product's operand
+        self.template = prep.v_template.astype(np.float32).reshape(-1)
+        self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
+
+    def rest(self, feats):
+        return feats.astype(np.float32) @ self.dirs + self.template  # b×3M
+
+    def finish(self, moments, partial, local, with_q) -> _Residual:
+        grad = _transposed_product(self.dirs, self.dirs_t, self.n_pose, local.reshape(len(local), -1),
+                                   with_q).astype(np.float64)
+        b, k = moments.shape[:2]
+        return _Residual(E=moments[..., :12].reshape(b, k, 3, 4).astype(np.float64),
+                         sum_rho=partial[..., :3].astype(np.float64), q=grad[:, :self.n_pose] if with_q else None,
+                         shape_grad=grad[:, -self.prep.n_betas:], dist_sum=partial[..., 3].astype(np.float64),
+                         dist_max=partial[..., 4].astype(np.float64))
+
+
+class _OpenCLPass(_Float32Pass):
+    """The per-vertex passes in OpenCL C (kernels/fit.cl, float32) on any OpenCL device;
+    the GEMMs on the host's BLAS (on PoCL the same cores)."""
+
+    name = "opencl"
+    VERTEX_BLOCK = 64  # vertices per work-item of fit_residual
+
+    def __init__(self, prep: _Prepared, target, weights, device=None):
+        import pyopencl as cl
+        import pyopencl.array as cla
+
+        from .backends.opencl_backend import find_device
+        super().__init__(prep)
+        self.cl = cl
+        self.ctx = cl.Context([find_device(device)])
+        self.queue = cl.CommandQueue(self.ctx)
+        m, k, t = prep.n_verts, prep.n_joints, prep.skin_joints.shape[1]
+        options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
+        path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
+        try:
+            prg = cl.Program(self.ctx, path.read_text()).build(options=options)
+        except cl.RuntimeError as e:
+            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
+        self._residual, self._moments = cl.Kernel(prg, "fit_residual"), cl.Kernel(prg, "fit_moments")
+        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
+            self.queue, np.ascontiguousarray(a, dtype=dtype))
+        self.target, self.weights = self._up(target), self._up(weights)
+        self.skin_joints, self.skin_weights = self._up(prep.skin_joints, np.int32), self._up(prep.skin_weights)
+        csr = lambda w: tuple(self._up(a, d) for a, d in zip(_csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
+        self.skin_csr, self.part_csr = csr(prep.weights), csr(prep.parts)
+        self.n_blocks = -(-m // self.VERTEX_BLOCK)
+        self._cla, self._buffers = cla, {}
+
+    def _chunk(self, b):
+        if b not in self._buffers:
+            m, k, e = self.prep.n_verts, self.prep.n_joints, lambda *s: self._cla.empty(self.queue, s, np.float32)  # noqa: E731
+            self._buffers = {b: dict(rest=e(b, m, 3), rho=e(b, m, 3), local=e(b, m, 3),
+                                     partial=e(b, self.n_blocks, 5), moments=e(b, k, 16))}
+        return self._buffers[b]
+
+    def _launch_moments(self, buf, vec, vec_first, scale, csr, first, b):
+        self._moments(self.queue, (self.prep.n_joints, b), None, buf["rest"].data, vec.data,
+                      self.weights.data, np.int32(scale), *(a.data for a in csr), buf["moments"].data,
+                      np.int32(vec_first), np.int32(first), np.int32(b))
+
+    def _get(self, a):
+        host = np.empty(a.shape, a.dtype)
+        self.cl.enqueue_copy(self.queue, host, a.data, is_blocking=True)
+        return host
+
+    def part_moments(self, sl, feats):
+        b = len(feats)
+        buf = self._chunk(b)
+        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
+        self._launch_moments(buf, self.target, sl.start, 1, self.part_csr, sl.start, b)
+        mom = self._get(buf["moments"]).astype(np.float64)
+        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+
+    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
+        b = len(feats)
+        buf = self._chunk(b)
+        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
+        g, t = self._up(transforms.reshape(b, -1)), self._up(trans)
+        self._residual(self.queue, (self.n_blocks, b), None, buf["rest"].data, self.target.data,
+                       self.weights.data, g.data, t.data, self.skin_joints.data, self.skin_weights.data,
+                       buf["rho"].data, buf["local"].data, buf["partial"].data, np.int32(sl.start), np.int32(b))
+        self._launch_moments(buf, buf["rho"], 0, 0, self.skin_csr, sl.start, b)
+        partial = self._get(buf["partial"])
+        partial = np.concatenate([partial[..., :4].sum(axis=1), partial[..., 4:].max(axis=1)], axis=1)
+        return self.finish(self._get(buf["moments"]), partial, self._get(buf["local"]), with_q)
+
+
 # --- the fit ---------------------------------------------------------------------------
 
 class _State:
-    """Parameters being fitted: local rotations per frame, β per sequence, trans per frame."""
+    """Parameters being fitted: local rotations per frame, β per shape group, trans per frame."""
 
-    def __init__(self, n_frames, n_joints, betas, seq_of_frame):
+    def __init__(self, n_frames, n_joints, betas, groups):
         self.rot = np.tile(np.eye(3), (n_frames, n_joints, 1, 1))
         self.trans = np.zeros((n_frames, 3))
         self.betas = betas  # B×S
-        self.seq = seq_of_frame
+        self.groups = groups
 
 
-def _plan(n_frames, per_frame_bytes, rest_bytes):
-    """[(outer block, [its chunks])]: chunks bound the Jacobian's working set; a block
-    shares one rest-mesh product, so the pose blend shapes are read once per block."""
+def _chunks(n_frames, per_frame_bytes):
     size = max(1, int(CHUNK_BYTES // max(per_frame_bytes, 1)))
-    outer = max(size, int(REST_BYTES // max(rest_bytes, 1)) // size * size)
-    return [(slice(o, min(o + outer, n_frames)),
-             [slice(i, min(i + size, o + outer, n_frames)) for i in range(o, min(o + outer, n_frames), size)])
-            for o in range(0, n_frames, outer)]
+    return [slice(i, min(i + size, n_frames)) for i in range(0, n_frames, size)]
 
 
-def _frames(prep, state, plan):
-    """(chunk, its rest meshes with the current shape and pose blend shapes)."""
-    for outer, chunks in plan:
-        rest = _rest_mesh(prep, state.rot[outer], state.betas[outer])
-        for sl in chunks:
-            yield sl, rest[sl.start - outer.start:sl.stop - outer.start]
-
-
-def _kabsch(prep: _Prepared, state: _State, target, weights, plan):
+def _kabsch(prep: _Prepared, vertex_pass, state: _State, chunks):
     """World rotation of every part from its vertices (rest → target), turned into local
     rotations; parts with too few vertices keep their parent's world rotation."""
     parent = prep.parents
-    for sl, posed in _frames(prep, state, plan):
-        b = sl.stop - sl.start
-        omega = prep.parts[None] * weights[sl, None, :]  # b×K×M
-        mass = omega.sum(axis=2)
-        cy = (omega @ target[sl]) / np.maximum(mass, 1e-300)[..., None]
-        cp = (omega @ posed) / np.maximum(mass, 1e-300)[..., None]
-        outer = (target[sl][:, :, :, None] * posed[:, :, None, :]).reshape(b, -1, 9)
-        cov = (omega @ outer).reshape(b, -1, 3, 3) - mass[..., None, None] * cy[..., :, None] * cp[..., None, :]
+    for sl in chunks:
+        c, f = vertex_pass.part_moments(sl, _features(state.rot[sl], state.betas[sl]))
+        mass = np.maximum(f[..., 3], 1e-300)
+        # Σ ω (y - ȳ)(x - x̄)ᵀ = Σ ω y xᵀ - (Σ ω y) x̄ᵀ
+        cov = c[..., :3] - c[..., 3, None] * (f[..., None, :3] / mass[..., None, None])
         u, _, vt = np.linalg.svd(cov)
         d = np.sign(np.linalg.det(u @ vt))
         world = u @ (np.concatenate([np.ones_like(d)[..., None].repeat(2, -1), d[..., None]], -1)[..., None] * vt)
-        enough = (prep.parts > 0).sum(axis=1) >= MIN_PART_VERTICES
         for j in range(prep.n_joints):
-            if not enough[j]:
+            if not prep.enough[j]:
                 world[:, j] = world[:, parent[j]] if parent[j] >= 0 else np.eye(3)
         local = world.copy()
         local[:, 1:] = np.swapaxes(world[:, parent[1:]], -1, -2) @ world[:, 1:]
         state.rot[sl] = local
 
 
-def _rest_mesh(prep, rot, betas):
-    """Shaped rest mesh with the pose blend shapes of `rot` (b×M×3)."""
-    b = len(rot)
-    shaped = prep.v_template + (betas @ prep.shapedirs.reshape(-1, betas.shape[1]).T).reshape(b, -1, 3)
-    feature = (rot[:, 1:] - np.eye(3)).reshape(b, -1)
-    return shaped + (feature @ prep.posedirs.T).reshape(b, -1, 3)
-
-
-def _gauss_newton_step(prep, state, target, sqrt_w, plan, n_seq, with_pose, with_shape):
-    """One step on every frame; shape shared per sequence through the Schur complement."""
+def _step(prep, mom, vertex_pass, state, chunks, with_pose, with_shape):
+    """One Gauss-Newton step on every frame; shape shared per group through the Schur
+    complement."""
     n_frames = len(state.trans)
+    shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
+    sm = _shape_moments(mom, shapes)
+    of_frame = of_frame.reshape(-1)
     f = 3 * prep.n_joints + 3 if with_pose else 3
-    solved_g = np.empty((n_frames, f))
     s = state.betas.shape[1]
+    solved_g = np.empty((n_frames, f))
+    n_groups = int(state.groups.max()) + 1
     if with_shape:
         solved_s = np.empty((n_frames, f, s))
-        reduced_h = np.zeros((n_seq, s, s))
-        reduced_g = np.zeros((n_seq, s))
-    for sl, rest in _frames(prep, state, plan):
-        posed = _Posed(prep, rest, state.rot[sl], state.betas[sl], state.trans[sl])
-        h_ff, h_fs, h_ss, g_f, g_s = _normal_equations(posed, target[sl], sqrt_w[sl],
-                                                       with_pose, with_shape)
+        reduced_h = np.zeros((n_groups, s, s))
+        reduced_g = np.zeros((n_groups, s))
+    for sl in chunks:
+        kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
+        ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
+                                  state.trans[sl], with_pose)
+        pick = of_frame[sl]
+        frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
+        h_ff, h_fs, h_ss, g_f, g_s = _normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape)
         if not with_shape:
             solved_g[sl] = np.linalg.solve(_damped(h_ff), g_f[..., None])[..., 0]
             continue
         x = np.linalg.solve(_damped(h_ff), np.concatenate([g_f[..., None], h_fs], axis=2))
         solved_g[sl], solved_s[sl] = x[..., 0], x[..., 1:]
-        h_sf = h_fs.transpose(0, 2, 1)
-        np.add.at(reduced_h, state.seq[sl], h_ss - h_sf @ x[..., 1:])
-        np.add.at(reduced_g, state.seq[sl], g_s - (h_sf @ x[..., :1])[..., 0])
+        h_sf = np.swapaxes(h_fs, 1, 2)
+        np.add.at(reduced_h, state.groups[sl], h_ss - h_sf @ x[..., 1:])
+        np.add.at(reduced_g, state.groups[sl], g_s - (h_sf @ x[..., :1])[..., 0])
     if with_shape:
         d_beta = -np.linalg.solve(_damped(reduced_h), reduced_g[..., None])[..., 0]
-        step = -(solved_g + (solved_s @ d_beta[state.seq][..., None])[..., 0])
-        state.betas = state.betas + d_beta[state.seq]
+        step = -(solved_g + (solved_s @ d_beta[state.groups][..., None])[..., 0])
+        state.betas = state.betas + d_beta[state.groups]
     else:
         step = -solved_g
     state.trans = state.trans + step[:, -3:]
     if with_pose:
         _rotate(state, prep, step[:, :-3].reshape(n_frames, -1, 3))
+
+
+def _errors(prep, vertex_pass, state, chunks):
+    n_frames = len(state.trans)
+    error, max_error = np.empty(n_frames), np.empty(n_frames)
+    for sl in chunks:
+        kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
+        ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
+                                  state.trans[sl], False)
+        error[sl], max_error[sl] = ev.dist_sum / prep.n_verts, ev.dist_max
+    return error, max_error
 
 
 def _rotate(state, prep, delta):
@@ -523,7 +770,7 @@ def _world_rotations(parents, rot):
 
 
 def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True,
-        iterations: int = 3, vertex_weights=None, vertex_indices=None,
+        iterations: int = 4, vertex_weights=None, vertex_indices=None,
         backend: str = "auto", device: str | None = None) -> FitResult:
     """Pose, shape and translation whose mesh best matches `vertices` (least squares).
 
@@ -540,16 +787,19 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     iterations:     Gauss-Newton iterations after the closed-form start (0: closed form only)
     vertex_weights: N (or M) or B×N per-vertex weights >= 0 on the squared error
     vertex_indices: M distinct model vertex indices that `vertices` gives, or None
-    backend:        "numpy" (float64, CPU) or "auto" (the same, until a device path lands)
-    device:         must be None for "numpy"
+    backend:        where the per-vertex passes run: "numpy" (float64, the reference),
+                    "opencl" (float32, any OpenCL device; PoCL on the CPU) or "auto"
+                    (OpenCL where a platform is, else NumPy)
+    device:         OpenCL "opencl:P:D", or None for its default (must be None for
+                    "numpy" and "auto")
     Returns a FitResult (NumPy float64; pose B×3K axis-angle, betas B×S, trans B×3,
     per-frame mean and max vertex error in metres, the sequence table).
     """
     model = load_model(model)
     if not isinstance(backend, str) or backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-    if device is not None:
-        raise ValueError(f"device must be None for the NumPy fitter, got {device!r}")
+    if device is not None and backend in ("numpy", "auto"):
+        raise ValueError(f"device must be None for backend={backend!r}, got {device!r}")
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     indices = _check_indices(vertex_indices, model.n_verts)
@@ -562,27 +812,55 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     for i, (start, count) in enumerate(table):
         seq[start:start + count] = i
     # Shape groups: sequences when shared, single frames otherwise.
-    groups, n_groups = (seq, len(table)) if share_betas else (np.arange(n_frames), n_frames)
+    groups = seq if share_betas else np.arange(n_frames)
 
     prep = _prepare(model, indices)
+    vertex_pass = _vertex_pass(backend, device)(prep, target, weights, device)
+    mom = _cached_moments(model, prep, indices, weights)
     state = _State(n_frames, prep.n_joints,
                    np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
-    sqrt_w = np.sqrt(weights)
-    per_frame = prep.n_verts * (prep.n_joints * 3 * 3 + 40) * 8
-    plan = _plan(n_frames, per_frame, prep.n_verts * 3 * 8)
+    chunks = _chunks(n_frames, prep.n_verts * 3 * 8 * 16)
     fit_shape = fixed is None
     for _ in range(2):
-        _kabsch(prep, state, target, weights, plan)
-        _gauss_newton_step(prep, state, target, sqrt_w, plan, n_groups, False, fit_shape)
+        _kabsch(prep, vertex_pass, state, chunks)
+        _step(prep, mom, vertex_pass, state, chunks, False, fit_shape)
     for _ in range(iterations):
-        _gauss_newton_step(prep, state, target, sqrt_w, plan, n_groups, True, fit_shape)
-
-    error = np.empty(n_frames)
-    max_error = np.empty(n_frames)
-    for sl, rest in _frames(prep, state, plan):
-        posed = _Posed(prep, rest, state.rot[sl], state.betas[sl], state.trans[sl])
-        dist = np.linalg.norm(posed.vertices - target[sl], axis=-1)
-        error[sl], max_error[sl] = dist.mean(axis=1), dist.max(axis=1)
+        _step(prep, mom, vertex_pass, state, chunks, True, fit_shape)
+    error, max_error = _errors(prep, vertex_pass, state, chunks)
     pose = axis_angle_from_matrix(state.rot).reshape(n_frames, -1)
     return FitResult(pose=pose, betas=state.betas, trans=state.trans, error=error,
                      max_error=max_error, sequences=table)
+
+
+_moment_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _cached_moments(model, prep, indices, weights) -> _Moments:
+    """The pair moments for the frames' mean vertex weights; those of the whole mesh with
+    equal weights are kept per model."""
+    mean = weights.mean(axis=0)
+    uniform = indices is None and np.all(mean == mean[0])
+    if uniform and model in _moment_cache:
+        unit = _moment_cache[model]
+    else:
+        unit = _moments(prep, np.ones_like(mean) if uniform else mean)
+        if not uniform:
+            return unit
+        _moment_cache[model] = unit
+    scale = mean[0]
+    return _Moments(pair=unit.pair * scale, single=unit.single * scale, mass=unit.mass * scale)
+
+
+def _vertex_pass(backend, device):
+    """The per-vertex pass class of `backend` ("auto": OpenCL where a platform is, else NumPy)."""
+    if backend == "numpy":
+        return _NumpyPass
+    if backend == "opencl":
+        return _OpenCLPass
+    try:
+        import pyopencl as cl
+        if cl.get_platforms():
+            return _OpenCLPass
+    except Exception:  # no pyopencl, no ICD loader or no platform
+        pass
+    return _NumpyPass

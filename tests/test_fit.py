@@ -2,6 +2,7 @@
 procedural motion and random shapes, fitted back, compared as meshes."""
 import numpy as np
 import pytest
+from conftest import BACKENDS
 
 import smplgpu
 from smplgpu import procedural, reference
@@ -11,6 +12,10 @@ MM = 1e-3
 # The issue's targets: noise-free mean ≤ 0.1 mm and max ≤ 1 mm; with 5 mm noise, mean
 # error to the clean mesh ≤ 1 mm.
 CLEAN_MEAN, CLEAN_MAX, NOISY_MEAN = 0.1 * MM, 1 * MM, 1 * MM
+# Float32 backends against the NumPy float64 fit of the same inputs: fitted meshes
+# (posed by the reference) and the reported per-frame errors, in metres.
+BACKEND_MESH, BACKEND_ERROR = 5e-6, 1e-6
+FIT_BACKENDS = [b for b, _ in BACKENDS if b == "opencl"]
 
 
 def motion(model, rng, frames_each=5, kinds=procedural.MOTIONS):
@@ -38,7 +43,7 @@ def mesh_error(model, result, truth):
 
 def test_recovers_shared_shape(smpl_model, rng):
     pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=3)
-    result = fit(smpl_model, verts, sequences=table)
+    result = fit(smpl_model, verts, sequences=table, backend="numpy")
     err = mesh_error(smpl_model, result, verts)
     assert err.mean() <= CLEAN_MEAN and err.max() <= CLEAN_MAX, (err.mean(), err.max())
     np.testing.assert_allclose(result.betas, betas, atol=1e-2)
@@ -136,9 +141,28 @@ def test_free_body(rng):
     np.testing.assert_allclose(result.betas, betas, atol=1e-3)
 
 
+@pytest.mark.parametrize("backend", FIT_BACKENDS)
+def test_backend_matches_numpy(smpl_model, rng, backend):
+    """Each float32 backend fits what the float64 NumPy path fits, on fresh inputs with
+    noise (so the fit does not end at zero residual) and per-frame shapes."""
+    pose, _, trans, _, _ = motion(smpl_model, rng, frames_each=2, kinds=("walk", "jump", "wave"))
+    betas = rng.normal(0, 1, (len(pose), smpl_model.n_betas))
+    verts = reference.forward(smpl_model, pose, betas, trans).vertices
+    noisy = verts + rng.normal(0, 2 * MM, verts.shape)
+    weights = rng.uniform(0.5, 1.5, smpl_model.n_verts)
+    ours = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend=backend)
+    ref = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend="numpy")
+    mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=BACKEND_MESH)
+    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=BACKEND_ERROR)
+    np.testing.assert_allclose(ours.max_error, ref.max_error, rtol=0, atol=BACKEND_ERROR)
+    err = mesh_error(smpl_model, ours, noisy)
+    np.testing.assert_allclose(ours.error, err.mean(axis=1), rtol=0, atol=BACKEND_ERROR)
+
+
 def test_single_frame_rest_pose(small_model):
     verts = reference.forward(small_model, np.zeros((1, 3 * small_model.n_joints))).vertices
-    result = fit(small_model, verts)
+    result = fit(small_model, verts, backend="numpy")
     assert result.error[0] < 1e-9
     np.testing.assert_allclose(result.pose, 0, atol=1e-6)
 
@@ -162,7 +186,8 @@ def test_single_frame_rest_pose(small_model):
     (dict(vertex_indices=[3, 3]), "vertex_indices must not repeat a vertex"),
     (dict(iterations=-1), "iterations must be an integer >= 0, got -1"),
     (dict(backend="cuda"), "backend must be one of"),
-    (dict(device="cuda:0"), "device must be None for the NumPy fitter"),
+    (dict(device="cuda:0"), "device must be None for backend='auto'"),
+    (dict(device="cuda:0", backend="numpy"), "device must be None for backend='numpy'"),
 ])
 def test_bad_inputs_refused_by_name(small_model, kwargs, match):
     args = dict(vertices=np.zeros((2, small_model.n_verts, 3)))
