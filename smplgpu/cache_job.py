@@ -59,6 +59,7 @@ from .writers import FORMATS, UP_AXES, is_reserved_name, output_hash, output_siz
 
 MOTION_EXTENSIONS = tuple(READERS)  # the formats motion.read_motion knows
 MAX_BATCH = 1 << 20
+MANIFEST = "manifest.jsonl"
 UP_CHOICES = ("source",) + UP_AXES
 # Rotations taking coordinates from one up axis to the other: Z-up to Y-up is
 # (x, y, z) -> (x, z, -y).
@@ -161,8 +162,8 @@ def _check_settings(s: CacheSettings):
         raise JobError(f"--batch must be between 1 and {MAX_BATCH}, got {s.batch}")
     if not 1 <= s.workers <= 256:
         raise JobError(f"--workers must be between 1 and 256, got {s.workers}")
-    if s.fps is not None and not (np.isfinite(s.fps) and 0 < s.fps <= 10000):
-        raise JobError(f"--fps must be a finite rate in (0, 10000], got {s.fps}")
+    if s.fps is not None and not (np.isfinite(s.fps) and 0.001 <= s.fps <= 10000):
+        raise JobError(f"--fps must be a rate between 0.001 and 10000, got {s.fps}")
     if s.up not in UP_CHOICES:
         raise JobError(f"--up must be one of {UP_CHOICES}, got {s.up!r}")
     if s.devices and s.device:
@@ -198,18 +199,19 @@ class _Plan:
     `output_rel(rel)` names each one's output, `count_frames(path)` reads an output's
     frame count back for the resume check."""
 
-    def __init__(self, specs, s, discover=find_motion_files, output_rel=None, count_frames=None):
-        self.s, self.specs = s, specs
-        self.outdir = prepare_output_folder(s.outdir)
+    def __init__(self, specs, s, job="cache", discover=find_motion_files, output_rel=None, count_frames=None):
+        self.s, self.specs, self.job = s, specs, job
         self.library = ModelLibrary(s.model)  # models are checked before anything is touched
         self.output_rel = output_rel or (lambda rel: os.path.splitext(rel)[0] + FORMATS[s.format].suffix)
         self.count_frames = count_frames or FORMATS[s.format].count_frames
         found = discover(specs)
+        self.outdir = prepare_output_folder(s.outdir)
         self.summary = CacheSummary()
+        inputs = self._inputs(found)  # refused before the job leaves anything in the folder
         self.lock = JobLock(self.outdir)
         try:
-            self.manifest = Manifest(self.outdir)
-            self._make_units(found)
+            self.manifest = Manifest(self.outdir, job)
+            self._make_units(found, inputs)
         except BaseException:
             self.lock.close()
             raise
@@ -219,8 +221,14 @@ class _Plan:
             raise JobError(f"{path}: {reason}")
         self.summary.failures.append((path, reason))
 
-    def _make_units(self, found):
-        recorded = {r.get("output") for r in self.manifest.entries.values()}
+    def _inputs(self, found) -> set:
+        """The real paths of the inputs; files under -o that a job of this project wrote
+        are outputs, not inputs, and any other input under -o refuses the job."""
+        recorded = set()
+        if os.path.isfile(os.path.join(self.outdir, MANIFEST)) and any(is_inside(r, self.outdir) for r, _, _ in found):
+            earlier = Manifest(self.outdir, self.job, readonly=True)
+            earlier.close()
+            recorded = {r.get("output") for r in earlier.entries.values()}
         inputs = set()
         for real, root, rel in found:
             if is_inside(real, self.outdir):
@@ -233,6 +241,9 @@ class _Plan:
             inputs.add(real)
         if not inputs and not any(is_shape_only_name(os.path.basename(r)) for r, _, _ in found):
             raise JobError("no input files found in " + ", ".join(map(str, self.specs)))
+        return inputs
+
+    def _make_units(self, found, inputs):
         self.lock.remove_dead_temporaries()
         self.units, claimed, folders = [], {}, set()
         for real, root, rel in found:
@@ -244,7 +255,7 @@ class _Plan:
             rel_out = self.output_rel(rel)
             parents = {os.path.dirname(rel_out)} | {p for p in _parents(rel_out)}
             try:
-                if rel_out.startswith(".."):
+                if rel_out.split(os.sep)[0] == "..":
                     raise ValueError(f"its output {rel_out} would lie outside the output folder")
                 out = resolve_output(self.outdir, rel_out)
                 if out in inputs:
@@ -257,8 +268,6 @@ class _Plan:
                 if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
                     raise ValueError(f"its output {out} collides with a folder or file of another "
                                      "input's output")
-                if os.path.lexists(out) and not self.is_ours(rel_out):
-                    raise ValueError(f"{out} exists and was not written by smplgpu: it is not replaced")
             except ValueError as e:
                 self._fail(real, str(e))
                 continue
@@ -268,9 +277,9 @@ class _Plan:
 
     def is_ours(self, rel_out: str) -> bool:
         """Whether a file at output `rel_out` was written by a job of this project: the
-        manifest records it, or has lost records to damage (then the job's own planned
-        outputs are taken to be its own, and are redone)."""
-        return self.manifest.get(rel_out) is not None or self.manifest.damaged > 0
+        manifest records it. (A record lost to damage is not trusted: the output is
+        recomputed and kept only if identical, see `_Job._commit`.)"""
+        return self.manifest.get(rel_out) is not None
 
     def is_done(self, unit: Unit, fp: str) -> bool:
         """The manifest says the unit is done with these settings and this input, and the
@@ -335,11 +344,11 @@ class LocalLedger:
         self.mutex = threading.Lock()  # manifest and locks are shared by the job's threads
 
     def claim(self, unit: Unit) -> str:
-        """"ok", or why the unit is not this job's to do: "elsewhere" (another job has
-        it or finished it since the plan)."""
+        """"ok", or why the unit is not this job's to do now: "busy" (another live job
+        holds it: try again later) or "elsewhere" (another job finished it)."""
         with self.mutex:
             if not self.plan.lock.claim(unit.rel):
-                return "elsewhere"
+                return "busy"
             self.plan.manifest.refresh()
             if self.plan.is_done(unit, self.fp):
                 self.plan.lock.release(unit.rel)
@@ -377,16 +386,20 @@ class _Job:
         self.open = {}  # unit index -> writer
         self.failed = set()
         self.topology_done = set()
-        self.pipeline_timings = {}
+        self.busy = []  # units another live job held when this one came to them
         self.mutex = threading.Lock()  # the summary is shared by the threads
 
     # --- read ---------------------------------------------------------------------
 
     def prepare(self, unit: Unit):
         """Claim, read, resample and map one sequence; None if there is nothing to do."""
-        if self.ledger.claim(unit) != "ok":
+        claim = self.ledger.claim(unit)
+        if claim != "ok":
             with self.mutex:
-                self.summary.elsewhere += 1
+                if claim == "busy":
+                    self.busy.append(unit)
+                else:
+                    self.summary.elsewhere += 1
             return None
         try:
             seq = read_motion(unit.path)
@@ -498,10 +511,14 @@ class _Job:
         del self.open[unit.index]
         st = os.stat(unit.path)
         if os.path.lexists(unit.out) and not self.ledger.may_replace(unit.rel):
+            same = _same_output(unit.out, writer.tmp, digest)
             remove_path(writer.tmp)
-            raise ValueError(f"{unit.out} appeared and was not written by smplgpu: it is not replaced")
-        self.ledger.record(unit.rel, output=unit.rel, state="writing", job=self.ledger.job_id)
-        _replace(writer.tmp, unit.out, temporary_path(unit.out + ".old", self.ledger.job_id))
+            if not same:
+                raise ValueError(f"{unit.out} exists and was not written by smplgpu (the manifest has no "
+                                 "record of it): it is not replaced")
+        else:
+            self.ledger.record(unit.rel, output=unit.rel, state="writing", job_id=self.ledger.job_id)
+            _replace(writer.tmp, unit.out, temporary_path(unit.out + ".old", self.ledger.job_id))
         self.ledger.record(unit.rel, output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
                            input_mtime_ns=st.st_mtime_ns, settings=self.fp, sha256=digest,
                            size=output_size(unit.out), frames=prep.n_frames, fps=prep.fps, model=prep.key)
@@ -515,6 +532,16 @@ class _Job:
         for writer in self.open.values():
             writer.abort()
         self.open.clear()
+
+
+def _same_output(out, tmp, digest) -> bool:
+    """Whether an unrecorded output already holds exactly what was computed (a record lost
+    to a damaged manifest): then it is kept and recorded, never replaced."""
+    try:
+        return (os.path.isdir(out) == os.path.isdir(tmp) and not os.path.islink(out)
+                and output_size(out) == output_size(tmp) and output_hash(out) == digest)
+    except OSError:
+        return False
 
 
 def _replace(tmp, out, aside):
@@ -573,7 +600,7 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
             else:
                 job = _Job(settings, plan.outdir, plan.library, fp, ledger, bar, engines)
                 try:
-                    stages = _stream(job, todo)
+                    stages = until_done(todo, lambda units: _stream(job, units), lambda: job.busy)
                 finally:
                     summary.merge(job.summary)
         finally:
@@ -586,6 +613,22 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
     summary.seconds = time.perf_counter() - t_start
     summary.stages = stages
     return summary
+
+
+def until_done(units, run, busy, poll=0.2) -> dict:
+    """run(units), then again for those another live job held (busy() lists them), until
+    none is left: each ends done by this job or by the other, or is taken over when the
+    other dies (its lock frees). No lock is held while waiting, so two jobs that wait on
+    each other's units cannot deadlock. Returns the stage times, summed."""
+    stages: dict = {}
+    while units:
+        busy().clear()
+        for k, v in run(units).items():
+            stages[k] = stages.get(k, 0.0) + v
+        units = list(busy())
+        if units:
+            time.sleep(poll)
+    return stages
 
 
 def _stream(job: _Job, todo) -> dict:

@@ -16,7 +16,7 @@ class Dataset:
         self.outdir = os.fspath(outdir)
         if not os.path.isfile(os.path.join(self.outdir, "manifest.jsonl")):
             raise ValueError(f"{self.outdir}: no manifest.jsonl (not an `smplgpu synth` output)")
-        manifest = Manifest(self.outdir, readonly=True)
+        manifest = Manifest(self.outdir, "synth", readonly=True)
         manifest.close()
         self.settings = manifest.get("settings")
         self.shards = {unit: entry for unit, entry in manifest.entries.items()

@@ -14,7 +14,7 @@ import multiprocessing
 import os
 import time
 
-from .cache_job import JobError, _Job, _stream
+from .cache_job import JobError, _Job, _stream, until_done
 from .fingerprint import compute_identity
 from .library import ModelLibrary
 from .motion import estimate_frames
@@ -103,13 +103,13 @@ class UnitWorker:
         return {"summary": job.summary, "records": ledger.records, "stages": stages,
                 "busy": time.perf_counter() - t0, "worker": f"{os.uname().nodename}:{os.getpid()}"}
 
-    def synth(self, s, outdir, job_id, index):
+    def synth(self, s, outdir, job_id, index, may_replace):
         from .synth import _Shards, write_shard
         s = self._settings(s)
         key = dataclasses.astuple(dataclasses.replace(s, outdir="", count=0))
         if key not in self._makers:
             self._makers[key] = _Shards(s, self._library(s.model))
-        return write_shard(self._makers[key], outdir, index, job_id)
+        return write_shard(self._makers[key], outdir, index, job_id, may_replace)
 
 
 # --- pools ----------------------------------------------------------------------------
@@ -131,22 +131,29 @@ class _Pool:
         """Every unit in `todo` through the workers; the driver records what they report."""
         s = plan.s
         summary = plan.summary
-        chunks, chunk, frames = [], [], 0
-        for unit in todo:
-            chunk.append(unit)
-            frames += max(1, estimate_frames(unit.path, s.fps))
-            if frames >= CHUNK_BATCHES * s.batch:
-                chunks.append(chunk)
-                chunk, frames = [], 0
-        chunks += [chunk] if chunk else []
+
+        def chunked(units):
+            chunks, chunk, frames = [], [], 0
+            for unit in units:
+                chunk.append(unit)
+                frames += max(1, estimate_frames(unit.path, s.fps))
+                if frames >= CHUNK_BATCHES * s.batch:
+                    chunks.append(chunk)
+                    chunk, frames = [], 0
+            return chunks + ([chunk] if chunk else [])
+
         stages: dict = {}
+        busy = []
 
         def call(chunk):
             mine = []
             for unit in chunk:
-                if ledger.claim(unit) == "ok":
-                    ledger.record(unit.rel, output=unit.rel, state="writing", job=ledger.job_id)
+                claim = ledger.claim(unit)
+                if claim == "ok":
+                    ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
                     mine.append(unit)
+                elif claim == "busy":
+                    busy.append(unit)
                 else:
                     summary.elsewhere += 1
             if not mine:
@@ -171,21 +178,11 @@ class _Pool:
             for k, v in result["stages"].items():
                 stages[k] = stages.get(k, 0.0) + v
 
-        self._feed(chunks, call, done)
+        until_done(todo, lambda units: self._feed(chunked(units), call, done) or {}, lambda: busy)
         return {f"{k.split(' (')[0]} (summed over workers)": v for k, v in stages.items()}
 
-    def run_synth(self, s, outdir, fp, job_id, todo, claim, finished) -> int:
-        elsewhere = 0
-
-        def call(i):
-            nonlocal elsewhere
-            if not claim(i):
-                elsewhere += 1
-                return None
-            return "synth", (s, outdir, job_id, i)
-
-        self._feed(todo, call, finished)
-        return elsewhere
+    def run_synth(self, s, outdir, job_id, todo, claim, may_replace, finished) -> None:
+        self._feed(todo, lambda i: ("synth", (s, outdir, job_id, i, may_replace(i))) if claim(i) else None, finished)
 
     def _feed(self, items, call, done):
         """call(item) -> (method, args) or None (nothing to do); done(item, result) on

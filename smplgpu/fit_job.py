@@ -13,15 +13,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cache_job import CacheSummary, InputFailed, JobError, LocalLedger, _Plan, disk_full_message
+from .cache_job import CacheSummary, InputFailed, JobError, LocalLedger, _Plan, disk_full_message, until_done
 from .cache_readers import MESH_EXTENSIONS, READERS, read_cache
 from .families import type_of
 from .fingerprint import digest
 from .fitting import BACKENDS as FIT_BACKENDS
 from .fitting import fit
-from .jobfiles import atomic_write, find_files, is_disk_full
+from .jobfiles import atomic_write, file_hash, find_files, is_disk_full
 from .library import _gender_from_name
 from .writers import is_reserved_name
+
+MAX_COORDINATE = 1e5  # metres: caches beyond this are not bodies in metres, and float32 fits overflow
 
 
 @dataclass
@@ -86,7 +88,7 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
 
     t0 = time.perf_counter()
     _check(s)
-    plan = _Plan(specs, s, discover=find_caches, output_rel=_fit_output_rel, count_frames=_npz_frames)
+    plan = _Plan(specs, s, job="fit", discover=find_caches, output_rel=_fit_output_rel, count_frames=_npz_frames)
     summary = plan.summary
     try:
         choice = plan.library.choose("neutral", "smpl")
@@ -99,10 +101,16 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
         bar = tqdm(total=len(todo), unit="sequence", desc="fit", disable=None if s.progress else True,
                    dynamic_ncols=True)
         gender = _gender_from_name(os.path.basename(s.model))
-        try:
-            for unit in todo:
-                if ledger.claim(unit) != "ok":
-                    summary.elsewhere += 1
+        busy = []
+
+        def run(units):
+            for unit in units:
+                claim = ledger.claim(unit)
+                if claim != "ok":
+                    if claim == "busy":
+                        busy.append(unit)
+                    else:
+                        summary.elsewhere += 1
                     continue
                 try:
                     _fit_one(unit, s, model, choice.key, gender, fp, ledger, summary)
@@ -117,6 +125,10 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
                         raise JobError(disk_full_message(plan.outdir, e, bar, [model], "float64")) from None
                     raise
                 bar.update(1)
+            return {}
+
+        try:
+            until_done(todo, run, lambda: busy)
         finally:
             bar.close()
     finally:
@@ -129,7 +141,17 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
 def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
     try:
         cache = read_cache(unit.path, n_verts=model.n_verts)
+        with np.errstate(invalid="ignore"):
+            extent = float(np.abs(cache.vertices).max()) if cache.vertices.size else 0.0
+        if not extent <= MAX_COORDINATE:
+            raise ValueError(f"vertices reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not finite); "
+                             "a body in metres lies well inside")
         result = fit(model, cache.vertices, iterations=s.iterations, backend=s.backend, device=s.device)
+        with np.errstate(over="ignore"):
+            finite = all(np.isfinite(np.asarray(a, np.float32)).all()
+                         for a in (result.pose, result.trans, result.betas, result.error))
+        if not finite:
+            raise ValueError("the fit did not converge to finite parameters (are the vertices in metres?)")
     except (ValueError, TypeError, OSError) as e:
         if isinstance(e, OSError) and is_disk_full(e):
             raise
@@ -142,9 +164,12 @@ def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
     data = buf.getvalue()
     os.makedirs(os.path.dirname(unit.out), exist_ok=True)
     if os.path.lexists(unit.out) and not ledger.may_replace(unit.rel):
-        raise InputFailed(unit.path, f"{unit.out} exists and was not written by smplgpu: it is not replaced")
-    ledger.record(unit.rel, output=unit.rel, state="writing", job=ledger.job_id)
-    atomic_write(unit.out, lambda f: f.write(data), ledger.job_id)
+        if not (os.path.isfile(unit.out) and not os.path.islink(unit.out)
+                and file_hash(unit.out) == hashlib.sha256(data).hexdigest()):  # else a record lost to damage
+            raise InputFailed(unit.path, f"{unit.out} exists and was not written by smplgpu: it is not replaced")
+    else:
+        ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
+        atomic_write(unit.out, lambda f: f.write(data), ledger.job_id)
     st = os.stat(unit.path)
     ledger.record(unit.rel, output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
                   input_mtime_ns=st.st_mtime_ns, settings=fp, sha256=hashlib.sha256(data).hexdigest(),

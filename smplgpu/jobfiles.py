@@ -91,14 +91,14 @@ def remove_path(path: str) -> None:
 
 # --- locks --------------------------------------------------------------------------
 
-def _try_lock(path: str) -> int | None:
+def _try_lock(path: str, wait: bool = False) -> int | None:
     """An fd holding an exclusive flock on `path` (created if missing), or None if another
-    holder has it. Checks after locking that the path still names the locked file, so a
-    holder may unlink its lock file before releasing it."""
+    holder has it (with `wait`, waits for it instead). Checks after locking that the path
+    still names the locked file, so a holder may unlink its lock file before releasing it."""
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o666)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             return None
@@ -131,6 +131,8 @@ class JobLock:
         self.outdir = outdir
         self.id = new_job_id()
         self.lock_dir = os.path.join(outdir, LOCK_DIR)
+        if os.path.islink(self.lock_dir) or (os.path.exists(self.lock_dir) and not os.path.isdir(self.lock_dir)):
+            raise ValueError(f"{self.lock_dir} is a link or a file; it must be the job's own folder (remove it)")
         os.makedirs(self.lock_dir, exist_ok=True)
         self._path = os.path.join(self.lock_dir, f"job-{self.id}.lock")
         self._fd = _try_lock(self._path)
@@ -144,12 +146,13 @@ class JobLock:
     def _unit_path(self, unit: str) -> str:
         return os.path.join(self.lock_dir, "unit-" + hashlib.sha256(unit.encode()).hexdigest()[:24] + ".lock")
 
-    def claim(self, unit: str) -> bool:
-        """Take `unit` for this job; False if another live job holds it."""
+    def claim(self, unit: str, wait: bool = False) -> bool:
+        """Take `unit` for this job; False if another live job holds it (with `wait`,
+        wait until that job lets it go)."""
         if unit in self._units:
             return True
         path = self._unit_path(unit)
-        fd = _try_lock(path)
+        fd = _try_lock(path, wait)
         if fd is None:
             return False
         self._units[unit] = (path, fd)
@@ -161,26 +164,36 @@ class JobLock:
             _unlock(*held)
 
     def remove_dead_temporaries(self) -> int:
-        """Remove temporaries under the folder whose job is gone (its lock file free or
-        missing), and those jobs' lock files; never anything else. Returns how many."""
+        """Remove temporaries under the folder whose job is gone, and never anything else.
+        A job's lock file sits in the lock folder of its own output folder, which is this
+        folder, a folder above it (a job on a parent folder) or one below it (a job on a
+        sub-folder): the temporary's job is alive if a lock folder on the temporary's
+        path up to the root holds its lock. Returns how many were removed."""
         removed, alive = 0, {self.id: True}
 
-        def is_alive(job_id):
-            if job_id not in alive:
-                path = os.path.join(self.lock_dir, f"job-{job_id}.lock")
-                fd = _try_lock(path) if os.path.exists(path) else None
-                alive[job_id] = os.path.exists(path) and fd is None
-                if fd is not None:
-                    _unlock(path, fd)
-            return alive[job_id]
+        def is_alive(job_id, folder):
+            key = (job_id, folder)
+            if job_id == self.id:
+                return True
+            if key not in alive:
+                alive[key] = False
+                for up in _ancestors(folder):
+                    path = os.path.join(up, LOCK_DIR, f"job-{job_id}.lock")
+                    if os.path.exists(path):
+                        fd = _try_lock(path)
+                        alive[key] = fd is None
+                        if fd is not None:
+                            _unlock(path, fd)
+                        break
+            return alive[key]
 
         for dirpath, dirnames, filenames in os.walk(self.outdir):
-            if os.path.abspath(dirpath) == os.path.abspath(self.outdir) and LOCK_DIR in dirnames:
+            if LOCK_DIR in dirnames:
                 dirnames.remove(LOCK_DIR)
             for names, is_dir in ((list(dirnames), True), (filenames, False)):
                 for name in names:
                     m = _TMP_NAME.match(name)
-                    if m and not is_alive(m.group(1)):
+                    if m and not is_alive(m.group(1), os.path.abspath(dirpath)):
                         remove_path(os.path.join(dirpath, name))
                         removed += 1
                         if is_dir:
@@ -188,7 +201,7 @@ class JobLock:
         for name in os.listdir(self.lock_dir):  # lock files of jobs killed before cleanup
             m = re.fullmatch(rf"job-({_JOB_ID})\.lock", name)
             if m:
-                is_alive(m.group(1))
+                is_alive(m.group(1), self.lock_dir)
         return removed
 
     def close(self) -> None:
@@ -203,6 +216,16 @@ class JobLock:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _ancestors(folder: str):
+    """`folder` and every folder above it."""
+    while True:
+        yield folder
+        parent = os.path.dirname(folder)
+        if parent == folder:
+            return
+        folder = parent
 
 
 # --- paths --------------------------------------------------------------------------

@@ -20,15 +20,17 @@ NAME = "manifest.jsonl"
 class Manifest:
     """Records by unit name, last one wins; `refresh` reads what other jobs appended."""
 
-    def __init__(self, outdir: str, name: str = NAME, readonly: bool = False):
-        self.path = os.path.join(outdir, name)
+    def __init__(self, outdir: str, job: str, name: str = NAME, readonly: bool = False):
+        self.path, self.job = os.path.join(outdir, name), job
+        if os.path.islink(self.path):  # appends would land wherever it points
+            raise ValueError(f"{self.path} is a link; the manifest must be a file of the folder (move it away)")
         if os.path.isdir(self.path):
             raise ValueError(f"{self.path} is a folder; the manifest must be a file (move it away)")
         self.entries: dict = {}
         self.damaged = 0  # lines skipped: records lost, so outputs may exist without one
         self._offset = 0
         try:
-            flags = os.O_RDONLY if readonly else os.O_RDWR | os.O_APPEND | os.O_CREAT
+            flags = (os.O_RDONLY if readonly else os.O_RDWR | os.O_APPEND | os.O_CREAT) | os.O_NOFOLLOW
             self._fd = os.open(self.path, flags, 0o666)
         except OSError as e:
             raise ValueError(f"{self.path}: cannot open the manifest ({e.strerror})") from None
@@ -65,6 +67,9 @@ class Manifest:
         if record.get("layout") != LAYOUT:
             raise ValueError(f"{self.path} holds records of output layout {record.get('layout')}; "
                              f"this version writes layout {LAYOUT}: choose a new -o")
+        if record.get("job") != self.job:
+            raise ValueError(f"{os.path.dirname(self.path)} holds the output of `smplgpu {record.get('job')}`, "
+                             f"not of `smplgpu {self.job}`: choose another -o")
         self.entries[record["unit"]] = record
 
     def get(self, unit: str):
@@ -73,7 +78,7 @@ class Manifest:
     def append(self, unit: str, **record) -> dict:
         """Append one record, durably; a line torn by a killed job is ended first so
         this one is not glued onto it."""
-        record = {"layout": LAYOUT, "unit": unit, **record}
+        record = {"layout": LAYOUT, "job": self.job, "unit": unit, **record}
         line = (json.dumps(record, sort_keys=True, default=_plain) + "\n").encode()
         fcntl.flock(self._fd, fcntl.LOCK_EX)  # appends of jobs sharing the folder never interleave
         try:

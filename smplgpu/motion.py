@@ -104,6 +104,8 @@ def read_npz(path) -> MotionSequence:
                 raise NotASequence(f"{path}: holds a shape (betas) but no motion")
             else:
                 _fail(path, f"no 'poses' (or root_orient/pose_body) array; keys are {sorted(keys)}")
+            if pose.dtype.kind not in "fiu":
+                _fail(path, f"poses must hold real numbers, got {pose.dtype}")
             pose = np.asarray(pose, dtype=np.float64)
             if pose.ndim > 2:  # T×J×3
                 pose = pose.reshape(pose.shape[0], int(np.prod(pose.shape[1:])))
@@ -115,7 +117,7 @@ def read_npz(path) -> MotionSequence:
             up = str(data["up_axis"].item()).lower() if "up_axis" in keys else "z"
     except MotionError:
         raise
-    except (OSError, zipfile.BadZipFile, EOFError, ValueError, KeyError, TypeError) as e:
+    except Exception as e:  # noqa: BLE001 - whatever a malformed file raises fails that file alone
         _fail(path, f"not a readable motion .npz ({type(e).__name__}: {e})")
     if up not in ("y", "z"):
         _fail(path, f"up_axis must be 'y' or 'z', got {up!r}")
@@ -242,6 +244,7 @@ def estimate_frames(path, fps: float | None = None) -> int:
             with open(path, "rb") as f:
                 frames = _npy_shape(f)[0]
         elif ext == ".npz":
+            npy_shapes(path)  # nothing is decompressed past the limits, not even for an estimate
             with zipfile.ZipFile(path) as z:
                 names = set(z.namelist())
                 key = next(k for k in ("poses.npy", "root_orient.npy", "pose.npy") if k in names)

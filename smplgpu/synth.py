@@ -3,6 +3,8 @@ NumPy arrays plus a manifest. Shard i depends only on (seed, i, settings): a run
 and rerun, or split across machines, gives byte-identical shards."""
 from __future__ import annotations
 
+import hashlib
+import io
 import logging
 import os
 import time
@@ -10,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .cache_job import find_motion_files
+from .cache_job import find_motion_files, until_done
 from .engine import Engine
 from .fingerprint import compute_identity, digest
 from .jobfiles import JobLock, atomic_write, file_hash, free_bytes, is_disk_full, prepare_output_folder
@@ -66,13 +68,17 @@ def _motion_files(folder):
 
 MAX_IMAGE_SIZE = 1 << 16
 MAX_SHARD_SIZE = 1 << 20
+MAX_SHARDS = 10_000_000
 
 
 def _check(s: SynthSettings):
-    if s.count < 1:
-        raise ValueError(f"--count must be >= 1, got {s.count}")
     if not 1 <= s.shard_size <= MAX_SHARD_SIZE:
         raise ValueError(f"--shard-size must be between 1 and {MAX_SHARD_SIZE}, got {s.shard_size}")
+    if not 1 <= s.count <= MAX_SHARDS * s.shard_size:
+        raise ValueError(f"--count must be between 1 and {MAX_SHARDS} shards of --shard-size "
+                         f"({MAX_SHARDS * s.shard_size}), got {s.count}")
+    if not 0 <= s.seed < 2**63:
+        raise ValueError(f"--seed must be an integer in [0, 2**63), got {s.seed}")
     if not 1 <= s.batch <= MAX_SHARD_SIZE:
         raise ValueError(f"--batch must be between 1 and {MAX_SHARD_SIZE}, got {s.batch}")
     width, height = s.image_size
@@ -314,12 +320,19 @@ def _settings_record(manifest, s, fp, outdir):
                          "device or version); choose a new -o")
 
 
-def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str) -> dict:
-    """Compute shard `index` and write it atomically; returns its manifest record. A full
-    disk stops the job (ValueError); another write error is returned as the shard's
-    failure ({"error": reason})."""
+def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
+    """Compute shard `index` and write it atomically; returns its manifest record. A file
+    at its path that the manifest does not record is kept if it holds exactly this shard,
+    and is otherwise left alone (the shard fails). A full disk stops the job
+    (ValueError); another write error is returned as the shard's failure ({"error": ...})."""
     arrays = maker.make(index)
     target = os.path.join(outdir, shard_name(index))
+    if os.path.lexists(target) and not may_replace:
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        if not os.path.isfile(target) or os.path.islink(target) or file_hash(target) != \
+                hashlib.sha256(buf.getvalue()).hexdigest():
+            return {"error": f"{target} exists and was not written by smplgpu: it is not replaced"}
     try:
         atomic_write(target, lambda f: np.savez(f, **arrays), job_id)
     except OSError as e:
@@ -360,7 +373,7 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
     t0 = time.perf_counter()
     try:
         with JobLock(outdir) as lock:
-            manifest = Manifest(outdir)
+            manifest = Manifest(outdir, "synth")
             try:
                 _settings_record(manifest, s, fp, outdir)
                 lock.remove_dead_temporaries()
@@ -373,13 +386,17 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
                 bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
                            unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
 
+                busy = []
+
                 def claim(i):
                     name = shard_name(i)
                     if not lock.claim(name):
+                        busy.append(i)  # another live job has it: tried again after the rest
                         return False
                     manifest.refresh()
                     if _shard_done(outdir, manifest.get(name), fp, verify):
                         lock.release(name)
+                        summary.elsewhere += 1
                         return False
                     return True
 
@@ -394,14 +411,19 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
                         bar.update(record["samples"])
                     lock.release(name)
 
-                if pool is not None:
-                    summary.elsewhere = pool.run_synth(s, outdir, fp, lock.id, todo, claim, finished)
-                else:
-                    for i in todo:
-                        if claim(i):
-                            finished(i, write_shard(maker, outdir, i, lock.id))
-                        else:
-                            summary.elsewhere += 1
+                def may_replace(i):
+                    return manifest.get(shard_name(i)) is not None
+
+                def run(indices):
+                    if pool is not None:
+                        pool.run_synth(s, outdir, lock.id, indices, claim, may_replace, finished)
+                    else:
+                        for i in indices:
+                            if claim(i):
+                                finished(i, write_shard(maker, outdir, i, lock.id, may_replace(i)))
+                    return {}
+
+                until_done(todo, run, lambda: busy)
                 bar.close()
             finally:
                 manifest.close()

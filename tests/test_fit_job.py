@@ -72,3 +72,16 @@ def test_bad_caches_fail_alone_and_named(round_trip, tmp_path):
     for name in ("wrong_count.npy", "nan.npy", "short.pc2"):
         assert f"FAILED {tmp_path / 'in' / name}" in r.stdout
     assert (tmp_path / "o" / "good.npz").exists()
+
+
+def test_a_fit_that_overflows_is_a_failure_not_a_result(round_trip, tmp_path):
+    import struct
+    root, model = round_trip
+    frames = smplgpu.reference.forward(model, np.zeros((2, 72))).vertices.astype("<f4")
+    frames[0, :2] = 3e38  # finite in float32; the fit cannot stay finite
+    (tmp_path / "in").mkdir()
+    with open(tmp_path / "in" / "big.pc2", "wb") as f:
+        f.write(struct.pack("<12siiffi", b"POINTCACHE2\0", 1, 400, 0.0, 1.0, 2) + frames.tobytes())
+    summary = run_fit([tmp_path / "in"], FitSettings(outdir=str(tmp_path / "o"), model=str(root / "SMPL_NEUTRAL.npz"),
+                                                     backend="numpy", progress=False))
+    assert [os.path.basename(p) for p, _ in summary.failures] == ["big.pc2"] and summary.sequences == 0

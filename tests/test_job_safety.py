@@ -370,7 +370,7 @@ def test_damaged_manifest_lines_are_skipped_and_their_units_redone(tmp_path, mod
             parsed += 1
         except ValueError:
             assert line == lines[-1][:30]  # the torn line stays alone: nothing glued onto it
-    assert parsed >= 3 + 2 * 3
+    assert parsed >= 3 + 3  # the kept records, then one per unit redone (outputs found identical are kept)
 
 
 def test_synth_appends_one_manifest_line_per_shard(tmp_path):
@@ -416,3 +416,96 @@ def test_read_only_output_folder_is_one_clean_line(tmp_path, model_path):
             assert len(r.stderr.strip().splitlines()) == 1
     finally:
         subprocess.run(["umount", str(mnt)])
+
+
+# --- found by an adversarial pass ------------------------------------------------------
+
+def test_a_damaged_manifest_never_makes_a_users_file_ours(tmp_path, model_path):
+    corpus(tmp_path / "in", n=2)
+    out = tmp_path / "out"
+    cache([tmp_path / "in"], out, model_path)
+    with open(out / "manifest.jsonl", "ab") as f:
+        f.write(b"garbage\n")
+    motion(tmp_path / "in" / "d.npz")
+    (out / "d.pc2").write_bytes(b"the user's own cache")
+    summary = cache([tmp_path / "in"], out, model_path)
+    assert (out / "d.pc2").read_bytes() == b"the user's own cache"
+    assert [os.path.basename(p) for p, _ in summary.failures] == ["d.npz"]
+
+
+def test_a_manifest_that_is_a_link_is_refused(tmp_path, model_path):
+    corpus(tmp_path / "in", n=1)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    (tmp_path / "out").mkdir()
+    os.symlink(victim, tmp_path / "out" / "manifest.jsonl")
+    with pytest.raises(ValueError, match="is a link"):
+        cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert victim.read_text() == "keep"
+
+
+def test_synth_never_replaces_a_shard_it_did_not_write(tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "shard_00000.npz").write_bytes(b"mine")
+    summary = run_synth(SynthSettings(outdir=str(out), count=20, shard_size=10, backend="numpy", progress=False))
+    assert (out / "shard_00000.npz").read_bytes() == b"mine"
+    assert [name for name, _ in summary.failures] == ["shard_00000.npz"] and summary.written == 1
+
+
+def test_jobs_of_other_kinds_do_not_share_a_folder(tmp_path, model_path):
+    run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=2, shard_size=2, backend="numpy", progress=False))
+    corpus(tmp_path / "in", n=1)
+    with pytest.raises(ValueError, match="output of `smplgpu synth`"):
+        cache([tmp_path / "in"], tmp_path / "d", model_path)
+
+
+def test_a_job_on_a_parent_folder_keeps_a_live_nested_jobs_temporaries(tmp_path):
+    (tmp_path / "sub").mkdir()
+    inner, outer = JobLock(str(tmp_path / "sub")), JobLock(str(tmp_path))
+    inner_tmp = temporary_path(str(tmp_path / "sub" / "x.pc2"), inner.id)
+    outer_tmp = temporary_path(str(tmp_path / "sub" / "y.pc2"), outer.id)
+    open(inner_tmp, "w").close()
+    open(outer_tmp, "w").close()
+    assert outer.remove_dead_temporaries() == 0 and inner.remove_dead_temporaries() == 0
+    assert os.path.exists(inner_tmp) and os.path.exists(outer_tmp)
+    inner.close()
+    assert outer.remove_dead_temporaries() == 1 and not os.path.exists(inner_tmp)
+    outer.close()
+
+
+def test_a_unit_held_by_another_job_is_finished_before_exit(tmp_path, model_path):
+    import threading
+    corpus(tmp_path / "in", n=2)
+    out = tmp_path / "out"
+    out.mkdir()
+    other = JobLock(str(out))
+    assert other.claim(os.path.join("s0", "m0.pc2"))
+    threading.Timer(1.0, other.close).start()  # it dies without doing the unit
+    summary = cache([tmp_path / "in"], out, model_path)
+    assert summary.ok and summary.sequences == 2 and (out / "s0" / "m0.pc2").exists()
+
+
+def test_a_refused_job_leaves_nothing_in_the_input_tree(tmp_path, model_path):
+    corpus(tmp_path / "in", n=1)
+    with pytest.raises(JobError):
+        cache([tmp_path / "in"], tmp_path / "in", model_path)
+    assert sorted(os.listdir(tmp_path / "in")) == ["s0"]
+
+
+def test_malformed_parts_and_lying_rates_fail_alone_and_cheaply(tmp_path, model_path):
+    import io
+    import zipfile
+
+    from smplgpu.motion import estimate_frames
+    corpus(tmp_path / "in", n=1)
+    np.savez(tmp_path / "in" / "scalar.npz", root_orient=np.array(1.0), pose_body=np.zeros((3, 63)))
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (10**8,)})
+    with zipfile.ZipFile(tmp_path / "in" / "rate.npz", "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("poses.npy", np.lib.format.header_data_from_array_1_0(np.zeros((2, 72))) and b"")
+        z.writestr("mocap_framerate.npy", header.getvalue() + bytes(8 * 10**6))
+    assert estimate_frames(tmp_path / "in" / "rate.npz", 30.0) == 0  # refused before decompressing
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert sorted(os.path.basename(p) for p, _ in summary.failures) == ["rate.npz", "scalar.npz"]
+    assert summary.sequences == 1
