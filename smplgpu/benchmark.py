@@ -217,5 +217,5 @@ def plot(rows, path) -> None:
 
 
 def write_json(rows, path) -> None:
-    from .model import atomic_write
+    from .jobfiles import atomic_write
     atomic_write(str(path), lambda f: f.write(json.dumps(rows, indent=1).encode()))

@@ -208,6 +208,9 @@ def build_parser():
     _scale_out(synth)
     synth.set_defaults(func=cmd_synth)
 
+    from .training import add_train_command
+    add_train_command(sub)
+
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")
     bench.add_argument("--backend", nargs="+", default=["all"],
                        choices=["all", "warp", "warp-cpu", "opencl", "numpy"],

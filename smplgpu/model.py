@@ -3,12 +3,12 @@ prepared for the kernels (float32, precomputed joint regression, sparse skin wei
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .families import default_joint_names
+from .jobfiles import atomic_write
 
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
@@ -165,26 +165,3 @@ def sparse_weights(weights: np.ndarray):
     order = np.argsort(-np.abs(weights), axis=1, kind="stable")[:, :t]
     return (np.ascontiguousarray(order, dtype=np.int32),
             np.ascontiguousarray(np.take_along_axis(weights, order, axis=1), dtype=np.float32))
-
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def atomic_write(path: str, write) -> None:
-    """Call write(fileobj) on a temporary file beside `path`, then rename it into place
-    (with the permissions a plain open() would give)."""
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -48,8 +48,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .fitting import fit
+from .jobfiles import atomic_write
 from .loaders import load_model
-from .model import BodyModel, atomic_write
+from .model import BodyModel
 from .rotations import rodrigues
 
 # Registrations handled at once in a pass over the data: bounds the blended 3×3 per
