@@ -14,12 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .limits import npy_header
+
 PC2_HEADER = struct.Struct("<12siiffi")
 MDD_HEADER = struct.Struct(">ii")
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 MESH_EXTENSIONS = (".obj", ".ply")
-NPY_HEADERS = {(1, 0): np.lib.format.read_array_header_1_0,
-               (2, 0): np.lib.format.read_array_header_2_0}
 
 
 @dataclass
@@ -50,16 +50,9 @@ def read_npy(path) -> VertexCache:
     """T×N×3 .npy of float32 or float16 (little- or big-endian); fps None."""
     with open(path, "rb") as f:
         try:
-            version = np.lib.format.read_magic(f)
+            shape, fortran, dtype, offset = npy_header(f)
         except ValueError as e:
-            _fail(path, f"not a .npy file ({e})")
-        if version not in NPY_HEADERS:
-            _fail(path, f".npy format version {version} is not supported (1.0 or 2.0)")
-        try:
-            shape, fortran, dtype = NPY_HEADERS[version](f)
-        except ValueError as e:
-            _fail(path, f"unreadable .npy header ({e})")
-        offset = f.tell()
+            _fail(path, f"not a readable .npy file ({e})")
     if dtype.kind != "f" or dtype.itemsize not in (2, 4):
         _fail(path, f"vertices must be float32 or float16, the file holds {dtype}")
     if len(shape) != 3 or shape[2] != 3 or fortran:

@@ -16,14 +16,15 @@ SLACK_BYTES = 1 << 20
 MAX_FRAMES = 10_000_000  # about 23 hours at 120 fps
 
 
-def _header(f):
-    """(shape, dtype, header length) of an open .npy stream, without reading its data."""
+def npy_header(f):
+    """(shape, fortran order, dtype, data offset) of an open .npy stream, from its header
+    alone (the one reader of .npy headers in the package); ValueError if it is not one."""
     major, _ = np.lib.format.read_magic(f)
     read = {1: np.lib.format.read_array_header_1_0, 2: np.lib.format.read_array_header_2_0}.get(major)
     if read is None:
         raise ValueError(f"unsupported .npy format version {major}")
-    shape, _, dtype = read(f)
-    return shape, dtype, f.tell()
+    shape, fortran, dtype = read(f)
+    return shape, fortran, dtype, f.tell()
 
 
 def _declared_bytes(what, shape, dtype):
@@ -42,7 +43,7 @@ def npy_shapes(path) -> dict:
     shapes = {}
     if path.lower().endswith(".npy"):
         with open(path, "rb") as f:
-            shape, dtype, head = _header(f)
+            shape, _, dtype, head = npy_header(f)
         nbytes = _declared_bytes("the array", shape, dtype)
         if dtype.hasobject:
             raise ValueError("holds Python objects, which are never loaded")
@@ -59,7 +60,7 @@ def npy_shapes(path) -> dict:
                 raise ValueError(f"array {name!r} expands from {info.compress_size} to {info.file_size} "
                                  f"bytes, more than {MAX_EXPANSION}x: refused before decompressing")
             with z.open(info) as f:
-                shape, dtype, head = _header(f)
+                shape, _, dtype, head = npy_header(f)
             nbytes = _declared_bytes(f"array {name!r}", shape, dtype)
             if nbytes > info.file_size - head:
                 raise ValueError(f"array {name!r} declares {shape} {dtype} ({nbytes} bytes) but the "

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .families import FAMILIES, default_joint_names, family_by_width, normalize_gender, type_of
-from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_shapes
+from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_header, npy_shapes
 from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
 DEFAULT_FPS = 30.0
@@ -227,13 +227,6 @@ def resampled_frames(n_frames: int, src_fps: float, fps: float) -> int:
     return int(np.floor((n_frames - 1) / src_fps * fps + 1e-9)) + 1
 
 
-def _npy_shape(f):
-    """Shape from an open .npy stream's header, without reading the data."""
-    major, _ = np.lib.format.read_magic(f)
-    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-    return read(f)[0]
-
-
 def estimate_frames(path, fps: float | None = None) -> int:
     """Frames the sequence will have, from the file's headers alone (for progress
     totals, without reading the poses); 0 when unknown."""
@@ -242,14 +235,14 @@ def estimate_frames(path, fps: float | None = None) -> int:
         src_fps, frames = DEFAULT_FPS, 0
         if ext == ".npy":
             with open(path, "rb") as f:
-                frames = _npy_shape(f)[0]
+                frames = npy_header(f)[0][0]
         elif ext == ".npz":
             npy_shapes(path)  # nothing is decompressed past the limits, not even for an estimate
             with zipfile.ZipFile(path) as z:
                 names = set(z.namelist())
                 key = next(k for k in ("poses.npy", "root_orient.npy", "pose.npy") if k in names)
                 with z.open(key) as f:
-                    frames = _npy_shape(f)[0]
+                    frames = npy_header(f)[0][0]
                 for k in ("mocap_framerate", "mocap_frame_rate", "fps"):
                     if k + ".npy" in names:
                         with z.open(k + ".npy") as f:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .jobfiles import BackgroundHash, file_hash, fsync_dir, remove_path
+from .limits import npy_header
 
 # Up-axis conventions an output can declare or be rotated into (right-handed, metres).
 UP_AXES = ("y", "z")
@@ -207,9 +208,7 @@ def _stream_frames(offset, fmt):
 
 def _npy_frames(path):
     with open(path, "rb") as f:
-        major, _ = np.lib.format.read_magic(f)
-        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
-        return read(f)[0][0]
+        return npy_header(f)[0][0]
 
 
 def _usd_frames(path):
