@@ -3,7 +3,7 @@ from . import dataset, reference
 from .engine import Engine
 from .loaders import load_model
 from .model import BodyModel
-from .reference import ForwardOutput
+from .outputs import ForwardOutput
 from .synthetic import synthetic_model, write_published_pkl
 
 __version__ = "0.1.0"
