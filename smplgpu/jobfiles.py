@@ -64,7 +64,9 @@ def atomic_write(path: str, write, job_id: str | None = None) -> None:
     path = os.path.abspath(path)
     directory = os.path.dirname(path)
     os.makedirs(directory, exist_ok=True)
-    tmp = temporary_path(path, job_id)
+    # the process in the name too: a job's workers may write one shared file (a folder's
+    # topology) at the same time, each through a temporary of its own
+    tmp = temporary_path(os.path.join(directory, f"p{os.getpid()}.{os.path.basename(path)}"), job_id)
     try:
         with open(tmp, "wb") as f:
             write(f)

@@ -509,3 +509,23 @@ def test_malformed_parts_and_lying_rates_fail_alone_and_cheaply(tmp_path, model_
     summary = cache([tmp_path / "in"], tmp_path / "out", model_path)
     assert sorted(os.path.basename(p) for p, _ in summary.failures) == ["rate.npz", "scalar.npz"]
     assert summary.sequences == 1
+
+
+def _write_many(path, job_id, n):
+    from smplgpu.jobfiles import atomic_write
+    for _ in range(n):
+        atomic_write(path, lambda f: f.write(b"same bytes" * 1000), job_id)
+
+
+def test_workers_of_one_job_can_write_one_shared_file_at_once(tmp_path):
+    """Workers of a distributed job share its id and may write a folder's topology together."""
+    import multiprocessing
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=_write_many, args=(str(tmp_path / "topology-x.obj"), "j1-0000abcd", 200))
+             for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert os.listdir(tmp_path) == ["topology-x.obj"]
