@@ -67,7 +67,9 @@ def _declared_requirements():
 
 
 def _version(text):
-    return tuple(int(p) for p in re.findall(r"\d+", text.split("+")[0])[:3])
+    """(major, minor, patch) of a release: '1.24' is 1.24.0, '2.13.0+cpu' is 2.13.0."""
+    parts = [int(p) for p in re.findall(r"\d+", text.split("+")[0])[:3]]
+    return tuple(parts + [0] * (3 - len(parts)))
 
 
 def test_installed_versions_meet_the_declared_floors():
