@@ -165,7 +165,7 @@ def build_parser():
     fitp.add_argument("-o", "--outdir", required=True, help="output folder")
     fitp.add_argument("--model", default="default", help="the model the caches were made with")
     fitp.add_argument("--fps", type=float, default=30.0, help="rate of caches that store none (NPY, PC2, OBJ/PLY)")
-    fitp.add_argument("--iterations", type=int, default=3, help="Gauss-Newton iterations after the closed-form start")
+    fitp.add_argument("--iterations", type=int, default=4, help="Gauss-Newton iterations after the closed-form start")
     fitp.add_argument("--backend", default="auto")
     fitp.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
     fitp.add_argument("--up", default="z", choices=["y", "z"],

@@ -31,7 +31,7 @@ class FitSettings:
     outdir: str
     model: str = "default"
     fps: float = 30.0  # of inputs whose format stores none (NPY, PC2, OBJ/PLY)
-    iterations: int = 3
+    iterations: int = 4
     backend: str = "auto"
     device: str | None = None
     up: str = "z"  # the up axis the caches' coordinates use, written as `up_axis`
