@@ -18,7 +18,7 @@ from .cache_readers import MESH_EXTENSIONS, READERS, read_cache
 from .families import type_of
 from .fingerprint import digest
 from .fitting import BACKENDS as FIT_BACKENDS
-from .fitting import fit
+from .fitting import fit, resolve_backend
 from .jobfiles import atomic_write, file_hash, find_files, is_disk_full
 from .library import _gender_from_name
 from .writers import is_reserved_name
@@ -93,7 +93,7 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
     try:
         choice = plan.library.choose("neutral", "smpl")
         model = choice.model
-        fp = digest({"job": "fit", "fps": s.fps, "iterations": s.iterations, "backend": s.backend,
+        fp = digest({"job": "fit", "fps": s.fps, "iterations": s.iterations, "backend": resolve_backend(s.backend),
                      "up": s.up, "model": plan.library.fingerprint(), "smplgpu": smplgpu.__version__})
         ledger = LocalLedger(plan, fp)
         todo = [u for u in plan.units if not plan.is_done(u, fp)]

@@ -851,16 +851,19 @@ def _cached_moments(model, prep, indices, weights) -> _Moments:
     return _Moments(pair=unit.pair * scale, single=unit.single * scale, mass=unit.mass * scale)
 
 
-def _vertex_pass(backend, device):
-    """The per-vertex pass class of `backend` ("auto": OpenCL where a platform is, else NumPy)."""
-    if backend == "numpy":
-        return _NumpyPass
-    if backend == "opencl":
-        return _OpenCLPass
+def resolve_backend(backend: str) -> str:
+    """The backend `fit` runs for `backend` ("auto": OpenCL where a platform is, else NumPy)."""
+    if backend != "auto":
+        return backend
     try:
         import pyopencl as cl
         if cl.get_platforms():
-            return _OpenCLPass
+            return "opencl"
     except Exception:  # no pyopencl, no ICD loader or no platform
         pass
-    return _NumpyPass
+    return "numpy"
+
+
+def _vertex_pass(backend, device):
+    """The per-vertex pass class of `backend`."""
+    return _OpenCLPass if resolve_backend(backend) == "opencl" else _NumpyPass
