@@ -11,6 +11,7 @@ import zlib
 
 import numpy as np
 
+from .limits import npy_header
 from .model import BodyModel
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights",
@@ -265,14 +266,13 @@ def check_npz_sizes(path: str, keys=MODEL_KEYS) -> None:
                 continue  # np.load decompresses a member only when it is read
             declared = info.file_size
             with archive.open(info) as member:
-                if member.read(6) == b"\x93NUMPY":  # else np.load reads the member as raw bytes
-                    version = (member.read(1)[0], member.read(1)[0])
-                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                                   else np.lib.format.read_array_header_2_0)
-                    shape, _, dtype = read_header(member)
-                    n_values = math.prod(shape)
-                    check_declared_size(path, key, shape, n_values)
-                    declared = max(declared, n_values * dtype.itemsize)
+                is_npy = member.read(6) == b"\x93NUMPY"  # else np.load reads the member as raw bytes
+            if is_npy:
+                with archive.open(info) as member:
+                    shape, _, dtype, _ = npy_header(member)
+                n_values = math.prod(shape)
+                check_declared_size(path, key, shape, n_values)
+                declared = max(declared, n_values * dtype.itemsize)
             total += declared
     size = os.path.getsize(path)
     if total > MAX_MODEL_BYTES:
