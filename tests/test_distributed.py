@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from outputs import leftovers, tree
 
 import smplgpu
 from smplgpu.cache_job import CacheSettings, run_cache
@@ -40,20 +41,6 @@ def data(tmp_path_factory):
     settings = dict(model=str(root / "m.npz"), backend="numpy", batch=16, progress=False)
     run_cache([root / "in"], CacheSettings(outdir=str(root / "clean"), **settings))
     return root, settings
-
-
-def tree(root):
-    out = {}
-    for d, dirs, files in os.walk(root):
-        dirs[:] = [x for x in dirs if x != ".smplgpu-locks"]
-        for f in files:
-            if f != "manifest.jsonl":
-                out[os.path.relpath(os.path.join(d, f), root)] = open(os.path.join(d, f), "rb").read()
-    return out
-
-
-def leftovers(root):
-    return [f for _, ds, fs in os.walk(root) for f in fs + ds if f.startswith(".smplgpu-tmp")]
 
 
 def test_ray_cache_and_synth_equal_a_local_run(cluster, data, tmp_path):

@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from outputs import leftovers, tree
 
 import smplgpu
 import smplgpu.dataset
@@ -47,21 +48,6 @@ def cache(specs, out, model_path, **kw):
 def cli(*args, **kw):
     return subprocess.run([sys.executable, "-m", "smplgpu", *map(str, args)], capture_output=True,
                           text=True, **kw)
-
-
-def tree(root):
-    """{relative path: bytes} of the files a user sees (not the manifest or locks)."""
-    out = {}
-    for d, dirs, files in os.walk(root):
-        dirs[:] = [x for x in dirs if x != ".smplgpu-locks"]
-        for f in files:
-            if f != "manifest.jsonl":
-                out[os.path.relpath(os.path.join(d, f), root)] = open(os.path.join(d, f), "rb").read()
-    return out
-
-
-def leftovers(root):
-    return [os.path.join(d, f) for d, ds, fs in os.walk(root) for f in fs + ds if f.startswith(".smplgpu-tmp")]
 
 
 # --- two jobs on one folder -----------------------------------------------------------
