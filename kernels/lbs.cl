@@ -1,7 +1,7 @@
 // smplgpu OpenCL kernels (OpenCL C 1.2, float32; float16 vertices as storage only).
 // Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
 // pose features, T influences per vertex, S shape components in the model, VB vertices
-// and BT bodies per skinning tile.
+// and BT bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero.
 // Layouts: xyz data packed [.., 3] (vload3/vstore3); blend shapes component-major with
 // packed xyz rows: shapedirs[s][3v + c], posedirs[p][3v + c], rows padded to 3·NPAD.
 
@@ -126,7 +126,7 @@ __kernel void skin_vertices(
                 UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += row[c] * beta;
             }
         }
-        for (int p = 0; p < P; ++p) {
+        for (int p = 0; p < P * POSE_BLEND; ++p) {  // POSE_BLEND 0: all-zero pose blend shapes
             rows16 row = (rows16)(posedirs + p * 3 * NPAD) + col;
             float16 d[CH];
             UNROLL for (int c = 0; c < CH; ++c) d[c] = row[c];
