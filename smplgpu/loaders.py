@@ -86,7 +86,7 @@ class ChumpySelect(_Pickled):
 
     def to_numpy(self):
         a = np.asarray(_to_numpy(self.state["a"])).ravel()
-        out = a[np.asarray(self.state["idxs"]).ravel()]
+        out = a[np.asarray(_to_numpy(self.state["idxs"])).ravel()]
         shape = self.state.get("preferred_shape")
         return out.reshape(shape) if shape is not None else out
 
@@ -104,7 +104,7 @@ class SparseMatrix(_Pickled):
             raise ValueError(f"sparse matrix of shape {shape}: {shape[0] * shape[1]} values densely, "
                              f"a body model's joint regressor holds at most {_MAX_SPARSE_VALUES} "
                              f"(MAX_JOINTS={MAX_JOINTS} × MAX_VERTICES={MAX_VERTICES})")
-        data, indices, indptr = (np.asarray(s[k]) for k in ("data", "indices", "indptr"))
+        data, indices, indptr = (np.asarray(_to_numpy(s[k])) for k in ("data", "indices", "indptr"))
         if indptr.shape != (shape[self._major] + 1,) or indices.shape != data.shape:
             raise ValueError(f"sparse matrix of shape {shape}: inconsistent index arrays")
         # np.repeat below expands indptr's steps: they must add up to the stored entries
@@ -158,16 +158,57 @@ def _frombuffer(buffer, dtype, shape, order):
     """NumPy's array constructor at pickle protocol 5 (Python 3.14's default)."""
     if order not in ("C", "F"):
         raise pickle.UnpicklingError(f"array order must be 'C' or 'F', got {order!r}")
+    _check_pickled_array(shape, dtype)
     return np.frombuffer(buffer, dtype=dtype).reshape(shape, order=order)
+
+
+def _check_pickled_array(shape, dtype) -> None:
+    """Arrays a pickle builds: plain numbers only (an object array's "pointers" would be
+    bytes of the file) and at most MAX_MODEL_BYTES, before anything is allocated."""
+    dtype = np.dtype(dtype)
+    if dtype.hasobject:
+        raise pickle.UnpicklingError(f"refusing an array of {dtype}: model arrays hold numbers")
+    nbytes = math.prod(int(n) for n in np.atleast_1d(shape)) * dtype.itemsize
+    if nbytes > MAX_MODEL_BYTES:
+        raise pickle.UnpicklingError(f"an array declares {nbytes} bytes; a body model holds at most "
+                                     f"MAX_MODEL_BYTES={MAX_MODEL_BYTES}")
+
+
+class _PickledArray(np.ndarray):
+    """What a pickle's `numpy.ndarray` names: a class NumPy's reconstructor may rebuild
+    (checked in __setstate__), never a constructor the file may call with its own
+    arguments (ndarray(shape, dtype('O'), buffer=...) forges object pointers)."""
+
+    def __new__(cls, *args, **kwargs):
+        raise pickle.UnpicklingError("numpy.ndarray may be rebuilt from its pickled state, not called")
+
+    def __setstate__(self, state):
+        if not (isinstance(state, tuple) and len(state) in (4, 5)):
+            raise pickle.UnpicklingError("numpy array: unexpected pickled state")
+        _check_pickled_array(state[-4], state[-3])
+        super().__setstate__(state)
 
 
 # NumPy's own reconstructors, reached through its public pickling (NumPy 2 moved the
 # private module that holds them; files name either home).
-_reconstruct = np.empty(0).__reduce__()[0]
-_scalar = np.float64(0).__reduce__()[0]
+_numpy_reconstruct = np.empty(0).__reduce__()[0]
+_numpy_scalar = np.float64(0).__reduce__()[0]
+
+
+def _reconstruct(subtype, shape, dtype):
+    if subtype is not _PickledArray:
+        raise pickle.UnpicklingError(f"refusing to rebuild {subtype!r} as an array")
+    _check_pickled_array(shape, dtype)
+    return _numpy_reconstruct(subtype, shape, dtype)
+
+
+def _scalar(dtype, *data):
+    _check_pickled_array((), dtype)
+    return _numpy_scalar(dtype, *data)
+
 
 _ALLOWED = {
-    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "ndarray"): _PickledArray,
     ("numpy", "dtype"): np.dtype,
     ("copy_reg", "_reconstructor"): _reconstructor,
     ("copyreg", "_reconstructor"): _reconstructor,
@@ -207,7 +248,10 @@ class RestrictedUnpickler(pickle.Unpickler):
 
 
 def _to_numpy(value):
-    return value.to_numpy() if isinstance(value, _Pickled) else value
+    if isinstance(value, (list, tuple)) and _nested_values(value, {}) * 8 > MAX_MODEL_BYTES:
+        raise ValueError(f"a list holds more values than a body model's MAX_MODEL_BYTES={MAX_MODEL_BYTES}")
+    value = value.to_numpy() if isinstance(value, _Pickled) else value
+    return np.asarray(value) if isinstance(value, np.ndarray) else value  # the plain class
 
 
 def _nested_values(value, memo) -> int:
@@ -237,9 +281,11 @@ def read_pickle(path: str) -> dict:
     out = {}
     for key, value in data.items():
         try:
-            out[key] = _to_numpy(value)
             if key in MODEL_KEYS and isinstance(value, (list, tuple)):
                 check_declared_size(path, key, (len(value),), _nested_values(value, {}))
+            out[key] = _to_numpy(value)
+            if key in MODEL_KEYS and isinstance(out[key], np.ndarray):
+                check_declared_size(path, key, out[key].shape, out[key].size)
         except ValueError as e:
             raise ValueError(str(e) if str(e).startswith(path) else f"{path}: key {key!r}: {e}") from None
         except Exception as e:

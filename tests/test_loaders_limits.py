@@ -228,3 +228,41 @@ def test_pickle_list_naming_one_array_many_times_is_refused(small_model, tmp_pat
                                          r"30000000 values; a body model's v_template holds at most "
                                          r"300000 \(3 × MAX_VERTICES"):
         smplgpu.load_model(path)
+
+
+class _ForgedObjectArray:
+    """A pickle that calls numpy.ndarray itself: an object array whose pointers are file bytes."""
+
+    def __reduce__(self):
+        return np.ndarray, ((3,), np.dtype("O"), b"\x41" * 24)
+
+
+class _LazyHugeArray:
+    def __reduce__(self):
+        return np.ndarray, ((2_000_000, 207),)
+
+
+@pytest.mark.parametrize("payload", [_ForgedObjectArray(), _LazyHugeArray()])
+def test_pickles_cannot_call_the_array_constructor(tmp_path, payload):
+    import pickle
+    m = smplgpu.synthetic_model(n_verts=50, seed=0)
+    data = dict(v_template=payload, shapedirs=m.shapedirs, posedirs=m.posedirs, J_regressor=m.J_regressor,
+                weights=m.weights, kintree_table=m.kintree_table(), f=m.faces)
+    path = tmp_path / "forged.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=2))
+    with pytest.raises(ValueError, match="numpy.ndarray may be rebuilt from its pickled state, not called"):
+        smplgpu.load_model(path)
+
+
+def test_pickled_lists_repeating_one_object_are_refused_before_densifying(tmp_path):
+    import pickle
+    m = smplgpu.synthetic_model(n_verts=50, seed=0)
+    row = [0.0] * 1000
+    block = [row] * 1000
+    data = dict(v_template=m.v_template, shapedirs=[block] * 400, posedirs=m.posedirs,
+                J_regressor=m.J_regressor, weights=m.weights, kintree_table=m.kintree_table(), f=m.faces)
+    path = tmp_path / "memo.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=2))
+    assert path.stat().st_size < 300_000  # it declares 400 million values
+    with pytest.raises(ValueError, match="shapedirs"):
+        smplgpu.load_model(path)
