@@ -7,7 +7,7 @@ import os
 import re
 from dataclasses import dataclass
 
-from .families import type_of
+from .families import FAMILIES, type_of
 from .loaders import load_model
 
 MODEL_EXTENSIONS = (".pkl", ".npz")
@@ -80,7 +80,7 @@ class ModelLibrary:
         if self.files is None:
             key = os.path.splitext(os.path.basename(self.spec))[0] or self.spec
             return Choice(key, self._load(self.spec))
-        entries = self._folder_entries()
+        entries = [e for e in self._folder_entries() if self._can_pose(e[0], model_type)]
         for same_type, want_gender in ((True, gender), (True, "neutral"), (False, gender),
                                        (False, "neutral"), (True, None), (False, None)):
             for path, g, t in entries:
@@ -93,7 +93,17 @@ class ModelLibrary:
                     if g != gender:
                         notes.append(f"{g} model for a {gender} sequence")
                     return Choice(key, self._load(path), "; ".join(notes))
-        raise ValueError(f"no model in {self.spec!r} for a {gender} {model_type} sequence")
+        raise ValueError(f"no model in {self.spec!r} can pose a {gender} {model_type} sequence "
+                         "(none shares most of its joints)")
+
+    def _can_pose(self, path, model_type) -> bool:
+        """A model of another type poses a sequence only if it has most of the
+        sequence's joints by name (a MANO hand never poses a body)."""
+        family = FAMILIES.get(model_type)
+        if family is None:
+            return True
+        names = set(self._load(path).joint_names)
+        return len(names & set(family.joint_names)) * 2 >= min(len(names), family.n_joints)
 
 
 __all__ = ["Choice", "ModelLibrary"]

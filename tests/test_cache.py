@@ -257,3 +257,14 @@ def test_stage_one_files_are_listed_as_skipped_not_failed(tmp_path, gendered_fol
             strict=strict, progress=False))
         assert summary.ok and summary.sequences == 1 and len(summary.shape_only) == 1
         assert "SMPLH_MALE" in summary.report() and "another shape space" in summary.report()
+
+
+def test_a_hand_model_never_poses_a_body(tmp_path):
+    from smplgpu.library import ModelLibrary
+    (tmp_path / "mano").mkdir()
+    (tmp_path / "smplx").mkdir()
+    smplgpu.synthetic_model(n_verts=64, n_joints=16, seed=1).save_npz(tmp_path / "mano" / "MANO_RIGHT.npz")
+    smplgpu.synthetic_model(n_verts=64, n_joints=55, seed=2).save_npz(tmp_path / "smplx" / "SMPLX_NEUTRAL.npz")
+    library = ModelLibrary(tmp_path)
+    assert library.choose("male", "smplh").key == "smplx_SMPLX_NEUTRAL"
+    assert library.choose("neutral", "mano").key == "mano_MANO_RIGHT"
