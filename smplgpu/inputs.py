@@ -77,13 +77,18 @@ def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int,
                              f"shape {bshape}")
         if bshape[-1] > n_betas:
             raise ValueError(f"betas has {bshape[-1]} components but the model has {n_betas}")
+    for name, x in (("pose", pose), ("betas", betas), ("trans", trans)):
+        if x is not None and array_kind(x) != array_kind(pose):
+            raise TypeError(f"{name} is a {array_kind(x)} array but pose is {array_kind(pose)}: "
+                            "pass all inputs from one array library")
+    if betas is not None and betas.shape[-1] == 0:  # no components given: all zero, as None
+        betas, shared = None, False
     if trans is not None:
         trans = _as_array("trans", trans, check_finite)
         if tuple(trans.shape) != (batch, 3):
             raise ValueError(f"trans must be ({batch}, 3), got shape {tuple(trans.shape)}")
-    for name, x in (("pose", pose), ("betas", betas), ("trans", trans)):
-        if x is not None and array_kind(x) != array_kind(pose):
-            raise TypeError(f"{name} is a {array_kind(x)} array but pose is {array_kind(pose)}: "
+        if array_kind(trans) != array_kind(pose):
+            raise TypeError(f"trans is a {array_kind(trans)} array but pose is {array_kind(pose)}: "
                             "pass all inputs from one array library")
     return ForwardInputs(pose, betas, trans, batch, is_matrix, shared, kind)
 

@@ -5,7 +5,7 @@ import gc
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, assert_matches_reference
+from conftest import BACKENDS, TOLERANCE, assert_matches_reference
 
 import smplgpu
 from smplgpu.backends import WORKSPACE_LIMIT
@@ -131,3 +131,13 @@ def test_an_opencl_engine_releases_its_context(small_model):
     gc.collect()
     # nothing else (no program cache, no kernel) still holds the engine's context
     assert context.get_info(cl.context_info.REFERENCE_COUNT) == 1
+
+
+@pytest.mark.parametrize("backend, device", BACKENDS)
+@pytest.mark.parametrize("betas_shape", [(3, 0), (0,)])
+def test_betas_with_no_components_are_zeros(backend, device, betas_shape):
+    model = smplgpu.synthetic_model(n_verts=60, seed=3)
+    pose = np.random.default_rng(0).normal(0, 0.5, (3, 72)).astype(np.float32)
+    out = smplgpu.Engine(model, backend=backend, device=device).forward(pose, np.zeros(betas_shape, np.float32))
+    ref = smplgpu.reference.forward(model, pose)
+    np.testing.assert_allclose(out.vertices, ref.vertices, atol=TOLERANCE["vertices"], rtol=0)
