@@ -218,7 +218,11 @@ class RayPool(_Pool):
         self.ray = ray
         self._started = not ray.is_initialized()
         if self._started:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+            except Exception as e:  # noqa: BLE001 - Ray raises many kinds when it cannot start or connect
+                raise JobError(f"--ray {address}: Ray could not start or reach the cluster "
+                               f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
         resources = ray.cluster_resources()
         gpus, cpus = int(resources.get("GPU", 0)), max(1, int(resources.get("CPU", 1)))
         remote = ray.remote(UnitWorker)
@@ -239,8 +243,9 @@ class RayPool(_Pool):
         ready, _ = self.ray.wait(handles, num_returns=1)
         try:
             return ready[0], self.ray.get(ready[0])
-        except self.ray.exceptions.RayTaskError as e:  # the worker's own exception, unwrapped
-            raise e.as_instanceof_cause() from None
+        except self.ray.exceptions.RayTaskError as e:  # the worker's own exception, without Ray's traceback
+            cause = getattr(e, "cause", None)
+            raise (cause if isinstance(cause, Exception) else e) from None
 
     def pids(self):
         return self._gather([(w, "pid", ()) for w in self.workers])

@@ -104,3 +104,15 @@ def test_a_driver_killed_mid_run_resumes_to_identical_outputs(data, tmp_path):
     r = subprocess.run(args, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert tree(out) == tree(root / "clean") and not leftovers(out)
+
+
+def test_a_workers_strict_failure_is_the_jobs_one_line_error(cluster, data, tmp_path):
+    from smplgpu.cache_job import JobError
+    root, settings = data
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "bad.npz").write_bytes(b"PK not a zip")
+    np.savez(tmp_path / "in" / "good.npz", poses=np.zeros((3, 156)), trans=np.zeros((3, 3)))
+    with pytest.raises(JobError) as raised:
+        run_cache([tmp_path / "in"], CacheSettings(outdir=str(tmp_path / "o"), ray="auto", strict=True, **settings))
+    assert type(raised.value) is JobError and "bad.npz" in str(raised.value)
+    assert "Traceback" not in str(raised.value) and len(str(raised.value).splitlines()) == 1
