@@ -391,7 +391,8 @@ def model_from_arrays(data: dict, name: str) -> BodyModel:
     if posedirs.ndim == 2 and posedirs.shape[1] == 3 * arrays["v_template"].shape[0]:
         # smplx's in-memory layout P×3N
         posedirs = posedirs.T.reshape(arrays["v_template"].shape[0], 3, -1)
-    names = tuple(str(n) for n in data["joint_names"]) if "joint_names" in data else ()
+    names = tuple(n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n)
+                  for n in data["joint_names"]) if "joint_names" in data else ()
     return BodyModel(
         v_template=arrays["v_template"], shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=arrays["J_regressor"], weights=arrays["weights"],

@@ -83,16 +83,37 @@ def _scalar(data, key):
     return float(value.reshape(()))
 
 
+def text_of(value) -> str:
+    """A string entry as files store it: str, bytes, or a 0-d/1-element array of either."""
+    value = value.item() if hasattr(value, "item") and np.size(value) == 1 else value
+    return value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+
+
+def _family_name(value) -> str:
+    """'smplx' from 'smplx', b'SMPL-X', 'smpl_x', ..."""
+    return "".join(ch for ch in text_of(value).lower() if ch.isalnum())
+
+
+def _one_body(path, betas) -> np.ndarray:
+    """A sequence's shape: (n,) or per-frame (T, n) rows that are all equal."""
+    betas = np.asarray(betas, dtype=np.float64)
+    if betas.ndim == 2 and len(betas) > 0:
+        if not np.all(betas == betas[:1]):
+            _fail(path, f"betas change over the sequence ({betas.shape}); a sequence has one body shape")
+        return betas[0]
+    return betas.ravel()
+
+
 def read_npz(path) -> MotionSequence:
     try:
         shapes = npy_shapes(path)  # declared sizes checked before anything is decompressed
         with np.load(path, allow_pickle=False) as data:
             keys = set(data.files)
-            declared = data["surface_model_type"].item() if "surface_model_type" in keys else None
+            declared = _family_name(data["surface_model_type"]) if "surface_model_type" in keys else None
             if "poses" in keys:
                 pose = data["poses"]
             elif "root_orient" in keys and "pose_body" in keys:
-                family = FAMILIES.get(str(declared).lower(), FAMILIES["smplx"] if declared is None else None)
+                family = FAMILIES.get(declared, FAMILIES["smplx"] if declared is None else None)
                 if family is None:
                     _fail(path, f"surface_model_type {declared!r} is not one of {sorted(FAMILIES)}")
                 frames = shapes["root_orient"][0]
@@ -110,11 +131,11 @@ def read_npz(path) -> MotionSequence:
             if pose.ndim > 2:  # T×J×3
                 pose = pose.reshape(pose.shape[0], int(np.prod(pose.shape[1:])))
             trans = data["trans"] if "trans" in keys else np.zeros((len(pose), 3))
-            betas = data["betas"].ravel() if "betas" in keys else np.zeros(0)
+            betas = _one_body(path, data["betas"]) if "betas" in keys else np.zeros(0)
             fps = next((_scalar(data, k) for k in ("mocap_framerate", "mocap_frame_rate", "fps")
                         if k in keys), DEFAULT_FPS)
             gender = normalize_gender(data["gender"]) if "gender" in keys else "neutral"
-            up = str(data["up_axis"].item()).lower() if "up_axis" in keys else "z"
+            up = text_of(data["up_axis"]).lower() if "up_axis" in keys else "z"
     except MotionError:
         raise
     except Exception as e:  # noqa: BLE001 - whatever a malformed file raises fails that file alone
@@ -124,8 +145,8 @@ def read_npz(path) -> MotionSequence:
     trans = np.asarray(trans, dtype=np.float64)
     _check(path, pose, trans, np.asarray(betas, dtype=np.float64), fps)
     model_type = type_of(pose.shape[1] // 3) if pose.shape[1] % 3 == 0 else "custom"
-    if declared is not None and str(declared).lower() in FAMILIES:
-        model_type = str(declared).lower()
+    if declared in FAMILIES:
+        model_type = declared
     return MotionSequence(str(path), pose, trans, np.asarray(betas, np.float64), tidy_fps(fps), gender,
                           model_type, up)
 

@@ -304,3 +304,13 @@ def test_python3_pickles_of_published_models_load(small_model, tmp_path, monkeyp
         assert ("_codecs", "encode") in found
         assert (("__builtin__", "set") if fix_imports else ("builtins", "set")) in found
     assert_same_model(smplgpu.load_model(path), m)
+
+
+def test_joint_names_stored_as_bytes_are_names(tmp_path):
+    m = smplgpu.synthetic_model(n_verts=40, seed=2)
+    m.save_npz(tmp_path / "m.npz")
+    with np.load(tmp_path / "m.npz") as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays["joint_names"] = np.array([n.encode() for n in m.joint_names])
+    np.savez(tmp_path / "b.npz", **arrays)
+    assert smplgpu.load_model(tmp_path / "b.npz").joint_names == m.joint_names

@@ -144,3 +144,16 @@ def test_declared_sizes_are_checked_before_reading(tmp_path):
     np.savez_compressed(tmp_path / "zeros.npz", poses=np.zeros((20000, 156)), trans=np.zeros((20000, 3)))
     with pytest.raises(MotionError, match="expands"):
         read_motion(tmp_path / "zeros.npz")
+
+
+def test_string_entries_as_bytes_and_other_spellings(tmp_path):
+    rng = np.random.default_rng(1)
+    np.savez(tmp_path / "b.npz", root_orient=rng.normal(size=(2, 3)), pose_body=rng.normal(size=(2, 63)),
+             pose_hand=rng.normal(size=(2, 90)), trans=np.zeros((2, 3)), surface_model_type=np.array(b"SMPL-H"),
+             up_axis=np.array(b"Y"), betas=np.tile(np.arange(16.0), (2, 1)))
+    seq = read_motion(tmp_path / "b.npz")
+    assert seq.model_type == "smplh" and seq.up == "y" and seq.pose.shape == (2, 156)
+    np.testing.assert_array_equal(seq.betas, np.arange(16.0))  # per-frame rows of one body
+    np.savez(tmp_path / "v.npz", poses=np.zeros((2, 72)), trans=np.zeros((2, 3)), betas=rng.normal(size=(2, 10)))
+    with pytest.raises(MotionError, match="betas change over the sequence"):
+        read_motion(tmp_path / "v.npz")
