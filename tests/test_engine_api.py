@@ -186,3 +186,14 @@ def test_dlpack_input(engine, smpl_model, rng):
     nan_pose[1, 1] = np.inf
     with pytest.raises(ValueError, match="pose holds NaN"):
         engine.forward(DLPackOnly(nan_pose))
+
+
+def test_numpy_backend_reads_torch_tensors_that_need_grad_or_are_bfloat16():
+    torch = pytest.importorskip("torch")
+    model = smplgpu.synthetic_model(n_verts=60, seed=0)
+    pose = np.random.default_rng(0).normal(0, 0.4, (2, 72)).astype(np.float32)
+    eng = smplgpu.Engine(model, backend="numpy")
+    ref = smplgpu.reference.forward(model, pose).vertices
+    out = eng.forward(torch.tensor(pose, requires_grad=True)).vertices
+    np.testing.assert_allclose(out.numpy(), ref, atol=TOLERANCE["vertices"], rtol=0)
+    assert eng.forward(torch.tensor(pose, dtype=torch.bfloat16)).vertices.shape == (2, 60, 3)

@@ -50,8 +50,10 @@ class NumpyBackend:
 
 def _host(a):
     """NumPy and torch CPU arrays as they are; other CPU arrays through DLPack."""
-    if isinstance(a, np.ndarray) or type(a).__module__.split(".")[0] == "torch":
-        return np.asarray(a)
+    if isinstance(a, np.ndarray):
+        return a
+    if type(a).__module__.split(".")[0] == "torch":  # graph-free, and a dtype NumPy has
+        return a.detach().cpu().float().numpy()
     try:
         return np.from_dlpack(a)
     except (TypeError, RuntimeError, BufferError) as e:
