@@ -220,8 +220,8 @@ SKIN_BLOCK_DIM = 128
 
 
 @wp.kernel
-def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot: int):
-    # thread per element; for checking device inputs
+def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot: int, limit: float):
+    # thread per element; for checking device inputs (NaN fails the comparison too)
     i = wp.tid()
-    if not wp.isfinite(x[i]):
+    if not (wp.abs(x[i]) <= limit):
         wp.atomic_add(counts, slot, 1)

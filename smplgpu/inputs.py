@@ -94,11 +94,22 @@ def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int,
 
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Largest magnitudes the float32 kernels compute exactly enough: beyond them a value is
+# finite but the result is not (sin of 1e19 rad, betas of 1e38 overflow the blend).
+# Poses of everyday range are a few radians, betas a few units, bodies within metres.
+VALUE_LIMITS = {"pose": 1e3, "betas": 1e4, "trans": 1e6}
 
 
 def nonfinite_message(name) -> str:
-    return (f"{name} holds NaN or Inf as float32 (every value must be finite and within "
-            f"±{FLOAT32_MAX:.3g}, float32's range, which the kernels compute in)")
+    return (f"{name} holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS[name]:g} (every value "
+            f"must be finite in float32, which the kernels compute in, and within that bound)")
+
+
+def out_of_range(name, host) -> bool:
+    """Whether NumPy array `host` (any float dtype) holds NaN, Inf or values beyond
+    VALUE_LIMITS[name] once cast to float32, as the kernels read it."""
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is what this reports
+        return not bool(np.all(np.abs(np.asarray(host, dtype=np.float32)) <= VALUE_LIMITS[name]))
 
 
 def _as_array(name, x, check_finite):
@@ -116,10 +127,9 @@ def _as_array(name, x, check_finite):
     if isinstance(x, np.ndarray):
         with np.errstate(over="ignore"):  # overflow is what the check below reports
             x = np.ascontiguousarray(x, dtype=np.float32)
-        if check_finite and not np.all(np.isfinite(x)):
+        if check_finite and out_of_range(name, x):
             raise ValueError(nonfinite_message(name))
     elif check_finite and array_kind(x) == "torch":
-        import torch
-        if not bool(torch.isfinite(x.float()).all()):
+        if not bool((x.float().abs() <= VALUE_LIMITS[name]).all()):  # NaN compares false
             raise ValueError(nonfinite_message(name))
     return x

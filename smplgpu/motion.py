@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .families import FAMILIES, default_joint_names, family_by_width, normalize_gender, type_of
+from .inputs import VALUE_LIMITS, out_of_range
 from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_header, npy_shapes
 from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
@@ -68,10 +69,11 @@ def _check(path, pose, trans, betas, fps):
         _fail(path, f"poses must be T×3J with T >= 1, got shape {pose.shape}")
     if trans.shape != (pose.shape[0], 3):
         _fail(path, f"trans must be ({pose.shape[0]}, 3), got shape {trans.shape}")
-    with np.errstate(over="ignore"):  # finite in float64 but not in float32: the kernels' type
-        for name, arr in (("poses", pose), ("trans", trans), ("betas", betas)):
-            if not np.all(np.isfinite(arr.astype(np.float32))):
-                _fail(path, f"{name} holds NaN or Inf as float32 (NaN, Inf or beyond float32's range)")
+    # as the engine will check them (finite in float32, within its bounds), so that a bad
+    # file fails alone here rather than stopping a job in the kernels
+    for name, key, arr in (("poses", "pose", pose), ("trans", "trans", trans), ("betas", "betas", betas)):
+        if out_of_range(key, arr):
+            _fail(path, f"{name} holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS[key]:g}")
     if not (np.isfinite(fps) and fps > 0):
         _fail(path, f"frame rate must be positive and finite, got {fps}")
 

@@ -141,3 +141,20 @@ def test_betas_with_no_components_are_zeros(backend, device, betas_shape):
     out = smplgpu.Engine(model, backend=backend, device=device).forward(pose, np.zeros(betas_shape, np.float32))
     ref = smplgpu.reference.forward(model, pose)
     np.testing.assert_allclose(out.vertices, ref.vertices, atol=TOLERANCE["vertices"], rtol=0)
+
+
+@pytest.mark.parametrize("backend, device", BACKENDS)
+@pytest.mark.parametrize("name, value", [("betas", 1e38), ("pose", 1e19), ("pose", 1e30), ("trans", 1e30)])
+def test_finite_values_beyond_what_float32_computes_are_refused(backend, device, name, value):
+    """Finite in float32, yet sin(1e19 rad) or a blend of 1e38 betas is not a body: refused."""
+    model = smplgpu.synthetic_model(n_verts=60, seed=3)
+    args = {"pose": np.zeros((2, 72), np.float32), "betas": np.zeros((2, 10), np.float32),
+            "trans": np.zeros((2, 3), np.float32)}
+    args[name][:] = value
+    eng = smplgpu.Engine(model, backend=backend, device=device)
+    with pytest.raises(ValueError, match=f"{name} holds NaN or Inf as float32, or values beyond"):
+        eng.forward(**args)
+    if backend == "warp":  # device arrays are checked on the device
+        import warp as wp
+        with pytest.raises(ValueError, match=f"{name} holds"):
+            eng.forward(**{k: wp.array(v, device=device) for k, v in args.items()})

@@ -4,6 +4,7 @@ import platform
 import numpy as np
 
 from .. import reference
+from ..inputs import out_of_range
 from ..outputs import ForwardOutput
 
 
@@ -38,8 +39,7 @@ class NumpyBackend:
         return into
 
     def nonfinite(self, named):
-        with np.errstate(over="ignore"):  # as float32, what every other backend computes in
-            return [n for n, a in named.items() if not np.all(np.isfinite(_host(a).astype(np.float32)))]
+        return [n for n, a in named.items() if out_of_range(n, _host(a))]
 
     def wrap_output(self, array, kind):
         if kind == "torch":

@@ -7,6 +7,7 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
+from ..inputs import out_of_range
 from ..outputs import ForwardOutput
 from . import WorkspaceKey, Workspaces
 
@@ -169,9 +170,7 @@ class OpenCLBackend:
     def nonfinite(self, named):
         # inputs are small (B×3K at most): checking them on the host is cheaper than a
         # kernel; after the cast to float32, as the kernels read them (1e300 is Inf)
-        with np.errstate(over="ignore"):
-            return [n for n, a in named.items()
-                    if not np.all(np.isfinite(self.to_numpy(self._own_array(n, a)).astype(np.float32)))]
+        return [n for n, a in named.items() if out_of_range(n, self.to_numpy(self._own_array(n, a)))]
 
     def wrap_output(self, array, kind):
         return array

@@ -7,6 +7,7 @@ import os
 import numpy as np
 import warp as wp
 
+from ..inputs import VALUE_LIMITS
 from ..kernels import warp_lbs
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
@@ -212,7 +213,8 @@ class WarpBackend:
         for slot, (name, array) in enumerate(named.items()):
             arr = self._on_device(name, array)
             flat = _view(arr, (arr.size,), float)
-            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, flags, slot], device=self._device)
+            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, flags, slot, VALUE_LIMITS[name]],
+                      device=self._device)
         if cuda:
             wp.copy(self._flags_host, flags)
             wp.synchronize_stream(self._device.stream)
