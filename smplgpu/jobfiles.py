@@ -19,7 +19,6 @@ import queue
 import re
 import secrets
 import shutil
-import stat
 import threading
 
 TMP_PREFIX = ".smplgpu-tmp-"
@@ -379,10 +378,6 @@ class BackgroundHash:
 DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
-class DiskFull(OSError):
-    """The disk (or a file-size limit) stopped the job: not one output's fault."""
-
-
 def is_disk_full(error: BaseException) -> bool:
     return isinstance(error, OSError) and error.errno in DISK_FULL
 
@@ -390,10 +385,3 @@ def is_disk_full(error: BaseException) -> bool:
 def free_bytes(path: str) -> int:
     st = os.statvfs(path)
     return st.f_bavail * st.f_frsize
-
-
-def is_regular_or_missing(path: str) -> bool:
-    try:
-        return stat.S_ISREG(os.lstat(path).st_mode)
-    except FileNotFoundError:
-        return True
