@@ -6,7 +6,6 @@ with new outputs every call or the caller's own (`out=`, which replays a capture
     python bench/latency.py --json bench/out/latency.json
 """
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -60,8 +59,7 @@ def main(argv=None):
                 print(f"B={batch:4d} check_inputs={check!s:5} out={own!s:5} python {row['python_wall_s'] * 1e6:7.1f} us"
                       f"  device {row['device_s'] * 1e6:7.1f} us", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        benchmark.write_json(rows, args.json)
     return 0
 
 

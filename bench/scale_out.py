@@ -6,7 +6,6 @@ corpus, same machine, same process; outputs checked byte-identical. Writes JSON.
     python bench/scale_out.py --frames 300000 --backend warp --devices cuda:0 --json ...   # on a GPU
 """
 import argparse
-import json
 import os
 import shutil
 import subprocess
@@ -16,7 +15,7 @@ import time
 import numpy as np
 
 from smplgpu import synthetic_model
-from smplgpu.benchmark import versions
+from smplgpu.benchmark import versions, write_json
 from smplgpu.cache_job import CacheSettings, run_cache
 from smplgpu.procedural import MOTIONS, generate, write_amass_npz
 
@@ -73,9 +72,7 @@ def main():
     for r in rows:
         r["rate_vs_local"] = r["frames_per_s"] / local
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json(rows, args.json)
     if not args.workdir:
         shutil.rmtree(work)
 

@@ -8,7 +8,6 @@ rows and prints a table.
         compiles take tens of seconds each), so a short GPU session only runs them
 """
 import argparse
-import json
 import os
 import sys
 
@@ -95,8 +94,7 @@ def main(argv=None):
             print(f"tile {tile} threads {block_dim:4d} {precision} {dtype} B={batch:6d} "
                   f"{batch / seconds / 1e6:7.3f}M bodies/s  max error {error:.2e} m", flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        benchmark.write_json(rows, args.json)
     return 0
 
 

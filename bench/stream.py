@@ -7,7 +7,6 @@ Outputs are real files (NPY, float16 by default), deleted after each chunk of
 sequences so that the disk holds only one chunk at a time.
 """
 import argparse
-import json
 import os
 import resource
 import shutil
@@ -18,7 +17,7 @@ import time
 import numpy as np
 
 from smplgpu import Engine, load_model, synthetic_model
-from smplgpu.benchmark import random_inputs, time_call, versions
+from smplgpu.benchmark import random_inputs, time_call, versions, write_json
 from smplgpu.cache_job import CacheSettings, run_cache
 from smplgpu.procedural import MOTIONS, generate, write_amass_npz
 
@@ -80,9 +79,7 @@ def main():
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            "versions": versions(), "date": time.strftime("%Y-%m-%d")}
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(row, f, indent=1)
+        write_json(row, args.json)
     if not args.workdir:
         shutil.rmtree(work)
     print(f"{totals['frames']} frames, {totals['sequences']} sequences in {wall:.1f} s: "

@@ -5,14 +5,13 @@ joints: forward kinematics only), and for a smaller one with body bounding boxes
     python bench/synth.py --count 1000000 --json bench/out/synth_cpu.json
 """
 import argparse
-import json
 import os
 import shutil
 import sys
 import tempfile
 import time
 
-from smplgpu.benchmark import versions
+from smplgpu.benchmark import versions, write_json
 from smplgpu.synth import SynthSettings, run_synth
 
 
@@ -39,9 +38,7 @@ def main():
         print(f"{count} samples ({', '.join(outputs)}): {wall:.1f} s, {count / wall:.0f} samples/s, "
               f"{size / 1e6:.0f} MB")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json(rows, args.json)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import numpy as np
 
 import smplgpu
 from smplgpu import training, training_data
+from smplgpu.benchmark import write_json
 
 
 def main():
@@ -63,8 +64,7 @@ def main():
             "report": result.report,
         })
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "report"}))
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        write_json(rows, args.json)
 
 
 if __name__ == "__main__":
