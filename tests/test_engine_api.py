@@ -197,3 +197,16 @@ def test_numpy_backend_reads_torch_tensors_that_need_grad_or_are_bfloat16():
     out = eng.forward(torch.tensor(pose, requires_grad=True)).vertices
     np.testing.assert_allclose(out.numpy(), ref, atol=TOLERANCE["vertices"], rtol=0)
     assert eng.forward(torch.tensor(pose, dtype=torch.bfloat16)).vertices.shape == (2, 60, 3)
+
+
+def test_opencl_views_that_are_not_whole_buffers_are_refused_by_name():
+    cla = pytest.importorskip("pyopencl.array")
+    model = smplgpu.synthetic_model(n_verts=60, seed=0)
+    try:
+        eng = smplgpu.Engine(model, backend="opencl")
+    except RuntimeError:
+        pytest.skip("no OpenCL platform")
+    whole = cla.to_device(eng.native_device, np.zeros((4, 72), np.float32))
+    with pytest.raises(ValueError, match="pose must be a C-contiguous pyopencl array at offset 0"):
+        eng.forward(whole[2:])  # a view at an offset (the kernels read the buffer from its start)
+    assert eng.forward(whole).vertices.shape == (4, 60, 3)

@@ -122,6 +122,9 @@ class OpenCLBackend:
         if x.context != self.ctx:
             raise ValueError(f"{name} belongs to another OpenCL context than the engine's "
                              "(make it with engine.native_device)")
+        if not x.flags.c_contiguous or x.offset:  # the kernels index the buffer from its start
+            raise ValueError(f"{name} must be a C-contiguous pyopencl array at offset 0 of its buffer "
+                             f"(got strides {x.strides}, offset {x.offset}); pass a copy")
         return x
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
