@@ -17,13 +17,14 @@ export PATH="$PWD/.venv/bin:$PATH"
 ../shared/tools/device-warp-prep "$(python -c 'import warp; print(warp.__version__)')"
 site=$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 rm -rf .device/py && mkdir -p .device/py
-for pkg in smplx tqdm trimesh pytest _pytest pluggy iniconfig pygments py.py; do
+for pkg in smplx smplfitter tqdm trimesh pytest _pytest pluggy iniconfig pygments py.py; do
   cp -r "$site/$pkg" .device/py/
 done
 find .device/py -name __pycache__ -prune -exec rm -rf {} +
 du -sh .device/py
 rm -rf .device/kcache .device/kc && mkdir -p .device/kc
 python bench/skin_tiles.py --compile-only --arch 90 --cache .device/kcache | grep compiled
+python bench/tile_gemm.py --compile-only --arch 90 --cache .device/kcache | grep compiled
 tar -C .device/kcache -cf - --exclude=lto "$(python -c 'import warp; print(warp.__version__)')" \
   | xz -T2 -6 > .device/kc/kcache.tar.xz
 du -sh .device/kc

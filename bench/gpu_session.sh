@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# One device-tool session: the skinning kernel's precision modes and tile shapes, small-
-# batch latency, the tests on CUDA, then the forward benchmark against smplx. Writes JSON
+# One device-tool session: the skinning kernel's precision modes, the tile-GEMM design
+# probe, small-batch latency with each kernel's time, Nsight Compute on the shipped kernel,
+# the tests on CUDA, then the forward benchmark against the PyTorch peers. Writes JSON
 # and logs under $OUT. Expects Warp under /tmp/site and the helpers of bench/gpu_prep.sh
 # in .device/py (smplx, tqdm, trimesh, pytest) and .device/kc (Warp kernel cache, sm_90).
 # Each step has its own time limit, so one failing step leaves the others' results.
@@ -9,16 +10,29 @@ export PYTHONPATH=/tmp/site:$PWD:$PWD/.device/py PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH=/tmp/kcache
 OUT=${OUT:-/tmp/out}
 ln -sfn ../kernels smplgpu/kernels  # the installed layout, without pip on the device
-if [ -f .device/kc/kcache.tar.xz ] && [ ! -d /tmp/kcache ]; then
+if [ -f .device/kc/kcache.tar.xz ]; then  # again on a warm machine: the kernels may be newer
   mkdir -p /tmp/kcache && tar -C /tmp/kcache -xJf .device/kc/kcache.tar.xz
 fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-timeout 200 python bench/skin_tiles.py --only 64,32,16,128 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -30
-timeout 90 python bench/latency.py --json "$OUT/latency.json" 2>&1 | quiet | tail -12
-timeout 150 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
+timeout 60 python bench/skin_tiles.py --only 64,32,16,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -10
+timeout 60 python bench/tile_gemm.py --batch 16384 --json "$OUT/tile_gemm.json" 2>&1 | quiet | tail -14
+timeout 90 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | tail -40
+# what bounds the shipped kernel at batch 16384: the third launch is the second warm-up
+if command -v ncu >/dev/null; then
+  for mode in fp32 tf32; do
+    timeout 100 ncu --kernel-name regex:skin_vertices --launch-skip 2 --launch-count 1 \
+      --section SpeedOfLight --section Occupancy --section WarpStateStats --section LaunchStats \
+      --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
+      python bench/skin_tiles.py --only 64,32,16,128 --batch 16384 --precision $mode --vertex-dtype float32 \
+      > "$OUT/ncu_skin_$mode.txt" 2>&1
+    grep -E "Duration|Throughput|Occupancy|Stall|Registers|Shared Memory Config|Block Limit" "$OUT/ncu_skin_$mode.txt" | head -30
+  done
+fi
+timeout 60 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py \
   -k "cuda and not tile_setting" 2>&1 | tail -8 | tee "$OUT/tests.txt"
-timeout 150 python bench/forward.py --backend warp --batch 1,256,4096,16384 --json "$OUT/forward.json" 2>&1 \
-  | grep -v '^bench' | tail -6
+timeout 240 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
+  --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
+  | grep -v '^bench' | tail -20

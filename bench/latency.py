@@ -55,12 +55,30 @@ def main(argv=None):
                 row = {"batch": batch, "check_inputs": check, "out": own, "precision": args.precision,
                        "python_wall_s": statistics.median(wall), "device_s": statistics.median(device),
                        "calls": args.calls, "device_name": engine.device_info["name"]}
+                if not own:  # kernels launched one by one (a replayed graph is timed as one)
+                    row["kernel_s"] = kernel_times(wp, call)
                 rows.append(row)
                 print(f"B={batch:4d} check_inputs={check!s:5} out={own!s:5} python {row['python_wall_s'] * 1e6:7.1f} us"
                       f"  device {row['device_s'] * 1e6:7.1f} us", flush=True)
+                for name, t in row.get("kernel_s", {}).items():
+                    print(f"kernel {name[:60]:60s} {t * 1e6:8.1f} us", flush=True)
     if args.json:
         benchmark.write_json(rows, args.json)
     return 0
+
+
+def kernel_times(wp, call, repeats=20):
+    """Median device time of each kernel and copy of one call, by Warp's activity timer."""
+    per_name = {}
+    for _ in range(repeats):
+        wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+        call()
+        seen = {}
+        for r in wp.timing_end():
+            seen[r.name] = seen.get(r.name, 0.0) + r.elapsed * 1e-3
+        for name, t in seen.items():
+            per_name.setdefault(name, []).append(t)
+    return {name: statistics.median(ts) for name, ts in per_name.items()}
 
 
 if __name__ == "__main__":

@@ -3,17 +3,16 @@ blend + sparse LBS (a block per tile of bodies and vertices). Sizes come from ar
 shapes, so one compiled module serves every model.
 
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
-mode): "fp32", three TF32 tensor-core products on hi/lo splits of both operands (hi
-exact in TF32, lo the rest: a·b ≈ ah·bh + ah·bl + al·bh); "tf32" one TF32 product;
-"fp16"/"bf16" operands stored in that type. All accumulate in fp32."""
+mode): "fp32", one fp32 product (FMA, no tensor cores); "tf32" one TF32 tensor-core
+product; "fp16"/"bf16" operands stored in that type. All accumulate in fp32. (Three
+TF32 products on hi/lo splits give fp32 accuracy on tensor cores, but on an H100 they ran
+at half the fp32 product's rate: the kernel is not bound by its GEMM; bench/RESULTS.md.)"""
 import functools
 from typing import Any
 
 import warp as wp
 
-# fuse_fp off: the TF32 split below must not be contracted into an FMA, which would
-# compute x·8192 exactly instead of rounding x·8193 and leave hi inexact in TF32
-wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+wp.set_module_options({"enable_backward": False})
 
 PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
 # the GEMM operands' storage type per mode
@@ -48,17 +47,6 @@ def rest_joint(J_template: wp.array(dtype=wp.vec3), J_shapedirs: wp.array2d(dtyp
     return j
 
 
-@wp.func
-def store_feature(hi: wp.array2d(dtype=Any), lo: wp.array2d(dtype=Any), b: int, c: int, value: float):
-    """features[b, c] = value in the operand type; with a lo array (fp32 mode) as
-    hi + lo, hi rounded to TF32's 11 significant bits by Veltkamp's split (2^13 + 1)."""
-    if lo.shape[0] > 0:
-        scaled = value * 8193.0
-        high = scaled - (scaled - value)
-        hi[b, c] = hi.dtype(high)
-        lo[b, c] = lo.dtype(value - high)
-    else:
-        hi[b, c] = hi.dtype(value)
 
 
 @wp.kernel
@@ -75,7 +63,6 @@ def forward_kinematics(
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
     features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
-    features_lo: wp.array2d(dtype=Any),  # out B×F, the TF32 residual (fp32 mode), else 0×0
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
@@ -87,7 +74,7 @@ def forward_kinematics(
         value = float(0.0)
         if c < n_pose + betas.shape[1]:
             value = betas[row, c - n_pose]
-        store_feature(features, features_lo, b, c, value)
+        features[b, c] = features.dtype(value)
     for k in range(parents.shape[0]):
         R = wp.identity(n=3, dtype=float)
         if pose_is_matrix != 0:
@@ -111,7 +98,7 @@ def forward_kinematics(
                     identity = float(0.0)
                     if r == c:
                         identity = 1.0
-                    store_feature(features, features_lo, b, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
+                    features[b, (k - 1) * 9 + r * 3 + c] = features.dtype(R[r, c] - identity)
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -124,22 +111,13 @@ def forward_kinematics(
 # one compiled forward_kinematics per operand type (declared, so ahead-of-time
 # compilation builds them all)
 for _dtype in (wp.float32, wp.float16, wp.bfloat16):
-    wp.overload(forward_kinematics, {"features": wp.array2d(dtype=_dtype),
-                                     "features_lo": wp.array2d(dtype=_dtype)})
+    wp.overload(forward_kinematics, {"features": wp.array2d(dtype=_dtype)})
 
 
 def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
     """Width of the skinning GEMM: pose features and betas, padded to whole K chunks."""
     return -(-(n_pose + n_betas) // tile_k) * tile_k
 
-
-def tf32_split(x):
-    """float32 NumPy x as (hi, lo): hi rounded to TF32 (10 stored mantissa bits), lo =
-    x - hi exactly; the host-side twin of store_feature."""
-    import numpy as np
-    bits = np.ascontiguousarray(x, dtype=np.float32).view(np.uint32)
-    hi = ((bits + np.uint32(0x1000)) & np.uint32(0xFFFFE000)).view(np.float32)
-    return hi, (x - hi).astype(np.float32)
 
 
 @functools.cache
@@ -155,16 +133,13 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str =
     vertex, as float32 or float16."""
     tile_cols = 3 * tile_verts
     operand = OPERAND_DTYPE[precision]
-    split = precision == "fp32"
     tf32 = precision == "tf32"
     out_vec = wp.vec3 if vertex_dtype == "float32" else wp.vec3h
 
     @wp.kernel(module="unique", module_options={"enable_backward": False, "fuse_fp": True})
     def skin_vertices(
         features: wp.array2d(dtype=operand),  # B×F, from forward_kinematics
-        features_lo: wp.array2d(dtype=operand),  # B×F TF32 residual (fp32 mode), else 0×0
         blend: wp.array2d(dtype=operand),  # F×3N
-        blend_lo: wp.array2d(dtype=operand),  # F×3N TF32 residual (fp32 mode), else 0×0
         v_template: wp.array(dtype=wp.vec3),  # N
         skin_joints: wp.array2d(dtype=int),  # N×T
         skin_weights: wp.array2d(dtype=float),  # N×T
@@ -179,13 +154,7 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str =
         for k0 in range(0, features.shape[1], tile_k):
             a = wp.tile_load(features, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
             d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
-            if wp.static(split):
-                a_lo = wp.tile_load(features_lo, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
-                d_lo = wp.tile_load(blend_lo, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
-                wp.tile_matmul(a_lo, d, rest, precision="tf32")
-                wp.tile_matmul(a, d_lo, rest, precision="tf32")
-                wp.tile_matmul(a, d, rest, precision="tf32")
-            elif wp.static(tf32):
+            if wp.static(tf32):
                 wp.tile_matmul(a, d, rest, precision="tf32")
             else:
                 wp.tile_matmul(a, d, rest)

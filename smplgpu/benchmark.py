@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime
 import importlib.metadata
 import json
+import os
 import platform
 import statistics
 import time
@@ -13,6 +14,7 @@ import numpy as np
 
 from . import reference
 from .engine import Engine
+from .peers import make_peers
 
 DEFAULT_BATCHES = (1, 4, 16, 64, 256, 1024, 4096, 16384)
 # Largest batch worth timing on paths that are correctness paths, not speed paths, and
@@ -38,11 +40,13 @@ def random_inputs(batch: int, n_joints: int, n_betas: int, seed: int = 0):
 
 
 class EngineRunner:
-    """One of our backends, inputs and outputs resident on its device."""
+    """One of our backends in one precision mode, inputs and outputs resident on its device."""
 
-    def __init__(self, model, backend, device):
-        self.engine = Engine(model, backend=backend, device=device)
-        self.label = f"{backend}-{self.engine.device}" if backend != "numpy" else "numpy"
+    def __init__(self, model, backend, device, precision="fp32", vertex_dtype="float32"):
+        self.engine = Engine(model, backend=backend, device=device, precision=precision)
+        self.precision, self.vertex_dtype = precision, vertex_dtype
+        self.label = (f"{backend}-{self.engine.device}" if backend != "numpy" else "numpy") + (
+            "" if precision == "fp32" else f"-{precision}") + ("-f16out" if vertex_dtype == "float16" else "")
         self.device_name = self.engine.device_info["name"]
 
     def prepare(self, pose, betas, trans):
@@ -57,42 +61,30 @@ class EngineRunner:
             self.sync = native.finish
         else:
             args, self.sync = [pose, betas, trans], lambda: None
-        return lambda: self.engine.forward(*args)
+        return lambda: self.engine.forward(*args, vertex_dtype=self.vertex_dtype)
 
     def vertices(self, pose, betas, trans):
-        return np.asarray(self.engine.forward(pose, betas, trans).vertices)
+        out = self.engine.forward(pose, betas, trans, vertex_dtype=self.vertex_dtype).vertices
+        return np.asarray(out, dtype=np.float64)
 
 
-class SmplxRunner:
-    """smplx (eager PyTorch) on the same model, CPU or CUDA."""
+# Dense arithmetic peaks (FLOP/s, boost clock) by card name and the product's mode: FP32
+# FMA, TF32 / FP16 / BF16 tensor cores (NVIDIA's H100 and H200 datasheets, SXM parts)
+PEAKS = {"H100 80GB HBM3": {"fp32": 66.9e12, "tf32": 494.7e12, "fp16": 989.4e12, "bf16": 989.4e12},
+         "H200": {"fp32": 66.9e12, "tf32": 494.7e12, "fp16": 989.4e12, "bf16": 989.4e12}}
 
-    def __init__(self, model, device):
-        import tempfile
 
-        import smplx
-        import torch
-        self.torch, self.device = torch, device
-        with tempfile.TemporaryDirectory() as d:
-            model.save_npz(f"{d}/SMPL_NEUTRAL.npz")
-            with np.load(f"{d}/SMPL_NEUTRAL.npz") as data:
-                struct = type("DataStruct", (), {k: data[k] for k in data.files})()
-            self.model = smplx.SMPL(model_path=d, data_struct=struct,
-                                    num_betas=model.n_betas).to(device)
-        self.label = f"smplx-torch-{device}"
-        self.device_name = torch.cuda.get_device_name() if device.startswith("cuda") else platform.processor() or "cpu"
+def arithmetic_peak(device_name: str, precision: str) -> float | None:
+    for card, peaks in PEAKS.items():
+        if card in device_name:
+            return peaks.get(precision)
+    return None
 
-    def _call(self, pose, betas, trans):
-        with self.torch.no_grad():
-            return self.model(global_orient=pose[:, :3], body_pose=pose[:, 3:], betas=betas,
-                              transl=trans)
 
-    def prepare(self, pose, betas, trans):
-        args = [self.torch.from_numpy(a).to(self.device) for a in (pose, betas, trans)]
-        self.sync = self.torch.cuda.synchronize if self.device.startswith("cuda") else (lambda: None)
-        return lambda: self._call(*args)
-
-    def vertices(self, pose, betas, trans):
-        return self.prepare(pose, betas, trans)().vertices.cpu().numpy()
+def blend_flops(model) -> int:
+    """FLOPs of the blend product a body, features (P + S) by 3N: the bulk of the work
+    (SMPL: 224 × 20670 × 2 = 9.26 MFLOP with the padding; skinning adds ~1 %)."""
+    return 2 * (model.n_pose_features + model.n_betas) * 3 * model.n_verts
 
 
 def copy_bandwidth(device: str, nbytes: int = 1 << 30) -> float:
@@ -120,9 +112,11 @@ def time_call(run, sync, min_time=0.3, max_reps=50, warmup=2):
     return statistics.median(times), len(times)
 
 
-def make_runners(model, backends, with_smplx=True):
+def make_runners(model, backends, with_smplx=True, precisions=("fp32",), vertex_dtypes=("float32",)):
     """Runners for the requested backends ('warp', 'opencl', 'numpy', 'warp-cpu', or
-    'all' for every one that starts here) and smplx on each device kind used."""
+    'all' for every one that starts here), each precision mode and vertex type on CUDA
+    (the CPU backends compute every mode in fp32: timed once), and the PyTorch peers
+    (smplx, smplfitter, the torch GEMM formulation) on each device kind used."""
     runners, skipped = [], []
     want = set(backends)
     candidates = []
@@ -140,34 +134,36 @@ def make_runners(model, backends, with_smplx=True):
     if want & {"all", "numpy"}:
         candidates.append(("numpy", None))
     for backend, device in candidates:
-        try:
-            runners.append(EngineRunner(model, backend, device))
-        except (ImportError, RuntimeError, ValueError) as e:
-            skipped.append(f"{backend}: {e}")
-    if with_smplx:
-        devices = {"cuda" if r.engine.device.startswith("cuda") else "cpu" for r in runners}
-        for dev in sorted(devices or {"cpu"}):
+        cuda = str(device).startswith("cuda")
+        modes = [(p, v) for p in precisions for v in vertex_dtypes] if cuda else [("fp32", "float32")]
+        for precision, vertex_dtype in modes:
             try:
-                runners.append(SmplxRunner(model, dev))
-            except ImportError as e:
-                skipped.append(f"smplx: {e}")
-    return runners, skipped
+                runners.append(EngineRunner(model, backend, device, precision, vertex_dtype))
+            except (ImportError, RuntimeError, ValueError) as e:
+                skipped.append(f"{backend}: {e}")
+                break
+    devices = {"cuda" if r.engine.device.startswith("cuda") else "cpu" for r in runners}
+    peers, missing = make_peers(model, devices or {"cpu"}, precisions, with_smplx)
+    return runners + peers, skipped + missing
 
 
 def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=True,
-                  min_time=0.3, progress=True):
+                  min_time=0.3, progress=True, precisions=("fp32",), vertex_dtypes=("float32",)):
     """Rows of {label, device, batch, seconds, bodies_per_s, max_error_m, ...}."""
     from tqdm import tqdm
 
-    runners, skipped = make_runners(model, backends, with_smplx)
-    check = random_inputs(4, model.n_joints, model.n_betas, seed=1)
+    runners, skipped = make_runners(model, backends, with_smplx, precisions, vertex_dtypes)
+    # the worst case over 64 fresh bodies: each mode's error is reported beside its rate
+    check = random_inputs(64, model.n_joints, model.n_betas, seed=1)
     expected = reference.forward(model, *check).vertices
     meta = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "host": platform.node(), "versions": versions(), "model": model.name,
             "n_verts": model.n_verts, "n_joints": model.n_joints}
     jobs = [(r, b) for r in runners for b in batches if b <= SLOW_PATH_LIMIT.get(r.label, b)]
-    bandwidth = {r.label: copy_bandwidth(r.engine.device) for r in runners
-                 if isinstance(r, EngineRunner) and r.engine.device.startswith("cuda")}
+    cuda = sorted({r.engine.device for r in runners
+                   if isinstance(r, EngineRunner) and r.engine.device.startswith("cuda")})
+    bandwidth = {dev: copy_bandwidth(dev) for dev in cuda}
+    flops = blend_flops(model)
     rows = []
     errors = {r.label: float(np.abs(r.vertices(*check) - expected).max()) for r in runners}
     bar = tqdm(jobs, desc="bench", unit="config", disable=None if progress else True)
@@ -175,14 +171,23 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
         bar.set_postfix_str(f"{runner.label} B={batch}")
         inputs = random_inputs(batch, model.n_joints, model.n_betas, seed=batch)
         seconds, reps = time_call(runner.prepare(*inputs), runner.sync, min_time=min_time)
-        rows.append({**meta, "label": runner.label, "device_name": runner.device_name,
-                     "batch": batch, "seconds": seconds, "reps": reps,
-                     "bodies_per_s": batch / seconds,
-                     "vertex_bytes_per_s": batch * model.n_verts * 12 / seconds,
-                     "max_error_m": errors[runner.label]})
-        if runner.label in bandwidth:
-            rows[-1]["copy_bandwidth_bytes_per_s"] = bandwidth[runner.label]
-            rows[-1]["fraction_of_copy_bandwidth"] = rows[-1]["vertex_bytes_per_s"] / bandwidth[runner.label]
+        precision = getattr(runner, "precision", "fp32")
+        vertex_bytes = 6 if getattr(runner, "vertex_dtype", "float32") == "float16" else 12
+        row = {**meta, "label": runner.label, "device_name": runner.device_name,
+               "precision": precision, "vertex_bytes": vertex_bytes,
+               "batch": batch, "seconds": seconds, "reps": reps,
+               "bodies_per_s": batch / seconds,
+               "vertex_bytes_per_s": batch * model.n_verts * vertex_bytes / seconds,
+               "blend_flops_per_body": flops, "blend_flops_per_s": batch * flops / seconds,
+               "max_error_m": errors[runner.label]}
+        if cuda:  # the bounds of this card, for every row run on it (peers included)
+            row["copy_bandwidth_bytes_per_s"] = bandwidth[cuda[0]]
+            row["fraction_of_copy_bandwidth"] = row["vertex_bytes_per_s"] / bandwidth[cuda[0]]
+            peak = arithmetic_peak(runner.device_name, precision)
+            if peak:
+                row["arithmetic_peak_flops_per_s"] = peak
+                row["fraction_of_arithmetic_peak"] = row["blend_flops_per_s"] / peak
+        rows.append(row)
     return rows, skipped
 
 
@@ -199,6 +204,8 @@ def table(rows) -> str:
 
 
 def plot(rows, path) -> None:
+    """bodies/s against batch size at `path`; with rows from a card of known peaks, the
+    roofline beside it (`<name>_roofline.png`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -206,11 +213,47 @@ def plot(rows, path) -> None:
     fig, ax = plt.subplots(figsize=(7, 4.5), dpi=120)
     for label in dict.fromkeys(r["label"] for r in rows):
         pts = sorted((r["batch"], r["bodies_per_s"]) for r in rows if r["label"] == label)
-        ax.plot(*zip(*pts), marker="o", label=label, linestyle="--" if "smplx" in label else "-")
+        ax.plot(*zip(*pts), marker="o", label=label, linestyle="-" if label[:4] in ("warp", "open") else "--")
     ax.set(xscale="log", yscale="log", xlabel="batch size (bodies)", ylabel="bodies / s",
            title=f"forward pass, {rows[0]['model']} ({rows[0]['n_verts']} vertices)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    if any("arithmetic_peak_flops_per_s" in r for r in rows):
+        roofline(rows, os.path.splitext(str(path))[0] + "_roofline.png")
+
+
+def roofline(rows, path) -> None:
+    """Each configuration's best batch as a point (blend FLOPs per byte of vertices
+    written, FLOP/s achieved) under the card's roofs: the measured copy bandwidth and the
+    arithmetic peak of each mode."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    peaked = [r for r in rows if "copy_bandwidth_bytes_per_s" in r]
+    best = {}
+    for r in peaked:
+        if r["bodies_per_s"] > best.get(r["label"], {"bodies_per_s": 0})["bodies_per_s"]:
+            best[r["label"]] = r
+    bandwidth = peaked[0]["copy_bandwidth_bytes_per_s"]
+    peaks = {r["precision"]: r["arithmetic_peak_flops_per_s"] for r in peaked if "arithmetic_peak_flops_per_s" in r}
+    fig, ax = plt.subplots(figsize=(7.5, 5), dpi=120)
+    x = np.logspace(0, 4, 200)
+    ax.plot(x, x * bandwidth, color="k", lw=1, label=f"write floor: {bandwidth / 1e12:.2f} TB/s measured copy")
+    for mode, peak in sorted(peaks.items(), key=lambda kv: kv[1]):
+        ax.axhline(peak, ls=":", lw=1, color="gray")
+        ax.text(1.2, peak * 1.08, f"{mode} peak {peak / 1e12:.0f} TFLOP/s", fontsize=7, color="gray")
+    for label, r in best.items():
+        intensity = r["blend_flops_per_body"] / (r["vertex_bytes"] * r["n_verts"])
+        ax.plot(intensity, r["blend_flops_per_s"], "o" if label[:4] == "warp" else "s",
+                label=f"{label} (B={r['batch']}, {r['bodies_per_s'] / 1e6:.2f}M bodies/s)")
+    ax.set(xscale="log", yscale="log", xlabel="blend FLOPs per byte of vertices written",
+           ylabel="blend FLOP/s", title=f"roofline, {peaked[0]['device_name']}, {rows[0]['model']}")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

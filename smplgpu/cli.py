@@ -20,6 +20,17 @@ def _int_list(text):
     return values
 
 
+def _choice_list(choices):
+    def parse(text):
+        values = text.split(",")
+        bad = [v for v in values if v not in choices]
+        if bad:
+            raise argparse.ArgumentTypeError(f"expected comma-separated values among {', '.join(choices)}, "
+                                             f"got {', '.join(map(repr, bad))}")
+        return list(dict.fromkeys(values))
+    return parse
+
+
 def cmd_info(args):
     from .loaders import load_model
     m = load_model(args.model)
@@ -46,7 +57,8 @@ def cmd_bench(args):
     from .synthetic import synthetic_model
     model = load_model(args.model) if args.model else synthetic_model(seed=0)
     rows, skipped = benchmark.run_benchmark(model, backends=args.backend, batches=args.batch,
-                                            with_smplx=not args.no_smplx, min_time=args.min_time)
+                                            with_smplx=not args.no_smplx, min_time=args.min_time,
+                                            precisions=args.precision, vertex_dtypes=args.vertex_dtype)
     for line in skipped:
         print(f"skipped {line}", file=sys.stderr)
     if args.json:
@@ -220,8 +232,13 @@ def build_parser():
     bench.add_argument("--model", help="model file (default: synthetic SMPL-size model)")
     bench.add_argument("--no-smplx", action="store_true", help="skip the smplx baseline")
     bench.add_argument("--min-time", type=float, default=0.3, help="seconds per measurement")
+    bench.add_argument("--precision", type=_choice_list(PRECISIONS), default=["fp32"],
+                       help=f"comma-separated modes of the Warp CUDA GEMM, among {','.join(PRECISIONS)} "
+                            "(each timed with its worst-case error; CPU backends compute in fp32)")
+    bench.add_argument("--vertex-dtype", type=_choice_list(("float32", "float16")), default=["float32"],
+                       help="comma-separated output types the CUDA kernel writes: float32, float16")
     bench.add_argument("--json", help="write JSON rows here")
-    bench.add_argument("--plot", help="write a PNG plot here")
+    bench.add_argument("--plot", help="write a PNG plot here (and the roofline beside it on a known card)")
     bench.set_defaults(func=cmd_bench)
     return p
 

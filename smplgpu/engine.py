@@ -1,6 +1,8 @@
 """Engine: the public entry point that checks inputs and runs a backend."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_choice, backend_class
@@ -16,9 +18,9 @@ class Engine:
              "opencl" or "numpy".
     device:  Warp: "cuda:N" or "cpu"; OpenCL: "opencl:P:D" (platform, device index);
              None picks the backend's default.
-    precision: the blend GEMM's mode on Warp CUDA: "fp32" (default; three TF32
-             tensor-core passes on hi/lo splits, float32 accuracy), "tf32" (one pass),
-             "fp16" or "bf16" (operands in that type); all accumulate in fp32 and add
+    precision: the blend GEMM's mode on Warp CUDA: "fp32" (default; fp32 FMA, float32
+             accuracy), "tf32" (one TF32 tensor-core pass), "fp16" or "bf16"
+             (operands in that type); all accumulate in fp32 and add
              the template in fp32. Warp CPU computes the same modes in software
              (fp16/bf16 operands rounded as on the GPU; TF32 as fp32); OpenCL and
              numpy accept every mode and compute in fp32 / float64.
@@ -141,19 +143,44 @@ class Engine:
         if out is not None:
             _check_out(out, inputs, m, skin, vertex_dtype)
         if inputs.kind == "numpy":
-            result = self._backend.forward(inputs, skin=skin, vertex_dtype=vertex_dtype)
-            into = out or ForwardOutput(None, None, None)
-            host = ForwardOutput(
-                vertices=self._backend.to_numpy(result.vertices, into.vertices) if skin else None,
-                joints=self._backend.to_numpy(result.joints, into.joints),
-                transforms=self._backend.to_numpy(result.transforms, into.transforms))
-            return host if out is None else out
+            return self._run_host(inputs, skin, vertex_dtype, out)
         result = self._backend.forward(inputs, skin=skin, vertex_dtype=vertex_dtype, out=out)
         if out is not None:
             return out
         wrap = lambda a: self._backend.wrap_output(a, inputs.kind)  # noqa: E731
         return ForwardOutput(vertices=wrap(result.vertices) if skin else None,
                              joints=wrap(result.joints), transforms=wrap(result.transforms))
+
+    def _run_host(self, inputs, skin, vertex_dtype, out) -> ForwardOutput:
+        """NumPy in and out; a batch larger than the device's free memory holds goes
+        through in parts, each copied into one host output, instead of running out of memory."""
+        fits = getattr(self._backend, "max_batch", None)
+        part = fits(inputs, skin, vertex_dtype) if fits else inputs.batch
+        if part >= inputs.batch:
+            return self._run_part(inputs, skin, vertex_dtype, out)
+        m, b = self.model, inputs.batch
+        if out is None:
+            out = ForwardOutput(np.empty((b, m.n_verts, 3), vertex_dtype) if skin else None,
+                                np.empty((b, m.n_joints, 3), np.float32),
+                                np.empty((b, m.n_joints, 3, 4), np.float32))
+        for lo in range(0, b, part):
+            rows = slice(lo, min(lo + part, b))
+            piece = dataclasses.replace(
+                inputs, pose=inputs.pose[rows], batch=rows.stop - lo,
+                betas=inputs.betas if inputs.betas is None or inputs.shared_betas else inputs.betas[rows],
+                trans=None if inputs.trans is None else inputs.trans[rows])
+            self._run_part(piece, skin, vertex_dtype, ForwardOutput(
+                out.vertices[rows] if skin else None, out.joints[rows], out.transforms[rows]))
+        return out
+
+    def _run_part(self, inputs, skin, vertex_dtype, out) -> ForwardOutput:
+        result = self._backend.forward(inputs, skin=skin, vertex_dtype=vertex_dtype)
+        into = out or ForwardOutput(None, None, None)
+        host = ForwardOutput(
+            vertices=self._backend.to_numpy(result.vertices, into.vertices) if skin else None,
+            joints=self._backend.to_numpy(result.joints, into.joints),
+            transforms=self._backend.to_numpy(result.transforms, into.transforms))
+        return host if out is None else out
 
     def __repr__(self):
         return f"Engine({self.model!r}, backend={self.backend!r}, device={self.device!r})"

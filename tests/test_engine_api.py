@@ -210,3 +210,25 @@ def test_opencl_views_that_are_not_whole_buffers_are_refused_by_name():
     with pytest.raises(ValueError, match="pose must be a C-contiguous pyopencl array at offset 0"):
         eng.forward(whole[2:])  # a view at an offset (the kernels read the buffer from its start)
     assert eng.forward(whole).vertices.shape == (4, 60, 3)
+
+
+@pytest.mark.parametrize("shared_betas", [False, True])
+def test_a_batch_beyond_device_memory_runs_in_parts(engine, smpl_model, rng, monkeypatch, shared_betas):
+    """NumPy batches larger than the device's free memory holds go through in parts,
+    with the same result as one call (the part size is forced small here)."""
+    b = 7
+    pose = rng.normal(0, 0.5, (b, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, smpl_model.n_betas if shared_betas else (b, smpl_model.n_betas)).astype(np.float32)
+    trans = rng.normal(0, 1, (b, 3)).astype(np.float32)
+    whole = engine.forward(pose, betas, trans)
+    monkeypatch.setattr(engine._backend, "max_batch", lambda inputs, skin, dtype: 3, raising=False)
+    batches, forward = [], engine._backend.forward
+    monkeypatch.setattr(engine._backend, "forward", lambda inputs, **kw: batches.append(inputs.batch)
+                        or forward(inputs, **kw))
+    parts = engine.forward(pose, betas, trans)
+    assert batches == [3, 3, 1]
+    joints_only = engine.forward_kinematics(pose, betas, trans)
+    for name in ("vertices", "joints", "transforms"):
+        np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
+    np.testing.assert_array_equal(joints_only.joints, whole.joints)
+    assert joints_only.vertices is None

@@ -47,7 +47,6 @@ class WarpBackend:
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
-        self._no_lo = wp.empty((0, 0), dtype=self._operand, device=self._device)
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -121,6 +120,21 @@ class WarpBackend:
             out.joints, ws.features, out.vertices, blend=ws.blend))
         return out
 
+    def max_batch(self, inputs, skin, vertex_dtype):
+        """The most bodies of NumPy input one call may run on this CUDA device: half its
+        free memory over a workspace's bytes a body (inputs staged, features, outputs),
+        in whole body tiles; on the CPU, the whole batch (host memory is the outputs')."""
+        if not self._device.is_cuda:
+            return inputs.batch
+        k, n = self.model.n_joints, self.model.n_verts
+        n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
+        per_body = 4 * (k * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)  # staged inputs
+        per_body += k * (12 + 48) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
+        if skin:
+            per_body += n * (6 if vertex_dtype == "float16" else 12)
+        tile = self.skin_tile[0]
+        return max(tile, int(0.5 * self._device.free_memory / per_body) // tile * tile)
+
     def feature_width(self, n_betas):
         return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
 
@@ -131,13 +145,11 @@ class WarpBackend:
         return -(-batch // tile_bodies) * tile_bodies, self.feature_width(n_betas)
 
     def new_features(self, batch, n_betas):
-        """The GEMM's left operand in the operand type: (features, TF32 residual or 0×0)."""
-        shape = self.features_shape(batch, n_betas)
-        lo = self._zeros(shape, self._operand) if self.precision == "fp32" else self._no_lo
-        return self._zeros(shape, self._operand), lo
+        """The GEMM's left operand, in the operand type."""
+        return self._zeros(self.features_shape(batch, n_betas), self._operand)
 
     def blend(self, n_betas):
-        """(F×3N, its TF32 residual or 0×0): posedirs, the first `n_betas` shapedirs,
+        """F×3N: posedirs, the first `n_betas` shapedirs,
         zero rows to F, in the operand type; built per number of betas callers pass, so
         unused components cost nothing. Rows are padded to whole vertex tiles: every
         tile load is in bounds and 16-byte aligned, so it is copied in vector loads."""
@@ -151,26 +163,22 @@ class WarpBackend:
         n = 3 * m.n_verts
         rows[:p, :n] = m.posedirs.reshape(n, p).T
         rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
-        if self.precision == "fp32":
-            hi, lo = warp_lbs.tf32_split(rows)
-            return self._upload(hi, float), self._upload(lo, float)
-        return self._upload(rows, self._operand), self._no_lo
+        return self._upload(rows, self._operand)
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
                 features, vertices, blend, stream=None):
-        """The two kernels on one batch; vertices None: forward kinematics only;
-        `features` and `blend` are (operand, TF32 residual or 0×0)."""
+        """The two kernels on one batch; vertices None: forward kinematics only."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, *features])
+            self.J_shapedirs, self.parents, transforms, joints, features])
         if vertices is not None:
             tile_bodies, tile_verts, _ = self.skin_tile
             grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
             dtype = "float16" if vertices.dtype == wp.vec3h else "float32"
             kernel = warp_lbs.skin_kernel(*self.skin_tile, self.precision, dtype)
             wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where, inputs=[
-                *features, *blend, self.v_template, self.skin_joints,
+                features, blend, self.v_template, self.skin_joints,
                 self.skin_weights, transforms, trans, vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
@@ -366,9 +374,8 @@ class _Slot:
         out = {name: a[:b] for name, a in self.dev_out.items()}
         betas = dev["betas"] if n_betas else backend._no_betas
         rows = backend.features_shape(b, n_betas)[0]
-        features = tuple(f[:rows] if f.size else f for f in self.features)
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
-                        out["transforms"], out["joints"], features, out["vertices"], self.blend,
+                        out["transforms"], out["joints"], self.features[:rows], out["vertices"], self.blend,
                         stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
