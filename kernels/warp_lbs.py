@@ -1,6 +1,7 @@
-"""Warp kernels: forward kinematics (a thread per body) and fused shape blend + pose
-blend + sparse LBS (a block per tile of bodies and vertices). Sizes come from array
-shapes, so one compiled module serves every model.
+"""Warp kernels: forward kinematics (the terms of each joint a thread, then the chain a
+thread per body) and fused shape blend + pose blend + sparse LBS (a block per tile of
+bodies and vertices). Sizes come from array shapes, so one compiled module serves every
+model.
 
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
 mode): "fp32", one fp32 product (FMA, no tensor cores); "tf32" one TF32 tensor-core
@@ -50,38 +51,60 @@ def rest_joint(J_template: wp.array(dtype=wp.vec3), J_shapedirs: wp.array2d(dtyp
 
 
 @wp.kernel
-def forward_kinematics(
+def joint_terms(
     rotations: wp.array2d(dtype=wp.mat33),  # B×K, read when pose_is_matrix != 0
     axis_angle: wp.array2d(dtype=wp.vec3),  # B×K, read otherwise
     pose_is_matrix: int,
     betas: wp.array2d(dtype=float),  # B×n, or 1×n when shared_betas != 0
     shared_betas: int,
-    trans: wp.array(dtype=wp.vec3),  # B
     J_template: wp.array(dtype=wp.vec3),  # K
     J_shapedirs: wp.array2d(dtype=wp.vec3),  # K×S
+    local_R: wp.array2d(dtype=wp.mat33),  # out B×K: each joint's rotation
+    rest: wp.array2d(dtype=wp.vec3),  # out B×K: rest joints of this body's shape
+    features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
+):
+    # thread per (body, joint): everything that does not wait for the parent, so the
+    # chain below is left with a few loads and products a joint (its latency bounds
+    # small batches)
+    b, k = wp.tid()
+    row = b * (1 - shared_betas)
+    R = wp.identity(n=3, dtype=float)
+    if pose_is_matrix != 0:
+        R = rotations[b, k]
+    else:
+        R = rodrigues(axis_angle[b, k])
+    local_R[b, k] = R
+    rest[b, k] = rest_joint(J_template, J_shapedirs, betas, row, k)
+    n_pose = 9 * (local_R.shape[1] - 1)
+    if k >= 1:
+        for r in range(3):
+            for c in range(3):
+                identity = float(0.0)
+                if r == c:
+                    identity = 1.0
+                features[b, (k - 1) * 9 + r * 3 + c] = features.dtype(R[r, c] - identity)
+    else:  # the GEMM's left operand beyond the pose features: betas, then zeros to F
+        for c in range(n_pose, features.shape[1]):
+            value = float(0.0)
+            if c < n_pose + betas.shape[1]:
+                value = betas[row, c - n_pose]
+            features[b, c] = features.dtype(value)
+
+
+@wp.kernel
+def chain(
+    local_R: wp.array2d(dtype=wp.mat33),  # B×K, from joint_terms
+    rest: wp.array2d(dtype=wp.vec3),  # B×K, from joint_terms
     parents: wp.array(dtype=int),  # K, parent < child
+    trans: wp.array(dtype=wp.vec3),  # B
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
-    features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
-    row = b * (1 - shared_betas)
-    # the skinning GEMM's left operand beyond the pose features: betas, then zeros up
-    # to the padded width
-    n_pose = 9 * (parents.shape[0] - 1)
-    for c in range(n_pose, features.shape[1]):
-        value = float(0.0)
-        if c < n_pose + betas.shape[1]:
-            value = betas[row, c - n_pose]
-        features[b, c] = features.dtype(value)
     for k in range(parents.shape[0]):
-        R = wp.identity(n=3, dtype=float)
-        if pose_is_matrix != 0:
-            R = rotations[b, k]
-        else:
-            R = rodrigues(axis_angle[b, k])
-        j = rest_joint(J_template, J_shapedirs, betas, row, k)
+        R = local_R[b, k]
+        j = rest[b, k]
         p = parents[k]
         world_R = R
         world_t = j
@@ -90,15 +113,8 @@ def forward_kinematics(
             parent_R = wp.mat33(parent[0, 0], parent[0, 1], parent[0, 2],
                                 parent[1, 0], parent[1, 1], parent[1, 2],
                                 parent[2, 0], parent[2, 1], parent[2, 2])
-            offset = j - rest_joint(J_template, J_shapedirs, betas, row, p)
             world_R = parent_R @ R
-            world_t = joints[b, p] + parent_R @ offset
-            for r in range(3):
-                for c in range(3):
-                    identity = float(0.0)
-                    if r == c:
-                        identity = 1.0
-                    features[b, (k - 1) * 9 + r * 3 + c] = features.dtype(R[r, c] - identity)
+            world_t = joints[b, p] + parent_R @ (j - rest[b, p])
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -108,10 +124,10 @@ def forward_kinematics(
         joints[b, k] = joints[b, k] + trans[b]
 
 
-# one compiled forward_kinematics per operand type (declared, so ahead-of-time
-# compilation builds them all)
+# one compiled joint_terms per operand type (declared, so ahead-of-time compilation
+# builds them all)
 for _dtype in (wp.float32, wp.float16, wp.bfloat16):
-    wp.overload(forward_kinematics, {"features": wp.array2d(dtype=_dtype)})
+    wp.overload(joint_terms, {"features": wp.array2d(dtype=_dtype)})
 
 
 def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
@@ -138,7 +154,7 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str =
 
     @wp.kernel(module="unique", module_options={"enable_backward": False, "fuse_fp": True})
     def skin_vertices(
-        features: wp.array2d(dtype=operand),  # B×F, from forward_kinematics
+        features: wp.array2d(dtype=operand),  # B×F, from joint_terms
         blend: wp.array2d(dtype=operand),  # F×3N
         v_template: wp.array(dtype=wp.vec3),  # N
         skin_joints: wp.array2d(dtype=int),  # N×T

@@ -9,14 +9,24 @@ import numpy as np
 
 def array_kind(x) -> str:
     """'numpy', 'torch', 'warp', 'opencl' or 'dlpack' for a device array of another library."""
-    if isinstance(x, np.ndarray):
+    kind = _KIND_OF_TYPE.get(type(x))
+    if kind is None:  # once per type: the latency path asks a dozen times a call
+        kind = _KIND_OF_TYPE[type(x)] = _kind_of_type(type(x))
+    return kind
+
+
+_KIND_OF_TYPE: dict = {}
+
+
+def _kind_of_type(t) -> str:
+    if issubclass(t, np.ndarray):
         return "numpy"
-    module = type(x).__module__.split(".")[0]
+    module = t.__module__.split(".")[0]
     if module in ("torch", "warp"):
         return module
     if module == "pyopencl":
         return "opencl"
-    if hasattr(x, "__dlpack__") or hasattr(x, "__cuda_array_interface__"):
+    if hasattr(t, "__dlpack__") or hasattr(t, "__cuda_array_interface__"):
         return "dlpack"
     return "numpy"  # lists, tuples, scalars: converted by np.asarray
 

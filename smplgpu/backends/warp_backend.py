@@ -3,10 +3,12 @@ keyed by everything that shapes them; repeated calls on CUDA replay a captured g
 from __future__ import annotations
 
 import os
+import weakref
 
 import numpy as np
 import warp as wp
 
+from .. import aot
 from ..inputs import VALUE_LIMITS
 from ..kernels import warp_lbs
 from ..outputs import ForwardOutput
@@ -33,6 +35,7 @@ class WarpBackend:
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
+            aot.install(self._device)  # the kernels shipped compiled for this arch, if any
         self.model, self.precision = model, precision
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
@@ -50,6 +53,7 @@ class WarpBackend:
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
+        self._caller_views = _CallerViews()
         if self._device.is_cuda:  # for the input check's 4-byte read-back
             self._flags = wp.zeros(3, dtype=int, device=self._device)
             self._flags_host = wp.zeros(3, dtype=int, device="cpu", pinned=True)
@@ -73,7 +77,7 @@ class WarpBackend:
             staging = ws.staging[name]
             staging.assign(x.reshape(_scalar_shape(staging)))
             return staging
-        return _view(self._on_device(name, x), *ws.layout[name])
+        return self._caller_views.get(self._on_device(name, x), *ws.layout[name])
 
     def _on_device(self, name, x, dtype=wp.float32):
         """`x` (Warp, torch or DLPack) as a contiguous Warp array of `dtype` on this device."""
@@ -117,7 +121,7 @@ class WarpBackend:
         arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
         ws.replay_or_launch(arrays, lambda: self._launch(
             rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
-            out.joints, ws.features, out.vertices, blend=ws.blend))
+            out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend))
         return out
 
     def max_batch(self, inputs, skin, vertex_dtype):
@@ -129,7 +133,7 @@ class WarpBackend:
         k, n = self.model.n_joints, self.model.n_verts
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
         per_body = 4 * (k * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)  # staged inputs
-        per_body += k * (12 + 48) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
+        per_body += k * (12 + 48 + 48) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
         if skin:
             per_body += n * (6 if vertex_dtype == "float16" else 12)
         tile = self.skin_tile[0]
@@ -147,6 +151,12 @@ class WarpBackend:
     def new_features(self, batch, n_betas):
         """The GEMM's left operand, in the operand type."""
         return self._zeros(self.features_shape(batch, n_betas), self._operand)
+
+    def new_joint_scratch(self, batch):
+        """Each joint's rotation and rest position, from the per-joint kernel to the chain."""
+        k = self.model.n_joints
+        return (wp.empty((batch, k), dtype=wp.mat33, device=self._device),
+                wp.empty((batch, k), dtype=wp.vec3, device=self._device))
 
     def blend(self, n_betas):
         """F×3N: posedirs, the first `n_betas` shapedirs,
@@ -166,12 +176,15 @@ class WarpBackend:
         return self._upload(rows, self._operand)
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                features, vertices, blend, stream=None):
-        """The two kernels on one batch; vertices None: forward kinematics only."""
+                features, scratch, vertices, blend, stream=None):
+        """The kernels on one batch; vertices None: forward kinematics only."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
-        wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
-            rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, features])
+        b = trans.shape[0]
+        local_R, rest = (a[:b] for a in scratch)
+        wp.launch(warp_lbs.joint_terms, dim=(b, self.model.n_joints), **where, inputs=[
+            rot, aa, int(pose_is_matrix), betas, int(shared_betas), self.J_template,
+            self.J_shapedirs, local_R, rest, features])
+        wp.launch(warp_lbs.chain, dim=b, **where, inputs=[local_R, rest, self.parents, trans, transforms, joints])
         if vertices is not None:
             tile_bodies, tile_verts, _ = self.skin_tile
             grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
@@ -266,6 +279,32 @@ def _view(arr, shape, dtype):
     return view
 
 
+class _CallerViews:
+    """Views of the caller's arrays for one call, remembered per array object: a Warp
+    array costs several microseconds to build, and callers on the latency path pass the
+    same arrays again and again. An entry holds its array only weakly (the view does not
+    own it), and is used only while that very object is alive at the same address."""
+
+    LIMIT = 32
+
+    def __init__(self):
+        self._held = {}
+
+    def get(self, arr, shape, dtype):
+        key = (id(arr), shape, dtype)
+        entry = self._held.get(key)
+        if entry is not None and entry[0]() is arr and entry[1] == arr.ptr:
+            return entry[2]
+        if len(self._held) >= self.LIMIT:
+            self._held.clear()
+        view = wp.array(ptr=arr.ptr, shape=shape, dtype=dtype, device=arr.device)
+        try:
+            self._held[key] = (weakref.ref(arr), arr.ptr, view)
+        except TypeError:  # an object without weak references: a view that owns it, not kept
+            view._owner = arr
+        return view
+
+
 class _Workspace:
     """The device buffers of one call shape (a WorkspaceKey): staging for NumPy inputs,
     a zeroed trans when none is given, the skinning GEMM's feature rows, the outputs
@@ -283,6 +322,7 @@ class _Workspace:
                         if key.host and given[name]}
         self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
         self.features = backend.new_features(b, key.n_betas)
+        self.joint_scratch = backend.new_joint_scratch(b)
         # held here too: a graph holds its address, which must outlive the blend LRU
         self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
@@ -311,7 +351,7 @@ class _Workspace:
             if arr.device != be._device or not arr.is_contiguous:
                 raise ValueError(f"out.{name} must be contiguous on {be.device}, got "
                                  f"{'strided' if not arr.is_contiguous else 'an array'} on {arr.device}")
-            return _view(arr, shape, dtype)
+            return be._caller_views.get(arr, shape, dtype)
 
         return ForwardOutput(vertices=view("vertices", out.vertices, (b, m.n_verts), self._vertex_type()),
                              joints=view("joints", out.joints, (b, m.n_joints), wp.vec3),
@@ -354,6 +394,7 @@ class _Slot:
                         "transforms": wp.empty((capacity, k), dtype=warp_lbs.mat34, device=dev)}
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
         self.features = backend.new_features(capacity, n_betas)
+        self.joint_scratch = backend.new_joint_scratch(capacity)
         self.blend = backend.blend(n_betas)
 
     def start(self, backend, inputs, vertex_dtype):
@@ -375,7 +416,8 @@ class _Slot:
         betas = dev["betas"] if n_betas else backend._no_betas
         rows = backend.features_shape(b, n_betas)[0]
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
-                        out["transforms"], out["joints"], self.features[:rows], out["vertices"], self.blend,
+                        out["transforms"], out["joints"], self.features[:rows], self.joint_scratch,
+                        out["vertices"], self.blend,
                         stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():

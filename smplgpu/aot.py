@@ -1,0 +1,136 @@
+"""Kernels compiled ahead of time and shipped in the package, so a user's first CUDA run
+does not compile the cuBLASDx skinning kernels (about a minute a kernel).
+
+A bundle holds Warp's kernel-cache entries (cubins and their metadata) of every module
+the Warp backend launches with its shipped tile: forward kinematics and the skinning
+kernel in each precision mode and vertex type, for one CUDA architecture and one Warp
+version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`). On first use on a device of that
+architecture the entries are copied into Warp's kernel cache, where Warp finds them by
+their content hash; a changed kernel, another Warp version or another architecture finds
+nothing and compiles as usual.
+
+    python -m smplgpu.aot --arch 80,86,89,90     # rebuild the bundles (no GPU needed)
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import shutil
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+ARCHS = (80, 86, 89, 90)
+DISABLE_ENV = "SMPLGPU_NO_AOT"  # set: compile as if nothing were shipped (to measure it)
+
+
+def aot_dir() -> Path:
+    """kernels/aot, wherever the package's kernels are (installed or in the source tree)."""
+    from . import kernels
+    return Path(kernels.__file__).resolve().parent / "aot"
+
+
+def bundle_path(warp_version: str, arch: int) -> Path:
+    return aot_dir() / f"warp-{warp_version}-sm{arch}.tar.xz"
+
+
+def shipped_modules():
+    """(Warp module, block_dim) of every module the backend launches with its shipped
+    tile; block_dim is part of a tiled module's hash, so it is set as a launch sets it."""
+    import warp as wp
+
+    from .backends import PRECISIONS, VERTEX_DTYPES
+    from .kernels import warp_lbs
+    modules = [(wp.get_module(warp_lbs.__name__), 256)]
+    for precision in PRECISIONS:
+        for dtype in VERTEX_DTYPES:
+            kernel = warp_lbs.skin_kernel(*warp_lbs.SKIN_TILE, precision, dtype)
+            modules.append((kernel.module, warp_lbs.SKIN_BLOCK_DIM))
+    return modules
+
+
+def install(device) -> int:
+    """Copy the shipped entries for `device`'s architecture into Warp's kernel cache;
+    returns how many were new. Each entry is unpacked beside the cache and renamed into
+    it, so processes starting together never see half an entry."""
+    import warp as wp
+    if os.environ.get(DISABLE_ENV) or not device.is_cuda:
+        return 0
+    bundle = bundle_path(wp.__version__, device.arch)
+    cache = Path(wp.config.kernel_cache_dir)
+    marker = cache / f".smplgpu-aot-{bundle.name}-{bundle.stat().st_size if bundle.exists() else 0}"
+    if not bundle.exists() or marker.exists():
+        return 0
+    cache.mkdir(parents=True, exist_ok=True)
+    added = 0
+    with tempfile.TemporaryDirectory(dir=cache, prefix=".smplgpu-aot-") as scratch:
+        with tarfile.open(bundle, "r:xz") as tar:
+            members = [m for m in tar.getmembers() if _safe(m)]
+            tar.extractall(scratch, members=members)
+        for entry in Path(scratch).iterdir():
+            target = cache / entry.name
+            if target.exists():
+                continue
+            try:
+                entry.rename(target)
+                added += 1
+            except OSError:  # another process put it there first
+                pass
+    marker.touch()
+    return added
+
+
+def _safe(member: tarfile.TarInfo) -> bool:
+    """Plain files and folders one level deep, no absolute paths or `..`."""
+    parts = Path(member.name).parts
+    return (member.isfile() or member.isdir()) and 1 <= len(parts) <= 2 and not os.path.isabs(member.name) \
+        and ".." not in parts
+
+
+def build(archs=ARCHS) -> list[Path]:
+    """Compile the shipped modules for each architecture (no GPU needed) and pack their
+    cubins and metadata as one bundle an architecture."""
+    import warp as wp
+    written = []
+    with tempfile.TemporaryDirectory() as cache:
+        wp.config.kernel_cache_dir = cache
+        wp.init()
+        modules = shipped_modules()
+        for arch in archs:
+            names = []
+            for module, block_dim in modules:
+                module.options["block_dim"] = block_dim
+                wp.compile_aot_module(module, arch=arch, use_ptx=False)
+                names.append(module.get_module_identifier(block_dim=block_dim))  # its cache folder
+                print(f"sm{arch}: compiled {module.name}", flush=True)
+            buffer = io.BytesIO()
+            with tarfile.open(fileobj=buffer, mode="w:xz") as tar:
+                for name in sorted(set(names)):
+                    folder = Path(cache) / name
+                    for f in sorted(folder.iterdir()):
+                        if f.name.endswith((f".sm{arch}.cubin", ".meta")):
+                            tar.add(f, arcname=f"{name}/{f.name}")
+            target = bundle_path(wp.__version__, arch)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_suffix(".part")
+            tmp.write_bytes(buffer.getvalue())
+            os.replace(tmp, target)
+            written.append(target)
+            print(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB)", flush=True)
+            for name in set(names):  # the next architecture recompiles into fresh folders
+                shutil.rmtree(Path(cache) / name, ignore_errors=True)
+    return written
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--arch", default=",".join(map(str, ARCHS)), help="comma-separated CUDA architectures")
+    args = ap.parse_args(argv)
+    build([int(a) for a in args.arch.split(",")])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
