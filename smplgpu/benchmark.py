@@ -243,9 +243,10 @@ def roofline(rows, path) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 5), dpi=120)
     x = np.logspace(0, 4, 200)
     ax.plot(x, x * bandwidth, color="k", lw=1, label=f"write floor: {bandwidth / 1e12:.2f} TB/s measured copy")
-    for mode, peak in sorted(peaks.items(), key=lambda kv: kv[1]):
+    for peak in sorted(set(peaks.values())):  # modes of one peak (fp16, bf16) share a line
+        modes = "/".join(m for m, p in peaks.items() if p == peak)
         ax.axhline(peak, ls=":", lw=1, color="gray")
-        ax.text(1.2, peak * 1.08, f"{mode} peak {peak / 1e12:.0f} TFLOP/s", fontsize=7, color="gray")
+        ax.text(1.2, peak * 1.08, f"{modes} peak {peak / 1e12:.0f} TFLOP/s", fontsize=7, color="gray")
     for label, r in best.items():
         intensity = r["blend_flops_per_body"] / (r["vertex_bytes"] * r["n_verts"])
         ax.plot(intensity, r["blend_flops_per_s"], "o" if label[:4] == "warp" else "s",

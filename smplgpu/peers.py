@@ -107,10 +107,16 @@ class TorchGemmRunner(_TorchRunner):
         self.blend = f32(blend).to(self.operand)
         self.v_template = f32(model.v_template)
         self.J_template, self.J_shapedirs = f32(model.J_template), f32(model.J_shapedirs)
-        self.weights = f32(model.weights)  # N×K dense, as smplx: a GEMM, not a gather
         self.parents = [int(x) for x in model.parents]
         self.precision, self.tf32 = precision, precision == "tf32"
         compile = device.startswith("cuda") if compile is None else compile
+        # compiled: each vertex gathers its few joints' transforms, which Inductor fuses
+        # with the blend's epilogue into one pass over the vertices; eager: the dense
+        # weights as one GEMM (a gather would materialise B×N×T×12 floats)
+        self.compiled = compile
+        self.weights = f32(model.weights)  # N×K
+        self.skin_joints = torch.as_tensor(model.skin_joints.astype(np.int64), device=device)
+        self.skin_weights = f32(model.skin_weights)
         self._forward = torch.compile(self._eager, dynamic=True) if compile else self._eager
         self.label = f"torch-gemm{'-compiled' if compile else ''}-{device}" + (
             "" if precision == "fp32" else f"-{precision}")
@@ -141,8 +147,12 @@ class TorchGemmRunner(_TorchRunner):
             world_t.append(world_t[parent] + (world_R[parent] @ (joints[:, j] - joints[:, parent])[..., None])[..., 0])
         Rw, tw = torch.stack(world_R, 1), torch.stack(world_t, 1)
         A = torch.cat([Rw, (tw - (Rw @ joints[..., None])[..., 0])[..., None]], dim=3)  # B×K×3×4
-        T = (self.weights @ A.reshape(b, k, 12)).reshape(b, -1, 3, 4)  # B×N×3×4
-        return (T[..., :3] @ rest[..., None])[..., 0] + T[..., 3] + trans[:, None]
+        if self.compiled:
+            T = (self.skin_weights[..., None, None] * A[:, self.skin_joints]).sum(2)  # B×N×3×4
+        else:
+            T = torch.einsum("nk,bkc->bnc", self.weights, A.reshape(b, k, 12)).reshape(b, -1, 3, 4)
+        # the 3×3 product spelled out: elementwise work Inductor fuses, not a batched GEMM
+        return (T[..., :3] * rest[:, :, None, :]).sum(-1) + T[..., 3] + trans[:, None]
 
 
 def _rodrigues(torch, w):
