@@ -16,23 +16,27 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-timeout 60 python bench/skin_tiles.py --only 64,32,16,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -10
-timeout 60 python bench/tile_gemm.py --batch 16384 --json "$OUT/tile_gemm.json" 2>&1 | quiet | tail -14
+part=${1:-kernels}  # kernels | peers: two calls, each under the 600 s a call may run
+if [ "$part" = kernels ]; then
+timeout 90 python bench/skin_tiles.py --batch 4096,16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -20
 timeout 90 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | tail -40
-# what bounds the shipped kernel at batch 16384: the third launch is the second warm-up
+# what bounds the two kernels at batch 16384: the third launch of each is a warm-up's
 if command -v ncu >/dev/null; then
-  for mode in fp32 tf32; do
-    timeout 100 ncu --kernel-name regex:skin_vertices --launch-skip 2 --launch-count 1 \
+  for kernel in blend_offsets skin; do
+    timeout 100 ncu --kernel-name regex:"^$kernel" --launch-skip 2 --launch-count 1 \
       --section SpeedOfLight --section Occupancy --section WarpStateStats --section LaunchStats \
       --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
-      python bench/skin_tiles.py --only 64,32,16,128 --batch 16384 --precision $mode --vertex-dtype float32 \
-      > "$OUT/ncu_skin_$mode.txt" 2>&1
-    grep -E "Duration|Throughput|Occupancy|Stall|Registers|Shared Memory Config|Block Limit" "$OUT/ncu_skin_$mode.txt" | head -30
+      python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --precision fp32 --vertex-dtype float32 \
+      > "$OUT/ncu_$kernel.txt" 2>&1
+    grep -E "Duration|Throughput|Occupancy|Registers|Block Limit" "$OUT/ncu_$kernel.txt" | head -24
   done
 fi
 timeout 60 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py \
   -k "cuda and not tile_setting" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+else
+timeout 240 python bench/first_batch.py --json "$OUT/first_batch.json" 2>&1 | tail -3
 timeout 240 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
   --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
   | grep -v '^bench' | tail -20
+fi

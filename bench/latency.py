@@ -55,8 +55,11 @@ def main(argv=None):
                 row = {"batch": batch, "check_inputs": check, "out": own, "precision": args.precision,
                        "python_wall_s": statistics.median(wall), "device_s": statistics.median(device),
                        "calls": args.calls, "device_name": engine.device_info["name"]}
-                if not own:  # kernels launched one by one (a replayed graph is timed as one)
-                    row["kernel_s"] = kernel_times(wp, call)
+                if not own:  # inputs at new addresses each time (the old ones kept): launched
+                    # one by one, not as a replayed graph, so each kernel is timed
+                    held = []
+                    row["kernel_s"] = kernel_times(wp, lambda c=check, h=held: engine.forward(
+                        *h.append([wp.clone(a) for a in (pose, betas, trans)]) or h[-1], check_inputs=c))
                 rows.append(row)
                 print(f"B={batch:4d} check_inputs={check!s:5} out={own!s:5} python {row['python_wall_s'] * 1e6:7.1f} us"
                       f"  device {row['device_s'] * 1e6:7.1f} us", flush=True)

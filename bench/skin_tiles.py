@@ -1,4 +1,4 @@
-"""Tile shapes and precision modes of the Warp skinning kernel: bodies/s for each,
+"""Tile shapes of the blend GEMM and precision modes of the Warp skinning: bodies/s for each,
 checked against the NumPy reference, at the batch sizes that fill a GPU. Writes JSON
 rows and prints a table.
 
@@ -13,21 +13,22 @@ import sys
 
 import numpy as np
 
-SHIPPED = ((64, 32, 16), 128)
-# (bodies, vertices, K chunk) per block, threads per block: the shipped shape and the
-# runner-up of the earlier fp32 sweeps (bench/RESULTS.md), with more bodies a block
-SHAPES = [SHIPPED, ((128, 32, 16), 128)]
+SHIPPED = ((128, 64, 32), 128)
+# (rows, columns, K chunk) of the blend GEMM per block, threads per block: the shipped
+# shape and the runners-up of the design probe (bench/RESULTS.md)
+SHAPES = [SHIPPED, ((128, 128, 32), 256), ((128, 256, 32), 256)]
 PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
 
 
 def variants(shapes, precisions, vertex_dtypes):
-    """(tile, threads, precision, vertex dtype): every mode at every shape asked for,
-    and float16 vertices at the shipped shape only."""
+    """(tile, threads, precision, vertex dtype) to time."""
     out = []
     for tile, threads in shapes:
         for precision in precisions:
             for dtype in vertex_dtypes:
-                if dtype == "float32" or (tile, threads) == SHIPPED:
+                # float16 vertices and the fast modes at the shipped shape only: other
+                # shapes compare on the default mode (each cuBLASDx compile is minutes)
+                if (tile, threads) == SHIPPED or (dtype, precision) == ("float32", "fp32"):
                     out.append((tile, threads, precision, dtype))
     return out
 
@@ -40,7 +41,7 @@ def main(argv=None):
     ap.add_argument("--json", help="write rows here")
     ap.add_argument("--cache", help="Warp kernel cache directory")
     ap.add_argument("--compile-only", action="store_true")
-    ap.add_argument("--only", help="one shape, 'bodies,vertices,k,threads'")
+    ap.add_argument("--only", help="one shape, 'rows,columns,k,threads'")
     ap.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
     args = ap.parse_args(argv)
 
@@ -59,7 +60,8 @@ def main(argv=None):
     jobs = variants(shapes, args.precision.split(","), args.vertex_dtype.split(","))
     if args.compile_only:
         modules = [(wp.get_module(warp_lbs.__name__), 256)]
-        modules += [(warp_lbs.skin_kernel(*tile, p, d).module, threads) for tile, threads, p, d in jobs]
+        gemms = {(tile, threads, p) for tile, threads, p, _ in jobs}  # the vertex type is skin's overload
+        modules += [(warp_lbs.blend_kernel(*tile, p).module, threads) for tile, threads, p in sorted(gemms)]
         for module, block_dim in modules:
             module.options["block_dim"] = block_dim  # what launch_tiled(block_dim=...) hashes
             for use_ptx in (False, True):

@@ -1,7 +1,6 @@
 """Warp kernels: forward kinematics (the terms of each joint a thread, then the chain a
-thread per body) and fused shape blend + pose blend + sparse LBS (a block per tile of
-bodies and vertices). Sizes come from array shapes, so one compiled module serves every
-model.
+thread per body), the shape + pose blend as one tiled GEMM, then sparse LBS a thread per
+vertex. Sizes come from array shapes, so one compiled module serves every model.
 
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
 mode): "fp32", one fp32 product (FMA, no tensor cores); "tf32" one TF32 tensor-core
@@ -137,70 +136,74 @@ def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
 
 
 @functools.cache
-def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str = "fp32",
-                vertex_dtype: str = "float32"):
-    """The fused skinning kernel for one tile shape, precision mode and vertex type,
-    launched with `wp.launch_tiled` over (vertex tiles, body tiles).
+def blend_kernel(tile_rows: int, tile_cols: int, tile_k: int, precision: str = "fp32"):
+    """The shape and pose blends of every body as one GEMM, offsets (B×C) = features
+    (B×F) @ blend (F×C) with blend = [posedirs; shapedirs; 0] and columns x,y,z per
+    vertex (C = 3N padded), on cuBLASDx through `wp.tile_matmul`, accumulated in fp32;
+    launched with `wp.launch_tiled` over (row tiles, column tiles).
 
-    Shape and pose blend are one GEMM per block, features (B×F) @ blend (F×3N), with
-    blend = [posedirs; shapedirs; 0] and columns x,y,z per vertex, so the blend offsets
-    come out of cuBLASDx in shared memory (fp32); each thread then adds the template
-    in fp32, skins vertices of that tile with their joints and writes only the final
-    vertex, as float32 or float16."""
-    tile_cols = 3 * tile_verts
+    Two passes, this GEMM then `skin`, ran 1.5× the rate of one fused kernel (the GEMM
+    and the skinning of a tile in one block) on an H100: the fused kernel's small tiles
+    saturated L1/shared memory and held occupancy to 25 % (bench/RESULTS.md)."""
     operand = OPERAND_DTYPE[precision]
     tf32 = precision == "tf32"
-    out_vec = wp.vec3 if vertex_dtype == "float32" else wp.vec3h
 
-    @wp.kernel(module="unique", module_options={"enable_backward": False, "fuse_fp": True})
-    def skin_vertices(
-        features: wp.array2d(dtype=operand),  # B×F, from joint_terms
-        blend: wp.array2d(dtype=operand),  # F×3N
-        v_template: wp.array(dtype=wp.vec3),  # N
-        skin_joints: wp.array2d(dtype=int),  # N×T
-        skin_weights: wp.array2d(dtype=float),  # N×T
-        transforms: wp.array2d(dtype=mat34),  # B×K
-        trans: wp.array(dtype=wp.vec3),  # B
-        vertices: wp.array2d(dtype=out_vec),  # out B×N
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def blend_offsets(
+        features: wp.array2d(dtype=operand),  # B×F, rows padded to whole tiles
+        blend: wp.array2d(dtype=operand),  # F×C, columns padded to whole tiles
+        offsets: wp.array2d(dtype=float),  # out B×C
     ):
-        vertex_tile, body_tile, lane = wp.tid()
-        b0 = body_tile * tile_bodies
-        v0 = vertex_tile * tile_verts
-        rest = wp.tile_zeros(shape=(tile_bodies, tile_cols), dtype=float, storage="shared")
+        row_tile, col_tile, _lane = wp.tid()
+        acc = wp.tile_zeros(shape=(tile_rows, tile_cols), dtype=float)
         for k0 in range(0, features.shape[1], tile_k):
-            a = wp.tile_load(features, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
-            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
+            a = wp.tile_load(features, shape=(tile_rows, tile_k), offset=(row_tile * tile_rows, k0),
+                             storage="shared")
+            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, col_tile * tile_cols),
+                             storage="shared")
             if wp.static(tf32):
-                wp.tile_matmul(a, d, rest, precision="tf32")
+                wp.tile_matmul(a, d, acc, precision="tf32")
             else:
-                wp.tile_matmul(a, d, rest)
-        # vertex fastest across threads: neighbouring threads write neighbouring vertices
-        for e in range(lane, tile_bodies * tile_verts, wp.block_dim()):
-            i = e // tile_verts
-            j = e - i * tile_verts
-            b = b0 + i
-            v = v0 + j
-            if b < vertices.shape[0] and v < vertices.shape[1]:
-                t = v_template[v]
-                x = rest[i, 3 * j] + t[0]
-                y = rest[i, 3 * j + 1] + t[1]
-                z = rest[i, 3 * j + 2] + t[2]
-                out = wp.vec3(0.0)
-                for s in range(skin_joints.shape[1]):
-                    M = transforms[b, skin_joints[v, s]]
-                    out += skin_weights[v, s] * wp.vec3(
-                        M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
-                        M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
-                        M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])
-                vertices[b, v] = out_vec(out + trans[b])
+                wp.tile_matmul(a, d, acc)
+        wp.tile_store(offsets, acc, offset=(row_tile * tile_rows, col_tile * tile_cols))
 
-    return skin_vertices
+    return blend_offsets
 
 
-# (bodies, vertices, K chunk) per block and threads per block: the fastest of the shapes
-# in bench/skin_tiles.py on an H100 at batch 16384 (bench/RESULTS.md); the spread was
-# 1.21M to 1.39M bodies/s
-SKIN_TILE = (64, 32, 16)
+@wp.kernel
+def skin(
+    offsets: wp.array2d(dtype=float),  # B×C, from blend_offsets
+    v_template: wp.array(dtype=wp.vec3),  # N
+    skin_joints: wp.array2d(dtype=int),  # N×T
+    skin_weights: wp.array2d(dtype=float),  # N×T
+    transforms: wp.array2d(dtype=mat34),  # B×K
+    trans: wp.array(dtype=wp.vec3),  # B
+    vertices: wp.array2d(dtype=Any),  # out B×N, vec3 or vec3h
+):
+    # thread per (body, vertex), vertex fastest: neighbouring threads read and write
+    # neighbouring vertices; the template is added in fp32 in every precision mode
+    b, v = wp.tid()
+    t = v_template[v]
+    x = offsets[b, 3 * v] + t[0]
+    y = offsets[b, 3 * v + 1] + t[1]
+    z = offsets[b, 3 * v + 2] + t[2]
+    out = wp.vec3(0.0)
+    for s in range(skin_joints.shape[1]):
+        M = transforms[b, skin_joints[v, s]]
+        out += skin_weights[v, s] * wp.vec3(
+            M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
+            M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
+            M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])
+    vertices[b, v] = vertices.dtype(out + trans[b])
+
+
+for _vec in (wp.vec3, wp.vec3h):
+    wp.overload(skin, {"vertices": wp.array2d(dtype=_vec)})
+
+
+# (rows, columns, K chunk) per block and threads per block of the blend GEMM: the
+# fastest of bench/skin_tiles.py's shapes on an H100 at batch 16384 (bench/RESULTS.md)
+SKIN_TILE = (128, 64, 32)
 SKIN_BLOCK_DIM = 128
 
 

@@ -2,8 +2,8 @@
 does not compile the cuBLASDx skinning kernels (about a minute a kernel).
 
 A bundle holds Warp's kernel-cache entries (cubins and their metadata) of every module
-the Warp backend launches with its shipped tile: forward kinematics and the skinning
-kernel in each precision mode and vertex type, for one CUDA architecture and one Warp
+the Warp backend launches with its shipped tile: forward kinematics and skinning, and
+the blend GEMM in each precision mode, for one CUDA architecture and one Warp
 version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`). On first use on a device of that
 architecture the entries are copied into Warp's kernel cache, where Warp finds them by
 their content hash; a changed kernel, another Warp version or another architecture finds
@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import shutil
 import sys
 import tarfile
 import tempfile
@@ -41,13 +40,12 @@ def shipped_modules():
     tile; block_dim is part of a tiled module's hash, so it is set as a launch sets it."""
     import warp as wp
 
-    from .backends import PRECISIONS, VERTEX_DTYPES
+    from .backends import PRECISIONS
     from .kernels import warp_lbs
     modules = [(wp.get_module(warp_lbs.__name__), 256)]
     for precision in PRECISIONS:
-        for dtype in VERTEX_DTYPES:
-            kernel = warp_lbs.skin_kernel(*warp_lbs.SKIN_TILE, precision, dtype)
-            modules.append((kernel.module, warp_lbs.SKIN_BLOCK_DIM))
+        kernel = warp_lbs.blend_kernel(*warp_lbs.SKIN_TILE, precision)
+        modules.append((kernel.module, warp_lbs.SKIN_BLOCK_DIM))
     return modules
 
 
@@ -89,18 +87,19 @@ def _safe(member: tarfile.TarInfo) -> bool:
         and ".." not in parts
 
 
-def build(archs=ARCHS) -> list[Path]:
+def build(archs=ARCHS, cache: str | None = None) -> list[Path]:
     """Compile the shipped modules for each architecture (no GPU needed) and pack their
-    cubins and metadata as one bundle an architecture."""
+    cubins and metadata as one bundle an architecture. `cache`: a Warp kernel cache to
+    compile into (what is already there is reused); by default a fresh one per arch."""
     import warp as wp
     written = []
-    with tempfile.TemporaryDirectory() as cache:
-        wp.config.kernel_cache_dir = cache
-        wp.init()
-        modules = shipped_modules()
-        for arch in archs:
+    for arch in archs:
+        with tempfile.TemporaryDirectory() as scratch:
+            folder = Path(cache or scratch)
+            wp.config.kernel_cache_dir = str(folder)
+            wp.init()
             names = []
-            for module, block_dim in modules:
+            for module, block_dim in shipped_modules():
                 module.options["block_dim"] = block_dim
                 wp.compile_aot_module(module, arch=arch, use_ptx=False)
                 names.append(module.get_module_identifier(block_dim=block_dim))  # its cache folder
@@ -108,27 +107,25 @@ def build(archs=ARCHS) -> list[Path]:
             buffer = io.BytesIO()
             with tarfile.open(fileobj=buffer, mode="w:xz") as tar:
                 for name in sorted(set(names)):
-                    folder = Path(cache) / name
-                    for f in sorted(folder.iterdir()):
+                    for f in sorted((folder / name).iterdir()):
                         if f.name.endswith((f".sm{arch}.cubin", ".meta")):
                             tar.add(f, arcname=f"{name}/{f.name}")
-            target = bundle_path(wp.__version__, arch)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_suffix(".part")
-            tmp.write_bytes(buffer.getvalue())
-            os.replace(tmp, target)
-            written.append(target)
-            print(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB)", flush=True)
-            for name in set(names):  # the next architecture recompiles into fresh folders
-                shutil.rmtree(Path(cache) / name, ignore_errors=True)
+        target = bundle_path(wp.__version__, arch)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_suffix(".part")
+        tmp.write_bytes(buffer.getvalue())
+        os.replace(tmp, target)
+        written.append(target)
+        print(f"wrote {target} ({target.stat().st_size / 1e6:.1f} MB)", flush=True)
     return written
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arch", default=",".join(map(str, ARCHS)), help="comma-separated CUDA architectures")
+    ap.add_argument("--cache", help="a Warp kernel cache to compile into and reuse (one arch at a time)")
     args = ap.parse_args(argv)
-    build([int(a) for a in args.arch.split(",")])
+    build([int(a) for a in args.arch.split(",")], args.cache)
     return 0
 
 

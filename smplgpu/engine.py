@@ -74,8 +74,8 @@ class Engine:
 
     @property
     def tile(self):
-        """The skinning kernel's tile: Warp (bodies, vertices, K chunk, threads) per
-        block (SMPLGPU_WARP_TILE sets it); OpenCL (vertices, bodies) per work-item
+        """The blend kernel's tile: Warp (rows, columns, K chunk, threads) of the GEMM
+        per block (SMPLGPU_WARP_TILE sets it); OpenCL (vertices, bodies) per work-item
         tile; None for numpy."""
         return self._backend.tile
 

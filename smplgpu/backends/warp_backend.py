@@ -121,7 +121,7 @@ class WarpBackend:
         arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
         ws.replay_or_launch(arrays, lambda: self._launch(
             rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
-            out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend))
+            out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend, offsets=ws.offsets))
         return out
 
     def max_batch(self, inputs, skin, vertex_dtype):
@@ -134,8 +134,8 @@ class WarpBackend:
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
         per_body = 4 * (k * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)  # staged inputs
         per_body += k * (12 + 48 + 48) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
-        if skin:
-            per_body += n * (6 if vertex_dtype == "float16" else 12)
+        if skin:  # the blend's offsets, then the vertices
+            per_body += 4 * self.blend_columns() + n * (6 if vertex_dtype == "float16" else 12)
         tile = self.skin_tile[0]
         return max(tile, int(0.5 * self._device.free_memory / per_body) // tile * tile)
 
@@ -143,10 +143,18 @@ class WarpBackend:
         return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
 
     def features_shape(self, batch, n_betas):
-        """Rows padded to whole body tiles (the padding rows' vertices are never
-        written), so every tile load of the GEMM is in bounds and vectorized."""
-        tile_bodies = self.skin_tile[0]
-        return -(-batch // tile_bodies) * tile_bodies, self.feature_width(n_betas)
+        """Rows padded to whole row tiles (the padding rows are never skinned), so every
+        tile load of the GEMM is in bounds and vectorized."""
+        tile_rows = self.skin_tile[0]
+        return -(-batch // tile_rows) * tile_rows, self.feature_width(n_betas)
+
+    def blend_columns(self):
+        """3N padded to whole column tiles."""
+        return -(-3 * self.model.n_verts // self.skin_tile[1]) * self.skin_tile[1]
+
+    def new_offsets(self, batch):
+        """The GEMM's output, the blends' offsets of every body (fully written by it)."""
+        return wp.empty((self.features_shape(batch, 0)[0], self.blend_columns()), dtype=float, device=self._device)
 
     def new_features(self, batch, n_betas):
         """The GEMM's left operand, in the operand type."""
@@ -159,7 +167,7 @@ class WarpBackend:
                 wp.empty((batch, k), dtype=wp.vec3, device=self._device))
 
     def blend(self, n_betas):
-        """F×3N: posedirs, the first `n_betas` shapedirs,
+        """F×C: posedirs, the first `n_betas` shapedirs,
         zero rows to F, in the operand type; built per number of betas callers pass, so
         unused components cost nothing. Rows are padded to whole vertex tiles: every
         tile load is in bounds and 16-byte aligned, so it is copied in vector loads."""
@@ -167,8 +175,7 @@ class WarpBackend:
 
     def _build_blend(self, n_betas):
         m = self.model
-        cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
-        rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
+        rows = np.zeros((self.feature_width(n_betas), self.blend_columns()), np.float32)
         p = m.n_pose_features
         n = 3 * m.n_verts
         rows[:p, :n] = m.posedirs.reshape(n, p).T
@@ -176,7 +183,7 @@ class WarpBackend:
         return self._upload(rows, self._operand)
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                features, scratch, vertices, blend, stream=None):
+                features, scratch, vertices, blend, offsets=None, stream=None):
         """The kernels on one batch; vertices None: forward kinematics only."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         b = trans.shape[0]
@@ -186,13 +193,14 @@ class WarpBackend:
             self.J_shapedirs, local_R, rest, features])
         wp.launch(warp_lbs.chain, dim=b, **where, inputs=[local_R, rest, self.parents, trans, transforms, joints])
         if vertices is not None:
-            tile_bodies, tile_verts, _ = self.skin_tile
-            grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
-            dtype = "float16" if vertices.dtype == wp.vec3h else "float32"
-            kernel = warp_lbs.skin_kernel(*self.skin_tile, self.precision, dtype)
-            wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where, inputs=[
-                features, blend, self.v_template, self.skin_joints,
-                self.skin_weights, transforms, trans, vertices])
+            tile_rows, tile_cols, _ = self.skin_tile
+            rows = -(-b // tile_rows) * tile_rows
+            grid = (rows // tile_rows, self.blend_columns() // tile_cols)
+            kernel = warp_lbs.blend_kernel(*self.skin_tile, self.precision)
+            wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where,
+                            inputs=[features[:rows], blend, offsets[:rows]])
+            wp.launch(warp_lbs.skin, dim=(b, self.model.n_verts), **where, inputs=[
+                offsets, self.v_template, self.skin_joints, self.skin_weights, transforms, trans, vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -252,8 +260,9 @@ class WarpBackend:
 
 
 def _skin_tile_setting():
-    """(bodies, vertices, K chunk) and threads per block: the tuned default, or
-    SMPLGPU_WARP_TILE="bodies,vertices,k,threads" for another card (bench/skin_tiles.py)."""
+    """(rows, columns, K chunk) of the blend GEMM's tiles and threads per block: the
+    tuned default, or SMPLGPU_WARP_TILE="rows,columns,k,threads" for another card
+    (bench/skin_tiles.py)."""
     value = os.environ.get("SMPLGPU_WARP_TILE")
     if not value:
         return warp_lbs.SKIN_TILE, warp_lbs.SKIN_BLOCK_DIM
@@ -262,7 +271,7 @@ def _skin_tile_setting():
         if len(tile) != 3 or min(*tile, threads) <= 0 or threads % 32:
             raise ValueError
     except ValueError:
-        raise ValueError(f"SMPLGPU_WARP_TILE must be four positive integers 'bodies,vertices,k,threads' "
+        raise ValueError(f"SMPLGPU_WARP_TILE must be four positive integers 'rows,columns,k,threads' "
                          f"(threads a multiple of 32), got {value!r}") from None
     return tuple(tile), threads
 
@@ -323,6 +332,7 @@ class _Workspace:
         self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
         self.features = backend.new_features(b, key.n_betas)
         self.joint_scratch = backend.new_joint_scratch(b)
+        self.offsets = backend.new_offsets(b) if key.skin else None
         # held here too: a graph holds its address, which must outlive the blend LRU
         self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
@@ -395,6 +405,7 @@ class _Slot:
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
         self.features = backend.new_features(capacity, n_betas)
         self.joint_scratch = backend.new_joint_scratch(capacity)
+        self.offsets = backend.new_offsets(capacity)
         self.blend = backend.blend(n_betas)
 
     def start(self, backend, inputs, vertex_dtype):
@@ -417,7 +428,7 @@ class _Slot:
         rows = backend.features_shape(b, n_betas)[0]
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
                         out["transforms"], out["joints"], self.features[:rows], self.joint_scratch,
-                        out["vertices"], self.blend,
+                        out["vertices"], self.blend, self.offsets,
                         stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
