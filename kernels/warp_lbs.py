@@ -58,23 +58,23 @@ def joint_terms(
     shared_betas: int,
     J_template: wp.array(dtype=wp.vec3),  # K
     J_shapedirs: wp.array2d(dtype=wp.vec3),  # K×S
-    local_R: wp.array2d(dtype=wp.mat33),  # out B×K: each joint's rotation
-    rest: wp.array2d(dtype=wp.vec3),  # out B×K: rest joints of this body's shape
+    local_R: wp.array2d(dtype=wp.mat33),  # out K×B: each joint's rotation
+    rest: wp.array2d(dtype=wp.vec3),  # out K×B: rest joints of this body's shape
     features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
 ):
-    # thread per (body, joint): everything that does not wait for the parent, so the
-    # chain below is left with a few loads and products a joint (its latency bounds
-    # small batches)
-    b, k = wp.tid()
+    # thread per (joint, body), body fastest: everything that does not wait for the
+    # parent, so the chain below is left with a few loads and products a joint; the
+    # scratch is joint-major so that the chain's threads (one a body) read it coalesced
+    k, b = wp.tid()
     row = b * (1 - shared_betas)
     R = wp.identity(n=3, dtype=float)
     if pose_is_matrix != 0:
         R = rotations[b, k]
     else:
         R = rodrigues(axis_angle[b, k])
-    local_R[b, k] = R
-    rest[b, k] = rest_joint(J_template, J_shapedirs, betas, row, k)
-    n_pose = 9 * (local_R.shape[1] - 1)
+    local_R[k, b] = R
+    rest[k, b] = rest_joint(J_template, J_shapedirs, betas, row, k)
+    n_pose = 9 * (local_R.shape[0] - 1)
     if k >= 1:
         for r in range(3):
             for c in range(3):
@@ -92,35 +92,36 @@ def joint_terms(
 
 @wp.kernel
 def chain(
-    local_R: wp.array2d(dtype=wp.mat33),  # B×K, from joint_terms
-    rest: wp.array2d(dtype=wp.vec3),  # B×K, from joint_terms
+    local_R: wp.array2d(dtype=wp.mat33),  # K×B, from joint_terms
+    rest: wp.array2d(dtype=wp.vec3),  # K×B, from joint_terms
     parents: wp.array(dtype=int),  # K, parent < child
     trans: wp.array(dtype=wp.vec3),  # B
+    world_R: wp.array2d(dtype=wp.mat33),  # scratch K×B: world rotations
+    world_t: wp.array2d(dtype=wp.vec3),  # scratch K×B: world joint positions
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
 ):
-    # thread per body: the chain runs in joint order, parents already done
+    # thread per body: the chain runs in joint order, parents already done; parents
+    # are read back from joint-major scratch (coalesced across the warp's bodies), the
+    # body-major outputs are only written
     b = wp.tid()
     for k in range(parents.shape[0]):
-        R = local_R[b, k]
-        j = rest[b, k]
+        R = local_R[k, b]
+        j = rest[k, b]
         p = parents[k]
-        world_R = R
-        world_t = j
+        g_R = R
+        g_t = j
         if p >= 0:
-            parent = transforms[b, p]
-            parent_R = wp.mat33(parent[0, 0], parent[0, 1], parent[0, 2],
-                                parent[1, 0], parent[1, 1], parent[1, 2],
-                                parent[2, 0], parent[2, 1], parent[2, 2])
-            world_R = parent_R @ R
-            world_t = joints[b, p] + parent_R @ (j - rest[b, p])
-        t = world_t - world_R @ j
-        transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
-                                 world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
-                                 world_R[2, 0], world_R[2, 1], world_R[2, 2], t[2])
-        joints[b, k] = world_t
-    for k in range(parents.shape[0]):
-        joints[b, k] = joints[b, k] + trans[b]
+            parent_R = world_R[p, b]
+            g_R = parent_R @ R
+            g_t = world_t[p, b] + parent_R @ (j - rest[p, b])
+        world_R[k, b] = g_R
+        world_t[k, b] = g_t
+        t = g_t - g_R @ j
+        transforms[b, k] = mat34(g_R[0, 0], g_R[0, 1], g_R[0, 2], t[0],
+                                 g_R[1, 0], g_R[1, 1], g_R[1, 2], t[1],
+                                 g_R[2, 0], g_R[2, 1], g_R[2, 2], t[2])
+        joints[b, k] = g_t + trans[b]
 
 
 # one compiled joint_terms per operand type (declared, so ahead-of-time compilation

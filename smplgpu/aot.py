@@ -95,9 +95,9 @@ def build(archs=ARCHS, cache: str | None = None) -> list[Path]:
     written = []
     for arch in archs:
         with tempfile.TemporaryDirectory() as scratch:
-            folder = Path(cache or scratch)
-            wp.config.kernel_cache_dir = str(folder)
+            wp.config.kernel_cache_dir = cache or scratch
             wp.init()
+            folder = Path(wp.config.kernel_cache_dir)  # the first init adds Warp's version to it
             names = []
             for module, block_dim in shipped_modules():
                 module.options["block_dim"] = block_dim

@@ -133,7 +133,7 @@ class WarpBackend:
         k, n = self.model.n_joints, self.model.n_verts
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
         per_body = 4 * (k * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)  # staged inputs
-        per_body += k * (12 + 48 + 48) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
+        per_body += k * (12 + 48 + 96) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
         if skin:  # the blend's offsets, then the vertices
             per_body += 4 * self.blend_columns() + n * (6 if vertex_dtype == "float16" else 12)
         tile = self.skin_tile[0]
@@ -161,10 +161,11 @@ class WarpBackend:
         return self._zeros(self.features_shape(batch, n_betas), self._operand)
 
     def new_joint_scratch(self, batch):
-        """Each joint's rotation and rest position, from the per-joint kernel to the chain."""
+        """Joint-major K×B: each joint's rotation and rest position (from the per-joint
+        kernel to the chain), and the chain's world rotations and positions."""
         k = self.model.n_joints
-        return (wp.empty((batch, k), dtype=wp.mat33, device=self._device),
-                wp.empty((batch, k), dtype=wp.vec3, device=self._device))
+        return tuple(wp.empty((k, batch), dtype=t, device=self._device)
+                     for t in (wp.mat33, wp.vec3, wp.mat33, wp.vec3))
 
     def blend(self, n_betas):
         """F×C: posedirs, the first `n_betas` shapedirs,
@@ -187,11 +188,12 @@ class WarpBackend:
         """The kernels on one batch; vertices None: forward kinematics only."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         b = trans.shape[0]
-        local_R, rest = (a[:b] for a in scratch)
-        wp.launch(warp_lbs.joint_terms, dim=(b, self.model.n_joints), **where, inputs=[
+        local_R, rest, world_R, world_t = scratch
+        wp.launch(warp_lbs.joint_terms, dim=(self.model.n_joints, b), **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), self.J_template,
             self.J_shapedirs, local_R, rest, features])
-        wp.launch(warp_lbs.chain, dim=b, **where, inputs=[local_R, rest, self.parents, trans, transforms, joints])
+        wp.launch(warp_lbs.chain, dim=b, **where, inputs=[
+            local_R, rest, self.parents, trans, world_R, world_t, transforms, joints])
         if vertices is not None:
             tile_rows, tile_cols, _ = self.skin_tile
             rows = -(-b // tile_rows) * tile_rows
