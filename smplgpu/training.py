@@ -251,6 +251,16 @@ def joint_jacobian(parents, world_rot):
     return dg
 
 
+def _apply(mats, vecs):
+    """Per-vertex 3×3 products: b×N×3×3 times b×N×3."""
+    return np.einsum("bnij,bnj->bni", mats, vecs)
+
+
+def _per_vertex(weights, per_joint):
+    """Σ_k w_ik x_k for every vertex: N×K weights, b×K×D per-joint values -> b×N×D."""
+    return np.einsum("nk,bkd->bnd", weights, per_joint, optimize=True)
+
+
 class _Chunk:
     """A block of registrations under fixed poses: everything the linear step reads."""
 
@@ -260,28 +270,41 @@ class _Chunk:
         for j in range(1, len(parents)):
             world[:, j] = world[:, parents[j]] @ rot[:, j]
         k = len(parents)
-        self.blend = (weights @ world.reshape(b, k, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik R_k
         self.jac = joint_jacobian(parents, world).reshape(b, 3 * k, 3 * k)
         self.feat = pose_features(rot)
         self.offset = target - trans[:, None]  # the mesh the model must give before trans
         self.subj, self.world = subj, world
+        self.reweight(weights)
+
+    def reweight(self, weights):
+        """Blend Σ_k w_ik R_k (b×N×3×3) for new skinning weights; the rest is 𝒲-free."""
+        b, k = self.world.shape[:2]
+        self.blend = _per_vertex(weights, self.world.reshape(b, k, 9)).reshape(b, -1, 3, 3)
+
+    def candidate_points(self, candidates, templates, joints, posedirs):
+        """b×N×C×3: vertex i of each registration moved by candidate joint c alone
+        (G_c (T̂ + 𝒫 f) + t_c): the posed mesh is Σ_c w_ic times these."""
+        b, n = self.blend.shape[:2]
+        rest = templates[self.subj] + (self.feat @ posedirs.T).reshape(b, n, 3)
+        t = (self.jac @ joints[self.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
+        return np.einsum("bnkij,bnj->bnki", self.world[:, candidates], rest) + t[:, candidates]
 
     def forward(self, weights, templates, joints, posedirs):
         """Skinned meshes (b×N×3, trans left out) of rest meshes T̂_s + 𝒫 f_j."""
         b, n = self.blend.shape[:2]
         rest = templates[self.subj] + (self.feat @ posedirs.T).reshape(b, n, 3)
         t = (self.jac @ joints[self.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
-        return (self.blend * rest[:, :, None, :]).sum(-1) + weights @ t
+        return _apply(self.blend, rest) + _per_vertex(weights, t)
 
     def adjoint(self, weights, resid, n_subjects):
         """(∂/∂T̂, ∂/∂Ĵ, ∂/∂𝒫) of Σ resid·forward: the transposed map."""
         b, n = resid.shape[:2]
-        back = (self.blend * resid[:, :, :, None]).sum(2)  # Aᵀ r per vertex
+        back = np.einsum("bnij,bni->bnj", self.blend, resid)  # Aᵀ r per vertex
         onehot = np.zeros((n_subjects, b))
         onehot[self.subj, np.arange(b)] = 1.0
         d_t = (onehot @ back.reshape(b, -1)).reshape(n_subjects, n, 3)
         d_p = back.reshape(b, -1).T @ self.feat
-        per_joint = (weights.T @ resid).reshape(b, -1, 1)
+        per_joint = np.einsum("nk,bnc->bkc", weights, resid, optimize=True).reshape(b, -1, 1)
         d_j = (onehot @ (np.swapaxes(self.jac, 1, 2) @ per_joint)[..., 0]).reshape(n_subjects, -1, 3)
         return d_t, d_j, d_p
 
@@ -357,30 +380,72 @@ def energies(chunks, pri: _Priors, weights, templates, joints, posedirs):
 
 
 def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_subjects,
-                 max_iterations: int = 200, tolerance: float = 1e-5):
+                 candidates=None, max_iterations: int = 200, tolerance: float = 1e-5):
     """(T̂, Ĵ, 𝒫) minimising E given the poses and 𝒲: conjugate gradients on the normal
-    equations, preconditioned as the module docstring says. Returns (T̂, Ĵ, 𝒫, iterations)."""
+    equations, preconditioned as the module docstring says.
+
+    With `candidates` (N×C), also a step in 𝒲 on those joints, Σ_c δw_ic = 0: the
+    Gauss-Newton step of the bilinear (𝒲, T̂ + 𝒫f) problem, linearised at `weights`. A
+    weight change δw at a vertex moves it by δw (R_k − R_parent) x, first order in the
+    pose features exactly as 𝒫 does, so 𝒲 and 𝒫 lie along one shallow valley that
+    alternating exact block solves crawl down (measured: W error 0.105 -> 0.097 in 8
+    alternations with the true poses); the joint step crosses it. Its 𝒲 may leave the
+    simplex: `solve_weights` projects it back exactly.
+    Returns (T̂, Ĵ, 𝒫, 𝒲 or None, iterations)."""
     lam = pri.lam
     s, k = n_subjects, weights.shape[1]
+    with_w = candidates is not None
+    # vertex positions per candidate joint: the map of a weight step (float32: they only
+    # steer a step; at SMPL size they are 4 × the registrations' coordinates)
+    points = [c.candidate_points(candidates, templates, joints, posedirs).astype(np.float32)
+              for c in chunks] if with_w else []
+    w_now = np.take_along_axis(weights, candidates, 1) if with_w else None
 
-    def hessian(x):
-        dt, dj, dp = x
-        out = [np.zeros_like(dt), np.zeros_like(dj), np.zeros_like(dp)]
-        for c in chunks:
-            for o, d in zip(out, c.adjoint(weights, c.forward(weights, dt, dj, dp), s)):
-                o += d
-        for o, d in zip(out, _reg_adjoint(pri, *_reg_residuals(pri, dt, dj, dp, linear=True))):
-            o += d
+    def on_simplex(dw):
+        return dw - dw.mean(axis=1, keepdims=True)  # keeps Σ_c w_ic = 1
+
+    def data_map(c, x_c, d):
+        """d (one step) through chunk c: the moved meshes b×N×3."""
+        out = c.forward(weights, *d[:3])
+        if with_w:
+            out += np.einsum("bnci,nc->bni", x_c, d[3], optimize=True)
         return out
 
+    def data_adjoint(c, x_c, resid):
+        out = list(c.adjoint(weights, resid, s))
+        if with_w:
+            out.append(np.einsum("bnci,bni->nc", x_c, resid, optimize=True))
+        return out
+
+    def regulariser(d, linear):
+        out = list(_reg_adjoint(pri, *_reg_residuals(pri, *d[:3], linear=linear)))
+        if with_w:
+            out.append(lam.W * (d[3] if linear else d[3] - np.take_along_axis(pri.weights, candidates, 1)))
+        return out
+
+    def finish(out):
+        if with_w:
+            out[3] = on_simplex(out[3])
+        return out
+
+    def hessian(d):
+        out = [np.zeros_like(a) for a in d]
+        for c, x_c in zip(chunks, points or [None] * len(chunks)):
+            for o, a in zip(out, data_adjoint(c, x_c, data_map(c, x_c, d))):
+                o += a
+        for o, a in zip(out, regulariser(d, True)):
+            o += a
+        return finish(out)
+
     # gradient at the current point
-    grad = [np.zeros_like(templates), np.zeros_like(joints), np.zeros_like(posedirs)]
-    for c in chunks:
-        resid = c.forward(weights, templates, joints, posedirs) - c.offset
-        for g, d in zip(grad, c.adjoint(weights, resid, s)):
-            g += d
-    for g, d in zip(grad, _reg_adjoint(pri, *_reg_residuals(pri, templates, joints, posedirs, False))):
-        g += d
+    here = [templates, joints, posedirs] + ([w_now] if with_w else [])
+    grad = [np.zeros_like(a) for a in here]
+    for c, x_c in zip(chunks, points or [None] * len(chunks)):
+        for g, a in zip(grad, data_adjoint(c, x_c, c.forward(weights, templates, joints, posedirs) - c.offset)):
+            g += a
+    for g, a in zip(grad, regulariser(here, False)):
+        g += a
+    grad = finish(grad)
 
     # Preconditioner: the exact Hessian when every blend Σ_k w_ik R_k is a rotation.
     feat = np.concatenate([c.feat for c in chunks])
@@ -402,18 +467,24 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
         np.add.at(h_j, c.subj, per)
     h_j += (lam.J + 2 * lam.Y * lam.U) * np.eye(3 * k)
     inv_j = np.linalg.inv(h_j)
+    if with_w:  # and the exact per-vertex C×C block of 𝒲 alone
+        h_w = sum(np.einsum("bnka,bnla->nkl", x_c, x_c, optimize=True) for x_c in points)
+        inv_w = np.linalg.inv(h_w + (lam.W + 1e-12) * np.eye(candidates.shape[1]))
 
     def precondition(r):
-        rt, rj, rp = r
+        rt, rj, rp = r[:3]
         n = rt.shape[1]
         stacked = np.concatenate([rt.reshape(s, -1).T, rp], axis=1) @ inv_tp  # 3N×(S+P)
-        return [stacked[:, :s].T.reshape(s, n, 3), (inv_j @ rj.reshape(s, -1, 1)).reshape(s, k, 3),
-                stacked[:, s:]]
+        out = [stacked[:, :s].T.reshape(s, n, 3), (inv_j @ rj.reshape(s, -1, 1)).reshape(s, k, 3),
+               stacked[:, s:]]
+        if with_w:
+            out.append(on_simplex(np.einsum("nkl,nl->nk", inv_w, on_simplex(r[3]))))
+        return out
 
     def dot(a, b):
         return sum(float(np.vdot(x, y)) for x, y in zip(a, b))
 
-    x = [np.zeros_like(templates), np.zeros_like(joints), np.zeros_like(posedirs)]
+    x = [np.zeros_like(a) for a in here]
     r = [-g for g in grad]
     z = precondition(r)
     p = [a.copy() for a in z]
@@ -430,7 +501,11 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
         p = [a + rz_new / rz * b for a, b in zip(z, p)]
         rz = rz_new
         it += 1
-    return templates + x[0], joints + x[1], posedirs + x[2], it
+    stepped = None
+    if with_w:
+        stepped = np.zeros_like(weights)
+        np.put_along_axis(stepped, candidates, w_now + x[3], 1)
+    return templates + x[0], joints + x[1], posedirs + x[2], stepped, it
 
 
 # --- skinning weights -------------------------------------------------------------------
@@ -447,11 +522,7 @@ def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints)
     h = np.zeros((n, c, c))
     g = np.zeros((n, c))
     for ch in chunks:
-        b = len(ch.subj)
-        rest = templates[ch.subj] + (ch.feat @ posedirs.T).reshape(b, n, 3)
-        t = (ch.jac @ joints[ch.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
-        rot = ch.world[:, candidates]  # b×N×C×3×3
-        x = (rot * rest[:, :, None, None, :]).sum(-1) + t[:, candidates]  # b×N×C×3
+        x = ch.candidate_points(candidates, templates, joints, posedirs)
         h += np.einsum("bnka,bnla->nkl", x, x, optimize=True)
         g += np.einsum("bnka,bna->nk", x, ch.offset, optimize=True)
     w_prior = np.take_along_axis(prior, candidates, 1)
@@ -477,6 +548,32 @@ def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints)
     weights = np.zeros_like(prior)
     np.put_along_axis(weights, candidates, out / out.sum(1, keepdims=True), 1)
     return weights
+
+
+def model_step(chunks, pri: _Priors, candidates, weights, templates, joints, posedirs, n_subjects,
+               max_cg: int = 200):
+    """One descent step of E in (T̂, Ĵ, 𝒫, 𝒲) with the poses fixed: the joint
+    Gauss-Newton step (`solve_linear` with candidates) and the exact 𝒲 projection after
+    it, kept if it lowers E; else the exact block solves one after the other ((T̂, Ĵ, 𝒫)
+    given 𝒲, then 𝒲 given them), which never raise it. The chunks end reweighted.
+    Returns (𝒲, T̂, Ĵ, 𝒫, energies, CG iterations, whether the joint step was kept)."""
+    before = energies(chunks, pri, weights, templates, joints, posedirs)["E"]
+    t, j, p, _, cg = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+                                  candidates=candidates, max_iterations=max_cg)
+    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
+    for c in chunks:
+        c.reweight(w)
+    e = energies(chunks, pri, w, t, j, p)
+    if e["E"] <= before:
+        return w, t, j, p, e, cg, True
+    for c in chunks:
+        c.reweight(weights)
+    t, j, p, _, cg_block = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+                                        max_iterations=max_cg)
+    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
+    for c in chunks:
+        c.reweight(w)
+    return w, t, j, p, energies(chunks, pri, w, t, j, p), cg + cg_block, False
 
 
 # --- joint regressor --------------------------------------------------------------------
@@ -542,15 +639,15 @@ def pose_normalise(model: BodyModel, vertices, rot, trans):
         c = _Chunk(model.parents, w, rot[sl], trans[sl], vertices[sl], np.zeros(len(rot[sl]), np.int64))
         b, n = c.offset.shape[:2]
         inv = np.linalg.inv(c.blend)  # b×N×3×3
-        y = c.offset - (c.blend * (c.feat @ posedirs.T).reshape(b, n, 1, 3)).sum(-1)
-        ay = (inv * y[:, :, None, :]).sum(-1)
+        y = c.offset - _apply(c.blend, (c.feat @ posedirs.T).reshape(b, n, 3))
+        ay = _apply(inv, y)
         # 𝒥 A⁻¹ (𝒲 ⊗ I): only the regressor's support vertices enter
         ri = np.einsum("kn,bnac,nl->bkalc", reg[:, support], inv[:, support], w[support],
                        optimize=True).reshape(b, 3 * k, 3 * k)
         rhs = np.einsum("kn,bnc->bkc", reg[:, support], ay[:, support]).reshape(b, -1, 1)
         z = np.linalg.solve(np.eye(3 * k) + ri @ c.jac, rhs)
-        skin_t = w @ (c.jac @ z).reshape(b, k, 3)
-        out[sl] = ay - (inv * skin_t[:, :, None, :]).sum(-1)
+        skin_t = _per_vertex(w, (c.jac @ z).reshape(b, k, 3))
+        out[sl] = ay - _apply(inv, skin_t)
     return out
 
 
@@ -778,14 +875,11 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
         t_pose = time.perf_counter() - tick
         if it:
             chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
-        templates, joints, posedirs, cg = solve_linear(chunks, pri, weights, templates, joints,
-                                                       posedirs, n_subj, max_iterations=max_cg)
-        t_linear = time.perf_counter() - tick - t_pose
-        weights = solve_weights(chunks, candidates, prior_w, lam.W, templates, posedirs, joints)
-        chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
-        e = energies(chunks, pri, weights, templates, joints, posedirs)
+        weights, templates, joints, posedirs, e, cg, joint = model_step(
+            chunks, pri, candidates, weights, templates, joints, posedirs, n_subj, max_cg)
         row = {"iteration": it + 1, **e, "rms_mm": float(np.sqrt(e["E_D"] / (len(verts) * n)) * 1e3),
-               "cg_iterations": cg, "seconds_pose": t_pose, "seconds_linear": t_linear,
+               "cg_iterations": cg, "joint_step": joint, "seconds_pose": t_pose,
+               "seconds_model": time.perf_counter() - tick - t_pose,
                "seconds": time.perf_counter() - tick}
         history.append(row)
         if bar is not None:
@@ -805,13 +899,17 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
         shape_report.append({"source": "pose subjects", "meshes": n_subj,
                              "explained": explained.tolist()})
     else:
-        mean, shapedirs = templates.mean(0), None
+        # The paper poses every body with the mean template; a body far from it (the
+        # free body's first component alone is 65 mm rms) is then posed wrongly and its
+        # pose-normalised mesh carries the error into 𝒮. So round 1 poses with the pose
+        # subjects' own shape space (PCA of T̂) and every later round with the one just
+        # learned; with a single pose subject, round 1 is the paper's mean template.
+        mean, shapedirs = (shape_space(templates, n_betas)[:2] if n_subj > 1
+                           else (templates.mean(0), None))
         for rnd in range(shape_rounds):
             model_r = BodyModel(v_template=mean, shapedirs=np.zeros((n, 3, 1)) if shapedirs is None else shapedirs,
                                 posedirs=posedirs3, J_regressor=regressor, weights=weights,
                                 parents=init.parents, faces=init.faces, joint_names=init.joint_names)
-            # round 1 poses every body with the mean template (the paper); later rounds
-            # with the shape space just learned, so the poses see each body's shape
             r = (fit(model_r, shapes, betas=np.zeros(1), iterations=fit_iterations) if shapedirs is None
                  else fit(model_r, shapes, share_betas=False, iterations=fit_iterations))
             rest = pose_normalise(model_r, shapes, _rotations(r, k), r.trans)

@@ -16,6 +16,11 @@ from .model import BodyModel
 from .training import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
+# Radians per axis added to every joint of the procedural poses. Pose blend shapes act
+# on the 9 entries of R − I per joint, but a small rotation only moves the 3 skew ones
+# (the symmetric 6 are second order): at 0.1 rad the features' Gram matrix has half
+# its eigenvalues below λ_P and 𝒫 is not identifiable; 0.3 rad spans all 9.
+POSE_SPREAD = 0.3
 
 
 def _farthest_points(points, n, rng):
@@ -93,7 +98,7 @@ def ground_truth(model: BodyModel, scale: float = 0.003, seed: int = 0) -> BodyM
                      faces=model.faces, joint_names=model.joint_names, name=f"truth({model.name})")
 
 
-def random_poses(n: int, rng, spread: float = 0.1):
+def random_poses(n: int, rng, spread: float = POSE_SPREAD):
     """n×72 SMPL poses: frames of procedural motions (every kind) with each joint turned
     further by N(0, spread) radians per axis, so the pose features span their space;
     and their n×3 translations."""
@@ -108,14 +113,17 @@ def random_poses(n: int, rng, spread: float = 0.1):
     return pose, trans
 
 
-def pose_set(model: BodyModel, n_subjects: int, n_poses: int, seed: int = 0, noise: float = 0.0):
-    """Multi-pose registrations: `n_subjects` bodies (β ~ N(0, 1)), `n_poses` poses each,
-    posed by the float64 reference, plus N(0, noise) metres per axis. Returns
+def pose_set(model: BodyModel, n_subjects: int, n_poses: int, seed: int = 0, noise: float = 0.0,
+             spread: float = POSE_SPREAD, betas=None):
+    """Multi-pose registrations: `n_subjects` bodies (β ~ N(0, 1), or the S×n `betas`
+    given: new poses of known subjects), `n_poses` poses each (`random_poses` with
+    `spread`), posed by the float64 reference, plus N(0, noise) metres per axis. Returns
     (vertices R×N×3, subjects R, clean vertices, pose R×72, betas S×n, trans R×3)."""
     rng = np.random.default_rng(seed)
-    betas = rng.normal(0, 1, (n_subjects, model.n_betas))
+    drawn = rng.normal(0, 1, (n_subjects, model.n_betas))
+    betas = drawn if betas is None else np.asarray(betas, dtype=np.float64).reshape(n_subjects, -1)
     subjects = np.repeat(np.arange(n_subjects), n_poses)
-    pose, trans = random_poses(len(subjects), rng)
+    pose, trans = random_poses(len(subjects), rng, spread)
     clean = reference.forward(model, pose, betas[subjects], trans).vertices
     return clean + rng.normal(0, noise, clean.shape), subjects, clean, pose, betas, trans
 
