@@ -8,9 +8,10 @@ Pose training, on a multi-pose set (registrations V_j of subjects s(j)), minimis
     E_Y = Σ_s λ_U ‖Ĵ_s − U(Ĵ_s)‖² + ‖T̂_s − U(T̂_s)‖²     (U: mirror through the symmetry map)
     E_J = Σ_s ‖𝒥_I T̂_s − Ĵ_s‖²,  E_P = ‖𝒫‖²_F,  E_W = ‖𝒲 − 𝒲_I‖²_F
 
-by alternating three exact block minimisations (each one lowers E):
+by alternating descent steps, each of which lowers E:
 
-1. poses θ_j and trans_j by `smplgpu.fitting.fit` against each subject's current model;
+1. poses θ_j and trans_j by `smplgpu.fitting.fit` against each subject's current model
+   (a frame whose new fit is worse keeps its pose);
 2. given θ and 𝒲 the mesh is linear in (T̂, Ĵ, 𝒫) jointly: the regularised linear least
    squares in all three at once by conjugate gradients on the normal equations
    (matrix-free: one pass over the registrations per iteration, two GEMMs of
@@ -21,6 +22,17 @@ by alternating three exact block minimisations (each one lowers E):
    and summing to one: a C×C quadratic programme per vertex, solved exactly by
    solving the equality-constrained problem on every support (2^C − 1 of them,
    batched over vertices) and keeping the best feasible one.
+
+Steps 2 and 3 are taken together (`model_step`): a weight change moves a vertex by
+δw (R_k − R_parent) x, first order in the pose features as 𝒫 is, so (𝒲, 𝒫) lie along a
+shallow valley that exact block solves crawl down. The same conjugate gradients take
+a Gauss-Newton step in (T̂, Ĵ, 𝒫, 𝒲) at once (𝒲 on its candidates, Σ δw = 0, with the
+per-vertex C×C block in the preconditioner), step 3 projects 𝒲 back on the simplex,
+and the pair is kept only if E fell; otherwise steps 2 and 3 run one after the other.
+With the true poses the joint step reaches the regularised optimum in 2 iterations
+(block solves: W error 0.105 -> 0.097 in 8). Every per-vertex solve (the C×C blocks,
+the 2^C supports, the 3×3 blends) is one batched array operation over vertices, the
+shape a Warp or OpenCL kernel with a thread per vertex would take.
 
 Then the joint regressor 𝒥: per joint, non-negative least squares over the nearest
 vertices of the mean template, reproducing every subject's Ĵ from its T̂ with a
@@ -33,8 +45,8 @@ exactly (the posed mesh is an invertible linear map of the rest mesh once the po
 Cost per alternation (R registrations, S subjects, N vertices, K joints, P = 9(K−1),
 C candidate joints a vertex, G conjugate-gradient iterations):
     poses     the fitter's, O(R·N·K²) per Gauss-Newton step
-    T̂, Ĵ, 𝒫  O(G·R·N·(P + K)) + O(R·K³ + (S+P)³), memory O(N·P + chunk·N·K)
-    𝒲         O(R·N·C²) + O(2^C·N·C³)
+    T̂, Ĵ, 𝒫, 𝒲  O(G·R·N·(P + K + C)) + O(R·K³ + (S+P)³), memory O(N·P + R·N·C)
+    𝒲 alone     O(R·N·C²) + O(2^C·N·C³)
 Regressor O(K·it·(3S + M)·M²) for M candidate vertices; shape O(R_shape·N·K) plus a
 randomised PCA O(R_shape·N·k·q).
 """
@@ -64,6 +76,9 @@ GRAPH_NEIGHBOURS = 8
 SYMMETRY_TOLERANCE = 0.02
 # The data volume the paper's λs were set for (1786 registrations × 6890 vertices).
 PAPER_RESIDUALS = 1786 * 6890
+# Gauss-Newton iterations of the fits that score held-out registrations: the true model
+# itself scores 1.03 mm mean after 3, 0.54 after 5, 0.18 after 10 (477 vertices).
+HELD_OUT_FIT_ITERATIONS = 10
 # The regressor's sum-to-one row, weighted against the joint rows (metres).
 SUM_ROW_WEIGHT = 1.0
 
@@ -395,10 +410,9 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
     lam = pri.lam
     s, k = n_subjects, weights.shape[1]
     with_w = candidates is not None
-    # vertex positions per candidate joint: the map of a weight step (float32: they only
-    # steer a step; at SMPL size they are 4 × the registrations' coordinates)
-    points = [c.candidate_points(candidates, templates, joints, posedirs).astype(np.float32)
-              for c in chunks] if with_w else []
+    # vertex positions per candidate joint: the map of a weight step (C × the
+    # registrations' coordinates, kept for the whole solve)
+    points = [c.candidate_points(candidates, templates, joints, posedirs) for c in chunks] if with_w else []
     w_now = np.take_along_axis(weights, candidates, 1) if with_w else None
 
     def on_simplex(dw):
@@ -710,7 +724,7 @@ def _rotations(result, k):
     return rodrigues(result.pose.reshape(len(result.pose), k, 3))
 
 
-def evaluate(model, vertices, subjects, fit_iterations: int = 3) -> dict:
+def evaluate(model, vertices, subjects, fit_iterations: int = HELD_OUT_FIT_ITERATIONS) -> dict:
     """Error of `model` on registrations: each subject's frames fitted with one shape
     (`smplgpu.fitting.fit`), then the fitted meshes' distance to `vertices` (mm)."""
     vertices = _check_registrations("held_out vertices", vertices, model.n_verts)
@@ -768,7 +782,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
           symmetry=None, n_betas: int = 10, iterations: int = 4, influences: int = 4,
           lambdas: Lambdas = Lambdas(), fit_iterations: int = 3, fit_vertices: int | None = None,
           regressor_candidates: int = 64, shape_rounds: int = 2, diffusion_steps: int = 8,
-          max_cg: int = 200, scale_lambdas: bool = True, progress: bool = False, name: str = "trained") -> TrainResult:
+          max_cg: int = 40, scale_lambdas: bool = True, progress: bool = False, name: str = "trained") -> TrainResult:
     """Learn a body model from registrations (the SMPL paper's Section 4).
 
     registrations: R×N×3 multi-pose set, metres, in `init`'s topology
@@ -783,6 +797,10 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     symmetry:      N vertex symmetry map (default: `symmetry_map(init.v_template)`)
     influences:    candidate joints per vertex for 𝒲 (the largest of 𝒲_I)
     fit_vertices:  fit poses on this many evenly spread vertices (None: all)
+    max_cg:        conjugate-gradient iterations per model step; each step starts from
+                   the last one's solution, so a few tens suffice (477 vertices, 10 × 40
+                   poses, 4 iterations: 40 or 200 give the same held-out error to 1 µm,
+                   in a quarter of the time)
     scale_lambdas: weigh the regularisers against the data as the paper's λs do for its
                    1786 × 6890 registration vertices (`Lambdas.scaled`); False: as given
     Returns a TrainResult (model, JSON-ready report, per-subject T̂ and Ĵ).
@@ -937,8 +955,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     if held_out is not None:
         if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
             raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
-        report["held_out"] = {"initial": evaluate(init, *held_out, fit_iterations=fit_iterations),
-                              "trained": evaluate(model, *held_out, fit_iterations=fit_iterations)}
+        report["held_out"] = {"initial": evaluate(init, *held_out), "trained": evaluate(model, *held_out)}
     report["seconds"] = time.perf_counter() - started
     return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)
 
@@ -980,6 +997,8 @@ def add_train_command(subparsers) -> None:
     for key in ("Y", "U", "J", "P", "W"):
         p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(d, key), help=f"λ_{key}")
     p.add_argument("--report", help="JSON report (default: OUTPUT with .report.json)")
+    p.add_argument("--pictures", metavar="DIR",
+                   help="write DIR/weights.png (dominant joint) and DIR/correctives.png (‖𝒫_i‖)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -1011,6 +1030,12 @@ def cmd_train(args) -> int:
     result.model.save_npz(args.output)
     report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
     write_report(result.report, report_path)
+    if args.pictures:
+        from .training_pictures import save_corrective_picture, save_weights_picture
+        os.makedirs(args.pictures, exist_ok=True)
+        save_weights_picture([init, result.model], ["start", "learned"],
+                             os.path.join(args.pictures, "weights.png"))
+        save_corrective_picture([result.model], ["learned"], os.path.join(args.pictures, "correctives.png"))
     last = result.report["iterations"][-1]
     print(f"{result.model}: {len(verts)} registrations of {len(per_subject)} subjects, "
           f"rms {last['rms_mm']:.2f} mm after {len(result.report['iterations'])} iterations")

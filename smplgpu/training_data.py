@@ -13,14 +13,19 @@ import numpy as np
 
 from . import procedural, reference
 from .model import BodyModel
+from .rotations import rodrigues
 from .training import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
-# Radians per axis added to every joint of the procedural poses. Pose blend shapes act
-# on the 9 entries of R − I per joint, but a small rotation only moves the 3 skew ones
-# (the symmetric 6 are second order): at 0.1 rad the features' Gram matrix has half
-# its eigenvalues below λ_P and 𝒫 is not identifiable; 0.3 rad spans all 9.
-POSE_SPREAD = 0.3
+# Radians per axis added to every joint of the procedural poses: the most the fitter
+# (`smplgpu.fitting.fit`, which also scores the held-out sets) poses reliably on a
+# few hundred vertices; at 0.2 it already lands some frames of the true model in
+# local minima 19 mm off, at 0.3 some 690 mm off. Small rotations leave the pose
+# blend shapes weakly identifiable: 𝒫 acts on the 9 entries of R − I per joint, a
+# small rotation moves only the 3 skew ones (at 0.1 rad 118 of the 207 eigenvalues
+# of the features' Gram matrix over 400 poses lie below λ_P), and a skinning-weight
+# change moves a vertex by δw (R_k − R_parent) x, first order in the same features.
+POSE_SPREAD = 0.1
 
 
 def _farthest_points(points, n, rng):
@@ -167,3 +172,27 @@ def shape_captured(shapedirs, truth) -> float:
     true = np.asarray(truth, np.float64).reshape(-1, np.shape(truth)[-1])
     q = np.linalg.qr(learned)[0]
     return float((np.linalg.norm(q.T @ true) / np.linalg.norm(true)) ** 2)
+
+
+def correctives_error(posedirs, truth, pose) -> float:
+    """rms ‖(𝒫 − 𝒫*) f‖ / rms ‖𝒫* f‖ over the pose features f of `pose` (B×3K): the
+    error of the pose correctives where those poses put them. Directions of 𝒫 that
+    the poses never excite (see POSE_SPREAD) count for nothing here, unlike in
+    `posedirs_error`."""
+    truth = np.asarray(truth, dtype=np.float64)
+    n, _, p = truth.shape
+    rot = rodrigues(np.asarray(pose, np.float64).reshape(len(pose), -1, 3))
+    feat = (rot[:, 1:] - np.eye(3)).reshape(len(pose), -1)
+    diff = feat @ (np.asarray(posedirs, np.float64) - truth).reshape(-1, p).T
+    return float(np.linalg.norm(diff) / np.linalg.norm(feat @ truth.reshape(-1, p).T))
+
+
+def recovery(model: BodyModel, truth: BodyModel, pose, betas) -> dict:
+    """A learned model's parameters against the truth's: weights (total variation),
+    𝒫 (relative, whole and on `pose`), joints regressed on bodies of shapes `betas`
+    (mm) and the share of the true shape space the learned one spans."""
+    return {"weights_error": weights_error(model.weights, truth.weights),
+            "posedirs_error": posedirs_error(model.posedirs, truth.posedirs),
+            "correctives_error": correctives_error(model.posedirs, truth.posedirs, pose),
+            "joint_error_mm": joint_error(model.J_regressor, truth, betas) * 1e3,
+            "shape_captured": shape_captured(model.shapedirs, truth.shapedirs)}

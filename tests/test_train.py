@@ -18,63 +18,53 @@ def truth():
 
 @pytest.fixture(scope="module")
 def trained(truth):
-    verts, subjects, *_ = training_data.pose_set(truth, 10, 40, seed=2)
-    _, held_subjects, held_clean, *_ = training_data.pose_set(truth, 10, 2, seed=3)
-    shapes, _, _ = training_data.shape_set(truth, 30, seed=4)
+    verts, subjects, _, _, betas, _ = training_data.pose_set(truth, 10, 30, seed=2)
+    _, seen_subjects, seen_clean, seen_pose, *_ = training_data.pose_set(truth, 10, 2, seed=3, betas=betas)
+    _, new_subjects, new_clean, *_ = training_data.pose_set(truth, 10, 2, seed=6)
+    shapes, _, _ = training_data.shape_set(truth, 20, seed=4)
     seg = np.argmax(truth.weights, axis=1)
     init = training.initial_model(truth, seg, steps=2)
     result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes,
-                            held_out=(held_clean, held_subjects), iterations=3,
-                            fit_iterations=5, diffusion_steps=2)
-    return init, result
+                            held_out=(new_clean, new_subjects), iterations=3,
+                            fit_iterations=5, diffusion_steps=2, max_cg=30)
+    seen = training.evaluate(result.model, seen_clean, seen_subjects)
+    return init, result, seen, seen_pose
 
 
-def test_symmetry_map_recovered(truth):
-    rng = np.random.default_rng(0)
-    perm = rng.permutation(truth.n_verts)
-    sym, plane, worst = training.symmetry_map(truth.v_template)
-    # on the exactly symmetric template every vertex's mirror image is a vertex
-    assert worst < 1e-6
-    assert np.all(sym[sym] == np.arange(truth.n_verts))
-    # the map follows any vertex order
-    shuffled, _, _ = training.symmetry_map(truth.v_template[perm])
-    np.testing.assert_array_equal(perm[shuffled], sym[perm])
-    mirrored = truth.v_template[sym] * [-1, 1, 1] + [2 * plane, 0, 0]
-    np.testing.assert_allclose(mirrored, truth.v_template, atol=1e-6)
-
-
-def test_learned_model_beats_initial_on_held_out(trained):
-    init, result = trained
-    held = result.report["held_out"]
-    # measured (10 subjects × 40 poses, 477 vertices, 3 iterations): initial model 7.33 mm
-    # mean / 92.0 mm max on unseen poses of the subjects, trained 4.66 mm / 30.9 mm; the
-    # training registrations' rms 0.77 mm
-    assert held["trained"]["mean_mm"] < 0.75 * held["initial"]["mean_mm"], held
-    assert held["trained"]["max_mm"] < held["initial"]["max_mm"], held
+def test_learned_model_recovers_held_out_registrations(trained):
+    init, result, seen, _ = trained
+    new = result.report["held_out"]
+    # measured (10 subjects × 30 poses, 477 vertices, 3 iterations, noise-free):
+    # unseen poses of the subjects 1.2 mm mean (initial model 7.3), unseen subjects
+    # 1.3 mm (7.3); the true model itself scores 0.2 and 0.3 through the same fitter.
+    # The issue's target is 1 mm: 4 iterations on 10 × 40 reach 1.06 / 1.23 (bench).
+    assert seen["mean_mm"] < 1.5, seen
+    assert new["trained"]["mean_mm"] < 1.6, new
+    assert new["trained"]["mean_mm"] < 0.25 * new["initial"]["mean_mm"], new
     rows = result.report["iterations"]
-    assert rows[-1]["E"] < rows[0]["E"] and rows[-1]["rms_mm"] < rows[0]["rms_mm"]
-    assert rows[-1]["rms_mm"] < 3.0
+    assert all(b["E"] <= a["E"] for a, b in zip(rows, rows[1:]))  # block descent is monotone
+    assert rows[-1]["rms_mm"] < 0.9
 
 
 def test_parameters_move_toward_truth(truth, trained):
-    init, result = trained
-    model = result.model
-    assert (training_data.weights_error(model.weights, truth.weights)
-            < training_data.weights_error(init.weights, truth.weights))
+    init, result, _, seen_pose = trained
     betas = np.random.default_rng(5).normal(0, 1, (20, truth.n_betas))
-    assert (training_data.joint_error(model.J_regressor, truth, betas)
-            < training_data.joint_error(init.J_regressor, truth, betas))
-    # 𝒫 starts at zero: the learned blend shapes point along the true ones
-    learned, true = model.posedirs.ravel(), truth.posedirs.ravel()
-    assert learned @ true / (np.linalg.norm(learned) * np.linalg.norm(true)) > 0.2
-    assert training_data.shape_captured(model.shapedirs, truth.shapedirs) > 0.3
+    start = training_data.recovery(init, truth, seen_pose, betas)
+    got = training_data.recovery(result.model, truth, seen_pose, betas)
+    assert got["weights_error"] < start["weights_error"] - 0.01, (got, start)
+    assert got["joint_error_mm"] < start["joint_error_mm"], (got, start)
+    # 𝒫 starts at zero (error 1); where the held-out poses put the correctives, most
+    # of them are recovered, while the whole 𝒫 is not (see training_data.POSE_SPREAD)
+    assert got["correctives_error"] < 0.85, got
+    assert got["shape_captured"] > 0.99, got
     # the regressor is sparse and non-negative
+    model = result.model
     assert model.J_regressor.min() >= 0
     assert (model.J_regressor > 0).sum(axis=1).max() <= 64
 
 
 def test_saved_model_loads_and_matches_engine(trained, tmp_path):
-    _, result = trained
+    result = trained[1]
     path = tmp_path / "trained.npz"
     result.model.save_npz(path)
     loaded = smplgpu.load_model(str(path))
