@@ -19,8 +19,8 @@ from .training import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
 MIRROR = np.array([-1.0, 1.0, 1.0])
 # Radians per axis added to every joint of the procedural poses: the most the fitter
 # (`smplgpu.fitting.fit`, which also scores the held-out sets) poses reliably on a
-# few hundred vertices; at 0.2 it already lands some frames of the true model in
-# local minima 19 mm off, at 0.3 some 690 mm off. Small rotations leave the pose
+# few hundred vertices: on the true model itself it scores 0.20 mm mean at 0.1 rad,
+# 0.32 at 0.2 and 3.3 at 0.3 (frames in local minima 690 mm off; 477 vertices). Small rotations leave the pose
 # blend shapes weakly identifiable: 𝒫 acts on the 9 entries of R − I per joint, a
 # small rotation moves only the 3 skew ones (at 0.1 rad 118 of the 207 eigenvalues
 # of the features' Gram matrix over 400 poses lie below λ_P), and a skinning-weight
