@@ -1010,8 +1010,13 @@ def _read_caches(paths, n_verts):
 
 def cmd_train(args) -> int:
     init = load_model(args.init)
+    load = lambda path: None if path is None else np.load(path)  # noqa: E731
+    segmentation = load(args.segmentation)
     if args.degrade:
-        init = initial_model(init)
+        # the parts come from the template as given: the diffused weights' dominant
+        # joints lose small parts (toes), whose joints then have no ring
+        segmentation = _segmentation(init, segmentation)
+        init = initial_model(init, segmentation)
     per_subject = _read_caches(args.registrations, init.n_verts)
     verts = np.concatenate(per_subject)
     subjects = np.repeat(np.arange(len(per_subject)), [len(v) for v in per_subject])
@@ -1020,10 +1025,9 @@ def cmd_train(args) -> int:
         caches = _read_caches(args.held_out, init.n_verts)
         held_out = (np.concatenate(caches), np.repeat(np.arange(len(caches)), [len(v) for v in caches]))
     shapes = np.concatenate(_read_caches(args.shapes, init.n_verts)) if args.shapes else None
-    load = lambda path: None if path is None else np.load(path)  # noqa: E731
     lambdas = Lambdas(Y=args.lambda_y, U=args.lambda_u, J=args.lambda_j, P=args.lambda_p, W=args.lambda_w)
     result = train(verts, subjects, init, shapes=shapes, held_out=held_out,
-                   segmentation=load(args.segmentation), symmetry=load(args.symmetry),
+                   segmentation=segmentation, symmetry=load(args.symmetry),
                    n_betas=args.betas, iterations=args.iterations, influences=args.influences,
                    lambdas=lambdas, fit_iterations=args.fit_iterations, fit_vertices=args.fit_vertices,
                    progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])

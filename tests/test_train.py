@@ -98,3 +98,23 @@ def test_bad_inputs_named(truth):
         training.train(verts, subjects, truth, influences=9)
     with pytest.raises(TypeError, match="lambdas must be a Lambdas"):
         training.train(verts, subjects, truth, lambdas={"P": 1})
+
+
+def test_cli_degraded_start_writes_model_report_and_pictures(truth, tmp_path):
+    pytest.importorskip("matplotlib")
+    from smplgpu import cli
+    truth.save_npz(tmp_path / "truth.npz")
+    verts, subjects, *_ = training_data.pose_set(truth, 2, 6, seed=9)
+    paths = []
+    for s in range(2):
+        paths.append(str(tmp_path / f"s{s}.npy"))
+        np.save(paths[-1], verts[subjects == s].astype(np.float32))
+    # --degrade takes the parts from the template given, not from its diffused weights
+    # (those lose the toes, whose joints then have no ring of vertices)
+    out = tmp_path / "out.npz"
+    assert cli.main(["train", *paths, "-o", str(out), "--init", str(tmp_path / "truth.npz"), "--degrade",
+                     "--iterations", "1", "--betas", "1", "-q", "--pictures", str(tmp_path / "pics")]) == 0
+    assert smplgpu.load_model(str(out)).n_verts == truth.n_verts
+    assert (tmp_path / "out.report.json").exists()
+    assert (tmp_path / "pics" / "weights.png").stat().st_size > 0
+    assert (tmp_path / "pics" / "correctives.png").stat().st_size > 0
