@@ -37,7 +37,8 @@ def test_learned_model_recovers_held_out_registrations(trained):
     # measured (10 subjects × 30 poses, 477 vertices, 3 iterations, noise-free):
     # unseen poses of the subjects 1.2 mm mean (initial model 7.3), unseen subjects
     # 1.3 mm (7.3); the true model itself scores 0.2 and 0.3 through the same fitter.
-    # The target is 1 mm: 4 iterations on 10 × 40 reach 1.06 / 1.23 (bench).
+    # The 1 mm is not reached at this size (4 iterations on 10 × 40: 1.06 / 1.23);
+    # the paper's counts at 671 vertices reach 0.88 / 0.90 (bench/RESULTS.md, Training).
     assert seen["mean_mm"] < 1.5, seen
     assert new["trained"]["mean_mm"] < 1.6, new
     assert new["trained"]["mean_mm"] < 0.25 * new["initial"]["mean_mm"], new
