@@ -8,9 +8,10 @@ Pose training, on a multi-pose set (registrations V_j of subjects s(j)), minimis
     E_Y = Σ_s λ_U ‖Ĵ_s − U(Ĵ_s)‖² + ‖T̂_s − U(T̂_s)‖²     (U: mirror through the symmetry map)
     E_J = Σ_s ‖𝒥_I T̂_s − Ĵ_s‖²,  E_P = ‖𝒫‖²_F,  E_W = ‖𝒲 − 𝒲_I‖²_F
 
-by alternating three exact block minimisations (each one lowers E):
+by alternating descent steps, each of which lowers E:
 
-1. poses θ_j and trans_j by `smplgpu.fitting.fit` against each subject's current model;
+1. poses θ_j and trans_j by `smplgpu.fitting.fit` against each subject's current model
+   (a frame whose new fit is worse keeps its pose);
 2. given θ and 𝒲 the mesh is linear in (T̂, Ĵ, 𝒫) jointly: the regularised linear least
    squares in all three at once by conjugate gradients on the normal equations
    (matrix-free: one pass over the registrations per iteration, two GEMMs of
@@ -21,6 +22,17 @@ by alternating three exact block minimisations (each one lowers E):
    and summing to one: a C×C quadratic programme per vertex, solved exactly by
    solving the equality-constrained problem on every support (2^C − 1 of them,
    batched over vertices) and keeping the best feasible one.
+
+Steps 2 and 3 are taken together (`model_step`): a weight change moves a vertex by
+δw (R_k − R_parent) x, first order in the pose features as 𝒫 is, so (𝒲, 𝒫) lie along a
+shallow valley that exact block solves crawl down. The same conjugate gradients take
+a Gauss-Newton step in (T̂, Ĵ, 𝒫, 𝒲) at once (𝒲 on its candidates, Σ δw = 0, with the
+per-vertex C×C block in the preconditioner), step 3 projects 𝒲 back on the simplex,
+and the pair is kept only if E fell; otherwise steps 2 and 3 run one after the other.
+With the true poses the joint step reaches the regularised optimum in 2 iterations
+(block solves: W error 0.105 -> 0.097 in 8). Every per-vertex solve (the C×C blocks,
+the 2^C supports, the 3×3 blends) is one batched array operation over vertices, the
+shape a Warp or OpenCL kernel with a thread per vertex would take.
 
 Then the joint regressor 𝒥: per joint, non-negative least squares over the nearest
 vertices of the mean template, reproducing every subject's Ĵ from its T̂ with a
@@ -33,8 +45,8 @@ exactly (the posed mesh is an invertible linear map of the rest mesh once the po
 Cost per alternation (R registrations, S subjects, N vertices, K joints, P = 9(K−1),
 C candidate joints a vertex, G conjugate-gradient iterations):
     poses     the fitter's, O(R·N·K²) per Gauss-Newton step
-    T̂, Ĵ, 𝒫  O(G·R·N·(P + K)) + O(R·K³ + (S+P)³), memory O(N·P + chunk·N·K)
-    𝒲         O(R·N·C²) + O(2^C·N·C³)
+    T̂, Ĵ, 𝒫, 𝒲  O(G·R·N·(P + K + C)) + O(R·K³ + (S+P)³), memory O(N·P + R·N·C)
+    𝒲 alone     O(R·N·C²) + O(2^C·N·C³)
 Regressor O(K·it·(3S + M)·M²) for M candidate vertices; shape O(R_shape·N·K) plus a
 randomised PCA O(R_shape·N·k·q).
 """
@@ -64,6 +76,9 @@ GRAPH_NEIGHBOURS = 8
 SYMMETRY_TOLERANCE = 0.02
 # The data volume the paper's λs were set for (1786 registrations × 6890 vertices).
 PAPER_RESIDUALS = 1786 * 6890
+# Gauss-Newton iterations of the fits that score held-out registrations: the true model
+# itself scores 1.03 mm mean after 3, 0.54 after 5, 0.18 after 10 (477 vertices).
+HELD_OUT_FIT_ITERATIONS = 10
 # The regressor's sum-to-one row, weighted against the joint rows (metres).
 SUM_ROW_WEIGHT = 1.0
 
@@ -251,6 +266,16 @@ def joint_jacobian(parents, world_rot):
     return dg
 
 
+def _apply(mats, vecs):
+    """Per-vertex 3×3 products: b×N×3×3 times b×N×3."""
+    return np.einsum("bnij,bnj->bni", mats, vecs)
+
+
+def _per_vertex(weights, per_joint):
+    """Σ_k w_ik x_k for every vertex: N×K weights, b×K×D per-joint values -> b×N×D."""
+    return np.einsum("nk,bkd->bnd", weights, per_joint, optimize=True)
+
+
 class _Chunk:
     """A block of registrations under fixed poses: everything the linear step reads."""
 
@@ -260,28 +285,41 @@ class _Chunk:
         for j in range(1, len(parents)):
             world[:, j] = world[:, parents[j]] @ rot[:, j]
         k = len(parents)
-        self.blend = (weights @ world.reshape(b, k, 9)).reshape(b, -1, 3, 3)  # Σ_k w_ik R_k
         self.jac = joint_jacobian(parents, world).reshape(b, 3 * k, 3 * k)
         self.feat = pose_features(rot)
         self.offset = target - trans[:, None]  # the mesh the model must give before trans
         self.subj, self.world = subj, world
+        self.reweight(weights)
+
+    def reweight(self, weights):
+        """Blend Σ_k w_ik R_k (b×N×3×3) for new skinning weights; the rest is 𝒲-free."""
+        b, k = self.world.shape[:2]
+        self.blend = _per_vertex(weights, self.world.reshape(b, k, 9)).reshape(b, -1, 3, 3)
+
+    def candidate_points(self, candidates, templates, joints, posedirs):
+        """b×N×C×3: vertex i of each registration moved by candidate joint c alone
+        (G_c (T̂ + 𝒫 f) + t_c): the posed mesh is Σ_c w_ic times these."""
+        b, n = self.blend.shape[:2]
+        rest = templates[self.subj] + (self.feat @ posedirs.T).reshape(b, n, 3)
+        t = (self.jac @ joints[self.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
+        return np.einsum("bnkij,bnj->bnki", self.world[:, candidates], rest) + t[:, candidates]
 
     def forward(self, weights, templates, joints, posedirs):
         """Skinned meshes (b×N×3, trans left out) of rest meshes T̂_s + 𝒫 f_j."""
         b, n = self.blend.shape[:2]
         rest = templates[self.subj] + (self.feat @ posedirs.T).reshape(b, n, 3)
         t = (self.jac @ joints[self.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
-        return (self.blend * rest[:, :, None, :]).sum(-1) + weights @ t
+        return _apply(self.blend, rest) + _per_vertex(weights, t)
 
     def adjoint(self, weights, resid, n_subjects):
         """(∂/∂T̂, ∂/∂Ĵ, ∂/∂𝒫) of Σ resid·forward: the transposed map."""
         b, n = resid.shape[:2]
-        back = (self.blend * resid[:, :, :, None]).sum(2)  # Aᵀ r per vertex
+        back = np.einsum("bnij,bni->bnj", self.blend, resid)  # Aᵀ r per vertex
         onehot = np.zeros((n_subjects, b))
         onehot[self.subj, np.arange(b)] = 1.0
         d_t = (onehot @ back.reshape(b, -1)).reshape(n_subjects, n, 3)
         d_p = back.reshape(b, -1).T @ self.feat
-        per_joint = (weights.T @ resid).reshape(b, -1, 1)
+        per_joint = np.einsum("nk,bnc->bkc", weights, resid, optimize=True).reshape(b, -1, 1)
         d_j = (onehot @ (np.swapaxes(self.jac, 1, 2) @ per_joint)[..., 0]).reshape(n_subjects, -1, 3)
         return d_t, d_j, d_p
 
@@ -357,30 +395,71 @@ def energies(chunks, pri: _Priors, weights, templates, joints, posedirs):
 
 
 def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_subjects,
-                 max_iterations: int = 200, tolerance: float = 1e-5):
+                 candidates=None, max_iterations: int = 200, tolerance: float = 1e-5):
     """(T̂, Ĵ, 𝒫) minimising E given the poses and 𝒲: conjugate gradients on the normal
-    equations, preconditioned as the module docstring says. Returns (T̂, Ĵ, 𝒫, iterations)."""
+    equations, preconditioned as the module docstring says.
+
+    With `candidates` (N×C), also a step in 𝒲 on those joints, Σ_c δw_ic = 0: the
+    Gauss-Newton step of the bilinear (𝒲, T̂ + 𝒫f) problem, linearised at `weights`. A
+    weight change δw at a vertex moves it by δw (R_k − R_parent) x, first order in the
+    pose features exactly as 𝒫 does, so 𝒲 and 𝒫 lie along one shallow valley that
+    alternating exact block solves crawl down (measured: W error 0.105 -> 0.097 in 8
+    alternations with the true poses); the joint step crosses it. Its 𝒲 may leave the
+    simplex: `solve_weights` projects it back exactly.
+    Returns (T̂, Ĵ, 𝒫, 𝒲 or None, iterations)."""
     lam = pri.lam
     s, k = n_subjects, weights.shape[1]
+    with_w = candidates is not None
+    # vertex positions per candidate joint: the map of a weight step (C × the
+    # registrations' coordinates, kept for the whole solve)
+    points = [c.candidate_points(candidates, templates, joints, posedirs) for c in chunks] if with_w else []
+    w_now = np.take_along_axis(weights, candidates, 1) if with_w else None
 
-    def hessian(x):
-        dt, dj, dp = x
-        out = [np.zeros_like(dt), np.zeros_like(dj), np.zeros_like(dp)]
-        for c in chunks:
-            for o, d in zip(out, c.adjoint(weights, c.forward(weights, dt, dj, dp), s)):
-                o += d
-        for o, d in zip(out, _reg_adjoint(pri, *_reg_residuals(pri, dt, dj, dp, linear=True))):
-            o += d
+    def on_simplex(dw):
+        return dw - dw.mean(axis=1, keepdims=True)  # keeps Σ_c w_ic = 1
+
+    def data_map(c, x_c, d):
+        """d (one step) through chunk c: the moved meshes b×N×3."""
+        out = c.forward(weights, *d[:3])
+        if with_w:
+            out += np.einsum("bnci,nc->bni", x_c, d[3], optimize=True)
         return out
 
+    def data_adjoint(c, x_c, resid):
+        out = list(c.adjoint(weights, resid, s))
+        if with_w:
+            out.append(np.einsum("bnci,bni->nc", x_c, resid, optimize=True))
+        return out
+
+    def regulariser(d, linear):
+        out = list(_reg_adjoint(pri, *_reg_residuals(pri, *d[:3], linear=linear)))
+        if with_w:
+            out.append(lam.W * (d[3] if linear else d[3] - np.take_along_axis(pri.weights, candidates, 1)))
+        return out
+
+    def finish(out):
+        if with_w:
+            out[3] = on_simplex(out[3])
+        return out
+
+    def hessian(d):
+        out = [np.zeros_like(a) for a in d]
+        for c, x_c in zip(chunks, points or [None] * len(chunks)):
+            for o, a in zip(out, data_adjoint(c, x_c, data_map(c, x_c, d))):
+                o += a
+        for o, a in zip(out, regulariser(d, True)):
+            o += a
+        return finish(out)
+
     # gradient at the current point
-    grad = [np.zeros_like(templates), np.zeros_like(joints), np.zeros_like(posedirs)]
-    for c in chunks:
-        resid = c.forward(weights, templates, joints, posedirs) - c.offset
-        for g, d in zip(grad, c.adjoint(weights, resid, s)):
-            g += d
-    for g, d in zip(grad, _reg_adjoint(pri, *_reg_residuals(pri, templates, joints, posedirs, False))):
-        g += d
+    here = [templates, joints, posedirs] + ([w_now] if with_w else [])
+    grad = [np.zeros_like(a) for a in here]
+    for c, x_c in zip(chunks, points or [None] * len(chunks)):
+        for g, a in zip(grad, data_adjoint(c, x_c, c.forward(weights, templates, joints, posedirs) - c.offset)):
+            g += a
+    for g, a in zip(grad, regulariser(here, False)):
+        g += a
+    grad = finish(grad)
 
     # Preconditioner: the exact Hessian when every blend Σ_k w_ik R_k is a rotation.
     feat = np.concatenate([c.feat for c in chunks])
@@ -402,18 +481,24 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
         np.add.at(h_j, c.subj, per)
     h_j += (lam.J + 2 * lam.Y * lam.U) * np.eye(3 * k)
     inv_j = np.linalg.inv(h_j)
+    if with_w:  # and the exact per-vertex C×C block of 𝒲 alone
+        h_w = sum(np.einsum("bnka,bnla->nkl", x_c, x_c, optimize=True) for x_c in points)
+        inv_w = np.linalg.inv(h_w + (lam.W + 1e-12) * np.eye(candidates.shape[1]))
 
     def precondition(r):
-        rt, rj, rp = r
+        rt, rj, rp = r[:3]
         n = rt.shape[1]
         stacked = np.concatenate([rt.reshape(s, -1).T, rp], axis=1) @ inv_tp  # 3N×(S+P)
-        return [stacked[:, :s].T.reshape(s, n, 3), (inv_j @ rj.reshape(s, -1, 1)).reshape(s, k, 3),
-                stacked[:, s:]]
+        out = [stacked[:, :s].T.reshape(s, n, 3), (inv_j @ rj.reshape(s, -1, 1)).reshape(s, k, 3),
+               stacked[:, s:]]
+        if with_w:
+            out.append(on_simplex(np.einsum("nkl,nl->nk", inv_w, on_simplex(r[3]))))
+        return out
 
     def dot(a, b):
         return sum(float(np.vdot(x, y)) for x, y in zip(a, b))
 
-    x = [np.zeros_like(templates), np.zeros_like(joints), np.zeros_like(posedirs)]
+    x = [np.zeros_like(a) for a in here]
     r = [-g for g in grad]
     z = precondition(r)
     p = [a.copy() for a in z]
@@ -430,7 +515,11 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
         p = [a + rz_new / rz * b for a, b in zip(z, p)]
         rz = rz_new
         it += 1
-    return templates + x[0], joints + x[1], posedirs + x[2], it
+    stepped = None
+    if with_w:
+        stepped = np.zeros_like(weights)
+        np.put_along_axis(stepped, candidates, w_now + x[3], 1)
+    return templates + x[0], joints + x[1], posedirs + x[2], stepped, it
 
 
 # --- skinning weights -------------------------------------------------------------------
@@ -447,11 +536,7 @@ def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints)
     h = np.zeros((n, c, c))
     g = np.zeros((n, c))
     for ch in chunks:
-        b = len(ch.subj)
-        rest = templates[ch.subj] + (ch.feat @ posedirs.T).reshape(b, n, 3)
-        t = (ch.jac @ joints[ch.subj].reshape(b, -1, 1)).reshape(b, -1, 3)
-        rot = ch.world[:, candidates]  # b×N×C×3×3
-        x = (rot * rest[:, :, None, None, :]).sum(-1) + t[:, candidates]  # b×N×C×3
+        x = ch.candidate_points(candidates, templates, joints, posedirs)
         h += np.einsum("bnka,bnla->nkl", x, x, optimize=True)
         g += np.einsum("bnka,bna->nk", x, ch.offset, optimize=True)
     w_prior = np.take_along_axis(prior, candidates, 1)
@@ -477,6 +562,32 @@ def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints)
     weights = np.zeros_like(prior)
     np.put_along_axis(weights, candidates, out / out.sum(1, keepdims=True), 1)
     return weights
+
+
+def model_step(chunks, pri: _Priors, candidates, weights, templates, joints, posedirs, n_subjects,
+               max_cg: int = 200):
+    """One descent step of E in (T̂, Ĵ, 𝒫, 𝒲) with the poses fixed: the joint
+    Gauss-Newton step (`solve_linear` with candidates) and the exact 𝒲 projection after
+    it, kept if it lowers E; else the exact block solves one after the other ((T̂, Ĵ, 𝒫)
+    given 𝒲, then 𝒲 given them), which never raise it. The chunks end reweighted.
+    Returns (𝒲, T̂, Ĵ, 𝒫, energies, CG iterations, whether the joint step was kept)."""
+    before = energies(chunks, pri, weights, templates, joints, posedirs)["E"]
+    t, j, p, _, cg = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+                                  candidates=candidates, max_iterations=max_cg)
+    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
+    for c in chunks:
+        c.reweight(w)
+    e = energies(chunks, pri, w, t, j, p)
+    if e["E"] <= before:
+        return w, t, j, p, e, cg, True
+    for c in chunks:
+        c.reweight(weights)
+    t, j, p, _, cg_block = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+                                        max_iterations=max_cg)
+    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
+    for c in chunks:
+        c.reweight(w)
+    return w, t, j, p, energies(chunks, pri, w, t, j, p), cg + cg_block, False
 
 
 # --- joint regressor --------------------------------------------------------------------
@@ -542,15 +653,15 @@ def pose_normalise(model: BodyModel, vertices, rot, trans):
         c = _Chunk(model.parents, w, rot[sl], trans[sl], vertices[sl], np.zeros(len(rot[sl]), np.int64))
         b, n = c.offset.shape[:2]
         inv = np.linalg.inv(c.blend)  # b×N×3×3
-        y = c.offset - (c.blend * (c.feat @ posedirs.T).reshape(b, n, 1, 3)).sum(-1)
-        ay = (inv * y[:, :, None, :]).sum(-1)
+        y = c.offset - _apply(c.blend, (c.feat @ posedirs.T).reshape(b, n, 3))
+        ay = _apply(inv, y)
         # 𝒥 A⁻¹ (𝒲 ⊗ I): only the regressor's support vertices enter
         ri = np.einsum("kn,bnac,nl->bkalc", reg[:, support], inv[:, support], w[support],
                        optimize=True).reshape(b, 3 * k, 3 * k)
         rhs = np.einsum("kn,bnc->bkc", reg[:, support], ay[:, support]).reshape(b, -1, 1)
         z = np.linalg.solve(np.eye(3 * k) + ri @ c.jac, rhs)
-        skin_t = w @ (c.jac @ z).reshape(b, k, 3)
-        out[sl] = ay - (inv * skin_t[:, :, None, :]).sum(-1)
+        skin_t = _per_vertex(w, (c.jac @ z).reshape(b, k, 3))
+        out[sl] = ay - _apply(inv, skin_t)
     return out
 
 
@@ -613,7 +724,7 @@ def _rotations(result, k):
     return rodrigues(result.pose.reshape(len(result.pose), k, 3))
 
 
-def evaluate(model, vertices, subjects, fit_iterations: int = 3) -> dict:
+def evaluate(model, vertices, subjects, fit_iterations: int = HELD_OUT_FIT_ITERATIONS) -> dict:
     """Error of `model` on registrations: each subject's frames fitted with one shape
     (`smplgpu.fitting.fit`), then the fitted meshes' distance to `vertices` (mm)."""
     vertices = _check_registrations("held_out vertices", vertices, model.n_verts)
@@ -671,7 +782,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
           symmetry=None, n_betas: int = 10, iterations: int = 4, influences: int = 4,
           lambdas: Lambdas = Lambdas(), fit_iterations: int = 3, fit_vertices: int | None = None,
           regressor_candidates: int = 64, shape_rounds: int = 2, diffusion_steps: int = 8,
-          max_cg: int = 200, scale_lambdas: bool = True, progress: bool = False, name: str = "trained") -> TrainResult:
+          max_cg: int = 40, scale_lambdas: bool = True, progress: bool = False, name: str = "trained") -> TrainResult:
     """Learn a body model from registrations (the SMPL paper's Section 4).
 
     registrations: R×N×3 multi-pose set, metres, in `init`'s topology
@@ -686,6 +797,10 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     symmetry:      N vertex symmetry map (default: `symmetry_map(init.v_template)`)
     influences:    candidate joints per vertex for 𝒲 (the largest of 𝒲_I)
     fit_vertices:  fit poses on this many evenly spread vertices (None: all)
+    max_cg:        conjugate-gradient iterations per model step; each step starts from
+                   the last one's solution, so a few tens suffice (477 vertices, 10 × 40
+                   poses, 4 iterations: 40 or 200 give the same held-out error to 1 µm,
+                   in a quarter of the time)
     scale_lambdas: weigh the regularisers against the data as the paper's λs do for its
                    1786 × 6890 registration vertices (`Lambdas.scaled`); False: as given
     Returns a TrainResult (model, JSON-ready report, per-subject T̂ and Ĵ).
@@ -778,14 +893,11 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
         t_pose = time.perf_counter() - tick
         if it:
             chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
-        templates, joints, posedirs, cg = solve_linear(chunks, pri, weights, templates, joints,
-                                                       posedirs, n_subj, max_iterations=max_cg)
-        t_linear = time.perf_counter() - tick - t_pose
-        weights = solve_weights(chunks, candidates, prior_w, lam.W, templates, posedirs, joints)
-        chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
-        e = energies(chunks, pri, weights, templates, joints, posedirs)
+        weights, templates, joints, posedirs, e, cg, joint = model_step(
+            chunks, pri, candidates, weights, templates, joints, posedirs, n_subj, max_cg)
         row = {"iteration": it + 1, **e, "rms_mm": float(np.sqrt(e["E_D"] / (len(verts) * n)) * 1e3),
-               "cg_iterations": cg, "seconds_pose": t_pose, "seconds_linear": t_linear,
+               "cg_iterations": cg, "joint_step": joint, "seconds_pose": t_pose,
+               "seconds_model": time.perf_counter() - tick - t_pose,
                "seconds": time.perf_counter() - tick}
         history.append(row)
         if bar is not None:
@@ -805,13 +917,17 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
         shape_report.append({"source": "pose subjects", "meshes": n_subj,
                              "explained": explained.tolist()})
     else:
-        mean, shapedirs = templates.mean(0), None
+        # The paper poses every body with the mean template; a body far from it (the
+        # free body's first component alone is 65 mm rms) is then posed wrongly and its
+        # pose-normalised mesh carries the error into 𝒮. So round 1 poses with the pose
+        # subjects' own shape space (PCA of T̂) and every later round with the one just
+        # learned; with a single pose subject, round 1 is the paper's mean template.
+        mean, shapedirs = (shape_space(templates, n_betas)[:2] if n_subj > 1
+                           else (templates.mean(0), None))
         for rnd in range(shape_rounds):
             model_r = BodyModel(v_template=mean, shapedirs=np.zeros((n, 3, 1)) if shapedirs is None else shapedirs,
                                 posedirs=posedirs3, J_regressor=regressor, weights=weights,
                                 parents=init.parents, faces=init.faces, joint_names=init.joint_names)
-            # round 1 poses every body with the mean template (the paper); later rounds
-            # with the shape space just learned, so the poses see each body's shape
             r = (fit(model_r, shapes, betas=np.zeros(1), iterations=fit_iterations) if shapedirs is None
                  else fit(model_r, shapes, share_betas=False, iterations=fit_iterations))
             rest = pose_normalise(model_r, shapes, _rotations(r, k), r.trans)
@@ -839,8 +955,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     if held_out is not None:
         if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
             raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
-        report["held_out"] = {"initial": evaluate(init, *held_out, fit_iterations=fit_iterations),
-                              "trained": evaluate(model, *held_out, fit_iterations=fit_iterations)}
+        report["held_out"] = {"initial": evaluate(init, *held_out), "trained": evaluate(model, *held_out)}
     report["seconds"] = time.perf_counter() - started
     return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)
 
@@ -882,6 +997,8 @@ def add_train_command(subparsers) -> None:
     for key in ("Y", "U", "J", "P", "W"):
         p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(d, key), help=f"λ_{key}")
     p.add_argument("--report", help="JSON report (default: OUTPUT with .report.json)")
+    p.add_argument("--pictures", metavar="DIR",
+                   help="write DIR/weights.png (dominant joint) and DIR/correctives.png (‖𝒫_i‖)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -893,8 +1010,13 @@ def _read_caches(paths, n_verts):
 
 def cmd_train(args) -> int:
     init = load_model(args.init)
+    load = lambda path: None if path is None else np.load(path)  # noqa: E731
+    segmentation = load(args.segmentation)
     if args.degrade:
-        init = initial_model(init)
+        # the parts come from the template as given: the diffused weights' dominant
+        # joints lose small parts (toes), whose joints then have no ring
+        segmentation = _segmentation(init, segmentation)
+        init = initial_model(init, segmentation)
     per_subject = _read_caches(args.registrations, init.n_verts)
     verts = np.concatenate(per_subject)
     subjects = np.repeat(np.arange(len(per_subject)), [len(v) for v in per_subject])
@@ -903,16 +1025,21 @@ def cmd_train(args) -> int:
         caches = _read_caches(args.held_out, init.n_verts)
         held_out = (np.concatenate(caches), np.repeat(np.arange(len(caches)), [len(v) for v in caches]))
     shapes = np.concatenate(_read_caches(args.shapes, init.n_verts)) if args.shapes else None
-    load = lambda path: None if path is None else np.load(path)  # noqa: E731
     lambdas = Lambdas(Y=args.lambda_y, U=args.lambda_u, J=args.lambda_j, P=args.lambda_p, W=args.lambda_w)
     result = train(verts, subjects, init, shapes=shapes, held_out=held_out,
-                   segmentation=load(args.segmentation), symmetry=load(args.symmetry),
+                   segmentation=segmentation, symmetry=load(args.symmetry),
                    n_betas=args.betas, iterations=args.iterations, influences=args.influences,
                    lambdas=lambdas, fit_iterations=args.fit_iterations, fit_vertices=args.fit_vertices,
                    progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])
     result.model.save_npz(args.output)
     report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
     write_report(result.report, report_path)
+    if args.pictures:
+        from .training_pictures import save_corrective_picture, save_weights_picture
+        os.makedirs(args.pictures, exist_ok=True)
+        save_weights_picture([init, result.model], ["start", "learned"],
+                             os.path.join(args.pictures, "weights.png"))
+        save_corrective_picture([result.model], ["learned"], os.path.join(args.pictures, "correctives.png"))
     last = result.report["iterations"][-1]
     print(f"{result.model}: {len(verts)} registrations of {len(per_subject)} subjects, "
           f"rms {last['rms_mm']:.2f} mm after {len(result.report['iterations'])} iterations")

@@ -13,9 +13,19 @@ import numpy as np
 
 from . import procedural, reference
 from .model import BodyModel
+from .rotations import rodrigues
 from .training import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
+# Radians per axis added to every joint of the procedural poses: the most the fitter
+# (`smplgpu.fitting.fit`, which also scores the held-out sets) poses reliably on a
+# few hundred vertices: on the true model itself it scores 0.20 mm mean at 0.1 rad,
+# 0.32 at 0.2 and 3.3 at 0.3 (frames in local minima 690 mm off; 477 vertices). Small rotations leave the pose
+# blend shapes weakly identifiable: 𝒫 acts on the 9 entries of R − I per joint, a
+# small rotation moves only the 3 skew ones (at 0.1 rad 118 of the 207 eigenvalues
+# of the features' Gram matrix over 400 poses lie below λ_P), and a skinning-weight
+# change moves a vertex by δw (R_k − R_parent) x, first order in the same features.
+POSE_SPREAD = 0.1
 
 
 def _farthest_points(points, n, rng):
@@ -93,7 +103,7 @@ def ground_truth(model: BodyModel, scale: float = 0.003, seed: int = 0) -> BodyM
                      faces=model.faces, joint_names=model.joint_names, name=f"truth({model.name})")
 
 
-def random_poses(n: int, rng, spread: float = 0.1):
+def random_poses(n: int, rng, spread: float = POSE_SPREAD):
     """n×72 SMPL poses: frames of procedural motions (every kind) with each joint turned
     further by N(0, spread) radians per axis, so the pose features span their space;
     and their n×3 translations."""
@@ -108,14 +118,17 @@ def random_poses(n: int, rng, spread: float = 0.1):
     return pose, trans
 
 
-def pose_set(model: BodyModel, n_subjects: int, n_poses: int, seed: int = 0, noise: float = 0.0):
-    """Multi-pose registrations: `n_subjects` bodies (β ~ N(0, 1)), `n_poses` poses each,
-    posed by the float64 reference, plus N(0, noise) metres per axis. Returns
+def pose_set(model: BodyModel, n_subjects: int, n_poses: int, seed: int = 0, noise: float = 0.0,
+             spread: float = POSE_SPREAD, betas=None):
+    """Multi-pose registrations: `n_subjects` bodies (β ~ N(0, 1), or the S×n `betas`
+    given: new poses of known subjects), `n_poses` poses each (`random_poses` with
+    `spread`), posed by the float64 reference, plus N(0, noise) metres per axis. Returns
     (vertices R×N×3, subjects R, clean vertices, pose R×72, betas S×n, trans R×3)."""
     rng = np.random.default_rng(seed)
-    betas = rng.normal(0, 1, (n_subjects, model.n_betas))
+    drawn = rng.normal(0, 1, (n_subjects, model.n_betas))
+    betas = drawn if betas is None else np.asarray(betas, dtype=np.float64).reshape(n_subjects, -1)
     subjects = np.repeat(np.arange(n_subjects), n_poses)
-    pose, trans = random_poses(len(subjects), rng)
+    pose, trans = random_poses(len(subjects), rng, spread)
     clean = reference.forward(model, pose, betas[subjects], trans).vertices
     return clean + rng.normal(0, noise, clean.shape), subjects, clean, pose, betas, trans
 
@@ -159,3 +172,27 @@ def shape_captured(shapedirs, truth) -> float:
     true = np.asarray(truth, np.float64).reshape(-1, np.shape(truth)[-1])
     q = np.linalg.qr(learned)[0]
     return float((np.linalg.norm(q.T @ true) / np.linalg.norm(true)) ** 2)
+
+
+def correctives_error(posedirs, truth, pose) -> float:
+    """rms ‖(𝒫 − 𝒫*) f‖ / rms ‖𝒫* f‖ over the pose features f of `pose` (B×3K): the
+    error of the pose correctives where those poses put them. Directions of 𝒫 that
+    the poses never excite (see POSE_SPREAD) count for nothing here, unlike in
+    `posedirs_error`."""
+    truth = np.asarray(truth, dtype=np.float64)
+    n, _, p = truth.shape
+    rot = rodrigues(np.asarray(pose, np.float64).reshape(len(pose), -1, 3))
+    feat = (rot[:, 1:] - np.eye(3)).reshape(len(pose), -1)
+    diff = feat @ (np.asarray(posedirs, np.float64) - truth).reshape(-1, p).T
+    return float(np.linalg.norm(diff) / np.linalg.norm(feat @ truth.reshape(-1, p).T))
+
+
+def recovery(model: BodyModel, truth: BodyModel, pose, betas) -> dict:
+    """A learned model's parameters against the truth's: weights (total variation),
+    𝒫 (relative, whole and on `pose`), joints regressed on bodies of shapes `betas`
+    (mm) and the share of the true shape space the learned one spans."""
+    return {"weights_error": weights_error(model.weights, truth.weights),
+            "posedirs_error": posedirs_error(model.posedirs, truth.posedirs),
+            "correctives_error": correctives_error(model.posedirs, truth.posedirs, pose),
+            "joint_error_mm": joint_error(model.J_regressor, truth, betas) * 1e3,
+            "shape_captured": shape_captured(model.shapedirs, truth.shapedirs)}
