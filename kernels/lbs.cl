@@ -1,9 +1,11 @@
 // smplgpu OpenCL kernels (OpenCL C 1.2, float32; float16 vertices as storage only).
 // Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
 // pose features, T influences per vertex, S shape components in the model, VB vertices
-// and BT bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero.
+// and BT bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero;
+// MIXED 1 when the model data holds several models of this topology (stacked, model
+// first) and each body names its own; 0 for one model, whose code is as it always was.
 // Layouts: xyz data packed [.., 3] (vload3/vstore3); blend shapes component-major with
-// packed xyz rows: shapedirs[s][3v + c], posedirs[p][3v + c], rows padded to 3·NPAD.
+// packed xyz rows: shapedirs[m][s][3v + c], posedirs[m][p][3v + c], rows padded to 3·NPAD.
 
 float3 rest_joint(__global const float *J_template, __global const float *J_shapedirs,
                   __global const float *betas, int n_betas, int k) {
@@ -38,15 +40,20 @@ __kernel void forward_kinematics(
     __global const float *betas,       // B×n_betas, or n_betas when shared_betas
     int n_betas, int shared_betas,
     __global const float *trans,       // B×3
-    __global const float *J_template,  // K×3
-    __global const float *J_shapedirs, // K×S×3
+    __global const float *J_template,  // M×K×3
+    __global const float *J_shapedirs, // M×K×S×3
     __global const int *parents,       // K
+    __global const int *model_index,   // B, each body's model (read when MIXED)
     __global float *transforms,        // out B×K×12: [R | g - R j] row-major
     __global float *joints,            // out B×K×3
     __global float *pose_feature,      // out B×P: R_k - I, k >= 1
     int batch) {
     int b = get_global_id(0);
     if (b >= batch) return;
+#if MIXED
+    J_template += model_index[b] * K * 3;
+    J_shapedirs += model_index[b] * K * S * 3;
+#endif
     __global const float *beta = betas + (shared_betas ? 0 : b * n_betas);
     __global float *G = transforms + b * K * 12;
     float3 trans_b = vload3(b, trans);
@@ -87,7 +94,9 @@ __kernel void forward_kinematics(
         vstore3(vload3(b * K + k, joints) + trans_b, b * K + k, joints);
 }
 
-// Work-item per (chunk of VB vertices, run of bodies_per_item bodies). The pose blend is
+// Work-item per (chunk of VB vertices, run of bodies_per_item slots). One model: slot b is
+// body b. MIXED: slots hold the bodies sorted by model, each model's group padded to whole
+// BT tiles (padding slots hold body -1), so every tile blends one model's rows. The pose blend is
 // a blocked matrix product: 3*VB columns of each blend-shape row are loaded as float16
 // vectors once per tile of BT bodies, and a work-item walks all its bodies over the same
 // columns, so on a CPU its slice of posedirs stays in cache (posedirs is read from memory
@@ -98,47 +107,61 @@ __kernel void forward_kinematics(
 typedef __global const float16 *rows16;  // 3·NPAD rows start 64-byte aligned
 #define UNROLL _Pragma("unroll")  // so the accumulators live in registers
 #define CLAMP(a, hi) ((a) < (hi) ? (a) : (hi))
+#if MIXED
+#define TILE_MODEL(b0) tile_model[(b0) / BT]
+#define BODY(slot) slot_body[slot]
+#define IS_BODY(b) ((b) >= 0)
+#define READ_BODY(slot) (slot_body[slot] < 0 ? 0 : slot_body[slot])  // padding reads body 0, never written
+#else
+#define TILE_MODEL(b0) 0
+#define BODY(slot) (slot)
+#define IS_BODY(b) 1
+#define READ_BODY(slot) CLAMP(slot, batch - 1)
+#endif
 __kernel void skin_vertices(
-    __global const float *v_template,   // 3·NPAD (zero-padded)
-    __global const float *shapedirs,    // S×3·NPAD
-    __global const float *posedirs,     // P×3·NPAD
-    __global const int *skin_joints,    // N×T
-    __global const float *skin_weights, // N×T
+    __global const float *v_template,   // M×3·NPAD (zero-padded)
+    __global const float *shapedirs,    // M×S×3·NPAD
+    __global const float *posedirs,     // M×P×3·NPAD
+    __global const int *skin_joints,    // M×N×T
+    __global const float *skin_weights, // M×N×T
     __global const float *betas, int n_betas, int shared_betas,
     __global const float *pose_feature, // B×P
     __global const float *transforms,   // B×K×12
     __global const float *trans,        // B×3
     __global float *vertices,           // out B×N×3 float32, when !half_out
     __global half *vertices_half,       // out B×N×3 float16 (round to nearest even), when half_out
-    int half_out, int bodies_per_item, int batch) {
+    __global const int *slot_body,      // slots: the body in each (-1: padding), when MIXED
+    __global const int *tile_model,     // slots / BT: each tile's model, when MIXED
+    int half_out, int bodies_per_item, int batch) {  // batch: the number of slots
     int chunk = get_global_id(0);
     int col = chunk * CH;  // in float16 units
     int first = get_global_id(1) * bodies_per_item;
     int last = CLAMP(first + bodies_per_item, batch);
     for (int b0 = first; b0 < last; b0 += BT) {
+        int m = TILE_MODEL(b0);
         float16 acc[BT][CH];
         UNROLL for (int t = 0; t < BT; ++t)
-            UNROLL for (int c = 0; c < CH; ++c) acc[t][c] = ((rows16)v_template)[col + c];
+            UNROLL for (int c = 0; c < CH; ++c) acc[t][c] = ((rows16)(v_template + m * 3 * NPAD))[col + c];
         for (int s = 0; s < n_betas; ++s) {
-            rows16 row = (rows16)(shapedirs + s * 3 * NPAD) + col;
+            rows16 row = (rows16)(shapedirs + (m * S + s) * 3 * NPAD) + col;
             UNROLL for (int t = 0; t < BT; ++t) {
-                float beta = betas[(shared_betas ? 0 : CLAMP(b0 + t, batch - 1)) * n_betas + s];
+                float beta = betas[(shared_betas ? 0 : READ_BODY(b0 + t)) * n_betas + s];
                 UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += row[c] * beta;
             }
         }
         for (int p = 0; p < P * POSE_BLEND; ++p) {  // POSE_BLEND 0: all-zero pose blend shapes
-            rows16 row = (rows16)(posedirs + p * 3 * NPAD) + col;
+            rows16 row = (rows16)(posedirs + (m * P + p) * 3 * NPAD) + col;
             float16 d[CH];
             UNROLL for (int c = 0; c < CH; ++c) d[c] = row[c];
             UNROLL for (int t = 0; t < BT; ++t) {
-                float f = pose_feature[CLAMP(b0 + t, batch - 1) * P + p];
+                float f = pose_feature[READ_BODY(b0 + t) * P + p];
                 UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += d[c] * f;
             }
         }
         // constant trip counts wherever acc is indexed, so it stays in registers
         UNROLL for (int t = 0; t < BT; ++t) {
-            int b = b0 + t;
-            if (b < last) {
+            int b = BODY(b0 + t);
+            if (b0 + t < last && IS_BODY(b)) {
                 float16 tile[CH];
                 UNROLL for (int c = 0; c < CH; ++c) tile[c] = acc[t][c];
                 const float *xs = (const float *)tile;
@@ -149,8 +172,9 @@ __kernel void skin_vertices(
                         float x = xs[3 * u], y = xs[3 * u + 1], z = xs[3 * u + 2];
                         float ox = tb[0], oy = tb[1], oz = tb[2];
                         for (int i = 0; i < T; ++i) {
-                            __global const float *M = transforms + (b * K + skin_joints[v * T + i]) * 12;
-                            float w = skin_weights[v * T + i];
+                            int vi = (m * N + v) * T + i;
+                            __global const float *M = transforms + (b * K + skin_joints[vi]) * 12;
+                            float w = skin_weights[vi];
                             ox += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
                             oy += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
                             oz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);

@@ -2,6 +2,11 @@
 blend + sparse LBS (a block per tile of bodies and vertices). Sizes come from array
 shapes, so one compiled module serves every model.
 
+Model data may stack M models of one topology, model first (J_template M·K, v_template
+M·N, blend M·F rows, ...); each body then names its model, and the skinning kernel's
+body tiles are of one model each (bodies sorted by model, each model's group padded
+to whole tiles), so a tile's GEMM reads one model's blend rows.
+
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
 mode): "fp32", three TF32 tensor-core products on hi/lo splits of both operands (hi
 exact in TF32, lo the rest: a·b ≈ ah·bh + ah·bl + al·bh); "tf32" one TF32 product;
@@ -69,17 +74,25 @@ def forward_kinematics(
     betas: wp.array2d(dtype=float),  # B×n, or 1×n when shared_betas != 0
     shared_betas: int,
     trans: wp.array(dtype=wp.vec3),  # B
-    J_template: wp.array(dtype=wp.vec3),  # K
-    J_shapedirs: wp.array2d(dtype=wp.vec3),  # K×S
+    J_template: wp.array(dtype=wp.vec3),  # M·K
+    J_shapedirs: wp.array2d(dtype=wp.vec3),  # M·K×S
     parents: wp.array(dtype=int),  # K, parent < child
+    model_index: wp.array(dtype=int),  # B: each body's model; empty: one model
+    feature_row: wp.array(dtype=int),  # B: each body's row of features; empty: row b
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
-    features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
-    features_lo: wp.array2d(dtype=Any),  # out B×F, the TF32 residual (fp32 mode), else 0×0
+    features: wp.array2d(dtype=Any),  # out rows×F: [R_k - I for k >= 1 | betas | 0...]
+    features_lo: wp.array2d(dtype=Any),  # out rows×F, the TF32 residual (fp32 mode), else 0×0
 ):
     # thread per body: the chain runs in joint order, parents already done
     b = wp.tid()
     row = b * (1 - shared_betas)
+    first_joint = int(0)  # of the body's model in the stacked joint data
+    if model_index.shape[0] > 0:
+        first_joint = model_index[b] * parents.shape[0]
+    f = b
+    if feature_row.shape[0] > 0:
+        f = feature_row[b]
     # the skinning GEMM's left operand beyond the pose features: betas, then zeros up
     # to the padded width
     n_pose = 9 * (parents.shape[0] - 1)
@@ -87,14 +100,14 @@ def forward_kinematics(
         value = float(0.0)
         if c < n_pose + betas.shape[1]:
             value = betas[row, c - n_pose]
-        store_feature(features, features_lo, b, c, value)
+        store_feature(features, features_lo, f, c, value)
     for k in range(parents.shape[0]):
         R = wp.identity(n=3, dtype=float)
         if pose_is_matrix != 0:
             R = rotations[b, k]
         else:
             R = rodrigues(axis_angle[b, k])
-        j = rest_joint(J_template, J_shapedirs, betas, row, k)
+        j = rest_joint(J_template, J_shapedirs, betas, row, first_joint + k)
         p = parents[k]
         world_R = R
         world_t = j
@@ -103,7 +116,7 @@ def forward_kinematics(
             parent_R = wp.mat33(parent[0, 0], parent[0, 1], parent[0, 2],
                                 parent[1, 0], parent[1, 1], parent[1, 2],
                                 parent[2, 0], parent[2, 1], parent[2, 2])
-            offset = j - rest_joint(J_template, J_shapedirs, betas, row, p)
+            offset = j - rest_joint(J_template, J_shapedirs, betas, row, first_joint + p)
             world_R = parent_R @ R
             world_t = joints[b, p] + parent_R @ offset
             for r in range(3):
@@ -111,7 +124,7 @@ def forward_kinematics(
                     identity = float(0.0)
                     if r == c:
                         identity = 1.0
-                    store_feature(features, features_lo, b, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
+                    store_feature(features, features_lo, f, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],
@@ -144,9 +157,11 @@ def tf32_split(x):
 
 @functools.cache
 def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str = "fp32",
-                vertex_dtype: str = "float32"):
+                vertex_dtype: str = "float32", mixed: bool = False):
     """The fused skinning kernel for one tile shape, precision mode and vertex type,
-    launched with `wp.launch_tiled` over (vertex tiles, body tiles).
+    launched with `wp.launch_tiled` over (vertex tiles, body tiles); `mixed`: model
+    data of several models, body tiles of slots (slot_body, tile_model), else of bodies
+    (the one-model kernel, as it always was).
 
     Shape and pose blend are one GEMM per block, features (B×F) @ blend (F×3N), with
     blend = [posedirs; shapedirs; 0] and columns x,y,z per vertex, so the blend offsets
@@ -163,25 +178,34 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str =
     def skin_vertices(
         features: wp.array2d(dtype=operand),  # B×F, from forward_kinematics
         features_lo: wp.array2d(dtype=operand),  # B×F TF32 residual (fp32 mode), else 0×0
-        blend: wp.array2d(dtype=operand),  # F×3N
-        blend_lo: wp.array2d(dtype=operand),  # F×3N TF32 residual (fp32 mode), else 0×0
-        v_template: wp.array(dtype=wp.vec3),  # N
-        skin_joints: wp.array2d(dtype=int),  # N×T
-        skin_weights: wp.array2d(dtype=float),  # N×T
+        blend: wp.array2d(dtype=operand),  # M·F×3N
+        blend_lo: wp.array2d(dtype=operand),  # M·F×3N TF32 residual (fp32 mode), else 0×0
+        v_template: wp.array(dtype=wp.vec3),  # M·N
+        skin_joints: wp.array2d(dtype=int),  # M·N×T
+        skin_weights: wp.array2d(dtype=float),  # M·N×T
         transforms: wp.array2d(dtype=mat34),  # B×K
         trans: wp.array(dtype=wp.vec3),  # B
+        slot_body: wp.array(dtype=int),  # mixed: the body in each feature row (-1: padding)
+        tile_model: wp.array(dtype=int),  # mixed: each body tile's model (-1: no bodies)
         vertices: wp.array2d(dtype=out_vec),  # out B×N
     ):
         vertex_tile, body_tile, lane = wp.tid()
+        model = int(0)
+        if wp.static(mixed):
+            model = tile_model[body_tile]
+            if model < 0:  # a tile beyond the bodies (the grid fits any split): the whole block returns
+                return
         b0 = body_tile * tile_bodies
         v0 = vertex_tile * tile_verts
+        r0 = model * features.shape[1]  # the model's first blend row
+        n_verts = vertices.shape[1]
         rest = wp.tile_zeros(shape=(tile_bodies, tile_cols), dtype=float, storage="shared")
         for k0 in range(0, features.shape[1], tile_k):
             a = wp.tile_load(features, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
-            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
+            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(r0 + k0, 3 * v0), storage="shared")
             if wp.static(split):
                 a_lo = wp.tile_load(features_lo, shape=(tile_bodies, tile_k), offset=(b0, k0), storage="shared")
-                d_lo = wp.tile_load(blend_lo, shape=(tile_k, tile_cols), offset=(k0, 3 * v0), storage="shared")
+                d_lo = wp.tile_load(blend_lo, shape=(tile_k, tile_cols), offset=(r0 + k0, 3 * v0), storage="shared")
                 wp.tile_matmul(a_lo, d, rest, precision="tf32")
                 wp.tile_matmul(a, d_lo, rest, precision="tf32")
                 wp.tile_matmul(a, d, rest, precision="tf32")
@@ -194,16 +218,19 @@ def skin_kernel(tile_bodies: int, tile_verts: int, tile_k: int, precision: str =
             i = e // tile_verts
             j = e - i * tile_verts
             b = b0 + i
+            if wp.static(mixed):
+                b = slot_body[b0 + i]
             v = v0 + j
-            if b < vertices.shape[0] and v < vertices.shape[1]:
-                t = v_template[v]
+            mv = model * n_verts + v  # the vertex in the stacked model data
+            if b >= 0 and b < vertices.shape[0] and v < n_verts:
+                t = v_template[mv]
                 x = rest[i, 3 * j] + t[0]
                 y = rest[i, 3 * j + 1] + t[1]
                 z = rest[i, 3 * j + 2] + t[2]
                 out = wp.vec3(0.0)
                 for s in range(skin_joints.shape[1]):
-                    M = transforms[b, skin_joints[v, s]]
-                    out += skin_weights[v, s] * wp.vec3(
+                    M = transforms[b, skin_joints[mv, s]]
+                    out += skin_weights[mv, s] * wp.vec3(
                         M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
                         M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
                         M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])

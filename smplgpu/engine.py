@@ -5,7 +5,7 @@ import numpy as np
 
 from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_choice, backend_class
 from .inputs import check_forward_inputs, nonfinite_message
-from .loaders import load_model
+from .model_stack import ModelStack
 from .outputs import ForwardOutput
 
 
@@ -22,12 +22,20 @@ class Engine:
              the template in fp32. Warp CPU computes the same modes in software
              (fp16/bf16 operands rounded as on the GPU; TF32 as fp32); OpenCL and
              numpy accept every mode and compute in fp32 / float64.
+    model:   a BodyModel (or a path or name `load_model` takes), or several models of
+             one topology (same vertex count, faces, joints, parents and pose width) as
+             a list or a dict name -> model: frames of all of them go through one launch,
+             `forward(..., model=idx)` choosing each body's; betas are as wide as the
+             widest model's (a narrower model's missing components are zero).
     Model data is uploaded once, at construction.
     """
 
     def __init__(self, model, backend: str = "auto", device: str | None = None,
                  precision: str = "fp32"):
-        self.model = load_model(model)
+        self._models = ModelStack.of(model)
+        # one model: that BodyModel; several: the stack, which has the shared topology
+        # (n_verts, n_joints, n_betas, parents, faces, joint_names)
+        self.model = self._models.models[0] if len(self._models) == 1 else self._models
         if not isinstance(backend, str):
             raise TypeError(f"backend must be a string, got {type(backend).__name__}")
         if precision not in PRECISIONS:
@@ -37,7 +45,7 @@ class Engine:
             errors = []
             for name, dev in auto_choice() if device is None else []:
                 try:
-                    self._backend = backend_class(name)(self.model, dev, precision)
+                    self._backend = backend_class(name)(self._models, dev, precision)
                     break
                 except (ImportError, RuntimeError, ValueError) as e:
                     errors.append(f"{name}: {e}")
@@ -47,7 +55,12 @@ class Engine:
                                      f"backend to choose a device, got device={device!r}")
                 raise RuntimeError("no backend could start: " + "; ".join(errors))
         else:
-            self._backend = backend_class(backend)(self.model, device, precision)
+            self._backend = backend_class(backend)(self._models, device, precision)
+
+    @property
+    def models(self) -> dict:
+        """The engine's models by name, in index order (`forward`'s `model` indexes them)."""
+        return dict(zip(self._models.names, self._models.models))
 
     @property
     def backend(self) -> str:
@@ -84,7 +97,7 @@ class Engine:
         held = getattr(self._backend, "workspaces", None)
         return () if held is None else held.keys()
 
-    def forward(self, pose, betas=None, trans=None, *, vertex_dtype="float32",
+    def forward(self, pose, betas=None, trans=None, *, model=None, vertex_dtype="float32",
                 check_inputs=True, out=None) -> ForwardOutput:
         """Pose a batch of B bodies.
 
@@ -92,6 +105,8 @@ class Engine:
         betas: B×n per body or n shared by all, n <= model.n_betas; missing
                components (and None) mean zeros
         trans: B×3 root translation in metres, or None
+        model: which of the engine's models poses each body: an index or name, one
+               for all or (B,) (a host array: it orders the launch); None with one model
         All inputs come from one array library: NumPy (outputs are NumPy), torch
         (outputs are torch on the same device) or the backend's own device arrays
         (Warp, PyOpenCL; outputs are the same kind, without host copies).
@@ -105,32 +120,41 @@ class Engine:
         Returns vertices B×N×3, joints B×K×3 (translated), transforms B×K×3×4
         (skinning transforms [R | t] with the rest pose removed, before `trans`).
         """
-        return self._run(pose, betas, trans, True, vertex_dtype, check_inputs, out)
+        return self._run(pose, betas, trans, model, True, vertex_dtype, check_inputs, out)
 
-    def forward_kinematics(self, pose, betas=None, trans=None, *, check_inputs=True,
+    def forward_kinematics(self, pose, betas=None, trans=None, *, model=None, check_inputs=True,
                            out=None) -> ForwardOutput:
         """Like `forward` without skinning: joints and transforms only (vertices None);
         for joint-only datasets, at a small fraction of the cost."""
-        return self._run(pose, betas, trans, False, "float32", check_inputs, out)
+        return self._run(pose, betas, trans, model, False, "float32", check_inputs, out)
 
-    def submit(self, pose, betas=None, trans=None, vertex_dtype="float32"):
+    def submit(self, pose, betas=None, trans=None, vertex_dtype="float32", *, model=None):
         """Start `forward` without waiting for it; NumPy in, NumPy out, vertices as
         `vertex_dtype` ("float32" or "float16", written so by the kernel). Returns an
         object whose `result()` gives the ForwardOutput. On CUDA, batches go through
         pinned staging buffers on separate copy and compute streams, so the copies of
         one batch overlap the kernels of the next (two batches in flight at most);
         elsewhere the work is done at once."""
-        inputs = check_forward_inputs(pose, betas, trans, self.model.n_joints, self.model.n_betas)
+        inputs = self._inputs(pose, betas, trans, model, True)
         if inputs.kind != "numpy":
             raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
         dtype = _vertex_dtype(vertex_dtype)
         if hasattr(self._backend, "submit"):
             return self._backend.submit(inputs, dtype)
-        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, True, dtype, False, None))
+        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, model, True, dtype, False, None))
 
-    def _run(self, pose, betas, trans, skin, vertex_dtype, check_inputs, out) -> ForwardOutput:
-        m = self.model
-        inputs = check_forward_inputs(pose, betas, trans, m.n_joints, m.n_betas, check_finite=check_inputs)
+    def _inputs(self, pose, betas, trans, model, check_finite):
+        m = self._models
+        inputs = check_forward_inputs(pose, betas, trans, m.n_joints, m.n_betas, check_finite=check_finite)
+        # one model: its index is checked and dropped, so its kernels run as they always have
+        if len(m) > 1 or model is not None:
+            index = m.model_index(model, inputs.batch)
+            inputs.model_index = index if len(m) > 1 else None
+        return inputs
+
+    def _run(self, pose, betas, trans, model, skin, vertex_dtype, check_inputs, out) -> ForwardOutput:
+        m = self._models
+        inputs = self._inputs(pose, betas, trans, model, check_inputs)
         vertex_dtype = _vertex_dtype(vertex_dtype)
         if check_inputs and inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
             named = {n: getattr(inputs, n) for n in ("pose", "betas", "trans")
@@ -156,7 +180,8 @@ class Engine:
                              joints=wrap(result.joints), transforms=wrap(result.transforms))
 
     def __repr__(self):
-        return f"Engine({self.model!r}, backend={self.backend!r}, device={self.device!r})"
+        models = self.model if len(self._models) == 1 else list(self._models.names)
+        return f"Engine({models!r}, backend={self.backend!r}, device={self.device!r})"
 
 
 def _vertex_dtype(value) -> str:

@@ -43,6 +43,7 @@ class ForwardInputs:
     pose_is_matrix: bool
     shared_betas: bool
     kind: str  # array kind of `pose`: the kind of the outputs
+    model_index: object = None  # (B,) int32 NumPy: each body's model in the engine's stack; None: one model
 
 
 def check_forward_inputs(pose, betas, trans, n_joints: int, n_betas: int,

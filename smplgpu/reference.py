@@ -39,6 +39,30 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     return ForwardOutput(vertices=vertices, joints=world_pos + trans[:, None], transforms=transforms)
 
 
+def forward_mixed(models, model_index, pose, betas=None, trans=None) -> ForwardOutput:
+    """Bodies of several models of one topology in float64: body b posed by
+    models[model_index[b]]. Betas may be as wide as the widest model; a narrower
+    model's missing components are zero, so its bodies' extra betas change nothing."""
+    model_index = np.asarray(model_index)
+    pose = np.asarray(pose, dtype=np.float64)
+    b = pose.shape[0]
+    betas = np.zeros((b, 0)) if betas is None else np.asarray(betas, dtype=np.float64)
+    betas = np.broadcast_to(betas, (b, betas.shape[-1]))
+    trans = np.zeros((b, 3)) if trans is None else np.asarray(trans, dtype=np.float64)
+    parts = {}
+    for m in np.unique(model_index):
+        rows = model_index == m
+        model = models[m]
+        parts[m] = rows, forward(model, pose[rows], betas[rows, :model.n_betas], trans[rows])
+    out = {}
+    for name in ("vertices", "joints", "transforms"):
+        first = getattr(next(iter(parts.values()))[1], name)
+        out[name] = np.empty((b, *first.shape[1:]))
+        for rows, part in parts.values():
+            out[name][rows] = getattr(part, name)
+    return ForwardOutput(**out)
+
+
 def forward_kinematics(parents, rot, rest_joints):
     """World rotations B×K×3×3, joint positions B×K×3 and skinning transforms B×K×3×4
     ([R | t] with the rest pose removed: G'_k x = R_k (x - j_k) + g_k)."""

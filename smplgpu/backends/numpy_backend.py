@@ -11,17 +11,20 @@ from ..outputs import ForwardOutput
 class NumpyBackend:
     name = "numpy"
 
-    def __init__(self, model, device=None, precision="fp32"):
+    def __init__(self, models, device=None, precision="fp32"):
         if device not in (None, "cpu"):
             raise ValueError(f"device for the numpy backend must be None or 'cpu', got {device!r}")
-        self.model, self.device, self.native_device, self.tile = model, "cpu", None, None
+        self.models, self.device, self.native_device, self.tile = models, "cpu", None, None
         self.device_info = {"name": platform.processor() or "cpu", "type": "cpu"}
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         """The reference in float64 (whatever the precision mode), outputs rounded to
         their dtypes; `out` (torch CPU or DLPack arrays) gets a copy."""
         host = [None if a is None else _host(a) for a in (inputs.pose, inputs.betas, inputs.trans)]
-        ref = reference.forward(self.model, *host)
+        if inputs.model_index is None:
+            ref = reference.forward(self.models.models[0], *host)
+        else:
+            ref = reference.forward_mixed(self.models.models, inputs.model_index, *host)
         # float16 from the float32 values, as the kernels round them
         result = ForwardOutput(vertices=ref.vertices.astype(np.float32).astype(vertex_dtype) if skin else None,
                                joints=ref.joints.astype(np.float32),

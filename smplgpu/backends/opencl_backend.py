@@ -8,6 +8,7 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from ..inputs import out_of_range
+from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import WorkspaceKey, Workspaces
 
@@ -69,7 +70,7 @@ def _device_type(dev) -> str:
 class OpenCLBackend:
     name = "opencl"
 
-    def __init__(self, model, device=None, precision="fp32"):
+    def __init__(self, models, device=None, precision="fp32"):
         # every precision mode computes in fp32 here: OpenCL has no portable tensor cores
         self._dev = find_device(device)
         self.ctx = cl.Context([self._dev])
@@ -77,7 +78,8 @@ class OpenCLBackend:
         platforms = cl.get_platforms()
         pi = platforms.index(self._dev.platform)
         self.device = f"opencl:{pi}:{platforms[pi].get_devices().index(self._dev)}"
-        self.model, self.tile = model, (VERTEX_TILE, BODY_TILE)
+        self.models, self.tile = models, (VERTEX_TILE, BODY_TILE)
+        model = models  # the stack: shared sizes, model data stacked model first
         self.device_info = {"name": self._dev.name.strip(), "type": _device_type(self._dev),
                             "compute_units": self._dev.max_compute_units}
         self.n_chunks = -(-model.n_verts // VERTEX_TILE)
@@ -86,21 +88,23 @@ class OpenCLBackend:
                    f"-DP={model.n_pose_features}", f"-DT={model.n_influences}",
                    f"-DS={model.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
-                   f"-DPOSE_BLEND={int(bool(np.any(model.posedirs)))}", "-cl-mad-enable"]
+                   f"-DPOSE_BLEND={int(bool(np.any(model.posedirs)))}",
+                   f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
         up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-        rows = lambda a: np.pad(a.transpose(2, 0, 1), ((0, 0), (0, npad - a.shape[0]), (0, 0)))  # noqa: E731
-        self.v_template = up(np.pad(model.v_template, ((0, npad - model.n_verts), (0, 0))))
-        self.shapedirs = up(rows(model.shapedirs))  # S×NPAD×3
-        self.posedirs = up(rows(model.posedirs))  # P×NPAD×3
+        rows = lambda a: np.pad(a.transpose(0, 3, 1, 2), ((0, 0), (0, 0), (0, npad - a.shape[1]), (0, 0)))  # noqa: E731
+        self.v_template = up(np.pad(model.v_template, ((0, 0), (0, npad - model.n_verts), (0, 0))))
+        self.shapedirs = up(rows(model.shapedirs))  # M×S×NPAD×3
+        self.posedirs = up(rows(model.posedirs))  # M×P×NPAD×3
         self.J_template = up(model.J_template)
-        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1))  # K×S×3
+        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
         self.parents = up(model.parents, np.int32)
         self.skin_joints = up(model.skin_joints, np.int32)
         self.skin_weights = up(model.skin_weights)
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
+        self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
 
     def _device_array(self, name, x, ws):
@@ -141,18 +145,27 @@ class OpenCLBackend:
         else:
             out = ws.outputs if ws.key.host else ws.new_outputs()
         shared = np.int32(ws.key.shared_betas)
+        model_index = slot_body = tile_model = self._no_index
+        slots = b
+        if inputs.model_index is not None:
+            tiles = body_tiles(inputs.model_index, len(self.models), BODY_TILE)
+            slots = len(tiles.slot_body)
+            for name, host in (("model_index", inputs.model_index), ("slot_body", tiles.slot_body),
+                               ("tile_model", tiles.tile_model)):
+                cl.enqueue_copy(self.queue, ws.tiles[name].data, host)
+            model_index, slot_body, tile_model = (ws.tiles[n] for n in ("model_index", "slot_body", "tile_model"))
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
-                 self.parents.data, out.transforms.data, out.joints.data, ws.pose_feature.data,
-                 np.int32(b))
+                 self.parents.data, model_index.data, out.transforms.data, out.joints.data,
+                 ws.pose_feature.data, np.int32(b))
         if skin:
-            per_item = self._bodies_per_item(b)
-            self._skin(self.queue, (self.n_chunks, -(-b // per_item)), (1, 1), self.v_template.data,
+            per_item = self._bodies_per_item(slots)
+            self._skin(self.queue, (self.n_chunks, -(-slots // per_item)), (1, 1), self.v_template.data,
                        self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
                        self.skin_weights.data, betas.data, np.int32(n_betas), shared,
                        ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
-                       out.vertices.data, np.int32(vertex_dtype == "float16"), np.int32(per_item),
-                       np.int32(b))
+                       out.vertices.data, slot_body.data, tile_model.data,
+                       np.int32(vertex_dtype == "float16"), np.int32(per_item), np.int32(slots))
         return out
 
     def _bodies_per_item(self, batch):
@@ -185,7 +198,7 @@ class _Workspace:
     copied back to NumPy (device callers get new arrays)."""
 
     def __init__(self, backend, key):
-        b, k, q = key.batch, backend.model.n_joints, backend.queue
+        b, k, q = key.batch, backend.models.n_joints, backend.queue
         self.key, self._backend = key, backend
         sizes = {"pose": b * k * (9 if key.pose_is_matrix else 3),
                  "betas": key.n_betas * (1 if key.shared_betas else b), "trans": 3 * b}
@@ -193,11 +206,16 @@ class _Workspace:
         self.staging = {name: cla.empty(q, (size,), np.float32) for name, size in sizes.items()
                         if key.host and given[name]}
         self.zero_trans = None if key.has_trans else cla.zeros(q, (b, 3), np.float32)
-        self.pose_feature = cla.empty(q, (b, max(backend.model.n_pose_features, 1)), np.float32)
+        self.pose_feature = cla.empty(q, (b, max(backend.models.n_pose_features, 1)), np.float32)
+        n_models = len(backend.models)
+        capacity = tile_capacity(b, n_models, BODY_TILE)  # any split among the models fits
+        self.tiles = {} if n_models == 1 else {
+            "model_index": cla.empty(q, (b,), np.int32), "slot_body": cla.empty(q, (capacity,), np.int32),
+            "tile_model": cla.empty(q, (capacity // BODY_TILE,), np.int32)}
         self.outputs = self.new_outputs() if key.host else None
 
     def new_outputs(self):
-        m, b, q = self._backend.model, self.key.batch, self._backend.queue
+        m, b, q = self._backend.models, self.key.batch, self._backend.queue
         return ForwardOutput(
             vertices=cla.empty(q, (b, m.n_verts, 3), self.key.vertex_dtype) if self.key.skin else None,
             joints=cla.empty(q, (b, m.n_joints, 3), np.float32),

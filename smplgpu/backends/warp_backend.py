@@ -9,6 +9,7 @@ import warp as wp
 
 from ..inputs import VALUE_LIMITS
 from ..kernels import warp_lbs
+from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
 
@@ -19,7 +20,7 @@ GRAPHS_PER_WORKSPACE = 2
 class WarpBackend:
     name = "warp"
 
-    def __init__(self, model, device=None, precision="fp32"):
+    def __init__(self, models, device=None, precision="fp32"):
         wp.init()
         if device is None:
             device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
@@ -33,21 +34,25 @@ class WarpBackend:
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
-        self.model, self.precision = model, precision
+        self.models, self.precision = models, precision
+        self.mixed = len(models) > 1
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
         self.skin_tile, self.block_dim = _skin_tile_setting()
         self.tile = (*self.skin_tile, self.block_dim)
-        self.J_template = up(model.J_template, wp.vec3)
-        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
-        self.parents = up(model.parents, int)
-        self.v_template = up(model.v_template, wp.vec3)
-        self.skin_joints = up(model.skin_joints, int)
-        self.skin_weights = up(model.skin_weights, float)
+        # stacked model data with the model axis folded into the first (M·K, M·N)
+        m, k, n = len(models), models.n_joints, models.n_verts
+        self.J_template = up(models.J_template.reshape(m * k, 3), wp.vec3)
+        self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, models.n_betas, 3), wp.vec3)
+        self.parents = up(models.parents, int)
+        self.v_template = up(models.v_template.reshape(m * n, 3), wp.vec3)
+        self.skin_joints = up(models.skin_joints.reshape(m * n, -1), int)
+        self.skin_weights = up(models.skin_weights.reshape(m * n, -1), float)
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
         self._no_lo = wp.empty((0, 0), dtype=self._operand, device=self._device)
+        self._no_index = wp.empty(0, dtype=int, device=self._device)  # one model: no tables
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -115,20 +120,22 @@ class WarpBackend:
             out = ws.outputs
         else:
             out = ws.new_outputs()
+        if self.mixed:  # tables in arrays, so a replayed graph reads this call's
+            ws.fill_tiles(inputs.model_index)
         arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
         ws.replay_or_launch(arrays, lambda: self._launch(
             rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
-            out.joints, ws.features, out.vertices, blend=ws.blend))
+            out.joints, ws.features, out.vertices, blend=ws.blend, tiles=ws.tiles))
         return out
 
     def feature_width(self, n_betas):
-        return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
+        return warp_lbs.blend_rows(self.models.n_pose_features, n_betas, self.skin_tile[2])
 
     def features_shape(self, batch, n_betas):
         """Rows padded to whole body tiles (the padding rows' vertices are never
-        written), so every tile load of the GEMM is in bounds and vectorized."""
-        tile_bodies = self.skin_tile[0]
-        return -(-batch // tile_bodies) * tile_bodies, self.feature_width(n_betas)
+        written), so every tile load of the GEMM is in bounds and vectorized; with
+        several models, enough for each model's bodies to fill tiles of their own."""
+        return tile_capacity(batch, len(self.models), self.skin_tile[0]), self.feature_width(n_betas)
 
     def new_features(self, batch, n_betas):
         """The GEMM's left operand in the operand type: (features, TF32 residual or 0×0)."""
@@ -144,34 +151,41 @@ class WarpBackend:
         return self._blends.get(n_betas)
 
     def _build_blend(self, n_betas):
-        m = self.model
+        m = self.models
         cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
-        rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
+        width = self.feature_width(n_betas)
+        rows = np.zeros((len(m), width, cols), np.float32)  # a model's F rows after another's
         p = m.n_pose_features
         n = 3 * m.n_verts
-        rows[:p, :n] = m.posedirs.reshape(n, p).T
-        rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
+        rows[:, :p, :n] = m.posedirs.reshape(len(m), n, p).transpose(0, 2, 1)
+        rows[:, p:p + n_betas, :n] = m.shapedirs[..., :n_betas].reshape(len(m), n, n_betas).transpose(0, 2, 1)
+        rows = rows.reshape(len(m) * width, cols)
         if self.precision == "fp32":
             hi, lo = warp_lbs.tf32_split(rows)
             return self._upload(hi, float), self._upload(lo, float)
         return self._upload(rows, self._operand), self._no_lo
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                features, vertices, blend, stream=None):
+                features, vertices, blend, tiles=None, stream=None):
         """The two kernels on one batch; vertices None: forward kinematics only;
-        `features` and `blend` are (operand, TF32 residual or 0×0)."""
+        `features` and `blend` are (operand, TF32 residual or 0×0); `tiles` (several
+        models): the device tables {model_index, feature_row, slot_body, tile_model}."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
+        no = self._no_index
+        t = tiles or {"model_index": no, "feature_row": no, "slot_body": no, "tile_model": no}
         wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, *features])
+            self.J_shapedirs, self.parents, t["model_index"], t["feature_row"], transforms, joints,
+            *features])
         if vertices is not None:
             tile_bodies, tile_verts, _ = self.skin_tile
-            grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
+            # several models: a tile per row tile of features, those without bodies return at once
+            grid = (-(-self.models.n_verts // tile_verts), features[0].shape[0] // tile_bodies)
             dtype = "float16" if vertices.dtype == wp.vec3h else "float32"
-            kernel = warp_lbs.skin_kernel(*self.skin_tile, self.precision, dtype)
+            kernel = warp_lbs.skin_kernel(*self.skin_tile, self.precision, dtype, self.mixed)
             wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where, inputs=[
                 *features, *blend, self.v_template, self.skin_joints,
-                self.skin_weights, transforms, trans, vertices])
+                self.skin_weights, transforms, trans, t["slot_body"], t["tile_model"], vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -181,7 +195,8 @@ class WarpBackend:
         CUDA, pinned staging buffers and three streams (upload, compute, download) let
         one batch's copies overlap another's kernels; two slots alternate, so two
         batches are in flight."""
-        if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas:
+        # several models: through forward (the slots have no tile tables)
+        if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas or self.mixed:
             out = self.forward(inputs, vertex_dtype=vertex_dtype)
             return Ready(ForwardOutput(*(self.to_numpy(a) for a in (out.vertices, out.joints, out.transforms))))
         if not hasattr(self, "_slots"):
@@ -265,7 +280,7 @@ class _Workspace:
     own), and on CUDA the graphs captured for repeated calls."""
 
     def __init__(self, backend, key):
-        b, k = key.batch, backend.model.n_joints
+        b, k = key.batch, backend.models.n_joints
         self.key, self._backend = key, backend
         self.layout = {"pose": ((b, k), wp.mat33 if key.pose_is_matrix else wp.vec3),
                        "betas": ((1 if key.shared_betas else b, key.n_betas), float),
@@ -275,17 +290,29 @@ class _Workspace:
                         if key.host and given[name]}
         self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
         self.features = backend.new_features(b, key.n_betas)
+        rows, tile = self.features[0].shape[0], backend.skin_tile[0]
+        self.tiles = None if not backend.mixed else {
+            name: backend._zeros(size, int) for name, size in
+            (("model_index", b), ("feature_row", b), ("slot_body", rows), ("tile_model", rows // tile))}
         # held here too: a graph holds its address, which must outlive the blend LRU
         self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
         self._graphs = Workspaces(None, limit=GRAPHS_PER_WORKSPACE)
         self._seen = None
 
+    def fill_tiles(self, model_index):
+        """The tile tables for this call's model per body (NumPy)."""
+        tiles = body_tiles(model_index, len(self._backend.models), self._backend.skin_tile[0],
+                           capacity=self.tiles["slot_body"].shape[0])
+        for name, host in (("model_index", model_index), ("feature_row", tiles.body_slot),
+                           ("slot_body", tiles.slot_body), ("tile_model", tiles.tile_model)):
+            self.tiles[name].assign(host)
+
     def _vertex_type(self):
         return wp.vec3h if self.key.vertex_dtype == "float16" else wp.vec3
 
     def new_outputs(self):
-        m, b, dev = self._backend.model, self.key.batch, self._backend._device
+        m, b, dev = self._backend.models, self.key.batch, self._backend._device
         return ForwardOutput(
             vertices=wp.empty((b, m.n_verts), dtype=self._vertex_type(), device=dev) if self.key.skin else None,
             joints=wp.empty((b, m.n_joints), dtype=wp.vec3, device=dev),
@@ -294,7 +321,7 @@ class _Workspace:
     def view_outputs(self, out):
         """The caller's arrays (shapes and dtypes checked by the engine; Warp, torch or
         DLPack, contiguous, on this device) viewed as the kernels' types."""
-        be, m, b = self._backend, self._backend.model, self.key.batch
+        be, m, b = self._backend, self._backend.models, self.key.batch
 
         def view(name, x, shape, dtype):
             if x is None:
@@ -333,7 +360,7 @@ class _Slot:
         self.capacity, self.pending, self.n_betas, self.vertex_dtype = 0, None, None, None
 
     def _allocate(self, backend, capacity, n_betas, vertex_dtype):
-        m, k, dev = backend.model, backend.model.n_joints, backend._device
+        m, k, dev = backend.models, backend.models.n_joints, backend._device
         pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
