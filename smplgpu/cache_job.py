@@ -380,7 +380,7 @@ class _Job:
     def __init__(self, s: CacheSettings, outdir: str, library: ModelLibrary, fp: str, ledger, bar, engines):
         self.s, self.outdir, self.library, self.fp, self.ledger, self.bar = s, outdir, library, fp, ledger, bar
         self.summary = CacheSummary()
-        self.engines = engines  # key -> Engine
+        self.engines = engines  # topology (its first model's key) -> Engine of its models
         self.models = {}
         self.meta = {}  # unit index -> its _Prepared (arrays dropped once packed)
         self.open = {}  # unit index -> writer
@@ -428,15 +428,13 @@ class _Job:
     # --- compute --------------------------------------------------------------------
 
     def engine(self, key):
-        if key not in self.engines:
-            self.engines[key] = Engine(self.models[key], backend=self.s.backend, device=self.s.device,
-                                       precision=self.s.precision)
-        return self.engines[key]
+        """(engine key, the Engine, model `key`'s index in it)."""
+        return topology_engine(self.engines, self.library, key, self.s)
 
     def start(self, batch):
         """Start a batch on its engine; the returned callable waits for its vertices."""
-        pending = self.engine(batch.key).submit(batch.pose, batch.betas, batch.trans,
-                                                vertex_dtype=self.s.dtype)
+        pending = self.engines[batch.key].submit(batch.pose, batch.betas, batch.trans,
+                                                 vertex_dtype=self.s.dtype, model=batch.model)
         return lambda: pending.result().vertices
 
     # --- write ----------------------------------------------------------------------
@@ -534,6 +532,17 @@ class _Job:
         self.open.clear()
 
 
+def topology_engine(engines, library, key, s):
+    """(engine key, Engine, index) for model `key`: one engine per topology, holding
+    every library model of it (female, male, neutral of a family), so frames of all of
+    them share batches and launches; made on first use and kept in `engines`."""
+    group = library.same_topology(key)
+    first = next(iter(group))
+    if first not in engines:
+        engines[first] = Engine(group, backend=s.backend, device=s.device, precision=s.precision)
+    return first, engines[first], list(group).index(key)
+
+
 def _same_output(out, tmp, digest) -> bool:
     """Whether an unrecorded output already holds exactly what was computed (a record lost
     to a damaged manifest): then it is kept and recorded, never replaced."""
@@ -580,9 +589,8 @@ def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
             pool = start_pool(settings.ray, settings.devices, settings.backend)
             identity = pool.identity(settings, first)
         else:
-            engines = {first.key: Engine(first.model, backend=settings.backend, device=settings.device,
-                                         precision=settings.precision)}
-            identity = compute_identity(engines[first.key])
+            engines = {}
+            identity = compute_identity(topology_engine(engines, plan.library, first.key, settings)[1])
         fp = fingerprint(settings, plan.library, identity)
         todo = []
         for unit in plan.units:
@@ -661,9 +669,11 @@ def _stream(job: _Job, todo) -> dict:
                 prep, model = result
                 job.models[prep.key] = model
                 job.meta[prep.unit.index] = prep
-                if prep.key not in packers:
-                    packers[prep.key] = FramePacker(prep.key, s.batch, prep.pose.shape[1], model.n_betas)
-                for batch in packers[prep.key].add(prep.unit.index, prep.pose, prep.betas, prep.trans):
+                key, engine, index = job.engine(prep.key)
+                if key not in packers:
+                    packers[key] = FramePacker(key, s.batch, prep.pose.shape[1], engine.model.n_betas,
+                                               mixed=len(engine.models) > 1)
+                for batch in packers[key].add(prep.unit.index, prep.pose, prep.betas, prep.trans, index):
                     pipeline.submit(batch)
                 prep.pose = prep.betas = prep.trans = None  # packed: the writer needs no arrays
         for packer in packers.values():

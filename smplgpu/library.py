@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 from .families import FAMILIES, type_of
 from .loaders import load_model
+from .model_stack import topology_groups
 
 MODEL_EXTENSIONS = (".pkl", ".npz")
 
@@ -40,6 +41,7 @@ class ModelLibrary:
     def __init__(self, spec):
         self.spec = os.fspath(spec)
         self._models = {}
+        self._groups = None
         if os.path.isdir(self.spec):
             self.files = sorted(os.path.join(d, f) for d, _, fs in os.walk(self.spec) for f in fs
                                 if f.lower().endswith(MODEL_EXTENSIONS))
@@ -73,19 +75,34 @@ class ModelLibrary:
                                       type_of(model.n_joints)))
         return self._entries
 
+    def _key(self, path) -> str:
+        """The name a model file's outputs record."""
+        if self.files is None:
+            return os.path.splitext(os.path.basename(self.spec))[0] or self.spec
+        return os.path.splitext(os.path.relpath(path, self.spec))[0].replace(os.sep, "_")
+
+    def same_topology(self, key: str) -> dict:
+        """The library's models sharing model `key`'s topology (itself among them), by
+        key in a fixed order: the models one engine can pose in one launch."""
+        if self._groups is None:
+            paths = self.files or [self.spec]
+            named = {self._key(p): self._load(p) for p in paths}
+            self._groups = {k: {g: named[g] for g in group}
+                            for group in topology_groups(named) for k in group}
+        return self._groups[key]
+
     def choose(self, gender: str, model_type: str) -> Choice:
         """The model for a `gender` `model_type` sequence, in this order: same type and
         gender; same type, neutral; another type, same gender; another type, neutral;
         then any model of the type, then any model (joints are mapped by name)."""
         if self.files is None:
-            key = os.path.splitext(os.path.basename(self.spec))[0] or self.spec
-            return Choice(key, self._load(self.spec))
+            return Choice(self._key(self.spec), self._load(self.spec))
         entries = [e for e in self._folder_entries() if self._can_pose(e[0], model_type)]
         for same_type, want_gender in ((True, gender), (True, "neutral"), (False, gender),
                                        (False, "neutral"), (True, None), (False, None)):
             for path, g, t in entries:
                 if (t == model_type) == same_type and want_gender in (None, g):
-                    key = os.path.splitext(os.path.relpath(path, self.spec))[0].replace(os.sep, "_")
+                    key = self._key(path)
                     notes = []
                     if t != model_type:
                         notes.append(f"a {t} model for a {model_type} sequence: its betas belong to "

@@ -29,11 +29,12 @@ class Segment:
 
 @dataclass
 class Batch:
-    key: str  # which model (engine) computes it
+    key: str  # which engine computes it
     pose: np.ndarray  # n × 3K
     betas: np.ndarray  # n × S
     trans: np.ndarray  # n × 3
     segments: list = field(default_factory=list)
+    model: np.ndarray | None = None  # n int32: each frame's model in a multi-model engine
 
     @property
     def size(self) -> int:
@@ -41,28 +42,34 @@ class Batch:
 
 
 class FramePacker:
-    """Fills fixed-size batches for one model with frames from sequences in order; a
-    sequence longer than the room left continues in the next batch."""
+    """Fills fixed-size batches for one engine with frames from sequences in order; a
+    sequence longer than the room left continues in the next batch. `mixed`: the
+    engine has several models, and each frame's model index is packed with it."""
 
-    def __init__(self, key, batch_size, pose_width, n_betas):
+    def __init__(self, key, batch_size, pose_width, n_betas, mixed=False):
         self.key, self.batch_size = key, batch_size
-        self.pose_width, self.n_betas = pose_width, n_betas
+        self.pose_width, self.n_betas, self.mixed = pose_width, n_betas, mixed
         self._new()
 
     def _new(self):
         b = self.batch_size
         self.batch = Batch(self.key, np.empty((b, self.pose_width), np.float32),
-                           np.empty((b, self.n_betas), np.float32), np.empty((b, 3), np.float32))
+                           np.empty((b, self.n_betas), np.float32), np.empty((b, 3), np.float32),
+                           model=np.empty(b, np.int32) if self.mixed else None)
         self.filled = 0
 
-    def add(self, seq, pose, betas, trans):
-        """Pack one sequence (pose T×3K, betas S, trans T×3); returns the batches filled."""
+    def add(self, seq, pose, betas, trans, model=0):
+        """Pack one sequence (pose T×3K, betas S <= n_betas, zeros after, trans T×3) of
+        model index `model`; returns the batches filled."""
         full, start, total = [], 0, pose.shape[0]
         while start < total:
             n = min(total - start, self.batch_size - self.filled)
             rows = slice(self.filled, self.filled + n)
             self.batch.pose[rows] = pose[start:start + n]
-            self.batch.betas[rows] = betas
+            self.batch.betas[rows, :betas.shape[0]] = betas
+            self.batch.betas[rows, betas.shape[0]:] = 0
+            if self.mixed:
+                self.batch.model[rows] = model
             self.batch.trans[rows] = trans[start:start + n]
             self.batch.segments.append(Segment(seq, start, n, self.filled))
             self.filled += n
@@ -77,7 +84,8 @@ class FramePacker:
         if self.filled == 0:
             return None
         f, b = self.filled, self.batch
-        out = Batch(self.key, b.pose[:f], b.betas[:f], b.trans[:f], b.segments)
+        out = Batch(self.key, b.pose[:f], b.betas[:f], b.trans[:f], b.segments,
+                    None if b.model is None else b.model[:f])
         self._new()
         return out
 

@@ -1,5 +1,6 @@
 """`smplgpu cache` end to end: a generated AMASS-style corpus through every format,
 read back by independent readers and compared with the reference; kill and resume."""
+import dataclasses
 import os
 import signal
 import struct
@@ -9,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import TOLERANCE
+from conftest import BACKENDS, TOLERANCE
 from corpus import write_corpus
 
 import smplgpu
@@ -268,3 +269,43 @@ def test_a_hand_model_never_poses_a_body(tmp_path):
     library = ModelLibrary(tmp_path)
     assert library.choose("male", "smplh").key == "smplx_SMPLX_NEUTRAL"
     assert library.choose("neutral", "mano").key == "mano_MANO_RIGHT"
+
+
+@pytest.fixture(scope="module")
+def one_topology_folder(tmp_path_factory):
+    """Male, female and neutral SMPL-H-like models of one topology (faces, parents)."""
+    d = tmp_path_factory.mktemp("family")
+    first = smplgpu.synthetic_model(n_verts=300, n_joints=52, n_betas=16, seed=11)
+    for gender, seed in (("male", 11), ("female", 12), ("neutral", 13)):
+        model = smplgpu.synthetic_model(n_verts=300, n_joints=52, n_betas=16, seed=seed)
+        dataclasses.replace(model, faces=first.faces, parents=first.parents).save_npz(
+            d / f"SMPLH_{gender.upper()}.npz")
+    return d
+
+
+@pytest.mark.parametrize("backend, device", [p for p in BACKENDS if p[0] != "numpy"],
+                         ids=lambda p: p[0] if p[1] is None else f"{p[0]}-{p[1]}")
+def test_models_of_one_topology_share_an_engine_and_keep_their_bytes(
+        tmp_path, one_topology_folder, backend, device, monkeypatch):
+    """Frames of both genders go through one engine in shared batches; every cache holds
+    the bytes an engine of its model alone computes."""
+    from smplgpu import cache_job
+    made = []
+    monkeypatch.setattr(cache_job, "Engine", lambda models, **kw: made.append(models) or smplgpu.Engine(models, **kw))
+    root = tmp_path / "corpus"
+    good = write_corpus(root, 6, seed=3, max_frames=30, broken=False)
+    summary = run_cache([root], CacheSettings(outdir=str(tmp_path / "out"), model=str(one_topology_folder),
+                                              format="npy", batch=16, backend=backend, device=device,
+                                              progress=False))
+    assert summary.ok and summary.sequences == len(good)
+    assert [list(m) for m in made] == [["SMPLH_FEMALE", "SMPLH_MALE", "SMPLH_NEUTRAL"]]
+    for path in good:
+        seq = read_motion(path)
+        model = smplgpu.load_model(one_topology_folder / f"SMPLH_{seq.gender.upper()}.npz")
+        alone = smplgpu.Engine(model, backend=backend, device=device)
+        betas = np.zeros(model.n_betas, np.float32)
+        betas[:seq.betas.size] = seq.betas[:model.n_betas]
+        want = alone.forward(pose_for_model(seq.pose, model.joint_names).astype(np.float32),
+                             np.tile(betas, (seq.n_frames, 1)), seq.trans.astype(np.float32)).vertices
+        got = np.load(tmp_path / "out" / os.path.relpath(path, root).replace(".npz", ".npy"))
+        assert got.tobytes() == want.tobytes(), path
