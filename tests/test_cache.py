@@ -284,7 +284,7 @@ def one_topology_folder(tmp_path_factory):
 
 
 @pytest.mark.parametrize("backend, device", [p for p in BACKENDS if p[0] != "numpy"],
-                         ids=lambda p: p[0] if p[1] is None else f"{p[0]}-{p[1]}")
+                         ids=[b if d is None else f"{b}-{d}" for b, d in BACKENDS if b != "numpy"])
 def test_models_of_one_topology_share_an_engine_and_keep_their_bytes(
         tmp_path, one_topology_folder, backend, device, monkeypatch):
     """Frames of both genders go through one engine in shared batches; every cache holds

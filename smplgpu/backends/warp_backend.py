@@ -128,6 +128,20 @@ class WarpBackend:
             out.joints, ws.features, out.vertices, blend=ws.blend, tiles=ws.tiles))
         return out
 
+    def tile_tables(self, model_index, rows):
+        """The kernels' tables (NumPy int32) for bodies of `model_index` over `rows`
+        rows of features: model_index and feature_row per body, slot_body per row,
+        tile_model per body tile (see model_stack.BodyTiles)."""
+        tiles = body_tiles(model_index, len(self.models), self.skin_tile[0], capacity=rows)
+        return {"model_index": model_index, "feature_row": tiles.body_slot,
+                "slot_body": tiles.slot_body, "tile_model": tiles.tile_model}
+
+    def table_sizes(self, batch, n_betas):
+        """Lengths of tile_tables' arrays for a batch."""
+        rows = self.features_shape(batch, n_betas)[0]
+        return {"model_index": batch, "feature_row": batch, "slot_body": rows,
+                "tile_model": rows // self.skin_tile[0]}
+
     def feature_width(self, n_betas):
         return warp_lbs.blend_rows(self.models.n_pose_features, n_betas, self.skin_tile[2])
 
@@ -195,8 +209,7 @@ class WarpBackend:
         CUDA, pinned staging buffers and three streams (upload, compute, download) let
         one batch's copies overlap another's kernels; two slots alternate, so two
         batches are in flight."""
-        # several models: through forward (the slots have no tile tables)
-        if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas or self.mixed:
+        if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas:
             out = self.forward(inputs, vertex_dtype=vertex_dtype)
             return Ready(ForwardOutput(*(self.to_numpy(a) for a in (out.vertices, out.joints, out.transforms))))
         if not hasattr(self, "_slots"):
@@ -290,10 +303,8 @@ class _Workspace:
                         if key.host and given[name]}
         self.zero_trans = None if key.has_trans else backend._zeros(b, wp.vec3)
         self.features = backend.new_features(b, key.n_betas)
-        rows, tile = self.features[0].shape[0], backend.skin_tile[0]
         self.tiles = None if not backend.mixed else {
-            name: backend._zeros(size, int) for name, size in
-            (("model_index", b), ("feature_row", b), ("slot_body", rows), ("tile_model", rows // tile))}
+            name: backend._zeros(size, int) for name, size in backend.table_sizes(b, key.n_betas).items()}
         # held here too: a graph holds its address, which must outlive the blend LRU
         self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
@@ -302,10 +313,8 @@ class _Workspace:
 
     def fill_tiles(self, model_index):
         """The tile tables for this call's model per body (NumPy)."""
-        tiles = body_tiles(model_index, len(self._backend.models), self._backend.skin_tile[0],
-                           capacity=self.tiles["slot_body"].shape[0])
-        for name, host in (("model_index", model_index), ("feature_row", tiles.body_slot),
-                           ("slot_body", tiles.slot_body), ("tile_model", tiles.tile_model)):
+        tables = self._backend.tile_tables(model_index, self.tiles["slot_body"].shape[0])
+        for name, host in tables.items():
             self.tiles[name].assign(host)
 
     def _vertex_type(self):
@@ -374,6 +383,9 @@ class _Slot:
         self.host_out = {name: pinned(a.shape, a.dtype) for name, a in self.dev_out.items()}
         self.features = backend.new_features(capacity, n_betas)
         self.blend = backend.blend(n_betas)
+        sizes = backend.table_sizes(capacity, n_betas) if backend.mixed else {}
+        self.host_tiles = {name: pinned(size, int) for name, size in sizes.items()}
+        self.dev_tiles = {name: wp.empty(size, dtype=int, device=dev) for name, size in sizes.items()}
 
     def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
@@ -389,14 +401,21 @@ class _Slot:
         host["trans"].numpy()[:] = 0 if inputs.trans is None else inputs.trans
         for name, array in host.items():
             wp.copy(dev[name], array, stream=upload)
+        rows = backend.features_shape(b, n_betas)[0]
+        tiles = None
+        if backend.mixed:  # the tile tables travel with the inputs
+            tiles = {}
+            for name, table in backend.tile_tables(inputs.model_index, rows).items():
+                self.host_tiles[name].numpy()[:len(table)] = table
+                tiles[name] = self.dev_tiles[name][:len(table)]
+                wp.copy(tiles[name], self.host_tiles[name][:len(table)], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         betas = dev["betas"] if n_betas else backend._no_betas
-        rows = backend.features_shape(b, n_betas)[0]
         features = tuple(f[:rows] if f.size else f for f in self.features)
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
                         out["transforms"], out["joints"], features, out["vertices"], self.blend,
-                        stream=compute)
+                        tiles=tiles, stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
