@@ -134,7 +134,7 @@ class Engine:
         object whose `result()` gives the ForwardOutput. On CUDA, batches go through
         pinned staging buffers on separate copy and compute streams, so the copies of
         one batch overlap the kernels of the next (two batches in flight at most);
-        elsewhere the work is done at once."""
+        elsewhere the work is done at once. `model` as for `forward`."""
         inputs = self._inputs(pose, betas, trans, model, True)
         if inputs.kind != "numpy":
             raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")

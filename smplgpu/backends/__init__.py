@@ -1,6 +1,7 @@
 """Backends: one small protocol, found through a registry of lazy imports.
 
-A backend is built as `Backend(model, device, precision)` and offers
+A backend is built as `Backend(models, device, precision)` from a ModelStack (one model
+or several of one topology) and offers
     name, device                      strings
     native_device                     its own handle for making arrays (or None)
     tile                              its skinning kernel's tile shape (or None)
@@ -8,7 +9,8 @@ A backend is built as `Backend(model, device, precision)` and offers
     forward(inputs: ForwardInputs, skin=True, vertex_dtype="float32", out=None)
                                       -> ForwardOutput of its own device arrays (skin=False:
                                       joints and transforms only); `out`: a ForwardOutput of
-                                      its arrays to write into (device inputs only)
+                                      its arrays to write into (device inputs only);
+                                      inputs.model_index: each body's model, or None (one)
     to_numpy(array) -> np.ndarray     a copy on the host
     nonfinite({name: array}) -> names of its own arrays holding NaN or Inf
     wrap_output(array, kind)          its array as `kind` ('torch', 'dlpack', ...)

@@ -78,31 +78,31 @@ class OpenCLBackend:
         platforms = cl.get_platforms()
         pi = platforms.index(self._dev.platform)
         self.device = f"opencl:{pi}:{platforms[pi].get_devices().index(self._dev)}"
+        # the stack: shared sizes, model data stacked model first (one model: its own bytes)
         self.models, self.tile = models, (VERTEX_TILE, BODY_TILE)
-        model = models  # the stack: shared sizes, model data stacked model first
         self.device_info = {"name": self._dev.name.strip(), "type": _device_type(self._dev),
                             "compute_units": self._dev.max_compute_units}
-        self.n_chunks = -(-model.n_verts // VERTEX_TILE)
+        self.n_chunks = -(-models.n_verts // VERTEX_TILE)
         npad = self.n_chunks * VERTEX_TILE
-        options = [f"-DK={model.n_joints}", f"-DN={model.n_verts}", f"-DNPAD={npad}",
-                   f"-DP={model.n_pose_features}", f"-DT={model.n_influences}",
-                   f"-DS={model.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
+        options = [f"-DK={models.n_joints}", f"-DN={models.n_verts}", f"-DNPAD={npad}",
+                   f"-DP={models.n_pose_features}", f"-DT={models.n_influences}",
+                   f"-DS={models.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
-                   f"-DPOSE_BLEND={int(bool(np.any(model.posedirs)))}",
+                   f"-DPOSE_BLEND={int(bool(np.any(models.posedirs)))}",
                    f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
         up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
         rows = lambda a: np.pad(a.transpose(0, 3, 1, 2), ((0, 0), (0, 0), (0, npad - a.shape[1]), (0, 0)))  # noqa: E731
-        self.v_template = up(np.pad(model.v_template, ((0, 0), (0, npad - model.n_verts), (0, 0))))
-        self.shapedirs = up(rows(model.shapedirs))  # M×S×NPAD×3
-        self.posedirs = up(rows(model.posedirs))  # M×P×NPAD×3
-        self.J_template = up(model.J_template)
-        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
-        self.parents = up(model.parents, np.int32)
-        self.skin_joints = up(model.skin_joints, np.int32)
-        self.skin_weights = up(model.skin_weights)
+        self.v_template = up(np.pad(models.v_template, ((0, 0), (0, npad - models.n_verts), (0, 0))))
+        self.shapedirs = up(rows(models.shapedirs))  # M×S×NPAD×3
+        self.posedirs = up(rows(models.posedirs))  # M×P×NPAD×3
+        self.J_template = up(models.J_template)
+        self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
+        self.parents = up(models.parents, np.int32)
+        self.skin_joints = up(models.skin_joints, np.int32)
+        self.skin_weights = up(models.skin_weights)
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
         self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -194,8 +194,9 @@ class OpenCLBackend:
 
 class _Workspace:
     """The device buffers of one call shape (a WorkspaceKey): staging for NumPy inputs,
-    a zeroed trans when none is given, the pose features, and the outputs when they are
-    copied back to NumPy (device callers get new arrays)."""
+    a zeroed trans when none is given, the pose features, the outputs when they are
+    copied back to NumPy (device callers get new arrays), and with several models the
+    model per body and the skinning tiles' tables."""
 
     def __init__(self, backend, key):
         b, k, q = key.batch, backend.models.n_joints, backend.queue
