@@ -96,7 +96,10 @@ __kernel void forward_kinematics(
 
 // Work-item per (chunk of VB vertices, run of bodies_per_item slots). One model: slot b is
 // body b. MIXED: slots hold the bodies sorted by model, each model's group padded to whole
-// BT tiles (padding slots hold body -1), so every tile blends one model's rows. The pose blend is
+// BT tiles (padding slots hold body -1), so every tile blends one model's rows, and runs
+// (run_start) never cross from one model to the next: a CPU runtime walks the chunks of
+// one run index before the next, so it streams one model's blend shapes at a time, as
+// separate launches per model would. The pose blend is
 // a blocked matrix product: 3*VB columns of each blend-shape row are loaded as float16
 // vectors once per tile of BT bodies, and a work-item walks all its bodies over the same
 // columns, so on a CPU its slice of posedirs stays in cache (posedirs is read from memory
@@ -112,11 +115,15 @@ typedef __global const float16 *rows16;  // 3·NPAD rows start 64-byte aligned
 #define BODY(slot) slot_body[slot]
 #define IS_BODY(b) ((b) >= 0)
 #define READ_BODY(slot) (slot_body[slot] < 0 ? 0 : slot_body[slot])  // padding reads body 0, never written
+#define RUN_FIRST run_start[get_global_id(1)]
+#define RUN_LAST run_start[get_global_id(1) + 1]
 #else
 #define TILE_MODEL(b0) 0
 #define BODY(slot) (slot)
 #define IS_BODY(b) 1
 #define READ_BODY(slot) CLAMP(slot, batch - 1)
+#define RUN_FIRST (get_global_id(1) * bodies_per_item)
+#define RUN_LAST CLAMP(first + bodies_per_item, batch)
 #endif
 __kernel void skin_vertices(
     __global const float *v_template,   // M×3·NPAD (zero-padded)
@@ -132,29 +139,37 @@ __kernel void skin_vertices(
     __global half *vertices_half,       // out B×N×3 float16 (round to nearest even), when half_out
     __global const int *slot_body,      // slots: the body in each (-1: padding), when MIXED
     __global const int *tile_model,     // slots / BT: each tile's model, when MIXED
+    __global const int *run_start,      // runs + 1: each run's first slot, then the end, when MIXED
     int half_out, int bodies_per_item, int batch) {  // batch: the number of slots
     int chunk = get_global_id(0);
     int col = chunk * CH;  // in float16 units
-    int first = get_global_id(1) * bodies_per_item;
-    int last = CLAMP(first + bodies_per_item, batch);
+    int first = RUN_FIRST;
+    int last = RUN_LAST;
     for (int b0 = first; b0 < last; b0 += BT) {
-        int m = TILE_MODEL(b0);
+        int m = TILE_MODEL(b0);  // the tile's model data (one model: 0, the only one)
+        __global const float *tmpl = v_template + m * 3 * NPAD;
+        __global const float *shape_rows = shapedirs + m * S * 3 * NPAD;
+        __global const float *pose_rows = posedirs + m * P * 3 * NPAD;
+        __global const int *joints_of = skin_joints + m * N * T;
+        __global const float *weights_of = skin_weights + m * N * T;
+        int rb[BT];  // the bodies whose inputs the tile reads (padding: a stand-in, never written)
+        UNROLL for (int t = 0; t < BT; ++t) rb[t] = READ_BODY(b0 + t);
         float16 acc[BT][CH];
         UNROLL for (int t = 0; t < BT; ++t)
-            UNROLL for (int c = 0; c < CH; ++c) acc[t][c] = ((rows16)(v_template + m * 3 * NPAD))[col + c];
+            UNROLL for (int c = 0; c < CH; ++c) acc[t][c] = ((rows16)tmpl)[col + c];
         for (int s = 0; s < n_betas; ++s) {
-            rows16 row = (rows16)(shapedirs + (m * S + s) * 3 * NPAD) + col;
+            rows16 row = (rows16)(shape_rows + s * 3 * NPAD) + col;
             UNROLL for (int t = 0; t < BT; ++t) {
-                float beta = betas[(shared_betas ? 0 : READ_BODY(b0 + t)) * n_betas + s];
+                float beta = betas[(shared_betas ? 0 : rb[t]) * n_betas + s];
                 UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += row[c] * beta;
             }
         }
         for (int p = 0; p < P * POSE_BLEND; ++p) {  // POSE_BLEND 0: all-zero pose blend shapes
-            rows16 row = (rows16)(posedirs + (m * P + p) * 3 * NPAD) + col;
+            rows16 row = (rows16)(pose_rows + p * 3 * NPAD) + col;
             float16 d[CH];
             UNROLL for (int c = 0; c < CH; ++c) d[c] = row[c];
             UNROLL for (int t = 0; t < BT; ++t) {
-                float f = pose_feature[READ_BODY(b0 + t) * P + p];
+                float f = pose_feature[rb[t] * P + p];
                 UNROLL for (int c = 0; c < CH; ++c) acc[t][c] += d[c] * f;
             }
         }
@@ -172,9 +187,8 @@ __kernel void skin_vertices(
                         float x = xs[3 * u], y = xs[3 * u + 1], z = xs[3 * u + 2];
                         float ox = tb[0], oy = tb[1], oz = tb[2];
                         for (int i = 0; i < T; ++i) {
-                            int vi = (m * N + v) * T + i;
-                            __global const float *M = transforms + (b * K + skin_joints[vi]) * 12;
-                            float w = skin_weights[vi];
+                            __global const float *M = transforms + (b * K + joints_of[v * T + i]) * 12;
+                            float w = weights_of[v * T + i];
                             ox += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
                             oy += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
                             oz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);

@@ -174,3 +174,11 @@ def test_body_tiles_group_by_model_in_order():
     assert tiles.slot_body.tolist() == [1, 4, -1, -1, 0, 2, 3, 5, 6, -1, -1, -1, -1, -1, -1, -1]
     assert tiles.tile_model.tolist() == [0, 2, 2, -1]
     assert (tiles.slot_body[tiles.body_slot] == np.arange(7)).all()
+
+
+def test_opencl_runs_never_cross_models():
+    pytest.importorskip("pyopencl")
+    from smplgpu.backends.opencl_backend import BODY_TILE, item_runs
+    tiles = body_tiles(np.array([0] * 9 + [2] * 3, np.int32), 3, BODY_TILE)  # tiles 0 0 0 2
+    assert item_runs(tiles.tile_model, 2 * BODY_TILE).tolist() == [0, 8, 12, 16]
+    assert item_runs(tiles.tile_model, 64).tolist() == [0, 12, 16]

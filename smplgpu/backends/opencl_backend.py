@@ -67,6 +67,17 @@ def _device_type(dev) -> str:
     return "accelerator"
 
 
+def item_runs(tile_model, per_item) -> np.ndarray:
+    """Each work-item run's first slot, then the end (int32): runs of at most `per_item`
+    slots (a multiple of BODY_TILE) over the tiles of `tile_model` (BodyTiles), none
+    crossing from one model's tiles to the next model's."""
+    used = len(tile_model) - int(np.count_nonzero(tile_model < 0))
+    changes = np.flatnonzero(np.diff(tile_model[:used])) + 1
+    bounds = np.concatenate([[0], changes, [used]]) * BODY_TILE
+    starts = [np.arange(lo, hi, per_item) for lo, hi in zip(bounds[:-1], bounds[1:])]
+    return np.append(np.concatenate(starts), bounds[-1]).astype(np.int32)
+
+
 class OpenCLBackend:
     name = "opencl"
 
@@ -145,26 +156,31 @@ class OpenCLBackend:
         else:
             out = ws.outputs if ws.key.host else ws.new_outputs()
         shared = np.int32(ws.key.shared_betas)
-        model_index = slot_body = tile_model = self._no_index
+        tables = dict.fromkeys(("model_index", "slot_body", "tile_model", "run_start"), self._no_index)
         slots = b
+        per_item = self._bodies_per_item(b)
+        runs = -(-b // per_item)
         if inputs.model_index is not None:
             tiles = body_tiles(inputs.model_index, len(self.models), BODY_TILE)
             slots = len(tiles.slot_body)
+            per_item = self._bodies_per_item(slots)
+            run_start = item_runs(tiles.tile_model, per_item)
+            runs = len(run_start) - 1
             for name, host in (("model_index", inputs.model_index), ("slot_body", tiles.slot_body),
-                               ("tile_model", tiles.tile_model)):
+                               ("tile_model", tiles.tile_model), ("run_start", run_start)):
                 cl.enqueue_copy(self.queue, ws.tiles[name].data, host)
-            model_index, slot_body, tile_model = (ws.tiles[n] for n in ("model_index", "slot_body", "tile_model"))
+                tables[name] = ws.tiles[name]
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
-                 self.parents.data, model_index.data, out.transforms.data, out.joints.data,
+                 self.parents.data, tables["model_index"].data, out.transforms.data, out.joints.data,
                  ws.pose_feature.data, np.int32(b))
         if skin:
-            per_item = self._bodies_per_item(slots)
-            self._skin(self.queue, (self.n_chunks, -(-slots // per_item)), (1, 1), self.v_template.data,
+            self._skin(self.queue, (self.n_chunks, runs), (1, 1), self.v_template.data,
                        self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
                        self.skin_weights.data, betas.data, np.int32(n_betas), shared,
                        ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
-                       out.vertices.data, slot_body.data, tile_model.data,
+                       out.vertices.data, tables["slot_body"].data, tables["tile_model"].data,
+                       tables["run_start"].data,
                        np.int32(vertex_dtype == "float16"), np.int32(per_item), np.int32(slots))
         return out
 
@@ -212,7 +228,8 @@ class _Workspace:
         capacity = tile_capacity(b, n_models, BODY_TILE)  # any split among the models fits
         self.tiles = {} if n_models == 1 else {
             "model_index": cla.empty(q, (b,), np.int32), "slot_body": cla.empty(q, (capacity,), np.int32),
-            "tile_model": cla.empty(q, (capacity // BODY_TILE,), np.int32)}
+            "tile_model": cla.empty(q, (capacity // BODY_TILE,), np.int32),
+            "run_start": cla.empty(q, (capacity // BODY_TILE + 1,), np.int32)}  # a run is a tile or more
         self.outputs = self.new_outputs() if key.host else None
 
     def new_outputs(self):
