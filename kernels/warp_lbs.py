@@ -2,6 +2,12 @@
 thread per body), the shape + pose blend as one tiled GEMM, then sparse LBS a thread per
 vertex. Sizes come from array shapes, so one compiled module serves every model.
 
+Model data may stack M models of one topology, model first (J_template M·K, v_template
+M·N, blend M·F rows, ...); each body then names its model, and the GEMM's row tiles are
+of one model each (bodies sorted by model, each model's group padded to whole tiles),
+so a tile reads one model's blend rows. With one model the tables are empty and every
+kernel reads model 0, as it always did.
+
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
 mode): "fp32", one fp32 product (FMA, no tensor cores); "tf32" one TF32 tensor-core
 product; "fp16"/"bf16" operands stored in that type. All accumulate in fp32. (Three
@@ -56,24 +62,32 @@ def joint_terms(
     pose_is_matrix: int,
     betas: wp.array2d(dtype=float),  # B×n, or 1×n when shared_betas != 0
     shared_betas: int,
-    J_template: wp.array(dtype=wp.vec3),  # K
-    J_shapedirs: wp.array2d(dtype=wp.vec3),  # K×S
+    J_template: wp.array(dtype=wp.vec3),  # M·K
+    J_shapedirs: wp.array2d(dtype=wp.vec3),  # M·K×S
+    model_index: wp.array(dtype=int),  # B: each body's model; empty: one model
+    feature_row: wp.array(dtype=int),  # B: each body's row of features; empty: row b
     local_R: wp.array2d(dtype=wp.mat33),  # out K×B: each joint's rotation
     rest: wp.array2d(dtype=wp.vec3),  # out K×B: rest joints of this body's shape
-    features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
+    features: wp.array2d(dtype=Any),  # out rows×F: [R_k - I for k >= 1 | betas | 0...]
 ):
     # thread per (joint, body), body fastest: everything that does not wait for the
     # parent, so the chain below is left with a few loads and products a joint; the
     # scratch is joint-major so that the chain's threads (one a body) read it coalesced
     k, b = wp.tid()
     row = b * (1 - shared_betas)
+    first_joint = int(0)  # of the body's model in the stacked joint data
+    if model_index.shape[0] > 0:
+        first_joint = model_index[b] * local_R.shape[0]
+    f = b
+    if feature_row.shape[0] > 0:
+        f = feature_row[b]
     R = wp.identity(n=3, dtype=float)
     if pose_is_matrix != 0:
         R = rotations[b, k]
     else:
         R = rodrigues(axis_angle[b, k])
     local_R[k, b] = R
-    rest[k, b] = rest_joint(J_template, J_shapedirs, betas, row, k)
+    rest[k, b] = rest_joint(J_template, J_shapedirs, betas, row, first_joint + k)
     n_pose = 9 * (local_R.shape[0] - 1)
     if k >= 1:
         for r in range(3):
@@ -81,13 +95,13 @@ def joint_terms(
                 identity = float(0.0)
                 if r == c:
                     identity = 1.0
-                features[b, (k - 1) * 9 + r * 3 + c] = features.dtype(R[r, c] - identity)
+                features[f, (k - 1) * 9 + r * 3 + c] = features.dtype(R[r, c] - identity)
     else:  # the GEMM's left operand beyond the pose features: betas, then zeros to F
         for c in range(n_pose, features.shape[1]):
             value = float(0.0)
             if c < n_pose + betas.shape[1]:
                 value = betas[row, c - n_pose]
-            features[b, c] = features.dtype(value)
+            features[f, c] = features.dtype(value)
 
 
 @wp.kernel
@@ -151,16 +165,23 @@ def blend_kernel(tile_rows: int, tile_cols: int, tile_k: int, precision: str = "
 
     @wp.kernel(module="unique", module_options={"enable_backward": False})
     def blend_offsets(
-        features: wp.array2d(dtype=operand),  # B×F, rows padded to whole tiles
-        blend: wp.array2d(dtype=operand),  # F×C, columns padded to whole tiles
-        offsets: wp.array2d(dtype=float),  # out B×C
+        features: wp.array2d(dtype=operand),  # rows×F, rows padded to whole tiles
+        blend: wp.array2d(dtype=operand),  # M·F×C, columns padded to whole tiles
+        tile_model: wp.array(dtype=int),  # each row tile's model (-1: no bodies); empty: one model
+        offsets: wp.array2d(dtype=float),  # out rows×C
     ):
         row_tile, col_tile, _lane = wp.tid()
+        model = int(0)
+        if tile_model.shape[0] > 0:
+            model = tile_model[row_tile]
+            if model < 0:  # a tile beyond the bodies (the grid fits any split): the block returns
+                return
+        r0 = model * features.shape[1]  # the model's first blend row
         acc = wp.tile_zeros(shape=(tile_rows, tile_cols), dtype=float)
         for k0 in range(0, features.shape[1], tile_k):
             a = wp.tile_load(features, shape=(tile_rows, tile_k), offset=(row_tile * tile_rows, k0),
                              storage="shared")
-            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(k0, col_tile * tile_cols),
+            d = wp.tile_load(blend, shape=(tile_k, tile_cols), offset=(r0 + k0, col_tile * tile_cols),
                              storage="shared")
             if wp.static(tf32):
                 wp.tile_matmul(a, d, acc, precision="tf32")
@@ -173,25 +194,32 @@ def blend_kernel(tile_rows: int, tile_cols: int, tile_k: int, precision: str = "
 
 @wp.kernel
 def skin(
-    offsets: wp.array2d(dtype=float),  # B×C, from blend_offsets
-    v_template: wp.array(dtype=wp.vec3),  # N
-    skin_joints: wp.array2d(dtype=int),  # N×T
-    skin_weights: wp.array2d(dtype=float),  # N×T
+    offsets: wp.array2d(dtype=float),  # rows×C, from blend_offsets
+    v_template: wp.array(dtype=wp.vec3),  # M·N
+    skin_joints: wp.array2d(dtype=int),  # M·N×T
+    skin_weights: wp.array2d(dtype=float),  # M·N×T
     transforms: wp.array2d(dtype=mat34),  # B×K
     trans: wp.array(dtype=wp.vec3),  # B
+    model_index: wp.array(dtype=int),  # B: each body's model; empty: one model
+    feature_row: wp.array(dtype=int),  # B: each body's row of offsets; empty: row b
     vertices: wp.array2d(dtype=Any),  # out B×N, vec3 or vec3h
 ):
     # thread per (body, vertex), vertex fastest: neighbouring threads read and write
     # neighbouring vertices; the template is added in fp32 in every precision mode
     b, v = wp.tid()
-    t = v_template[v]
-    x = offsets[b, 3 * v] + t[0]
-    y = offsets[b, 3 * v + 1] + t[1]
-    z = offsets[b, 3 * v + 2] + t[2]
+    row = b
+    mv = v  # the vertex in the stacked model data
+    if model_index.shape[0] > 0:
+        row = feature_row[b]
+        mv = model_index[b] * vertices.shape[1] + v
+    t = v_template[mv]
+    x = offsets[row, 3 * v] + t[0]
+    y = offsets[row, 3 * v + 1] + t[1]
+    z = offsets[row, 3 * v + 2] + t[2]
     out = wp.vec3(0.0)
     for s in range(skin_joints.shape[1]):
-        M = transforms[b, skin_joints[v, s]]
-        out += skin_weights[v, s] * wp.vec3(
+        M = transforms[b, skin_joints[mv, s]]
+        out += skin_weights[mv, s] * wp.vec3(
             M[0, 0] * x + M[0, 1] * y + M[0, 2] * z + M[0, 3],
             M[1, 0] * x + M[1, 1] * y + M[1, 2] * z + M[1, 3],
             M[2, 0] * x + M[2, 1] * y + M[2, 2] * z + M[2, 3])

@@ -11,6 +11,7 @@ import warp as wp
 from .. import aot
 from ..inputs import VALUE_LIMITS
 from ..kernels import warp_lbs
+from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
 
@@ -21,7 +22,7 @@ GRAPHS_PER_WORKSPACE = 2
 class WarpBackend:
     name = "warp"
 
-    def __init__(self, model, device=None, precision="fp32"):
+    def __init__(self, models, device=None, precision="fp32"):
         wp.init()
         if device is None:
             device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
@@ -36,20 +37,24 @@ class WarpBackend:
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
             aot.install(self._device)  # the kernels shipped compiled for this arch, if any
-        self.model, self.precision = model, precision
+        self.models, self.precision = models, precision
+        self.mixed = len(models) > 1
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
         self.skin_tile, self.block_dim = _skin_tile_setting()
         self.tile = (*self.skin_tile, self.block_dim)
-        self.J_template = up(model.J_template, wp.vec3)
-        self.J_shapedirs = up(model.J_shapedirs.transpose(0, 2, 1), wp.vec3)
-        self.parents = up(model.parents, int)
-        self.v_template = up(model.v_template, wp.vec3)
-        self.skin_joints = up(model.skin_joints, int)
-        self.skin_weights = up(model.skin_weights, float)
+        # stacked model data with the model axis folded into the first (M·K, M·N)
+        m, k, n = len(models), models.n_joints, models.n_verts
+        self.J_template = up(models.J_template.reshape(m * k, 3), wp.vec3)
+        self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, models.n_betas, 3), wp.vec3)
+        self.parents = up(models.parents, int)
+        self.v_template = up(models.v_template.reshape(m * n, 3), wp.vec3)
+        self.skin_joints = up(models.skin_joints.reshape(m * n, -1), int)
+        self.skin_weights = up(models.skin_weights.reshape(m * n, -1), float)
         self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
+        self._no_index = wp.empty(0, dtype=int, device=self._device)  # one model: no tables
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -118,11 +123,26 @@ class WarpBackend:
             out = ws.outputs
         else:
             out = ws.new_outputs()
+        if self.mixed:  # tables in arrays, so a replayed graph reads this call's
+            ws.fill_tiles(inputs.model_index)
         arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
         ws.replay_or_launch(arrays, lambda: self._launch(
             rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
-            out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend, offsets=ws.offsets))
+            out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend, offsets=ws.offsets,
+            tiles=ws.tiles))
         return out
+
+    def tile_tables(self, model_index, rows):
+        """The kernels' tables (NumPy int32) for bodies of `model_index` over `rows`
+        rows of features: model_index and feature_row per body, tile_model per row
+        tile (see model_stack.BodyTiles)."""
+        tiles = body_tiles(model_index, len(self.models), self.skin_tile[0], capacity=rows)
+        return {"model_index": model_index, "feature_row": tiles.body_slot, "tile_model": tiles.tile_model}
+
+    def table_sizes(self, batch, n_betas):
+        """Lengths of tile_tables' arrays for a batch."""
+        rows = self.features_shape(batch, n_betas)[0]
+        return {"model_index": batch, "feature_row": batch, "tile_model": rows // self.skin_tile[0]}
 
     def max_batch(self, inputs, skin, vertex_dtype):
         """The most bodies of NumPy input one call may run on this CUDA device: half its
@@ -130,7 +150,7 @@ class WarpBackend:
         in whole body tiles; on the CPU, the whole batch (host memory is the outputs')."""
         if not self._device.is_cuda:
             return inputs.batch
-        k, n = self.model.n_joints, self.model.n_verts
+        k, n = self.models.n_joints, self.models.n_verts
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
         per_body = 4 * (k * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)  # staged inputs
         per_body += k * (12 + 48 + 96) + self.feature_width(n_betas) * wp.types.type_size_in_bytes(self._operand)
@@ -140,17 +160,17 @@ class WarpBackend:
         return max(tile, int(0.5 * self._device.free_memory / per_body) // tile * tile)
 
     def feature_width(self, n_betas):
-        return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
+        return warp_lbs.blend_rows(self.models.n_pose_features, n_betas, self.skin_tile[2])
 
     def features_shape(self, batch, n_betas):
         """Rows padded to whole row tiles (the padding rows are never skinned), so every
-        tile load of the GEMM is in bounds and vectorized."""
-        tile_rows = self.skin_tile[0]
-        return -(-batch // tile_rows) * tile_rows, self.feature_width(n_betas)
+        tile load of the GEMM is in bounds and vectorized; with several models, enough
+        for each model's bodies to fill tiles of their own."""
+        return tile_capacity(batch, len(self.models), self.skin_tile[0]), self.feature_width(n_betas)
 
     def blend_columns(self):
         """3N padded to whole column tiles."""
-        return -(-3 * self.model.n_verts // self.skin_tile[1]) * self.skin_tile[1]
+        return -(-3 * self.models.n_verts // self.skin_tile[1]) * self.skin_tile[1]
 
     def new_offsets(self, batch):
         """The GEMM's output, the blends' offsets of every body (fully written by it)."""
@@ -163,7 +183,7 @@ class WarpBackend:
     def new_joint_scratch(self, batch):
         """Joint-major K×B: each joint's rotation and rest position (from the per-joint
         kernel to the chain), and the chain's world rotations and positions."""
-        k = self.model.n_joints
+        k = self.models.n_joints
         return tuple(wp.empty((k, batch), dtype=t, device=self._device)
                      for t in (wp.mat33, wp.vec3, wp.mat33, wp.vec3))
 
@@ -175,34 +195,40 @@ class WarpBackend:
         return self._blends.get(n_betas)
 
     def _build_blend(self, n_betas):
-        m = self.model
-        rows = np.zeros((self.feature_width(n_betas), self.blend_columns()), np.float32)
+        m = self.models
+        width = self.feature_width(n_betas)
+        rows = np.zeros((len(m), width, self.blend_columns()), np.float32)  # a model's F rows after another's
         p = m.n_pose_features
         n = 3 * m.n_verts
-        rows[:p, :n] = m.posedirs.reshape(n, p).T
-        rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
-        return self._upload(rows, self._operand)
+        rows[:, :p, :n] = m.posedirs.reshape(len(m), n, p).transpose(0, 2, 1)
+        rows[:, p:p + n_betas, :n] = m.shapedirs[..., :n_betas].reshape(len(m), n, n_betas).transpose(0, 2, 1)
+        return self._upload(rows.reshape(len(m) * width, -1), self._operand)
 
     def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
-                features, scratch, vertices, blend, offsets=None, stream=None):
-        """The kernels on one batch; vertices None: forward kinematics only."""
+                features, scratch, vertices, blend, offsets=None, tiles=None, stream=None):
+        """The kernels on one batch; vertices None: forward kinematics only; `tiles`
+        (several models): the device tables {model_index, feature_row, tile_model}."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         b = trans.shape[0]
         local_R, rest, world_R, world_t = scratch
-        wp.launch(warp_lbs.joint_terms, dim=(self.model.n_joints, b), **where, inputs=[
+        no = self._no_index
+        t = tiles or {"model_index": no, "feature_row": no, "tile_model": no}
+        wp.launch(warp_lbs.joint_terms, dim=(self.models.n_joints, b), **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), self.J_template,
-            self.J_shapedirs, local_R, rest, features])
+            self.J_shapedirs, t["model_index"], t["feature_row"], local_R, rest, features])
         wp.launch(warp_lbs.chain, dim=b, **where, inputs=[
             local_R, rest, self.parents, trans, world_R, world_t, transforms, joints])
         if vertices is not None:
             tile_rows, tile_cols, _ = self.skin_tile
-            rows = -(-b // tile_rows) * tile_rows
+            # several models: a tile per row tile of features, those without bodies return at once
+            rows = features.shape[0] if self.mixed else -(-b // tile_rows) * tile_rows
             grid = (rows // tile_rows, self.blend_columns() // tile_cols)
             kernel = warp_lbs.blend_kernel(*self.skin_tile, self.precision)
             wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where,
-                            inputs=[features[:rows], blend, offsets[:rows]])
-            wp.launch(warp_lbs.skin, dim=(b, self.model.n_verts), **where, inputs=[
-                offsets, self.v_template, self.skin_joints, self.skin_weights, transforms, trans, vertices])
+                            inputs=[features[:rows], blend, t["tile_model"], offsets[:rows]])
+            wp.launch(warp_lbs.skin, dim=(b, self.models.n_verts), **where, inputs=[
+                offsets, self.v_template, self.skin_joints, self.skin_weights, transforms, trans,
+                t["model_index"], t["feature_row"], vertices])
 
     # -- streaming: NumPy batches with copies overlapping kernels (CUDA) -------------
 
@@ -323,7 +349,7 @@ class _Workspace:
     own), and on CUDA the graphs captured for repeated calls."""
 
     def __init__(self, backend, key):
-        b, k = key.batch, backend.model.n_joints
+        b, k = key.batch, backend.models.n_joints
         self.key, self._backend = key, backend
         self.layout = {"pose": ((b, k), wp.mat33 if key.pose_is_matrix else wp.vec3),
                        "betas": ((1 if key.shared_betas else b, key.n_betas), float),
@@ -335,17 +361,25 @@ class _Workspace:
         self.features = backend.new_features(b, key.n_betas)
         self.joint_scratch = backend.new_joint_scratch(b)
         self.offsets = backend.new_offsets(b) if key.skin else None
+        self.tiles = None if not backend.mixed else {
+            name: backend._zeros(size, int) for name, size in backend.table_sizes(b, key.n_betas).items()}
         # held here too: a graph holds its address, which must outlive the blend LRU
         self.blend = backend.blend(key.n_betas)
         self.outputs = self.new_outputs() if key.host else None
         self._graphs = Workspaces(None, limit=GRAPHS_PER_WORKSPACE)
         self._seen = None
 
+    def fill_tiles(self, model_index):
+        """The tile tables for this call's model per body (NumPy)."""
+        tables = self._backend.tile_tables(model_index, self.features.shape[0])
+        for name, host in tables.items():
+            self.tiles[name].assign(host)
+
     def _vertex_type(self):
         return wp.vec3h if self.key.vertex_dtype == "float16" else wp.vec3
 
     def new_outputs(self):
-        m, b, dev = self._backend.model, self.key.batch, self._backend._device
+        m, b, dev = self._backend.models, self.key.batch, self._backend._device
         return ForwardOutput(
             vertices=wp.empty((b, m.n_verts), dtype=self._vertex_type(), device=dev) if self.key.skin else None,
             joints=wp.empty((b, m.n_joints), dtype=wp.vec3, device=dev),
@@ -354,7 +388,7 @@ class _Workspace:
     def view_outputs(self, out):
         """The caller's arrays (shapes and dtypes checked by the engine; Warp, torch or
         DLPack, contiguous, on this device) viewed as the kernels' types."""
-        be, m, b = self._backend, self._backend.model, self.key.batch
+        be, m, b = self._backend, self._backend.models, self.key.batch
 
         def view(name, x, shape, dtype):
             if x is None:
@@ -393,7 +427,7 @@ class _Slot:
         self.capacity, self.pending, self.n_betas, self.vertex_dtype = 0, None, None, None
 
     def _allocate(self, backend, capacity, n_betas, vertex_dtype):
-        m, k, dev = backend.model, backend.model.n_joints, backend._device
+        m, k, dev = backend.models, backend.models.n_joints, backend._device
         pinned = lambda shape, dtype: wp.empty(shape, dtype=dtype, device="cpu", pinned=True)  # noqa: E731
         self.capacity, self.n_betas, self.vertex_dtype = capacity, n_betas, vertex_dtype
         self.host_in = {"pose": pinned((capacity, k), wp.vec3), "trans": pinned(capacity, wp.vec3)}
@@ -409,6 +443,9 @@ class _Slot:
         self.joint_scratch = backend.new_joint_scratch(capacity)
         self.offsets = backend.new_offsets(capacity)
         self.blend = backend.blend(n_betas)
+        sizes = backend.table_sizes(capacity, n_betas) if backend.mixed else {}
+        self.host_tiles = {name: pinned(size, int) for name, size in sizes.items()}
+        self.dev_tiles = {name: wp.empty(size, dtype=int, device=dev) for name, size in sizes.items()}
 
     def start(self, backend, inputs, vertex_dtype):
         b = inputs.batch
@@ -424,14 +461,20 @@ class _Slot:
         host["trans"].numpy()[:] = 0 if inputs.trans is None else inputs.trans
         for name, array in host.items():
             wp.copy(dev[name], array, stream=upload)
+        rows = backend.features_shape(b, n_betas)[0]
+        tiles = None
+        if backend.mixed:  # the tile tables travel with the inputs
+            tiles = {}
+            for name, table in backend.tile_tables(inputs.model_index, rows).items():
+                self.host_tiles[name].numpy()[:len(table)] = table
+                tiles[name] = self.dev_tiles[name][:len(table)]
+                wp.copy(tiles[name], self.host_tiles[name][:len(table)], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
         betas = dev["betas"] if n_betas else backend._no_betas
-        rows = backend.features_shape(b, n_betas)[0]
         backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
                         out["transforms"], out["joints"], self.features[:rows], self.joint_scratch,
-                        out["vertices"], self.blend, self.offsets,
-                        stream=compute)
+                        out["vertices"], self.blend, self.offsets, tiles=tiles, stream=compute)
         download.wait_event(compute.record_event())
         for name, a in out.items():
             wp.copy(self.host_out[name][:b], a, stream=download)
