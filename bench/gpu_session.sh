@@ -32,7 +32,7 @@ if command -v ncu >/dev/null; then
   done
 fi
 timeout 60 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
-  tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py \
+  tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py tests/test_mixed_models.py tests/test_aot.py \
   -k "cuda and not tile_setting" 2>&1 | tail -8 | tee "$OUT/tests.txt"
 else
 timeout 240 python bench/first_batch.py --json "$OUT/first_batch.json" 2>&1 | tail -3

@@ -148,8 +148,10 @@ def make_runners(model, backends, with_smplx=True, precisions=("fp32",), vertex_
 
 
 def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=True,
-                  min_time=0.3, progress=True, precisions=("fp32",), vertex_dtypes=("float32",)):
-    """Rows of {label, device, batch, seconds, bodies_per_s, max_error_m, ...}."""
+                  min_time=0.3, progress=True, precisions=("fp32",), vertex_dtypes=("float32",), runs=1):
+    """Rows of {label, device, batch, seconds, bodies_per_s, max_error_m, ...}; with
+    `runs` > 1 every configuration is timed that many times, the runs interleaved (so
+    a busy machine slows every configuration alike), and `seconds` is their median."""
     from tqdm import tqdm
 
     runners, skipped = make_runners(model, backends, with_smplx, precisions, vertex_dtypes)
@@ -166,11 +168,18 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
     flops = blend_flops(model)
     rows = []
     errors = {r.label: float(np.abs(r.vertices(*check) - expected).max()) for r in runners}
-    bar = tqdm(jobs, desc="bench", unit="config", disable=None if progress else True)
+    times = {}
+    bar = tqdm([job for _ in range(runs) for job in jobs], desc="bench", unit="config",
+               disable=None if progress else True)
     for runner, batch in bar:
         bar.set_postfix_str(f"{runner.label} B={batch}")
         inputs = random_inputs(batch, model.n_joints, model.n_betas, seed=batch)
-        seconds, reps = time_call(runner.prepare(*inputs), runner.sync, min_time=min_time)
+        times.setdefault((runner.label, batch), []).append(
+            time_call(runner.prepare(*inputs), runner.sync, min_time=min_time))
+    for runner, batch in jobs:
+        measured = times[(runner.label, batch)]
+        seconds = statistics.median(t for t, _ in measured)
+        reps = sum(n for _, n in measured)
         precision = getattr(runner, "precision", "fp32")
         vertex_bytes = 6 if getattr(runner, "vertex_dtype", "float32") == "float16" else 12
         row = {**meta, "label": runner.label, "device_name": runner.device_name,
@@ -179,7 +188,7 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
                "bodies_per_s": batch / seconds,
                "vertex_bytes_per_s": batch * model.n_verts * vertex_bytes / seconds,
                "blend_flops_per_body": flops, "blend_flops_per_s": batch * flops / seconds,
-               "max_error_m": errors[runner.label]}
+               "max_error_m": errors[runner.label], "runs": [t for t, _ in measured]}
         if cuda:  # the bounds of this card, for every row run on it (peers included)
             row["copy_bandwidth_bytes_per_s"] = bandwidth[cuda[0]]
             row["fraction_of_copy_bandwidth"] = row["vertex_bytes_per_s"] / bandwidth[cuda[0]]

@@ -58,7 +58,8 @@ def cmd_bench(args):
     model = load_model(args.model) if args.model else synthetic_model(seed=0)
     rows, skipped = benchmark.run_benchmark(model, backends=args.backend, batches=args.batch,
                                             with_smplx=not args.no_smplx, min_time=args.min_time,
-                                            precisions=args.precision, vertex_dtypes=args.vertex_dtype)
+                                            precisions=args.precision, vertex_dtypes=args.vertex_dtype,
+                                            runs=args.runs)
     for line in skipped:
         print(f"skipped {line}", file=sys.stderr)
     if args.json:
@@ -232,6 +233,8 @@ def build_parser():
     bench.add_argument("--model", help="model file (default: synthetic SMPL-size model)")
     bench.add_argument("--no-smplx", action="store_true", help="skip the smplx baseline")
     bench.add_argument("--min-time", type=float, default=0.3, help="seconds per measurement")
+    bench.add_argument("--runs", type=int, default=1,
+                       help="time every configuration this many times, interleaved; report the median")
     bench.add_argument("--precision", type=_choice_list(PRECISIONS), default=["fp32"],
                        help=f"comma-separated modes of the Warp CUDA GEMM, among {','.join(PRECISIONS)} "
                             "(each timed with its worst-case error; CPU backends compute in fp32)")

@@ -51,9 +51,9 @@ class WarpBackend:
         self.v_template = up(models.v_template.reshape(m * n, 3), wp.vec3)
         self.skin_joints = up(models.skin_joints.reshape(m * n, -1), int)
         self.skin_weights = up(models.skin_weights.reshape(m * n, -1), float)
-        self._empty_rot = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
-        self._empty_aa = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
-        self._no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
+        self.empty_rotations = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
+        self.empty_axis_angles = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
+        self.no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
         self._no_index = wp.empty(0, dtype=int, device=self._device)  # one model: no tables
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
@@ -110,12 +110,12 @@ class WarpBackend:
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, self.precision))
-        rot, aa = self._empty_rot, self._empty_aa
+        rot, aa = self.empty_rotations, self.empty_axis_angles
         if inputs.pose_is_matrix:
             rot = self._device_array("pose", inputs.pose, ws)
         else:
             aa = self._device_array("pose", inputs.pose, ws)
-        betas = self._no_betas if inputs.betas is None else self._device_array("betas", inputs.betas, ws)
+        betas = self.no_betas if inputs.betas is None else self._device_array("betas", inputs.betas, ws)
         trans = ws.zero_trans if inputs.trans is None else self._device_array("trans", inputs.trans, ws)
         if out is not None:
             out = ws.view_outputs(out)
@@ -126,7 +126,7 @@ class WarpBackend:
         if self.mixed:  # tables in arrays, so a replayed graph reads this call's
             ws.fill_tiles(inputs.model_index)
         arrays = (rot, aa, betas, trans, out.transforms, out.joints, out.vertices)
-        ws.replay_or_launch(arrays, lambda: self._launch(
+        ws.replay_or_launch(arrays, lambda: self.launch(
             rot, aa, inputs.pose_is_matrix, betas, ws.key.shared_betas, trans, out.transforms,
             out.joints, ws.features, ws.joint_scratch, out.vertices, blend=ws.blend, offsets=ws.offsets,
             tiles=ws.tiles))
@@ -204,10 +204,12 @@ class WarpBackend:
         rows[:, p:p + n_betas, :n] = m.shapedirs[..., :n_betas].reshape(len(m), n, n_betas).transpose(0, 2, 1)
         return self._upload(rows.reshape(len(m) * width, -1), self._operand)
 
-    def _launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
+    def launch(self, rot, aa, pose_is_matrix, betas, shared_betas, trans, transforms, joints,
                 features, scratch, vertices, blend, offsets=None, tiles=None, stream=None):
-        """The kernels on one batch; vertices None: forward kinematics only; `tiles`
-        (several models): the device tables {model_index, feature_row, tile_model}."""
+        """The kernels on one batch, into the buffers given (a workspace's or a
+        streaming slot's); vertices None: forward kinematics only; `tiles` (several
+        models): the device tables {model_index, feature_row, tile_model}; `stream`:
+        the CUDA stream to launch on (default: the device's)."""
         where = {"stream": stream} if stream is not None else {"device": self._device}
         b = trans.shape[0]
         local_R, rest, world_R, world_t = scratch
@@ -241,8 +243,8 @@ class WarpBackend:
         if self._device.is_cpu or inputs.pose_is_matrix or inputs.shared_betas:
             out = self.forward(inputs, vertex_dtype=vertex_dtype)
             return Ready(ForwardOutput(*(self.to_numpy(a) for a in (out.vertices, out.joints, out.transforms))))
-        if not hasattr(self, "_slots"):
-            self._streams = [wp.Stream(self._device) for _ in range(3)]
+        if not hasattr(self, "_slots"):  # upload, compute, download
+            self.streams = [wp.Stream(self._device) for _ in range(3)]
             self._slots, self._turn = [_Slot(), _Slot()], 0
         slot = self._slots[self._turn]
         self._turn ^= 1
@@ -452,7 +454,7 @@ class _Slot:
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[1]
         if b > self.capacity or (n_betas, vertex_dtype) != (self.n_betas, self.vertex_dtype):
             self._allocate(backend, max(b, self.capacity), n_betas, vertex_dtype)
-        upload, compute, download = backend._streams
+        upload, compute, download = backend.streams
         host = {name: a[:b] for name, a in self.host_in.items()}
         dev = {name: a[:b] for name, a in self.dev_in.items()}
         host["pose"].numpy()[:] = np.asarray(inputs.pose, np.float32).reshape(b, -1, 3)
@@ -471,8 +473,8 @@ class _Slot:
                 wp.copy(tiles[name], self.host_tiles[name][:len(table)], stream=upload)
         compute.wait_event(upload.record_event())
         out = {name: a[:b] for name, a in self.dev_out.items()}
-        betas = dev["betas"] if n_betas else backend._no_betas
-        backend._launch(backend._empty_rot, dev["pose"], False, betas, False, dev["trans"],
+        betas = dev["betas"] if n_betas else backend.no_betas
+        backend.launch(backend.empty_rotations, dev["pose"], False, betas, False, dev["trans"],
                         out["transforms"], out["joints"], self.features[:rows], self.joint_scratch,
                         out["vertices"], self.blend, self.offsets, tiles=tiles, stream=compute)
         download.wait_event(compute.record_event())
