@@ -25,19 +25,20 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
    Shape is shared per sequence through a Schur complement, so frames are solved
    independently and a sequence costs one small solve for its β.
 
-The per-vertex passes (rest meshes, residuals, moments) run on a backend: "numpy"
-(float64, the specification) or "opencl" (kernels/fit.cl, float32, the blend-shape
-GEMMs on the host's BLAS); the small per-frame systems are assembled and solved in
-float64 NumPy for both.
+The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
+backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
+blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
+too, meshes kept on the device); the small per-frame systems are assembled and solved
+in float64 NumPy for all.
 """
 from __future__ import annotations
 
-import importlib.resources
 import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
+from .fit_passes import PASSES
 from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
@@ -51,7 +52,7 @@ DAMPING_FLOOR = 1e-12
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
-BACKENDS = ("auto", "numpy", "opencl")
+BACKENDS = ("auto", "numpy", "opencl", "warp")
 
 
 @dataclass
@@ -493,179 +494,6 @@ def _damped(h):
     return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
 
 
-# --- the per-vertex passes -------------------------------------------------------------
-
-@dataclass
-class _Residual:
-    """One chunk's per-vertex pass (b frames): E b×K×3×4 Σ_i w_ik ρ_i x̂_iᵀ (ρ_i =
-    ω_i (v_i - y_i)); sum_rho b×3; q b×P Σ_i P_iᵀ B_iᵀ ρ_i (None unless asked; B_i the
-    blended rotation); shape_grad b×S Σ_i S_iᵀ B_iᵀ ρ_i; dist_sum, dist_max b: Σ and
-    max of |v_i - y_i|."""
-
-    E: np.ndarray
-    sum_rho: np.ndarray
-    q: np.ndarray | None
-    shape_grad: np.ndarray
-    dist_sum: np.ndarray
-    dist_max: np.ndarray
-
-
-def _transposed_product(dirs, dirs_t, n_pose, local, with_q):
-    """local (b×3M) times the blend shapes' transpose: all rows (with_q) or the shape
-    rows only, each in the operand order that OpenBLAS runs fast (the other order of
-    these long, thin products measured 10-40× slower)."""
-    return (dirs @ local.T).T if with_q else local @ dirs_t[:, n_pose:]
-
-
-class _NumpyPass:
-    """The per-vertex passes in float64 NumPy: the specification of the kernels."""
-
-    name = "numpy"
-
-    def __init__(self, prep: _Prepared, target, weights, device=None):
-        self.prep, self.target, self.weights = prep, target, weights
-
-    def rest(self, feats):
-        """Rest meshes b×M×3 with the blend shapes of `feats` (b×(P+S))."""
-        prep = self.prep
-        return (feats @ prep.blend_dirs).reshape(len(feats), -1, 3) + prep.v_template
-
-    def part_moments(self, sl, feats):
-        """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
-        with c the part weights."""
-        x = self.rest(feats)
-        b, m = x.shape[:2]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1) * self.weights[sl, :, None]
-        cols = np.concatenate([(self.target[sl][..., :, None] * xh[..., None, :]).reshape(b, m, 12), xh], axis=-1)
-        mom = self.prep.parts_t @ cols
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
-
-    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
-        prep = self.prep
-        x = self.rest(feats)
-        b, m = x.shape[:2]
-        k = prep.n_joints
-        flat = transforms.transpose(1, 0, 2, 3).reshape(k, -1)
-        blend = (prep.weights @ flat).reshape(m, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
-        rb = blend[..., :3]
-        diff = (rb @ x[..., None])[..., 0] + blend[..., 3] + trans[:, None] - self.target[sl]
-        dist = np.linalg.norm(diff, axis=-1)
-        rho = diff * self.weights[sl, :, None]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1)
-        e = prep.weights_t @ (rho[..., :, None] * xh[..., None, :]).reshape(b, m, 12)
-        local = np.einsum("bmcd,bmc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i
-        n_pose = prep.blend_dirs.shape[0] - prep.n_betas
-        grad = _transposed_product(prep.blend_dirs, prep.blend_dirs_t, n_pose, local, with_q)
-        return _Residual(E=e.reshape(b, k, 3, 4), sum_rho=rho.sum(axis=1),
-                         q=grad[:, :n_pose] if with_q else None, shape_grad=grad[:, -prep.n_betas:],
-                         dist_sum=dist.sum(axis=1), dist_max=dist.max(axis=1))
-
-
-def _csr(dense):
-    """M×K weights as rows per joint: (start K+1, vertex, coefficient) of the non-zeros."""
-    vertex, joint = np.nonzero(dense.T)[::-1]
-    order = np.lexsort((vertex, joint))
-    vertex, joint = vertex[order], joint[order]
-    start = np.searchsorted(joint, np.arange(dense.shape[1] + 1))
-    return start, vertex, dense[vertex, joint]
-
-
-class _Float32Pass:
-    """What the float32 backends share: the blend-shape GEMMs in float32 NumPy BLAS
-    (rest meshes in, the transposed product out) and the conversion of their moments."""
-
-    def __init__(self, prep: _Prepared):
-        self.prep = prep
-        self.dirs = prep.blend_dirs.astype(np.float32)
-        self.dirs_t = np.ascontiguousarray(self.dirs.T)  # the transposed product's operand
-        self.template = prep.v_template.astype(np.float32).reshape(-1)
-        self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
-
-    def rest(self, feats):
-        return feats.astype(np.float32) @ self.dirs + self.template  # b×3M
-
-    def finish(self, moments, partial, local, with_q) -> _Residual:
-        grad = _transposed_product(self.dirs, self.dirs_t, self.n_pose, local.reshape(len(local), -1),
-                                   with_q).astype(np.float64)
-        b, k = moments.shape[:2]
-        return _Residual(E=moments[..., :12].reshape(b, k, 3, 4).astype(np.float64),
-                         sum_rho=partial[..., :3].astype(np.float64), q=grad[:, :self.n_pose] if with_q else None,
-                         shape_grad=grad[:, -self.prep.n_betas:], dist_sum=partial[..., 3].astype(np.float64),
-                         dist_max=partial[..., 4].astype(np.float64))
-
-
-class _OpenCLPass(_Float32Pass):
-    """The per-vertex passes in OpenCL C (kernels/fit.cl, float32) on any OpenCL device;
-    the GEMMs on the host's BLAS (on PoCL the same cores)."""
-
-    name = "opencl"
-    VERTEX_BLOCK = 64  # vertices per work-item of fit_residual
-
-    def __init__(self, prep: _Prepared, target, weights, device=None):
-        import pyopencl as cl
-        import pyopencl.array as cla
-
-        from .backends.opencl_backend import find_device
-        super().__init__(prep)
-        self.cl = cl
-        self.ctx = cl.Context([find_device(device)])
-        self.queue = cl.CommandQueue(self.ctx)
-        m, k, t = prep.n_verts, prep.n_joints, prep.skin_joints.shape[1]
-        options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
-        path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
-        try:
-            prg = cl.Program(self.ctx, path.read_text()).build(options=options)
-        except cl.RuntimeError as e:
-            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-        self._residual, self._moments = cl.Kernel(prg, "fit_residual"), cl.Kernel(prg, "fit_moments")
-        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
-            self.queue, np.ascontiguousarray(a, dtype=dtype))
-        self.target, self.weights = self._up(target), self._up(weights)
-        self.skin_joints, self.skin_weights = self._up(prep.skin_joints, np.int32), self._up(prep.skin_weights)
-        csr = lambda w: tuple(self._up(a, d) for a, d in zip(_csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
-        self.skin_csr, self.part_csr = csr(prep.weights), csr(prep.parts)
-        self.n_blocks = -(-m // self.VERTEX_BLOCK)
-        self._cla, self._buffers = cla, {}
-
-    def _chunk(self, b):
-        if b not in self._buffers:
-            m, k, e = self.prep.n_verts, self.prep.n_joints, lambda *s: self._cla.empty(self.queue, s, np.float32)  # noqa: E731
-            self._buffers = {b: dict(rest=e(b, m, 3), rho=e(b, m, 3), local=e(b, m, 3),
-                                     partial=e(b, self.n_blocks, 5), moments=e(b, k, 16))}
-        return self._buffers[b]
-
-    def _launch_moments(self, buf, vec, vec_first, scale, csr, first, b):
-        self._moments(self.queue, (self.prep.n_joints, b), None, buf["rest"].data, vec.data,
-                      self.weights.data, np.int32(scale), *(a.data for a in csr), buf["moments"].data,
-                      np.int32(vec_first), np.int32(first), np.int32(b))
-
-    def _get(self, a):
-        host = np.empty(a.shape, a.dtype)
-        self.cl.enqueue_copy(self.queue, host, a.data, is_blocking=True)
-        return host
-
-    def part_moments(self, sl, feats):
-        b = len(feats)
-        buf = self._chunk(b)
-        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
-        self._launch_moments(buf, self.target, sl.start, 1, self.part_csr, sl.start, b)
-        mom = self._get(buf["moments"]).astype(np.float64)
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
-
-    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
-        b = len(feats)
-        buf = self._chunk(b)
-        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
-        g, t = self._up(transforms.reshape(b, -1)), self._up(trans)
-        self._residual(self.queue, (self.n_blocks, b), None, buf["rest"].data, self.target.data,
-                       self.weights.data, g.data, t.data, self.skin_joints.data, self.skin_weights.data,
-                       buf["rho"].data, buf["local"].data, buf["partial"].data, np.int32(sl.start), np.int32(b))
-        self._launch_moments(buf, buf["rho"], 0, 0, self.skin_csr, sl.start, b)
-        partial = self._get(buf["partial"])
-        partial = np.concatenate([partial[..., :4].sum(axis=1), partial[..., 4:].max(axis=1)], axis=1)
-        return self.finish(self._get(buf["moments"]), partial, self._get(buf["local"]), with_q)
-
-
 # --- the fit ---------------------------------------------------------------------------
 
 class _State:
@@ -788,10 +616,11 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     vertex_weights: N (or M) or B×N per-vertex weights >= 0 on the squared error
     vertex_indices: M distinct model vertex indices that `vertices` gives, or None
     backend:        where the per-vertex passes run: "numpy" (float64, the reference),
-                    "opencl" (float32, any OpenCL device; PoCL on the CPU) or "auto"
-                    (OpenCL where a platform is, else NumPy)
-    device:         OpenCL "opencl:P:D", or None for its default (must be None for
-                    "numpy" and "auto")
+                    "opencl" (float32, any OpenCL device; PoCL on the CPU), "warp"
+                    (float32, CUDA or Warp's CPU) or "auto" (Warp where a CUDA device
+                    is, else OpenCL where a platform is, else NumPy)
+    device:         OpenCL "opencl:P:D"; Warp "cuda", "cuda:N" or "cpu"; or None for
+                    the backend's default (must be None for "numpy" and "auto")
     Returns a FitResult (NumPy float64; pose B×3K axis-angle, betas B×S, trans B×3,
     per-frame mean and max vertex error in metres, the sequence table).
     """
@@ -815,11 +644,11 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     groups = seq if share_betas else np.arange(n_frames)
 
     prep = _prepare(model, indices)
-    vertex_pass = _vertex_pass(backend, device)(prep, target, weights, device)
+    vertex_pass = PASSES[resolve_backend(backend)](prep, target, weights, device)
     mom = _cached_moments(model, prep, indices, weights)
     state = _State(n_frames, prep.n_joints,
                    np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
-    chunks = _chunks(n_frames, prep.n_verts * 3 * 8 * 16)
+    chunks = _chunks(n_frames, vertex_pass.frame_bytes)
     fit_shape = fixed is None
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)
@@ -852,9 +681,13 @@ def _cached_moments(model, prep, indices, weights) -> _Moments:
 
 
 def resolve_backend(backend: str) -> str:
-    """The backend `fit` runs for `backend` ("auto": OpenCL where a platform is, else NumPy)."""
+    """The backend `fit` runs for `backend` ("auto": Warp where a CUDA device is, else
+    OpenCL where a platform is, else NumPy)."""
     if backend != "auto":
         return backend
+    from .backends import auto_choice
+    if auto_choice()[0][0] == "warp":  # the engine's test for a CUDA device
+        return "warp"
     try:
         import pyopencl as cl
         if cl.get_platforms():
@@ -862,8 +695,3 @@ def resolve_backend(backend: str) -> str:
     except Exception:  # no pyopencl, no ICD loader or no platform
         pass
     return "numpy"
-
-
-def _vertex_pass(backend, device):
-    """The per-vertex pass class of `backend`."""
-    return _OpenCLPass if resolve_backend(backend) == "opencl" else _NumpyPass

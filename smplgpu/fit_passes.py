@@ -1,0 +1,322 @@
+"""The per-vertex passes of `smplgpu.fit`, one class per backend behind one protocol:
+
+    Pass(prep, target, weights, device)   prep: fitting's model data for the M fitted
+                                          vertices; target B×M×3, weights B×M: every frame
+    name                                  the backend's name
+    frame_bytes                           host memory one frame of a chunk costs
+    part_moments(sl, feats)               Kabsch moments of frames `sl`
+    residual(sl, feats, transforms, trans, with_q) -> Residual
+
+`feats` are the frames' blend-shape coefficients (b×(P+S)); the small per-frame
+systems built from what the passes return are fitting's, in float64 NumPy.
+"""
+from __future__ import annotations
+
+import importlib.resources
+from dataclasses import dataclass
+
+import numpy as np
+
+# Host memory one frame costs in a chunk: the NumPy-side per-vertex temporaries of the
+# host passes (float64, about 16 per coordinate), and for the Warp pass, which keeps
+# its vertices on the device, what fitting's normal equations take per joint pair
+# (measured: 0.9 MB a frame for SMPL's 24 joints).
+HOST_BYTES_PER_COORDINATE = 8 * 16
+SOLVER_BYTES_PER_JOINT_PAIR = 1600
+
+
+@dataclass
+class Residual:
+    """One chunk's per-vertex pass (b frames): E b×K×3×4 Σ_i w_ik ρ_i x̂_iᵀ (ρ_i =
+    ω_i (v_i - y_i)); sum_rho b×3; q b×P Σ_i P_iᵀ B_iᵀ ρ_i (None unless asked; B_i the
+    blended rotation); shape_grad b×S Σ_i S_iᵀ B_iᵀ ρ_i; dist_sum, dist_max b: Σ and
+    max of |v_i - y_i|."""
+
+    E: np.ndarray
+    sum_rho: np.ndarray
+    q: np.ndarray | None
+    shape_grad: np.ndarray
+    dist_sum: np.ndarray
+    dist_max: np.ndarray
+
+
+def transposed_product(dirs, dirs_t, n_pose, local, with_q):
+    """local (b×3M) times the blend shapes' transpose: all rows (with_q) or the shape
+    rows only, each in the operand order that OpenBLAS runs fast (the other order of
+    these long, thin products measured 10-40× slower)."""
+    return (dirs @ local.T).T if with_q else local @ dirs_t[:, n_pose:]
+
+
+class NumpyPass:
+    """The per-vertex passes in float64 NumPy: the specification of the kernels."""
+
+    name = "numpy"
+
+    def __init__(self, prep, target, weights, device=None):
+        self.prep, self.target, self.weights = prep, target, weights
+        self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
+
+    def rest(self, feats):
+        """Rest meshes b×M×3 with the blend shapes of `feats` (b×(P+S))."""
+        prep = self.prep
+        return (feats @ prep.blend_dirs).reshape(len(feats), -1, 3) + prep.v_template
+
+    def part_moments(self, sl, feats):
+        """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
+        with c the part weights."""
+        x = self.rest(feats)
+        b, m = x.shape[:2]
+        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1) * self.weights[sl, :, None]
+        cols = np.concatenate([(self.target[sl][..., :, None] * xh[..., None, :]).reshape(b, m, 12), xh], axis=-1)
+        mom = self.prep.parts_t @ cols
+        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+
+    def residual(self, sl, feats, transforms, trans, with_q) -> Residual:
+        prep = self.prep
+        x = self.rest(feats)
+        b, m = x.shape[:2]
+        k = prep.n_joints
+        flat = transforms.transpose(1, 0, 2, 3).reshape(k, -1)
+        blend = (prep.weights @ flat).reshape(m, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
+        rb = blend[..., :3]
+        diff = (rb @ x[..., None])[..., 0] + blend[..., 3] + trans[:, None] - self.target[sl]
+        dist = np.linalg.norm(diff, axis=-1)
+        rho = diff * self.weights[sl, :, None]
+        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1)
+        e = prep.weights_t @ (rho[..., :, None] * xh[..., None, :]).reshape(b, m, 12)
+        local = np.einsum("bmcd,bmc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i
+        n_pose = prep.blend_dirs.shape[0] - prep.n_betas
+        grad = transposed_product(prep.blend_dirs, prep.blend_dirs_t, n_pose, local, with_q)
+        return Residual(E=e.reshape(b, k, 3, 4), sum_rho=rho.sum(axis=1),
+                        q=grad[:, :n_pose] if with_q else None, shape_grad=grad[:, -prep.n_betas:],
+                        dist_sum=dist.sum(axis=1), dist_max=dist.max(axis=1))
+
+
+def csr(dense):
+    """M×K weights as rows per joint: (start K+1, vertex, coefficient) of the non-zeros."""
+    vertex, joint = np.nonzero(dense.T)[::-1]
+    order = np.lexsort((vertex, joint))
+    vertex, joint = vertex[order], joint[order]
+    start = np.searchsorted(joint, np.arange(dense.shape[1] + 1))
+    return start, vertex, dense[vertex, joint]
+
+
+class Float32Pass:
+    """What the float32 backends share: the blend-shape GEMMs in float32 NumPy BLAS
+    (rest meshes in, the transposed product out) and the conversion of their moments."""
+
+    def __init__(self, prep):
+        self.prep = prep
+        self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
+        self.dirs = prep.blend_dirs.astype(np.float32)
+        self.dirs_t = np.ascontiguousarray(self.dirs.T)  # the transposed product's operand
+        self.template = prep.v_template.astype(np.float32).reshape(-1)
+        self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
+
+    def rest(self, feats):
+        return feats.astype(np.float32) @ self.dirs + self.template  # b×3M
+
+    def finish(self, moments, partial, local, with_q) -> Residual:
+        grad = transposed_product(self.dirs, self.dirs_t, self.n_pose, local.reshape(len(local), -1), with_q)
+        return float32_residual(moments, partial, grad, self.n_pose, self.prep.n_betas, with_q)
+
+
+def float32_residual(moments, partial, grad, n_pose, n_betas, with_q) -> Residual:
+    """A float32 pass's results as a Residual: moments b×K×16 (E 12, then 4 unused),
+    partial b×5 (Σρ, Σ|v - y|, max |v - y|), grad the transposed blend product, b×(P+S)
+    (or b×S, the shape columns, unless with_q)."""
+    b, k = moments.shape[:2]
+    f64 = lambda a: a.astype(np.float64)  # noqa: E731
+    return Residual(E=f64(moments[..., :12]).reshape(b, k, 3, 4), sum_rho=f64(partial[..., :3]),
+                    q=f64(grad[:, :n_pose]) if with_q else None, shape_grad=f64(grad[:, -n_betas:]),
+                    dist_sum=f64(partial[..., 3]), dist_max=f64(partial[..., 4]))
+
+
+class OpenCLPass(Float32Pass):
+    """The per-vertex passes in OpenCL C (kernels/fit.cl, float32) on any OpenCL device;
+    the GEMMs on the host's BLAS (on PoCL the same cores)."""
+
+    name = "opencl"
+    VERTEX_BLOCK = 64  # vertices per work-item of fit_residual
+
+    def __init__(self, prep, target, weights, device=None):
+        import pyopencl as cl
+        import pyopencl.array as cla
+
+        from .backends.opencl_backend import find_device
+        super().__init__(prep)
+        self.cl = cl
+        self.ctx = cl.Context([find_device(device)])
+        self.queue = cl.CommandQueue(self.ctx)
+        m, k, t = prep.n_verts, prep.n_joints, prep.skin_joints.shape[1]
+        options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
+        path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
+        try:
+            prg = cl.Program(self.ctx, path.read_text()).build(options=options)
+        except cl.RuntimeError as e:
+            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
+        self._residual, self._moments = cl.Kernel(prg, "fit_residual"), cl.Kernel(prg, "fit_moments")
+        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
+            self.queue, np.ascontiguousarray(a, dtype=dtype))
+        self.target, self.weights = self._up(target), self._up(weights)
+        self.skin_joints, self.skin_weights = self._up(prep.skin_joints, np.int32), self._up(prep.skin_weights)
+        rows = lambda w: tuple(self._up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
+        self.skin_csr, self.part_csr = rows(prep.weights), rows(prep.parts)
+        self.n_blocks = -(-m // self.VERTEX_BLOCK)
+        self._cla, self._buffers = cla, {}
+
+    def _chunk(self, b):
+        if b not in self._buffers:
+            m, k, e = self.prep.n_verts, self.prep.n_joints, lambda *s: self._cla.empty(self.queue, s, np.float32)  # noqa: E731
+            self._buffers = {b: dict(rest=e(b, m, 3), rho=e(b, m, 3), local=e(b, m, 3),
+                                     partial=e(b, self.n_blocks, 5), moments=e(b, k, 16))}
+        return self._buffers[b]
+
+    def _launch_moments(self, buf, vec, vec_first, scale, csr, first, b):
+        self._moments(self.queue, (self.prep.n_joints, b), None, buf["rest"].data, vec.data,
+                      self.weights.data, np.int32(scale), *(a.data for a in csr), buf["moments"].data,
+                      np.int32(vec_first), np.int32(first), np.int32(b))
+
+    def _get(self, a):
+        host = np.empty(a.shape, a.dtype)
+        self.cl.enqueue_copy(self.queue, host, a.data, is_blocking=True)
+        return host
+
+    def part_moments(self, sl, feats):
+        b = len(feats)
+        buf = self._chunk(b)
+        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
+        self._launch_moments(buf, self.target, sl.start, 1, self.part_csr, sl.start, b)
+        mom = self._get(buf["moments"]).astype(np.float64)
+        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+
+    def residual(self, sl, feats, transforms, trans, with_q) -> Residual:
+        b = len(feats)
+        buf = self._chunk(b)
+        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
+        g, t = self._up(transforms.reshape(b, -1)), self._up(trans)
+        self._residual(self.queue, (self.n_blocks, b), None, buf["rest"].data, self.target.data,
+                       self.weights.data, g.data, t.data, self.skin_joints.data, self.skin_weights.data,
+                       buf["rho"].data, buf["local"].data, buf["partial"].data, np.int32(sl.start), np.int32(b))
+        self._launch_moments(buf, buf["rho"], 0, 0, self.skin_csr, sl.start, b)
+        partial = self._get(buf["partial"])
+        partial = np.concatenate([partial[..., :4].sum(axis=1), partial[..., 4:].max(axis=1)], axis=1)
+        return self.finish(self._get(buf["moments"]), partial, self._get(buf["local"]), with_q)
+
+
+class WarpPass:
+    """The per-vertex passes and both blend-shape GEMMs as Warp kernels
+    (kernels/warp_fit.py, float32) on "cuda:N" or "cpu". Targets and vertex weights are
+    uploaded once and a chunk's meshes stay on the device: per chunk only the frames'
+    features, transforms and trans go up, and their moments and sums come back."""
+
+    name = "warp"
+    # (bodies, vertices, K chunk) of blend_rest, (bodies, columns, K chunk) of
+    # blend_transposed, its splits of the vertex range (so batch 4096 fills an H100 in
+    # a GEMM whose output is only B×(P+S)), threads per block. The CPU's few bodies per
+    # tile keep a test's handful of frames from computing 64 padded ones.
+    TILES = {"cuda": ((64, 32, 16), (64, 32, 32), 8, 128), "cpu": ((8, 32, 16), (8, 32, 32), 1, 1)}
+
+    def __init__(self, prep, target, weights, device=None):
+        try:
+            import warp as wp
+        except ImportError as e:
+            raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
+                              "pip install warp-lang") from e
+        from .kernels import warp_fit
+        wp.init()
+        if device is None:
+            device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+        try:
+            self.device = wp.get_device(device)
+        except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
+            raise ValueError(f"device {device!r} is not available to Warp ({e}); available: "
+                             f"{[d.alias for d in wp.get_devices()]}") from None
+        self.wp, self.kernels, self.prep = wp, warp_fit, prep
+        self.rest_tile, self.turned_tile, self.splits, self.block_dim = self.TILES[
+            "cuda" if self.device.is_cuda else "cpu"]
+        m, n_feat = prep.n_verts, prep.blend_dirs.shape[0]
+        self.n_feat, self.n_pose = n_feat, n_feat - prep.n_betas
+        cols = self.turned_tile[1]
+        self.m_pad = -(-m // self.rest_tile[1]) * self.rest_tile[1]
+        self.f_pad = -(-n_feat // cols) * cols
+        dirs = np.zeros((self.f_pad, 3 * self.m_pad), np.float32)
+        dirs[:n_feat, :3 * m] = prep.blend_dirs
+        up = self._upload
+        self.dirs, self.dirs_t = up(dirs, float), up(dirs.T, float)
+        self.template = up(prep.v_template, wp.vec3)
+        self.target, self.weights = up(target, wp.vec3), up(weights, float)
+        self.skin_joints, self.skin_weights = up(prep.skin_joints, int), up(prep.skin_weights, float)
+        self.skin_csr, self.part_csr = (tuple(up(a, d) for a, d in zip(csr(w), (int, int, float)))
+                                        for w in (prep.weights, prep.parts))
+        self.frame_bytes = prep.n_joints ** 2 * SOLVER_BYTES_PER_JOINT_PAIR
+        self._buffers = {}
+
+    def _upload(self, a, dtype):
+        wp = self.wp
+        host = np.ascontiguousarray(a, dtype=np.int32 if dtype is int else np.float32)
+        return wp.array(host, dtype=dtype, device=self.device)
+
+    def _chunk(self, b):
+        """Device buffers of a chunk of b frames (the last size asked for kept); GEMM
+        operands padded to whole body tiles, their padding rows and columns zero."""
+        if b not in self._buffers:
+            wp, m, k = self.wp, self.prep.n_verts, self.prep.n_joints
+            rows = -(-b // self.rest_tile[0]) * self.rest_tile[0]
+            z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
+            self._buffers = {b: dict(
+                features=z(rows, self.f_pad), rest=z(b, m, dtype=wp.vec3), rho=z(b, m, dtype=wp.vec3),
+                turned=z(rows, 3 * self.m_pad), partial=z(b, self.kernels.LANES, self.kernels.PARTIALS),
+                sums=z(b, self.kernels.PARTIALS), moments=z(b, k, 16), splits=z(self.splits * rows, self.f_pad),
+                grad=z(rows, self.f_pad), transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
+                host_features=np.zeros((b, self.f_pad), np.float32))}
+        return self._buffers[b]
+
+    def _launch(self, kernel, dim, inputs):
+        self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
+
+    def _rest(self, buf, feats):
+        buf["host_features"][:, :self.n_feat] = feats
+        buf["features"][:len(feats)].assign(buf["host_features"])
+        tile_bodies, tile_verts, tile_k = self.rest_tile
+        self.wp.launch_tiled(self.kernels.blend_rest_kernel(*self.rest_tile), device=self.device,
+                             dim=(self.m_pad // tile_verts, buf["features"].shape[0] // tile_bodies),
+                             inputs=[buf["features"], self.dirs, self.template, buf["rest"]],
+                             block_dim=self.block_dim)
+
+    def part_moments(self, sl, feats):
+        b = len(feats)
+        buf = self._chunk(b)
+        self._rest(buf, feats)
+        self._launch(self.kernels.fit_moments, (self.prep.n_joints, b), [
+            buf["rest"], self.target, self.weights, 1, *self.part_csr, sl.start, sl.start, buf["moments"]])
+        mom = buf["moments"].numpy().astype(np.float64)
+        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+
+    def residual(self, sl, feats, transforms, trans, with_q) -> Residual:
+        b = len(feats)
+        buf, kern = self._chunk(b), self.kernels
+        self._rest(buf, feats)
+        buf["transforms"].assign(transforms.astype(np.float32))
+        buf["trans"].assign(trans.astype(np.float32))
+        self._launch(kern.fit_residual, (b, kern.LANES), [
+            buf["rest"], self.target, self.weights, buf["transforms"], buf["trans"], self.skin_joints,
+            self.skin_weights, sl.start, buf["rho"], buf["turned"], buf["partial"]])
+        self._launch(kern.sum_partials, b, [buf["partial"], buf["sums"]])
+        self._launch(kern.fit_moments, (self.prep.n_joints, b), [
+            buf["rest"], buf["rho"], self.weights, 0, *self.skin_csr, 0, sl.start, buf["moments"]])
+        # the transposed product: every column with_q, else the tiles of the shape columns
+        tile_bodies, cols, _ = self.turned_tile
+        first_tile = 0 if with_q else self.n_pose // cols
+        self.wp.launch_tiled(kern.blend_transposed_kernel(*self.turned_tile), device=self.device,
+                             dim=(self.f_pad // cols - first_tile, buf["turned"].shape[0] // tile_bodies, self.splits),
+                             inputs=[buf["turned"], self.dirs_t, first_tile, buf["splits"]], block_dim=self.block_dim)
+        self._launch(kern.sum_splits, (b, self.f_pad - first_tile * cols),
+                     [buf["splits"], first_tile * cols, buf["grad"]])
+        grad = buf["grad"][:b].numpy()[:, :self.n_feat]
+        return float32_residual(buf["moments"].numpy(), buf["sums"].numpy(), grad if with_q else grad[:, self.n_pose:],
+                                self.n_pose, self.prep.n_betas, with_q)
+
+
+# backend name: its pass (each imports its library when built)
+PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass, "warp": WarpPass}
