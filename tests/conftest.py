@@ -17,6 +17,9 @@ TOLERANCE = {"vertices": 2e-5, "joints": 1e-5, "transforms": 1e-5}
 MODE_VERTEX_TOLERANCE = {"fp32": TOLERANCE["vertices"], "tf32": 5e-4, "fp16": 5e-4, "bf16": 3e-3}
 # float32 against another float32 implementation (smplx): both sides round.
 PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
+# smplgpu.fit on a float32 backend against the NumPy float64 fit of the same inputs, in
+# metres: the fitted meshes (posed by the reference) and the reported per-frame errors.
+FIT_TOLERANCE = {"mesh": 5e-6, "error": 1e-6}
 
 
 def available_backends():

@@ -2,20 +2,19 @@
 procedural motion and random shapes, fitted back, compared as meshes."""
 import numpy as np
 import pytest
-from conftest import BACKENDS
+from conftest import BACKENDS, FIT_TOLERANCE
 
 import smplgpu
-from smplgpu import procedural, reference
+from smplgpu import fitting, procedural, reference
 from smplgpu.fitting import fit
 
 MM = 1e-3
 # The issue's targets: noise-free mean ≤ 0.1 mm and max ≤ 1 mm; with 5 mm noise, mean
 # error to the clean mesh ≤ 1 mm.
 CLEAN_MEAN, CLEAN_MAX, NOISY_MEAN = 0.1 * MM, 1 * MM, 1 * MM
-# Float32 backends against the NumPy float64 fit of the same inputs: fitted meshes
-# (posed by the reference) and the reported per-frame errors, in metres.
-BACKEND_MESH, BACKEND_ERROR = 5e-6, 1e-6
-FIT_BACKENDS = [b for b, _ in BACKENDS if b == "opencl"]
+# every float32 backend and device here: OpenCL's default, Warp's CPU and CUDA devices
+FIT_BACKENDS = [pair for pair in BACKENDS if pair[0] != "numpy"]
+BACKEND_IDS = [b if d is None else f"{b}-{d}" for b, d in FIT_BACKENDS]
 
 
 def motion(model, rng, frames_each=5, kinds=procedural.MOTIONS):
@@ -141,8 +140,8 @@ def test_free_body(rng):
     np.testing.assert_allclose(result.betas, betas, atol=1e-3)
 
 
-@pytest.mark.parametrize("backend", FIT_BACKENDS)
-def test_backend_matches_numpy(smpl_model, rng, backend):
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_backend_matches_numpy(smpl_model, rng, backend, device):
     """Each float32 backend fits what the float64 NumPy path fits, on fresh inputs with
     noise (so the fit does not end at zero residual) and per-frame shapes."""
     pose, _, trans, _, _ = motion(smpl_model, rng, frames_each=2, kinds=("walk", "jump", "wave"))
@@ -150,14 +149,34 @@ def test_backend_matches_numpy(smpl_model, rng, backend):
     verts = reference.forward(smpl_model, pose, betas, trans).vertices
     noisy = verts + rng.normal(0, 2 * MM, verts.shape)
     weights = rng.uniform(0.5, 1.5, smpl_model.n_verts)
-    ours = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend=backend)
+    ours = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend=backend, device=device)
     ref = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend="numpy")
     mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
-    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=BACKEND_MESH)
-    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=BACKEND_ERROR)
-    np.testing.assert_allclose(ours.max_error, ref.max_error, rtol=0, atol=BACKEND_ERROR)
+    tol = FIT_TOLERANCE
+    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=tol["mesh"])
+    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=tol["error"])
+    np.testing.assert_allclose(ours.max_error, ref.max_error, rtol=0, atol=tol["error"])
     err = mesh_error(smpl_model, ours, noisy)
-    np.testing.assert_allclose(ours.error, err.mean(axis=1), rtol=0, atol=BACKEND_ERROR)
+    np.testing.assert_allclose(ours.error, err.mean(axis=1), rtol=0, atol=tol["error"])
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monkeypatch):
+    """Frames split into chunks of one (each chunk's frames found at its offset among
+    every frame's targets and weights) fit as they do in one chunk."""
+    n = 5
+    pose = rng.normal(0, 0.3, (n, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose, rng.normal(0, 1, (n, small_model.n_betas)),
+                              rng.normal(0, 0.5, (n, 3))).vertices
+    weights = rng.uniform(0.5, 1.5, (n, small_model.n_verts))
+    args = dict(sequences=[[0, 2], [2, 3]], vertex_weights=weights, backend=backend, device=device)
+    whole = fit(small_model, verts, **args)
+    monkeypatch.setattr(fitting, "CHUNK_BYTES", 1)
+    chunked = fit(small_model, verts, **args)
+    # float32 GEMMs round by their operands' shapes, so the two agree to the backends' tolerance
+    mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(chunked), mesh(whole), rtol=0, atol=FIT_TOLERANCE["mesh"])
+    np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
 
 
 def test_single_frame_rest_pose(small_model):
@@ -196,6 +215,23 @@ def test_bad_inputs_refused_by_name(small_model, kwargs, match):
         args["vertices"] = np.zeros((2, len(kwargs["vertex_indices"]), 3))
     with pytest.raises(ValueError, match=match):
         fit(small_model, **args)
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(vertices=np.zeros((2, 59, 3))), r"vertices must be B×60×3, got shape \(2, 59, 3\)"),
+    (dict(vertices=np.zeros((0, 60, 3))), "vertices is empty"),
+    (dict(vertices=np.full((2, 60, 3), np.nan)), "vertices holds NaN or Inf"),
+])
+def test_bad_inputs_refused_on_every_backend(small_model, backend, device, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fit(small_model, backend=backend, device=device, **kwargs)
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_unknown_warp_device_refused(small_model):
+    with pytest.raises(ValueError, match="device 'cuda:99' is not available to Warp"):
+        fit(small_model, np.zeros((1, small_model.n_verts, 3)), backend="warp", device="cuda:99")
 
 
 def test_wrong_types_refused(small_model):
