@@ -4,8 +4,13 @@ same inputs, in one process. Writes JSON rows and a picture of the worst frame.
 
     python bench/fit.py --batch 64 256 --iterations 0 1 2 3 --json fit.json --plot fit.png
     python bench/fit.py --backend numpy opencl --batch 64 256 --iterations 3 4
+    python bench/fit.py --backend warp --device cuda --batch 4096 --json fit_gpu.json  # a GPU
+    python bench/fit.py --compile-only --arch 90 --cache DIR   # here, no GPU: the Warp fit
+        kernels for sm_90 into Warp kernel cache DIR, so a GPU session runs them at once
 
-Each backend in --backend is timed beside smplfitter in the same process.
+Each backend in --backend is timed beside smplfitter in the same process, smplfitter on
+the same CUDA device when --device is one (else on the CPU), at its default settings
+and at each of --smplfitter-iterations.
 
 Inputs: the SMPL-size synthetic model, procedural motion (every kind), a random β per
 sequence of 32 frames, posed by the float64 reference; `--noise` adds Gaussian noise
@@ -17,7 +22,7 @@ only), its default beta_regularizer, and the same float32 inputs as ours.
 from __future__ import annotations
 
 import argparse
-import json
+import inspect
 import os
 import platform
 import tempfile
@@ -26,7 +31,7 @@ import time
 import numpy as np
 
 import smplgpu
-from smplgpu import procedural, reference
+from smplgpu import benchmark, procedural, reference
 from smplgpu.fitting import fit
 from smplgpu.synthetic import write_published_pkl
 
@@ -73,11 +78,15 @@ class Smplfitter:
         body = BodyModel("smpl", "neutral", model_root=self.root).to(self.device)
         self.fitter = BodyFitter(body).to(self.device)
 
-    def fit(self, verts, iterations):
+    def default_iterations(self):
+        return inspect.signature(self.fitter.fit).parameters["num_iter"].default
+
+    def fit(self, verts, iterations=None):
+        """Its fit of `verts`; iterations None: its default settings, all of them."""
         torch = self.torch
         target = torch.as_tensor(verts, dtype=torch.float32, device=self.device)
-        out = self.fitter.fit(target, num_iter=iterations,
-                              requested_keys=["pose_rotvecs", "shape_betas", "trans"])
+        given = {} if iterations is None else {"num_iter": iterations}
+        out = self.fitter.fit(target, requested_keys=["pose_rotvecs", "shape_betas", "trans"], **given)
         if self.device.type == "cuda":
             torch.cuda.synchronize()
         return [out[k].detach().cpu().numpy().astype(np.float64)
@@ -117,6 +126,34 @@ def plot_worst(model, target, fitted, dist, path, title):
     plt.close(fig)
 
 
+def device_name(device):
+    """The card's name when `device` is a CUDA device, else the CPU's."""
+    if (device or "").startswith("cuda"):
+        import warp as wp
+        return wp.get_device(device).name
+    return platform.processor() or platform.machine()
+
+
+def compile_warp_kernels(arch):
+    """The Warp fit kernels for CUDA `arch` into the kernel cache, ahead of a GPU session:
+    the plain kernels' module at wp.launch's block size, each tiled kernel's at the tile
+    shape and block size that WarpPass launches it with on CUDA."""
+    import warp as wp
+
+    from smplgpu.fit_passes import WarpPass
+    from smplgpu.kernels import warp_fit
+    rest_tile, turned_tile, _, block_dim = WarpPass.TILES["cuda"]
+    modules = [(wp.get_module(warp_fit.__name__), 256),
+               (warp_fit.blend_rest_kernel(*rest_tile).module, block_dim),
+               (warp_fit.blend_transposed_kernel(*turned_tile).module, block_dim)]
+    for module, threads in modules:
+        module.options["block_dim"] = threads  # what launch(block_dim=...) hashes
+        for use_ptx in (False, True):
+            wp.compile_aot_module(module, arch=arch, use_ptx=use_ptx)
+        print("compiled", module.name, threads, flush=True)
+    return 0
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[32, 128])
@@ -130,9 +167,19 @@ def main(argv=None):
     parser.add_argument("--repeat", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-smplfitter", action="store_true")
-    parser.add_argument("--json", help="append JSON rows here")
+    parser.add_argument("--json", help="write the JSON rows here")
     parser.add_argument("--plot", help="PNG of the worst frame of our largest run")
+    parser.add_argument("--cache", help="Warp kernel cache directory")
+    parser.add_argument("--compile-only", action="store_true")
+    parser.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
     args = parser.parse_args(argv)
+    if args.cache or args.compile_only or "warp" in args.backend:
+        import warp as wp
+        if args.cache:
+            wp.config.kernel_cache_dir = args.cache
+        wp.init()
+    if args.compile_only:
+        return compile_warp_kernels(args.arch)
 
     model = smplgpu.synthetic_model(seed=0)
     peer = None
@@ -141,7 +188,7 @@ def main(argv=None):
             peer = Smplfitter(model, args.device if (args.device or "").startswith("cuda") else "cpu")
         except ImportError as e:
             print(f"smplfitter not run: {e}")
-    common = dict(model=model.name, n_verts=model.n_verts, noise_m=args.noise,
+    common = dict(model=model.name, n_verts=model.n_verts, noise_m=args.noise, device_name=device_name(args.device),
                   host=platform.node(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
     rows, worst = [], None
     for batch in args.batch:
@@ -154,17 +201,21 @@ def main(argv=None):
                 for backend in args.backend for n in args.iterations]
         if peer is not None:
             runs += [(("smplfitter", "torch"), n, lambda n=n: peer.fit(target, n))
-                     for n in args.smplfitter_iterations]
+                     for n in [None, *args.smplfitter_iterations]]
         for (name, backend), n, run in runs:
             seconds, out = timed(run, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
             dist, fitted = mesh_errors(model, pose, betas, trans, clean)
-            row = dict(common, fitter=name, batch=batch, iterations=n,
+            settings = "default" if n is None else "iterations"
+            if n is None:
+                n = peer.default_iterations()
+            row = dict(common, fitter=name, batch=batch, iterations=n, settings=settings,
                        backend=backend,
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
-            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {n}: {row['fits_per_s']:9.1f} fits/s, "
+            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {n}{' (its default)' if settings == 'default' else ''}: "
+                  f"{row['fits_per_s']:9.1f} fits/s, "
                   f"error mean {row['mean_error_mm']:.4f} mm, max {row['max_error_mm']:.4f} mm")
             if name == "smplgpu" and n == max(args.iterations):
                 frame = int(np.argmax(dist.mean(axis=1)))
@@ -172,9 +223,7 @@ def main(argv=None):
                          f"smplgpu.fit, batch {batch}, {n} iterations: worst frame {frame}, "
                          f"mean {dist[frame].mean() * 1e3:.3f} mm")
     if args.json:
-        with open(args.json, "a") as f:
-            for row in rows:
-                f.write(json.dumps(row) + "\n")
+        benchmark.write_json(rows, args.json)
     if args.plot and worst is not None:
         plot_worst(model, *worst[:3], args.plot, worst[3])
     return rows

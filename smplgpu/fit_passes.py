@@ -223,6 +223,7 @@ class WarpPass:
         except ImportError as e:
             raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
                               "pip install warp-lang") from e
+        from .backends import Workspaces
         from .kernels import warp_fit
         wp.init()
         if device is None:
@@ -250,27 +251,26 @@ class WarpPass:
         self.skin_csr, self.part_csr = (tuple(up(a, d) for a, d in zip(csr(w), (int, int, float)))
                                         for w in (prep.weights, prep.parts))
         self.frame_bytes = prep.n_joints ** 2 * SOLVER_BYTES_PER_JOINT_PAIR
-        self._buffers = {}
+        # a fit's chunks come in two sizes at most: the full one and the last
+        self._chunk = Workspaces(self._new_chunk, limit=2).get
 
     def _upload(self, a, dtype):
         wp = self.wp
         host = np.ascontiguousarray(a, dtype=np.int32 if dtype is int else np.float32)
         return wp.array(host, dtype=dtype, device=self.device)
 
-    def _chunk(self, b):
-        """Device buffers of a chunk of b frames (the last size asked for kept); GEMM
-        operands padded to whole body tiles, their padding rows and columns zero."""
-        if b not in self._buffers:
-            wp, m, k = self.wp, self.prep.n_verts, self.prep.n_joints
-            rows = -(-b // self.rest_tile[0]) * self.rest_tile[0]
-            z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
-            self._buffers = {b: dict(
-                features=z(rows, self.f_pad), rest=z(b, m, dtype=wp.vec3), rho=z(b, m, dtype=wp.vec3),
-                turned=z(rows, 3 * self.m_pad), partial=z(b, self.kernels.LANES, self.kernels.PARTIALS),
-                sums=z(b, self.kernels.PARTIALS), moments=z(b, k, 16), splits=z(self.splits * rows, self.f_pad),
-                grad=z(rows, self.f_pad), transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
-                host_features=np.zeros((b, self.f_pad), np.float32))}
-        return self._buffers[b]
+    def _new_chunk(self, b):
+        """Device buffers of a chunk of b frames; GEMM operands padded to whole body
+        tiles, their padding rows and columns zero."""
+        wp, m, k = self.wp, self.prep.n_verts, self.prep.n_joints
+        rows = -(-b // self.rest_tile[0]) * self.rest_tile[0]
+        z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
+        return dict(
+            features=z(rows, self.f_pad), rest=z(b, m, dtype=wp.vec3), rho=z(b, m, dtype=wp.vec3),
+            turned=z(rows, 3 * self.m_pad), partial=z(b, self.kernels.LANES, self.kernels.PARTIALS),
+            sums=z(b, self.kernels.PARTIALS), moments=z(b, k, 16), splits=z(self.splits * rows, self.f_pad),
+            grad=z(rows, self.f_pad), transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
+            host_features=np.zeros((b, self.f_pad), np.float32))
 
     def _launch(self, kernel, dim, inputs):
         self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
