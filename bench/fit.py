@@ -27,6 +27,7 @@ import os
 import platform
 import tempfile
 import time
+from functools import partial
 
 import numpy as np
 
@@ -93,8 +94,11 @@ class Smplfitter:
                 for k in ("pose_rotvecs", "shape_betas", "trans")]
 
 
-def timed(run, repeat):
-    run()  # warm-up: compilation, caches, first-touch
+def timed(run, warm_up, repeat):
+    """Best of `repeat` calls of `run`, after `warm_up` (the same call on one sequence's
+    frames: compilation, caches and first touch, at a small share of a large batch's
+    time)."""
+    warm_up()
     best = float("inf")
     for _ in range(repeat):
         start = time.perf_counter()
@@ -196,14 +200,17 @@ def main(argv=None):
         rng = np.random.default_rng(args.seed + 1)
         target = (clean + rng.normal(0, args.noise, clean.shape)) if args.noise else clean
         target = target.astype(np.float32)  # what a vertex cache holds
-        runs = [(("smplgpu", backend), n, lambda n=n, backend=backend: fit(
-                    model, target, sequences=table, iterations=n, backend=backend, device=args.device))
-                for backend in args.backend for n in args.iterations]
+        def ours(frames, sequences, n, backend):
+            return fit(model, frames, sequences=sequences, iterations=n, backend=backend, device=args.device)
+
+        first = target[:SEQUENCE_FRAMES]
+        runs = [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
+                 partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
         if peer is not None:
-            runs += [(("smplfitter", "torch"), n, lambda n=n: peer.fit(target, n))
+            runs += [(("smplfitter", "torch"), n, partial(peer.fit, target, n), partial(peer.fit, first, n))
                      for n in [None, *args.smplfitter_iterations]]
-        for (name, backend), n, run in runs:
-            seconds, out = timed(run, args.repeat)
+        for (name, backend), n, run, warm_up in runs:
+            seconds, out = timed(run, warm_up, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
             dist, fitted = mesh_errors(model, pose, betas, trans, clean)
             settings = "default" if n is None else "iterations"
@@ -214,8 +221,8 @@ def main(argv=None):
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
-            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {n}{' (its default)' if settings == 'default' else ''}: "
-                  f"{row['fits_per_s']:9.1f} fits/s, "
+            label = f"{n} (its default)" if settings == "default" else f"{n}"
+            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {label}: {row['fits_per_s']:9.1f} fits/s, "
                   f"error mean {row['mean_error_mm']:.4f} mm, max {row['max_error_mm']:.4f} mm")
             if name == "smplgpu" and n == max(args.iterations):
                 frame = int(np.argmax(dist.mean(axis=1)))
