@@ -17,7 +17,7 @@ wp.set_module_options({"enable_backward": False})
 
 # threads per body in fit_residual, each summing its own vertices (reduced after, in a
 # fixed order, so reruns agree bit for bit)
-LANES = wp.constant(128)
+LANES = wp.constant(256)
 PARTIALS = 5  # Σρ (3), Σ|v - y|, max |v - y|
 
 
@@ -88,20 +88,21 @@ def fit_moments(
     vec: wp.array2d(dtype=wp.vec3),  # r: b×M (vec_first = 0) or B×M (vec_first = the chunk's)
     weights: wp.array2d(dtype=float),  # B×M
     scale_by_weight: int,
-    start: wp.array(dtype=int),  # K+1
-    vertex: wp.array(dtype=int),  # start[K]
-    coef: wp.array(dtype=float),  # start[K]
+    segment_start: wp.array(dtype=int),  # n_segments+1, into vertex and coef
+    vertex: wp.array(dtype=int),  # the joints' CSR rows, joint after joint
+    coef: wp.array(dtype=float),
     vec_first: int,
     first: int,
-    moments: wp.array3d(dtype=float),  # out b×K×16
+    moments: wp.array3d(dtype=float),  # out b×n_segments×16
 ):
-    # thread per (joint, body): over the vertices joint k weighs (CSR rows start[k]..
-    # start[k+1] of vertex, coef), Σ c s_i r_i x̂_iᵀ (12, row-major 3×4) and Σ c ω_i x̂_i
-    # (4), x̂ = [rest; 1], s_i = ω_i when scale_by_weight else 1
-    k, b = wp.tid()
+    # thread per (segment, body): a segment is a piece of one joint's CSR row (rows cut
+    # into short pieces, so a chunk has many threads and none runs a long row alone);
+    # over its vertices, Σ c s_i r_i x̂_iᵀ (12, row-major 3×4) and Σ c ω_i x̂_i (4),
+    # x̂ = [rest; 1], s_i = ω_i when scale_by_weight else 1
+    seg, b = wp.tid()
     acc = mat34()
     mass = wp.vec4(0.0)
-    for e in range(start[k], start[k + 1]):
+    for e in range(segment_start[seg], segment_start[seg + 1]):
         v = vertex[e]
         x = rest[b, v]
         cw = coef[e] * weights[first + b, v]
@@ -115,9 +116,22 @@ def fit_moments(
         mass += cw * wp.vec4(x[0], x[1], x[2], 1.0)
     for r in range(3):
         for c in range(4):
-            moments[b, k, 4 * r + c] = acc[r, c]
+            moments[b, seg, 4 * r + c] = acc[r, c]
     for c in range(4):
-        moments[b, k, 12 + c] = mass[c]
+        moments[b, seg, 12 + c] = mass[c]
+
+
+@wp.kernel
+def sum_segments(segments: wp.array3d(dtype=float), joint_start: wp.array(dtype=int),
+                 moments: wp.array3d(dtype=float)):
+    # thread per (joint, body): its segments' moments (joint_start[k]..joint_start[k+1])
+    # added in order
+    k, b = wp.tid()
+    for e in range(16):
+        acc = float(0.0)
+        for seg in range(joint_start[k], joint_start[k + 1]):
+            acc += segments[b, seg, e]
+        moments[b, k, e] = acc
 
 
 @wp.kernel

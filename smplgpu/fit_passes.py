@@ -23,6 +23,8 @@ import numpy as np
 # (measured: 0.9 MB a frame for SMPL's 24 joints).
 HOST_BYTES_PER_COORDINATE = 8 * 16
 SOLVER_BYTES_PER_JOINT_PAIR = 1600
+# Entries of a joint's CSR row per thread of the Warp moments kernel
+SEGMENT = 64
 
 
 @dataclass
@@ -248,11 +250,31 @@ class WarpPass:
         self.template = up(prep.v_template, wp.vec3)
         self.target, self.weights = up(target, wp.vec3), up(weights, float)
         self.skin_joints, self.skin_weights = up(prep.skin_joints, int), up(prep.skin_weights, float)
-        self.skin_csr, self.part_csr = (tuple(up(a, d) for a, d in zip(csr(w), (int, int, float)))
-                                        for w in (prep.weights, prep.parts))
+        self.skin_rows, self.part_rows = (self._segments(w) for w in (prep.weights, prep.parts))
         self.frame_bytes = prep.n_joints ** 2 * SOLVER_BYTES_PER_JOINT_PAIR
         # a fit's chunks come in two sizes at most: the full one and the last
         self._chunk = Workspaces(self._new_chunk, limit=2).get
+
+    def _segments(self, weights):
+        """M×K weights as CSR rows per joint cut into segments of at most SEGMENT
+        entries: uploaded (segment start, vertex, coefficient) and, on the host, the
+        first segment of each joint (K+1)."""
+        start, vertex, coef = csr(weights)
+        per_joint = -(-np.diff(start) // SEGMENT)
+        joint_start = np.concatenate([[0], np.cumsum(per_joint)])
+        cuts = [np.arange(start[k], start[k + 1], SEGMENT) for k in range(len(per_joint))]
+        segment_start = np.concatenate(cuts + [[start[-1]]])
+        up = self._upload
+        return dict(kernel=(up(segment_start, int), up(vertex, int), up(coef, float)),
+                    joint_start=up(joint_start, int), n_segments=int(joint_start[-1]))
+
+    def _moments(self, buf, rows, vec, scale_by_weight, vec_first, first):
+        """fit_moments over `rows` (a _segments table) into buf["moments"] (b×K×16)."""
+        b, k = buf["rest"].shape[0], self.prep.n_joints
+        segments = buf["segments"][:, :rows["n_segments"]]
+        self._launch(self.kernels.fit_moments, (rows["n_segments"], b), [
+            buf["rest"], vec, self.weights, scale_by_weight, *rows["kernel"], vec_first, first, segments])
+        self._launch(self.kernels.sum_segments, (k, b), [segments, rows["joint_start"], buf["moments"]])
 
     def _upload(self, a, dtype):
         wp = self.wp
@@ -265,11 +287,13 @@ class WarpPass:
         wp, m, k = self.wp, self.prep.n_verts, self.prep.n_joints
         rows = -(-b // self.rest_tile[0]) * self.rest_tile[0]
         z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
+        n_segments = max(self.skin_rows["n_segments"], self.part_rows["n_segments"])
         return dict(
             features=z(rows, self.f_pad), rest=z(b, m, dtype=wp.vec3), rho=z(b, m, dtype=wp.vec3),
             turned=z(rows, 3 * self.m_pad), partial=z(b, self.kernels.LANES, self.kernels.PARTIALS),
-            sums=z(b, self.kernels.PARTIALS), moments=z(b, k, 16), splits=z(self.splits * rows, self.f_pad),
-            grad=z(rows, self.f_pad), transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
+            sums=z(b, self.kernels.PARTIALS), segments=z(b, n_segments, 16), moments=z(b, k, 16),
+            splits=z(self.splits * rows, self.f_pad), grad=z(rows, self.f_pad),
+            transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
             host_features=np.zeros((b, self.f_pad), np.float32))
 
     def _launch(self, kernel, dim, inputs):
@@ -288,8 +312,7 @@ class WarpPass:
         b = len(feats)
         buf = self._chunk(b)
         self._rest(buf, feats)
-        self._launch(self.kernels.fit_moments, (self.prep.n_joints, b), [
-            buf["rest"], self.target, self.weights, 1, *self.part_csr, sl.start, sl.start, buf["moments"]])
+        self._moments(buf, self.part_rows, self.target, 1, sl.start, sl.start)
         mom = buf["moments"].numpy().astype(np.float64)
         return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
 
@@ -303,8 +326,7 @@ class WarpPass:
             buf["rest"], self.target, self.weights, buf["transforms"], buf["trans"], self.skin_joints,
             self.skin_weights, sl.start, buf["rho"], buf["turned"], buf["partial"]])
         self._launch(kern.sum_partials, b, [buf["partial"], buf["sums"]])
-        self._launch(kern.fit_moments, (self.prep.n_joints, b), [
-            buf["rest"], buf["rho"], self.weights, 0, *self.skin_csr, 0, sl.start, buf["moments"]])
+        self._moments(buf, self.skin_rows, buf["rho"], 0, 0, sl.start)
         # the transposed product: every column with_q, else the tiles of the shape columns
         tile_bodies, cols, _ = self.turned_tile
         first_tile = 0 if with_q else self.n_pose // cols

@@ -179,6 +179,17 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
     np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
 
 
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_rerun_is_identical(small_model, rng, backend, device):
+    """The float32 backends sum in a fixed order (no atomics): a rerun gives the same bits,
+    which the fit job's identical reruns rely on."""
+    pose = rng.normal(0, 0.3, (3, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose).vertices + rng.normal(0, 1e-3, (3, small_model.n_verts, 3))
+    first, second = (fit(small_model, verts, backend=backend, device=device) for _ in range(2))
+    for key in ("pose", "betas", "trans", "error", "max_error"):
+        np.testing.assert_array_equal(getattr(first, key), getattr(second, key), err_msg=key)
+
+
 def test_single_frame_rest_pose(small_model):
     verts = reference.forward(small_model, np.zeros((1, 3 * small_model.n_joints))).vertices
     result = fit(small_model, verts, backend="numpy")
