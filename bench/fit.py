@@ -204,11 +204,13 @@ def main(argv=None):
             return fit(model, frames, sequences=sequences, iterations=n, backend=backend, device=args.device)
 
         first = target[:SEQUENCE_FRAMES]
-        runs = [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
-                 partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
-        if peer is not None:
-            runs += [(("smplfitter", "torch"), n, partial(peer.fit, target, n), partial(peer.fit, first, n))
-                     for n in [None, *args.smplfitter_iterations]]
+        # smplfitter's (short) runs first, so a run stopped by a time limit still has the
+        # comparison; rows are written as they come
+        runs = [] if peer is None else [
+            (("smplfitter", "torch"), n, partial(peer.fit, target, n), partial(peer.fit, first, n))
+            for n in [None, *args.smplfitter_iterations]]
+        runs += [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
+                  partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
         for (name, backend), n, run, warm_up in runs:
             seconds, out = timed(run, warm_up, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
@@ -221,6 +223,8 @@ def main(argv=None):
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
+            if args.json:
+                benchmark.write_json(rows, args.json)
             label = f"{n} (its default)" if settings == "default" else f"{n}"
             print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {label}: {row['fits_per_s']:9.1f} fits/s, "
                   f"error mean {row['mean_error_mm']:.4f} mm, max {row['max_error_mm']:.4f} mm")
@@ -229,8 +233,6 @@ def main(argv=None):
                 worst = (target[frame], fitted[frame], dist[frame],
                          f"smplgpu.fit, batch {batch}, {n} iterations: worst frame {frame}, "
                          f"mean {dist[frame].mean() * 1e3:.3f} mm")
-    if args.json:
-        benchmark.write_json(rows, args.json)
     if args.plot and worst is not None:
         plot_worst(model, *worst[:3], args.plot, worst[3])
     return rows
