@@ -161,6 +161,20 @@ def test_backend_matches_numpy(smpl_model, rng, backend, device):
 
 
 @pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_backend_markers_match_numpy(smpl_model, rng, backend, device):
+    """A vertex subset (markers; fewer than a tile of vertices in parts) fits on each
+    float32 backend as on the NumPy path."""
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "squat"))
+    markers = np.sort(rng.choice(smpl_model.n_verts, 300, replace=False))
+    args = dict(sequences=table, vertex_indices=markers, iterations=6)
+    ours = fit(smpl_model, verts[:, markers], backend=backend, device=device, **args)
+    ref = fit(smpl_model, verts[:, markers], backend="numpy", **args)
+    mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=FIT_TOLERANCE["mesh"])
+    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=FIT_TOLERANCE["error"])
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
 def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monkeypatch):
     """Frames split into chunks of one (each chunk's frames found at its offset among
     every frame's targets and weights) fit as they do in one chunk."""
