@@ -104,8 +104,8 @@ def csr(dense):
 
 
 class Float32Pass:
-    """What the float32 backends share: the blend-shape GEMMs in float32 NumPy BLAS
-    (rest meshes in, the transposed product out) and the conversion of their moments."""
+    """A float32 pass whose blend-shape GEMMs run in float32 NumPy BLAS on the host
+    (rest meshes in, the transposed product out): OpenCL's. Warp runs them on its device."""
 
     def __init__(self, prep):
         self.prep = prep

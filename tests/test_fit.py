@@ -162,8 +162,8 @@ def test_backend_matches_numpy(smpl_model, rng, backend, device):
 
 @pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
 def test_backend_markers_match_numpy(smpl_model, rng, backend, device):
-    """A vertex subset (markers; fewer than a tile of vertices in parts) fits on each
-    float32 backend as on the NumPy path."""
+    """A vertex subset (markers: a vertex count that fills no whole tile, parts with a
+    few vertices each) fits on each float32 backend as on the NumPy path."""
     pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "squat"))
     markers = np.sort(rng.choice(smpl_model.n_verts, 300, replace=False))
     args = dict(sequences=table, vertex_indices=markers, iterations=6)
