@@ -204,6 +204,15 @@ def test_rerun_is_identical(small_model, rng, backend, device):
         np.testing.assert_array_equal(getattr(first, key), getattr(second, key), err_msg=key)
 
 
+def test_auto_picks_warp_on_cuda(monkeypatch):
+    import smplgpu.backends as backends
+    monkeypatch.setattr(backends, "auto_choice", lambda: [("warp", "cuda:0"), ("opencl", None)])
+    assert fitting.resolve_backend("auto") == "warp"
+    monkeypatch.setattr(backends, "auto_choice", lambda: [("opencl", None), ("numpy", None)])
+    assert fitting.resolve_backend("auto") in ("opencl", "numpy")
+    assert fitting.resolve_backend("warp") == "warp"
+
+
 def test_single_frame_rest_pose(small_model):
     verts = reference.forward(small_model, np.zeros((1, 3 * small_model.n_joints))).vertices
     result = fit(small_model, verts, backend="numpy")
