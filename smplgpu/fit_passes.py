@@ -8,7 +8,8 @@
     residual(sl, feats, transforms, trans, with_q) -> Residual
 
 `feats` are the frames' blend-shape coefficients (b×(P+S)); the small per-frame
-systems built from what the passes return are fitting's, in float64 NumPy.
+systems built from what the passes return are fitting's (float64 NumPy) and are
+solved by fit_solve.py.
 """
 from __future__ import annotations
 

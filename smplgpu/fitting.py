@@ -28,8 +28,9 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
 The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
 backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
 blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
-too, meshes kept on the device); the small per-frame systems are assembled and solved
-in float64 NumPy for all.
+too, meshes kept on the device); the small per-frame systems are assembled in float64
+NumPy for all and solved by the backend's solver (fit_solve.py: NumPy on the host, or
+Warp kernels on the Warp pass's device).
 """
 from __future__ import annotations
 
@@ -39,16 +40,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fit_passes import PASSES
+from .fit_solve import SOLVERS
 from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
 
 # Working set of one chunk of frames in the per-vertex passes, in bytes.
 CHUNK_BYTES = 128 << 20
-# Marquardt damping relative to the diagonal, plus an absolute floor: keeps steps of
-# joints that no vertex constrains (a marker subset, a part without vertices) at zero.
-DAMPING = 1e-9
-DAMPING_FLOOR = 1e-12
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
@@ -489,11 +487,6 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
     return h_ff, h_fs, h_ss, g_f, g_s
 
 
-def _damped(h):
-    diag = np.einsum("...ii->...i", h)
-    return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
-
-
 # --- the fit ---------------------------------------------------------------------------
 
 class _State:
@@ -533,40 +526,23 @@ def _kabsch(prep: _Prepared, vertex_pass, state: _State, chunks):
 
 def _step(prep, mom, vertex_pass, state, chunks, with_pose, with_shape):
     """One Gauss-Newton step on every frame; shape shared per group through the Schur
-    complement."""
+    complement (fit_solve.py)."""
     n_frames = len(state.trans)
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
     f = 3 * prep.n_joints + 3 if with_pose else 3
-    s = state.betas.shape[1]
-    solved_g = np.empty((n_frames, f))
-    n_groups = int(state.groups.max()) + 1
-    if with_shape:
-        solved_s = np.empty((n_frames, f, s))
-        reduced_h = np.zeros((n_groups, s, s))
-        reduced_g = np.zeros((n_groups, s))
+    solver = SOLVERS[vertex_pass.name](vertex_pass, state.groups, f, state.betas.shape[1], with_shape)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
         frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        h_ff, h_fs, h_ss, g_f, g_s = _normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape)
-        if not with_shape:
-            solved_g[sl] = np.linalg.solve(_damped(h_ff), g_f[..., None])[..., 0]
-            continue
-        x = np.linalg.solve(_damped(h_ff), np.concatenate([g_f[..., None], h_fs], axis=2))
-        solved_g[sl], solved_s[sl] = x[..., 0], x[..., 1:]
-        h_sf = np.swapaxes(h_fs, 1, 2)
-        np.add.at(reduced_h, state.groups[sl], h_ss - h_sf @ x[..., 1:])
-        np.add.at(reduced_g, state.groups[sl], g_s - (h_sf @ x[..., :1])[..., 0])
+        solver.add(sl, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape))
+    step, d_beta = solver.solve()
     if with_shape:
-        d_beta = -np.linalg.solve(_damped(reduced_h), reduced_g[..., None])[..., 0]
-        step = -(solved_g + (solved_s @ d_beta[state.groups][..., None])[..., 0])
         state.betas = state.betas + d_beta[state.groups]
-    else:
-        step = -solved_g
     state.trans = state.trans + step[:, -3:]
     if with_pose:
         _rotate(state, prep, step[:, :-3].reshape(n_frames, -1, 3))

@@ -1,0 +1,82 @@
+"""Warp kernels of smplgpu.fit's Gauss-Newton solve (float64, as the host solver):
+per frame the damped frame block is factored and eliminated, per shape group the
+reduced shape system is summed over its frames and solved, then every frame's step is
+back-substituted. The NumPy spec is fit_solve.HostSolver.
+
+Layouts (b frames, F frame unknowns, S betas, G shape groups): h_ff b×F×F; rhs
+b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products b×(1+S)×(1+S),
+rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
+import functools
+
+import warp as wp
+
+# the fallback Cholesky (no cuSolverDx): these kernels build without libmathdx, so
+# bench/fit.py --compile-only compiles them on a machine without a GPU
+OPTIONS = {"enable_backward": False, "enable_mathdx_solver": False}
+wp.set_module_options(OPTIONS)
+
+
+@wp.kernel
+def damp_diagonal(h: wp.array3d(dtype=wp.float64), relative: wp.float64, floor: wp.float64):
+    # thread per (system, diagonal entry): Marquardt damping, h_ii + relative h_ii + floor
+    b, i = wp.tid()
+    h[b, i, i] = h[b, i, i] + relative * h[b, i, i] + floor
+
+
+@wp.kernel
+def reduce_groups(h_ss: wp.array3d(dtype=wp.float64), g_s: wp.array2d(dtype=wp.float64),
+                  products: wp.array3d(dtype=wp.float64), group_start: wp.array(dtype=int),
+                  group_frames: wp.array(dtype=int), reduced_h: wp.array3d(dtype=wp.float64),
+                  reduced_g: wp.array2d(dtype=wp.float64)):
+    # thread per (group, entry of [H | g], S×(S+1)): the Schur complement's terms
+    # H_ss - H_sf H_ff⁻¹ H_fs and g_s - H_sf H_ff⁻¹ g_f summed over the group's frames
+    # in frame order (no atomics: reruns agree bit for bit)
+    grp, e = wp.tid()
+    s = h_ss.shape[1]
+    i = e // (s + 1)
+    j = e - i * (s + 1)
+    acc = wp.float64(0.0)
+    for n in range(group_start[grp], group_start[grp + 1]):
+        b = group_frames[n]
+        if j < s:
+            acc += h_ss[b, i, j] - products[b, 1 + i, 1 + j]
+        else:
+            acc += g_s[b, i] - products[b, 1 + i, 0]
+    if j < s:
+        reduced_h[grp, i, j] = acc
+    else:
+        reduced_g[grp, i] = acc
+
+
+@wp.kernel
+def back_substitute(solved: wp.array3d(dtype=wp.float64), beta_solution: wp.array2d(dtype=wp.float64),
+                    group: wp.array(dtype=int), step: wp.array2d(dtype=wp.float64)):
+    # thread per (frame, frame unknown): -(H_ff⁻¹ g_f + H_ff⁻¹ H_fs dβ), dβ = -y its
+    # group's (y the reduced system's solution; no columns past the first when the
+    # shape is held fixed)
+    b, f = wp.tid()
+    acc = solved[b, f, 0]
+    for s in range(solved.shape[2] - 1):
+        acc -= solved[b, f, 1 + s] * beta_solution[group[b], s]
+    step[b, f] = -acc
+
+
+@functools.cache
+def eliminate_kernel(n_unknowns: int, n_rhs: int):
+    """Per system: solved = H⁻¹ rhs by Cholesky of the (damped) H, and rhsᵀ solved;
+    launched with `wp.launch_tiled` over systems. H is n_unknowns², rhs n_unknowns×n_rhs."""
+
+    @wp.kernel(module="unique", module_options=OPTIONS)
+    def eliminate(h: wp.array3d(dtype=wp.float64), rhs: wp.array3d(dtype=wp.float64),
+                  solved: wp.array3d(dtype=wp.float64), products: wp.array3d(dtype=wp.float64)):
+        # block per system (a frame's H_ff, or a group's reduced shape system)
+        b, lane = wp.tid()
+        # factored in place: SMPL's 75×75 float64 frame block is 45 KB of shared memory
+        factor = wp.tile_load(h[b], shape=(n_unknowns, n_unknowns), storage="shared")
+        wp.tile_cholesky_inplace(factor)
+        y = wp.tile_load(rhs[b], shape=(n_unknowns, n_rhs), storage="shared")
+        x = wp.tile_cholesky_solve(factor, y)
+        wp.tile_store(solved[b], x)
+        wp.tile_store(products[b], wp.tile_matmul(wp.tile_transpose(y), x))
+
+    return eliminate

@@ -1,0 +1,130 @@
+"""The Gauss-Newton solve of `smplgpu.fit`: frame unknowns (joint turns, trans) per
+frame, β per shape group, one protocol for every backend:
+
+    Solver(vertex_pass, groups, n_frame_unknowns, n_betas, with_shape)
+    add(sl, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's blocks (fitting._normal_equations;
+                                          h_fs, h_ss, g_s None when β is held fixed)
+    solve() -> (step B×F, dβ G×S or None) the step that adds to the parameters
+
+Shape couples the frames of a group (a sequence sharing β), so the frames are not
+solved alone: each frame's block is eliminated (Schur complement), x_g = H_ff⁻¹ g_f,
+X_s = H_ff⁻¹ H_fs; the group's reduced system Σ_frames (H_ss - H_sf X_s) dβ =
+-Σ_frames (g_s - H_sf x_g) is summed over its frames and solved, S×S, once per group;
+then each frame back-substitutes its step, -(x_g + X_s dβ). The frame blocks never
+meet, so a frame costs one F×F factorisation, on the host (HostSolver, float64 NumPy:
+the specification) or on the device in Warp (WarpSolver, float64 too).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# Marquardt damping relative to the diagonal, plus an absolute floor: keeps steps of
+# joints that no vertex constrains (a marker subset, a part without vertices) at zero.
+DAMPING = 1e-9
+DAMPING_FLOOR = 1e-12
+
+
+def damped(h):
+    diag = np.einsum("...ii->...i", h)
+    return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
+
+
+class HostSolver:
+    """The solve in float64 NumPy, chunk by chunk (the numpy and opencl backends')."""
+
+    def __init__(self, vertex_pass, groups, n_frame_unknowns, n_betas, with_shape):
+        n_frames, self.groups, self.with_shape = len(groups), groups, with_shape
+        self.solved_g = np.empty((n_frames, n_frame_unknowns))
+        if with_shape:
+            n_groups = int(groups.max()) + 1
+            self.solved_s = np.empty((n_frames, n_frame_unknowns, n_betas))
+            self.reduced_h = np.zeros((n_groups, n_betas, n_betas))
+            self.reduced_g = np.zeros((n_groups, n_betas))
+
+    def add(self, sl, h_ff, h_fs, h_ss, g_f, g_s):
+        if not self.with_shape:
+            self.solved_g[sl] = np.linalg.solve(damped(h_ff), g_f[..., None])[..., 0]
+            return
+        x = np.linalg.solve(damped(h_ff), np.concatenate([g_f[..., None], h_fs], axis=2))
+        self.solved_g[sl], self.solved_s[sl] = x[..., 0], x[..., 1:]
+        h_sf = np.swapaxes(h_fs, 1, 2)
+        np.add.at(self.reduced_h, self.groups[sl], h_ss - h_sf @ x[..., 1:])
+        np.add.at(self.reduced_g, self.groups[sl], g_s - (h_sf @ x[..., :1])[..., 0])
+
+    def solve(self):
+        if not self.with_shape:
+            return -self.solved_g, None
+        d_beta = -np.linalg.solve(damped(self.reduced_h), self.reduced_g[..., None])[..., 0]
+        return -(self.solved_g + (self.solved_s @ d_beta[self.groups][..., None])[..., 0]), d_beta
+
+
+class WarpSolver:
+    """The same solve as Warp kernels (kernels/warp_solve.py) on the Warp pass's device:
+    a block per frame factors its damped H_ff and eliminates it, a thread per entry of a
+    group's reduced system sums it over the group's frames in order, a block per group
+    solves it, a thread per frame unknown back-substitutes."""
+
+    BLOCK_DIM = 64  # threads per block of the eliminate kernels on CUDA
+
+    @staticmethod
+    def system_shapes(n_joints, n_betas):
+        """(unknowns, right-hand sides) of every eliminate kernel a fit of this size
+        launches: the frame blocks without and with pose, β fixed or fitted, and the
+        groups' shape systems."""
+        return [(f, rhs) for f in (3, 3 * n_joints + 3) for rhs in (1, 1 + n_betas)] + [(n_betas, 1)]
+
+    def __init__(self, vertex_pass, groups, n_frame_unknowns, n_betas, with_shape):
+        from .kernels import warp_solve
+        self.wp, self.kernels, self.device = vertex_pass.wp, warp_solve, vertex_pass.device
+        wp, f64 = self.wp, self.wp.float64
+        n_frames, self.with_shape, self.n_betas = len(groups), with_shape, n_betas
+        self.n_groups = int(groups.max()) + 1
+        self.n_rhs = 1 + n_betas if with_shape else 1
+        z = lambda *shape: wp.zeros(shape, dtype=f64, device=self.device)  # noqa: E731
+        self.solved, self.products = z(n_frames, n_frame_unknowns, self.n_rhs), z(n_frames, self.n_rhs, self.n_rhs)
+        self.step = z(n_frames, n_frame_unknowns)
+        self.group = wp.array(groups.astype(np.int32), dtype=int, device=self.device)
+        if with_shape:
+            order = np.argsort(groups, kind="stable")  # each group's frames in frame order
+            start = np.searchsorted(groups[order], np.arange(self.n_groups + 1))
+            self.group_start = wp.array(start.astype(np.int32), dtype=int, device=self.device)
+            self.group_frames = wp.array(order.astype(np.int32), dtype=int, device=self.device)
+            self.h_ss, self.g_s = z(n_frames, n_betas, n_betas), z(n_frames, n_betas)
+            self.reduced_h, self.reduced_g = z(self.n_groups, n_betas, n_betas), z(self.n_groups, n_betas, 1)
+            self.beta_solution, self.beta_products = z(self.n_groups, n_betas, 1), z(self.n_groups, 1, 1)
+        else:
+            self.beta_solution = z(1, 1)  # back_substitute reads no columns of it
+
+    def _eliminate(self, h, rhs, solved, products):
+        wp, k = self.wp, self.kernels
+        n, f = h.shape[:2]
+        wp.launch(k.damp_diagonal, dim=(n, f), inputs=[h, DAMPING, DAMPING_FLOOR], device=self.device)
+        wp.launch_tiled(k.eliminate_kernel(f, rhs.shape[2]), dim=n, inputs=[h, rhs, solved, products],
+                        device=self.device, block_dim=self.BLOCK_DIM if self.device.is_cuda else 1)
+
+    def add(self, sl, h_ff, h_fs, h_ss, g_f, g_s):
+        wp = self.wp
+        up = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64,  # noqa: E731
+                                device=self.device)
+        rhs = g_f[..., None] if not self.with_shape else np.concatenate([g_f[..., None], h_fs], axis=2)
+        self._eliminate(up(h_ff), up(rhs), self.solved[sl.start:sl.stop], self.products[sl.start:sl.stop])
+        if self.with_shape:
+            self.h_ss[sl.start:sl.stop].assign(h_ss)
+            self.g_s[sl.start:sl.stop].assign(g_s)
+
+    def solve(self):
+        wp, k, s = self.wp, self.kernels, self.n_betas
+        if self.with_shape:
+            wp.launch(k.reduce_groups, dim=(self.n_groups, s * (s + 1)), device=self.device, inputs=[
+                self.h_ss, self.g_s, self.products, self.group_start, self.group_frames,
+                self.reduced_h, self.reduced_g.reshape((self.n_groups, s))])
+            self._eliminate(self.reduced_h, self.reduced_g, self.beta_solution, self.beta_products)
+        wp.launch(k.back_substitute, dim=self.step.shape, device=self.device,
+                  inputs=[self.solved, self.beta_solution.reshape((self.beta_solution.shape[0], -1)),
+                          self.group, self.step])
+        d_beta = -self.beta_solution.numpy()[..., 0] if self.with_shape else None
+        return self.step.numpy(), d_beta
+
+
+# backend name: its solver
+SOLVERS = {"numpy": HostSolver, "opencl": HostSolver, "warp": WarpSolver}
