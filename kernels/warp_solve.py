@@ -3,7 +3,9 @@ per frame the damped frame block is factored and eliminated, per shape group the
 reduced shape system is summed over its frames and solved, then every frame's step is
 back-substituted. The NumPy spec is fit_solve.HostSolver.
 
-Layouts (b frames, F frame unknowns, S betas, G shape groups): h_ff b×F×F; rhs
+Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups):
+world_rot b×K×9 (row-major), shape_d b×K×3×S; the pairs' pair_k, pair_l, phi
+Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); h_ff b×F×F; rhs
 b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products b×(1+S)×(1+S),
 rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
 import functools
@@ -24,6 +26,39 @@ def damp_diagonal(h: wp.array3d(dtype=wp.float64), relative: wp.float64, floor: 
 
 
 @wp.kernel
+def shape_block(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dtype=wp.float64),
+                pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
+                phi: wp.array4d(dtype=wp.float64), psi: wp.array3d(dtype=wp.float64),
+                zeta: wp.array(dtype=wp.float64), count: wp.array(dtype=wp.float64),
+                h_ss: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, s, t): H_ss[s, t] (unsymmetrised) = Σ_p count_p (Σ_cd (R_kᵀ R_l)_cd
+    # phi_p[c, s, d, t] + ((R_k psi_p)ᵀ D_l + D_kᵀ R_l psi_p + zeta_p D_kᵀ D_l)[s, t]),
+    # fitting.shape_block's sum over the joint pairs
+    b, s, t = wp.tid()
+    n_betas = shape_d.shape[3]
+    acc = wp.float64(0.0)
+    for p in range(pair_k.shape[0]):
+        jk = pair_k[p]
+        jl = pair_l[p]
+        term = wp.float64(0.0)
+        for c in range(3):
+            rk_psi = wp.float64(0.0)
+            rl_psi = wp.float64(0.0)
+            for e in range(3):
+                rk_psi += world_rot[b, jk, 3 * c + e] * psi[p, e, s]
+                rl_psi += world_rot[b, jl, 3 * c + e] * psi[p, e, t]
+                turn = wp.float64(0.0)
+                for f in range(3):
+                    turn += world_rot[b, jk, 3 * f + c] * world_rot[b, jl, 3 * f + e]
+                term += turn * phi[p, c, s, e * n_betas + t]
+            dk = shape_d[b, jk, c, s]
+            dl = shape_d[b, jl, c, t]
+            term += rk_psi * dl + dk * rl_psi + zeta[p] * dk * dl
+        acc += count[p] * term
+    h_ss[b, s, t] = acc
+
+
+@wp.kernel
 def reduce_groups(h_ss: wp.array3d(dtype=wp.float64), g_s: wp.array2d(dtype=wp.float64),
                   products: wp.array3d(dtype=wp.float64), group_start: wp.array(dtype=int),
                   group_frames: wp.array(dtype=int), reduced_h: wp.array3d(dtype=wp.float64),
@@ -38,8 +73,8 @@ def reduce_groups(h_ss: wp.array3d(dtype=wp.float64), g_s: wp.array2d(dtype=wp.f
     acc = wp.float64(0.0)
     for n in range(group_start[grp], group_start[grp + 1]):
         b = group_frames[n]
-        if j < s:
-            acc += h_ss[b, i, j] - products[b, 1 + i, 1 + j]
+        if j < s:  # H_ss symmetrised as the host's is
+            acc += wp.float64(0.5) * (h_ss[b, i, j] + h_ss[b, j, i]) - products[b, 1 + i, 1 + j]
         else:
             acc += g_s[b, i] - products[b, 1 + i, 0]
     if j < s:

@@ -1,10 +1,14 @@
 """The Gauss-Newton solve of `smplgpu.fit`: frame unknowns (joint turns, trans) per
 frame, β per shape group, one protocol for every backend:
 
-    Solver(vertex_pass, groups, n_frame_unknowns, n_betas, with_shape)
-    add(sl, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's blocks (fitting._normal_equations;
-                                          h_fs, h_ss, g_s None when β is held fixed)
-    solve() -> (step B×F, dβ G×S or None) the step that adds to the parameters
+    Solver(vertex_pass, groups, pairs, shape_pairs)   once per fit: groups B (a shape
+                        group per frame), pairs Pn×2 joint pairs, shape_pairs what
+                        fitting.shape_pairs gives (the shape block's pair moments)
+    needs_shape_block   whether add() wants H_ss (else the solver builds it itself)
+    start(n_frame_unknowns, with_shape)    before each step's chunks
+    add(sl, kin, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's blocks (fitting._normal_equations;
+                        h_fs, h_ss, g_s None when β is held fixed) and its kinematics
+    solve() -> (step B×F, dβ G×S or None)  the step that adds to the parameters
 
 Shape couples the frames of a group (a sequence sharing β), so the frames are not
 solved alone: each frame's block is eliminated (Schur complement), x_g = H_ff⁻¹ g_f,
@@ -32,16 +36,21 @@ def damped(h):
 class HostSolver:
     """The solve in float64 NumPy, chunk by chunk (the numpy and opencl backends')."""
 
-    def __init__(self, vertex_pass, groups, n_frame_unknowns, n_betas, with_shape):
-        n_frames, self.groups, self.with_shape = len(groups), groups, with_shape
+    needs_shape_block = True
+
+    def __init__(self, vertex_pass, groups, pairs, shape_pairs):
+        self.groups, self.n_betas = groups, shape_pairs[1].shape[-1]
+
+    def start(self, n_frame_unknowns, with_shape):
+        n_frames, s = len(self.groups), self.n_betas
+        self.with_shape = with_shape
         self.solved_g = np.empty((n_frames, n_frame_unknowns))
         if with_shape:
-            n_groups = int(groups.max()) + 1
-            self.solved_s = np.empty((n_frames, n_frame_unknowns, n_betas))
-            self.reduced_h = np.zeros((n_groups, n_betas, n_betas))
-            self.reduced_g = np.zeros((n_groups, n_betas))
+            n_groups = int(self.groups.max()) + 1
+            self.solved_s = np.empty((n_frames, n_frame_unknowns, s))
+            self.reduced_h, self.reduced_g = np.zeros((n_groups, s, s)), np.zeros((n_groups, s))
 
-    def add(self, sl, h_ff, h_fs, h_ss, g_f, g_s):
+    def add(self, sl, kin, h_ff, h_fs, h_ss, g_f, g_s):
         if not self.with_shape:
             self.solved_g[sl] = np.linalg.solve(damped(h_ff), g_f[..., None])[..., 0]
             return
@@ -59,12 +68,14 @@ class HostSolver:
 
 
 class WarpSolver:
-    """The same solve as Warp kernels (kernels/warp_solve.py) on the Warp pass's device:
-    a block per frame factors its damped H_ff and eliminates it, a thread per entry of a
-    group's reduced system sums it over the group's frames in order, a block per group
-    solves it, a thread per frame unknown back-substitutes."""
+    """The same solve as Warp kernels (kernels/warp_solve.py) on the Warp pass's device,
+    H_ss built there too from the chunk's kinematics: a thread per entry of a frame's
+    H_ss sums the joint pairs, a block per frame factors its damped H_ff and eliminates
+    it, a thread per entry of a group's reduced system sums it over the group's frames
+    in order, a block per group solves it, a thread per frame unknown back-substitutes."""
 
     BLOCK_DIM = 64  # threads per block of the eliminate kernels on CUDA
+    needs_shape_block = False
 
     @staticmethod
     def system_shapes(n_joints, n_betas):
@@ -73,27 +84,40 @@ class WarpSolver:
         groups' shape systems."""
         return [(f, rhs) for f in (3, 3 * n_joints + 3) for rhs in (1, 1 + n_betas)] + [(n_betas, 1)]
 
-    def __init__(self, vertex_pass, groups, n_frame_unknowns, n_betas, with_shape):
+    def __init__(self, vertex_pass, groups, pairs, shape_pairs):
         from .kernels import warp_solve
         self.wp, self.kernels, self.device = vertex_pass.wp, warp_solve, vertex_pass.device
-        wp, f64 = self.wp, self.wp.float64
-        n_frames, self.with_shape, self.n_betas = len(groups), with_shape, n_betas
-        self.n_groups = int(groups.max()) + 1
-        self.n_rhs = 1 + n_betas if with_shape else 1
-        z = lambda *shape: wp.zeros(shape, dtype=f64, device=self.device)  # noqa: E731
-        self.solved, self.products = z(n_frames, n_frame_unknowns, self.n_rhs), z(n_frames, self.n_rhs, self.n_rhs)
-        self.step = z(n_frames, n_frame_unknowns)
-        self.group = wp.array(groups.astype(np.int32), dtype=int, device=self.device)
-        if with_shape:
-            order = np.argsort(groups, kind="stable")  # each group's frames in frame order
-            start = np.searchsorted(groups[order], np.arange(self.n_groups + 1))
-            self.group_start = wp.array(start.astype(np.int32), dtype=int, device=self.device)
-            self.group_frames = wp.array(order.astype(np.int32), dtype=int, device=self.device)
-            self.h_ss, self.g_s = z(n_frames, n_betas, n_betas), z(n_frames, n_betas)
-            self.reduced_h, self.reduced_g = z(self.n_groups, n_betas, n_betas), z(self.n_groups, n_betas, 1)
-            self.beta_solution, self.beta_products = z(self.n_groups, n_betas, 1), z(self.n_groups, 1, 1)
-        else:
-            self.beta_solution = z(1, 1)  # back_substitute reads no columns of it
+        phi, psi, zeta, count = shape_pairs
+        n_pairs, s = psi.shape[0], psi.shape[-1]
+        self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
+        up = self._up
+        self.group = up(groups, int)
+        order = np.argsort(groups, kind="stable")  # each group's frames in frame order
+        self.group_start = up(np.searchsorted(groups[order], np.arange(self.n_groups + 1)), int)
+        self.group_frames = up(order, int)
+        self.pairs = (up(pairs[:, 0], int), up(pairs[:, 1], int),
+                      up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count))
+        z = self._zeros
+        self.h_ss, self.g_s = z(self.n_frames, s, s), z(self.n_frames, s)
+        self.reduced_h, self.reduced_g = z(self.n_groups, s, s), z(self.n_groups, s, 1)
+        self.beta_solution, self.beta_products = z(self.n_groups, s, 1), z(self.n_groups, 1, 1)
+
+    def _up(self, a, dtype=None):
+        wp = self.wp
+        if dtype is int:
+            return wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=int, device=self.device)
+        return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64, device=self.device)
+
+    def _zeros(self, *shape):
+        return self.wp.zeros(shape, dtype=self.wp.float64, device=self.device)
+
+    def start(self, n_frame_unknowns, with_shape):
+        self.with_shape = with_shape
+        n_rhs = 1 + self.n_betas if with_shape else 1
+        shape = (self.n_frames, n_frame_unknowns, n_rhs)
+        if getattr(self, "solved", None) is None or self.solved.shape != shape:
+            self.solved, self.products = self._zeros(*shape), self._zeros(self.n_frames, n_rhs, n_rhs)
+            self.step = self._zeros(self.n_frames, n_frame_unknowns)
 
     def _eliminate(self, h, rhs, solved, products):
         wp, k = self.wp, self.kernels
@@ -102,15 +126,16 @@ class WarpSolver:
         wp.launch_tiled(k.eliminate_kernel(f, rhs.shape[2]), dim=n, inputs=[h, rhs, solved, products],
                         device=self.device, block_dim=self.BLOCK_DIM if self.device.is_cuda else 1)
 
-    def add(self, sl, h_ff, h_fs, h_ss, g_f, g_s):
-        wp = self.wp
-        up = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64,  # noqa: E731
-                                device=self.device)
+    def add(self, sl, kin, h_ff, h_fs, h_ss, g_f, g_s):
+        wp, rows = self.wp, slice(sl.start, sl.stop)
         rhs = g_f[..., None] if not self.with_shape else np.concatenate([g_f[..., None], h_fs], axis=2)
-        self._eliminate(up(h_ff), up(rhs), self.solved[sl.start:sl.stop], self.products[sl.start:sl.stop])
+        self._eliminate(self._up(h_ff), self._up(rhs), self.solved[rows], self.products[rows])
         if self.with_shape:
-            self.h_ss[sl.start:sl.stop].assign(h_ss)
-            self.g_s[sl.start:sl.stop].assign(g_s)
+            b, k = kin.world_rot.shape[:2]
+            wp.launch(self.kernels.shape_block, dim=(b, self.n_betas, self.n_betas), device=self.device,
+                      inputs=[self._up(kin.world_rot.reshape(b, k, 9)),
+                              self._up(kin.shape_d), *self.pairs, self.h_ss[rows]])
+            self.g_s[rows].assign(g_s)
 
     def solve(self):
         wp, k, s = self.wp, self.kernels, self.n_betas
@@ -120,8 +145,7 @@ class WarpSolver:
                 self.reduced_h, self.reduced_g.reshape((self.n_groups, s))])
             self._eliminate(self.reduced_h, self.reduced_g, self.beta_solution, self.beta_products)
         wp.launch(k.back_substitute, dim=self.step.shape, device=self.device,
-                  inputs=[self.solved, self.beta_solution.reshape((self.beta_solution.shape[0], -1)),
-                          self.group, self.step])
+                  inputs=[self.solved, self.beta_solution.reshape((self.n_groups, s)), self.group, self.step])
         d_beta = -self.beta_solution.numpy()[..., 0] if self.with_shape else None
         return self.step.numpy(), d_beta
 

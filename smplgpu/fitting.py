@@ -395,10 +395,39 @@ def _pose_blend_curvature(prep, kin):
     return (np.swapaxes(f, -1, -2) @ gf).reshape(b, n, 3, n, 3)
 
 
+def shape_pairs(prep: _Prepared, mom: _Moments):
+    """What the shape block reads of the pair moments, per joint pair p = (k, l):
+    phi Pn×3×S×3×S Σ ω w_k w_l S_i ⊗ S_i, psi Pn×3×S Σ ω w_k w_l S_i, zeta Pn
+    Σ ω w_k w_l, and the pair's count in the symmetric sum (1 for k = l, else 2)."""
+    s = prep.n_betas
+    ns = 3 * s
+    return (mom.pair[:, :ns, :ns].reshape(-1, 3, s, 3, s), mom.pair[:, ns + 3, :ns].reshape(-1, 3, s),
+            mom.pair[:, ns + 3, ns + 3], np.where(prep.pairs[:, 0] != prep.pairs[:, 1], 2.0, 1.0))
+
+
+def shape_block(prep: _Prepared, mom: _Moments, kin: _Kinematics):
+    """H_ss (b×S×S) = Σ_i ω C_iᵀ C_i with C_i = Σ_k w_ik (R_k S_i + D_k), through the
+    joint pairs (the Warp solver builds it on its device: kernels/warp_solve.py)."""
+    R, D = kin.world_rot, kin.shape_d
+    b, s = len(R), D.shape[-1]
+    phi, psi, zeta, count = shape_pairs(prep, mom)
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
+    npair = len(pk)
+    turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair, 9).transpose(1, 0, 2)
+    phi_turn = np.matmul(turn, phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s))
+    term = (phi_turn.transpose(1, 0, 2).reshape(b, npair, s, s)
+            + np.swapaxes(rk @ psi, -1, -2) @ dl + np.swapaxes(dk, -1, -2) @ (rl @ psi)
+            + zeta[:, None, None] * (np.swapaxes(dk, -1, -2) @ dl))
+    h_ss = np.einsum("p,bpst->bst", count, term)
+    return 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
+
+
 def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool):
+                      with_pose: bool, with_shape: bool, with_shape_block: bool = True):
     """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s.
+    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S; None unless
+    with_shape_block), g_f, g_s.
     `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass.
     With J_ij = -[a_ij]× the rotation rows need Q_jl = Σ_i ω a_ij a_ilᵀ:
     H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik (G_k x̂_i - p_j), so Q is the
@@ -453,24 +482,13 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
         return h_ff, None, None, g_f, None
     # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
     g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
-    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
-    off = pk != pl
-    ns = 3 * s
-    phi = mom.pair[:, :ns, :ns].reshape(-1, 3, s, 3, s)
-    psi = mom.pair[:, ns + 3, :ns].reshape(-1, 3, s)  # Σ ω w_k w_l S_i
-    zeta = sm.Z[..., 3, 3]
-    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
-    npair = len(pk)
-    turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair, 9).transpose(1, 0, 2)
-    phi_turn = np.matmul(turn, phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s))
-    term = (phi_turn.transpose(1, 0, 2).reshape(b, npair, s, s)
-            + np.swapaxes(rk @ psi, -1, -2) @ dl + np.swapaxes(dk, -1, -2) @ (rl @ psi)
-            + zeta[..., None, None] * (np.swapaxes(dk, -1, -2) @ dl))
-    h_ss = np.einsum("p,bpst->bst", np.where(off, 2.0, 1.0), term)
-    h_ss = 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
+    h_ss = shape_block(prep, mom, kin) if with_shape_block else None
     if not with_pose:
         return h_ff, h_ts, h_ss, g_f, g_s
     # rotation-shape: Σ_i ω a_ij ⊗ C_i through the pairs, then the tree
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    off = pk != pl
+    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
     zc = sm.Z[..., 3]
     row_k = rl[:, :, None] @ sm.Y + zc[..., None, None] * dl[:, :, None]
     row_l = rk[:, off, None] @ sm.Y[:, off] + zc[:, off, :, None, None] * dk[:, off, None]
@@ -524,22 +542,22 @@ def _kabsch(prep: _Prepared, vertex_pass, state: _State, chunks):
         state.rot[sl] = local
 
 
-def _step(prep, mom, vertex_pass, state, chunks, with_pose, with_shape):
+def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
     """One Gauss-Newton step on every frame; shape shared per group through the Schur
     complement (fit_solve.py)."""
     n_frames = len(state.trans)
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    f = 3 * prep.n_joints + 3 if with_pose else 3
-    solver = SOLVERS[vertex_pass.name](vertex_pass, state.groups, f, state.betas.shape[1], with_shape)
+    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
         frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        solver.add(sl, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape))
+        solver.add(sl, kin, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
+                                                solver.needs_shape_block))
     step, d_beta = solver.solve()
     if with_shape:
         state.betas = state.betas + d_beta[state.groups]
@@ -625,12 +643,13 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     state = _State(n_frames, prep.n_joints,
                    np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
     chunks = _chunks(n_frames, vertex_pass.frame_bytes)
+    solver = SOLVERS[vertex_pass.name](vertex_pass, groups, prep.pairs, shape_pairs(prep, mom))
     fit_shape = fixed is None
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)
-        _step(prep, mom, vertex_pass, state, chunks, False, fit_shape)
+        _step(prep, mom, vertex_pass, solver, state, chunks, False, fit_shape)
     for _ in range(iterations):
-        _step(prep, mom, vertex_pass, state, chunks, True, fit_shape)
+        _step(prep, mom, vertex_pass, solver, state, chunks, True, fit_shape)
     error, max_error = _errors(prep, vertex_pass, state, chunks)
     pose = axis_angle_from_matrix(state.rot).reshape(n_frames, -1)
     return FitResult(pose=pose, betas=state.betas, trans=state.trans, error=error,

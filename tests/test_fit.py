@@ -273,3 +273,43 @@ def test_wrong_types_refused(small_model):
         fit(small_model, np.full((1, small_model.n_verts, 3), "x"))
     with pytest.raises(ValueError, match="sequences must be None when vertices is a list"):
         fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+@pytest.mark.parametrize("with_shape", [True, False])
+def test_warp_solver_matches_host(small_model, rng, with_shape):
+    """The Warp solver (H_ss from the kinematics, the Schur complement over shape groups,
+    chunk by chunk) gives the host solver's step and dβ on random SPD blocks."""
+    import types
+
+    import warp as wp
+
+    from smplgpu import fit_solve
+    from smplgpu.rotations import rodrigues
+    n, k, s = 5, small_model.n_joints, small_model.n_betas
+    f = 3 * k + 3
+    prep = fitting._prepare(small_model, None)
+    mom = fitting._moments(prep, rng.uniform(0.5, 1.5, small_model.n_verts))
+    rot, betas = rodrigues(rng.normal(0, 0.5, (n, k, 3))), rng.normal(0, 1, (n, s))
+    kin = fitting._Kinematics(prep, rot, betas)
+    a = rng.normal(0, 1, (n, f, f))
+    h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
+    h_fs, g_f, g_s = 0.1 * rng.normal(0, 1, (n, f, s)), rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
+    h_ss = fitting.shape_block(prep, mom, kin)
+    groups = np.array([0, 0, 1, 1, 2])
+    device = types.SimpleNamespace(wp=wp, device=wp.get_device("cpu"))
+    out = []
+    for solver_type in (fit_solve.HostSolver, fit_solve.WarpSolver):
+        solver = solver_type(device, groups, prep.pairs, fitting.shape_pairs(prep, mom))
+        solver.start(f, with_shape)
+        for sl in (slice(0, 3), slice(3, 5)):
+            pick = (lambda x: None if x is None or not with_shape else x[sl])  # noqa: E731
+            solver.add(sl, fitting._Kinematics(prep, rot[sl], betas[sl]), h_ff[sl], pick(h_fs),
+                       pick(h_ss) if solver.needs_shape_block else None, g_f[sl], pick(g_s))
+        out.append(solver.solve())
+    (step_host, beta_host), (step_warp, beta_warp) = out
+    np.testing.assert_allclose(step_warp, step_host, rtol=0, atol=1e-10 * np.abs(step_host).max())
+    if with_shape:
+        np.testing.assert_allclose(beta_warp, beta_host, rtol=0, atol=1e-10 * np.abs(beta_host).max())
+    else:
+        assert beta_warp is None and beta_host is None
