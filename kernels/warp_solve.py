@@ -4,7 +4,10 @@ reduced shape system is summed over its frames and solved, then every frame's st
 back-substituted. The NumPy spec is fit_solve.HostSolver.
 
 Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups):
-world_rot b×K×9 (row-major), shape_d b×K×3×S; the pairs' pair_k, pair_l, phi
+transforms b×K×12 ([R | t] row-major), world_rot, rot (local) b×K×9 (row-major),
+world_pos b×K×3, shape_d b×K×3×S; below K×K (1 where the column joint is the row
+joint or below it); Z b×Pn×16 and single b×K×4, each frame's shape moments (fitting's
+_ShapeMoments, row-major); the pairs' pair_k, pair_l, phi
 Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); h_ff b×F×F; rhs
 b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products b×(1+S)×(1+S),
 rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
@@ -56,6 +59,130 @@ def shape_block(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dty
             term += rk_psi * dl + dk * rl_psi + zeta[p] * dk * dl
         acc += count[p] * term
     h_ss[b, s, t] = acc
+
+
+@wp.kernel
+def pair_transforms(transforms: wp.array3d(dtype=wp.float64), Z: wp.array3d(dtype=wp.float64),
+                    pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
+                    pair_x: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint pair (k, l)): the pair's moments through both transforms,
+    # [G_k Z G_lᵀ (9, row-major), G_k Z[:, 3] (3), G_l Z[:, 3] (3), Z[3, 3]]
+    b, p = wp.tid()
+    jk = pair_k[p]
+    jl = pair_l[p]
+    for c in range(3):
+        for d in range(3):
+            acc = wp.float64(0.0)
+            for r in range(4):
+                gz = wp.float64(0.0)
+                for e in range(4):
+                    gz += transforms[b, jk, 4 * c + e] * Z[b, p, 4 * e + r]
+                acc += gz * transforms[b, jl, 4 * d + r]
+            pair_x[b, p, 3 * c + d] = acc
+        left = wp.float64(0.0)
+        right = wp.float64(0.0)
+        for r in range(4):
+            left += transforms[b, jk, 4 * c + r] * Z[b, p, 4 * r + 3]
+            right += transforms[b, jl, 4 * c + r] * Z[b, p, 4 * r + 3]
+        pair_x[b, p, 9 + c] = left
+        pair_x[b, p, 12 + c] = right
+    pair_x[b, p, 15] = Z[b, p, 15]
+
+
+@wp.kernel
+def pose_blend_jacobian(rot: wp.array3d(dtype=wp.float64), world_rot: wp.array3d(dtype=wp.float64),
+                        jac: wp.array4d(dtype=wp.float64)):
+    # thread per (frame, joint j >= 1): F_j = d vec(R_j) / dδ_j (9×3): turning joint j
+    # by δ (world frame) changes its local rotation by R_j [R_world_jᵀ δ]×
+    b, i = wp.tid()
+    j = i + 1
+    for a in range(3):
+        axis = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+        axis[a] = wp.float64(1.0)
+        turned = wp.mat33d(rot[b, j, 0], rot[b, j, 1], rot[b, j, 2], rot[b, j, 3], rot[b, j, 4],
+                           rot[b, j, 5], rot[b, j, 6], rot[b, j, 7], rot[b, j, 8]) * wp.skew(axis)
+        for r in range(3):
+            for s in range(3):
+                for c in range(3):
+                    jac[b, j, 3 * r + s, c] = jac[b, j, 3 * r + s, c] + turned[r, s] * world_rot[b, j, 3 * c + a]
+
+
+@wp.kernel
+def rotation_block(pair_x: wp.array3d(dtype=wp.float64), pair_k: wp.array(dtype=int),
+                   pair_l: wp.array(dtype=int), below: wp.array2d(dtype=int),
+                   world_pos: wp.array3d(dtype=wp.float64), jac: wp.array4d(dtype=wp.float64),
+                   posedirs_gram: wp.array2d(dtype=wp.float64), h_ff: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint j, joint m): the 3×3 block H_jm = tr(Q) I - Qᵀ, Q the pairs
+    # (k, l) with k below j and l below m (both orders of a pair) through the lever arms'
+    # origins p_j, p_m, plus the pose blend curvature F_jᵀ Gram_jm F_m (j, m >= 1)
+    b, j, m = wp.tid()
+    t2 = wp.mat33d()
+    tl = wp.vec3d()
+    tr = wp.vec3d()
+    zeta = wp.float64(0.0)
+    for p in range(pair_k.shape[0]):
+        jk = pair_k[p]
+        jl = pair_l[p]
+        x = wp.mat33d(pair_x[b, p, 0], pair_x[b, p, 1], pair_x[b, p, 2], pair_x[b, p, 3], pair_x[b, p, 4],
+                      pair_x[b, p, 5], pair_x[b, p, 6], pair_x[b, p, 7], pair_x[b, p, 8])
+        left = wp.vec3d(pair_x[b, p, 9], pair_x[b, p, 10], pair_x[b, p, 11])
+        right = wp.vec3d(pair_x[b, p, 12], pair_x[b, p, 13], pair_x[b, p, 14])
+        if below[j, jk] != 0 and below[m, jl] != 0:
+            t2 += x
+            tl += left
+            tr += right
+            zeta += pair_x[b, p, 15]
+        if jk != jl and below[j, jl] != 0 and below[m, jk] != 0:
+            t2 += wp.transpose(x)
+            tl += right
+            tr += left
+            zeta += pair_x[b, p, 15]
+    pj = wp.vec3d(world_pos[b, j, 0], world_pos[b, j, 1], world_pos[b, j, 2])
+    pm = wp.vec3d(world_pos[b, m, 0], world_pos[b, m, 1], world_pos[b, m, 2])
+    q = t2 - wp.outer(tl, pm) - wp.outer(pj, tr) + zeta * wp.outer(pj, pm)
+    h = wp.trace(q) * wp.identity(n=3, dtype=wp.float64) - wp.transpose(q)
+    if j >= 1 and m >= 1:
+        for c in range(3):
+            for d in range(3):
+                acc = wp.float64(0.0)
+                for e in range(9):
+                    inner = wp.float64(0.0)
+                    for f in range(9):
+                        inner += posedirs_gram[9 * (j - 1) + e, 9 * (m - 1) + f] * jac[b, m, f, d]
+                    acc += jac[b, j, e, c] * inner
+                h[c, d] = h[c, d] + acc
+    for c in range(3):
+        for d in range(3):
+            h_ff[b, 3 * j + c, 3 * m + d] = h[c, d]
+
+
+@wp.kernel
+def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.array3d(dtype=wp.float64),
+                     single: wp.array3d(dtype=wp.float64), below: wp.array2d(dtype=int),
+                     mass: wp.float64, h_ff: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint j): rotation-translation [Σ_i ω a_ij]× and its transpose;
+    # joint 0's thread also writes the translation block, mass I
+    b, j = wp.tid()
+    n_joints = transforms.shape[1]
+    a = wp.vec3d()
+    weight = wp.float64(0.0)
+    for k in range(n_joints):
+        if below[j, k] != 0:
+            for c in range(3):
+                acc = wp.float64(0.0)
+                for r in range(4):
+                    acc += transforms[b, k, 4 * c + r] * single[b, k, r]
+                a[c] = a[c] + acc
+            weight += single[b, k, 3]
+    a -= weight * wp.vec3d(world_pos[b, j, 0], world_pos[b, j, 1], world_pos[b, j, 2])
+    cross = wp.skew(a)
+    t = 3 * n_joints
+    for c in range(3):
+        for d in range(3):
+            h_ff[b, 3 * j + c, t + d] = cross[c, d]
+            h_ff[b, t + d, 3 * j + c] = cross[c, d]
+            if j == 0:
+                h_ff[b, t + c, t + d] = wp.where(c == d, mass, wp.float64(0.0))
 
 
 @wp.kernel

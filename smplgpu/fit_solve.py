@@ -1,13 +1,15 @@
 """The Gauss-Newton solve of `smplgpu.fit`: frame unknowns (joint turns, trans) per
 frame, β per shape group, one protocol for every backend:
 
-    Solver(vertex_pass, groups, pairs, shape_pairs)   once per fit: groups B (a shape
-                        group per frame), pairs Pn×2 joint pairs, shape_pairs what
-                        fitting.shape_pairs gives (the shape block's pair moments)
-    needs_shape_block   whether add() wants H_ss (else the solver builds it itself)
+    Solver(vertex_pass, prep, mom, groups, shape_pairs)   once per fit: fitting's model
+                        data and pair moments, groups B (a shape group per frame),
+                        shape_pairs what fitting.shape_pairs gives (the shape block's)
+    device_blocks       the blocks the solver builds itself: "frame" (H_ff with pose),
+                        "shape" (H_ss); add() gets None for those
     start(n_frame_unknowns, with_shape)    before each step's chunks
-    add(sl, kin, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's blocks (fitting._normal_equations;
-                        h_fs, h_ss, g_s None when β is held fixed) and its kinematics
+    add(sl, kin, sm, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's kinematics, shape moments
+                        and blocks (fitting._normal_equations; h_fs, h_ss, g_s None when
+                        β is held fixed)
     solve() -> (step B×F, dβ G×S or None)  the step that adds to the parameters
 
 Shape couples the frames of a group (a sequence sharing β), so the frames are not
@@ -36,9 +38,9 @@ def damped(h):
 class HostSolver:
     """The solve in float64 NumPy, chunk by chunk (the numpy and opencl backends')."""
 
-    needs_shape_block = True
+    device_blocks = ()
 
-    def __init__(self, vertex_pass, groups, pairs, shape_pairs):
+    def __init__(self, vertex_pass, prep, mom, groups, shape_pairs):
         self.groups, self.n_betas = groups, shape_pairs[1].shape[-1]
 
     def start(self, n_frame_unknowns, with_shape):
@@ -50,7 +52,7 @@ class HostSolver:
             self.solved_s = np.empty((n_frames, n_frame_unknowns, s))
             self.reduced_h, self.reduced_g = np.zeros((n_groups, s, s)), np.zeros((n_groups, s))
 
-    def add(self, sl, kin, h_ff, h_fs, h_ss, g_f, g_s):
+    def add(self, sl, kin, sm, h_ff, h_fs, h_ss, g_f, g_s):
         if not self.with_shape:
             self.solved_g[sl] = np.linalg.solve(damped(h_ff), g_f[..., None])[..., 0]
             return
@@ -75,7 +77,7 @@ class WarpSolver:
     in order, a block per group solves it, a thread per frame unknown back-substitutes."""
 
     BLOCK_DIM = 64  # threads per block of the eliminate kernels on CUDA
-    needs_shape_block = False
+    device_blocks = ("frame", "shape")
 
     @staticmethod
     def system_shapes(n_joints, n_betas):
@@ -84,7 +86,7 @@ class WarpSolver:
         groups' shape systems."""
         return [(f, rhs) for f in (3, 3 * n_joints + 3) for rhs in (1, 1 + n_betas)] + [(n_betas, 1)]
 
-    def __init__(self, vertex_pass, groups, pairs, shape_pairs):
+    def __init__(self, vertex_pass, prep, mom, groups, shape_pairs):
         from .kernels import warp_solve
         self.wp, self.kernels, self.device = vertex_pass.wp, warp_solve, vertex_pass.device
         phi, psi, zeta, count = shape_pairs
@@ -95,8 +97,11 @@ class WarpSolver:
         order = np.argsort(groups, kind="stable")  # each group's frames in frame order
         self.group_start = up(np.searchsorted(groups[order], np.arange(self.n_groups + 1)), int)
         self.group_frames = up(order, int)
-        self.pairs = (up(pairs[:, 0], int), up(pairs[:, 1], int),
-                      up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count))
+        self.pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
+        self.pairs = (*self.pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count))
+        self.below, self.mass = up(prep.below, int), float(mom.mass)
+        k = prep.n_joints
+        self.posedirs_gram = up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1)))
         z = self._zeros
         self.h_ss, self.g_s = z(self.n_frames, s, s), z(self.n_frames, s)
         self.reduced_h, self.reduced_g = z(self.n_groups, s, s), z(self.n_groups, s, 1)
@@ -126,16 +131,42 @@ class WarpSolver:
         wp.launch_tiled(k.eliminate_kernel(f, rhs.shape[2]), dim=n, inputs=[h, rhs, solved, products],
                         device=self.device, block_dim=self.BLOCK_DIM if self.device.is_cuda else 1)
 
-    def add(self, sl, kin, h_ff, h_fs, h_ss, g_f, g_s):
-        wp, rows = self.wp, slice(sl.start, sl.stop)
+    def frame_block(self, kin, sm):
+        """H_ff with pose (b×F×F) on the device from the chunk's kinematics and shape
+        moments: the pairs through their transforms, then the subtrees' sums with the
+        pose blend curvature, then the translation rows."""
+        wp, kern = self.wp, self.kernels
+        b, k = kin.world_rot.shape[:2]
+        n_pairs = sm.Z.shape[1]
+        transforms = self._up(kin.transforms.reshape(b, k, 12))
+        world_pos, world_rot = self._up(kin.world_pos), self._up(kin.world_rot.reshape(b, k, 9))
+        pair_x, jac = self._zeros(b, n_pairs, 16), self._zeros(b, k, 9, 3)
+        h_ff = self._zeros(b, 3 * k + 3, 3 * k + 3)
+        wp.launch(kern.pair_transforms, dim=(b, n_pairs), device=self.device,
+                  inputs=[transforms, self._up(sm.Z.reshape(b, n_pairs, 16)), *self.pair_joints, pair_x])
+        wp.launch(kern.pose_blend_jacobian, dim=(b, k - 1), device=self.device,
+                  inputs=[self._up(kin.rot.reshape(b, k, 9)), world_rot, jac])
+        wp.launch(kern.rotation_block, dim=(b, k, k), device=self.device,
+                  inputs=[pair_x, *self.pair_joints, self.below, world_pos, jac, self.posedirs_gram, h_ff])
+        wp.launch(kern.translation_rows, dim=(b, k), device=self.device,
+                  inputs=[transforms, world_pos, self._up(sm.single), self.below, self.mass, h_ff])
+        return h_ff
+
+    def add(self, sl, kin, sm, h_ff, h_fs, h_ss, g_f, g_s):
+        rows = slice(sl.start, sl.stop)
         rhs = g_f[..., None] if not self.with_shape else np.concatenate([g_f[..., None], h_fs], axis=2)
-        self._eliminate(self._up(h_ff), self._up(rhs), self.solved[rows], self.products[rows])
+        self._eliminate(self.frame_block(kin, sm) if h_ff is None else self._up(h_ff), self._up(rhs),
+                        self.solved[rows], self.products[rows])
         if self.with_shape:
-            b, k = kin.world_rot.shape[:2]
-            wp.launch(self.kernels.shape_block, dim=(b, self.n_betas, self.n_betas), device=self.device,
-                      inputs=[self._up(kin.world_rot.reshape(b, k, 9)),
-                              self._up(kin.shape_d), *self.pairs, self.h_ss[rows]])
+            self.shape_block(kin, self.h_ss[rows])
             self.g_s[rows].assign(g_s)
+
+    def shape_block(self, kin, out):
+        """H_ss of the chunk's frames into `out` (b×S×S on the device), unsymmetrised
+        (reduce_groups takes its symmetric part)."""
+        b, k = kin.world_rot.shape[:2]
+        self.wp.launch(self.kernels.shape_block, dim=(b, self.n_betas, self.n_betas), device=self.device,
+                       inputs=[self._up(kin.world_rot.reshape(b, k, 9)), self._up(kin.shape_d), *self.pairs, out])
 
     def solve(self):
         wp, k, s = self.wp, self.kernels, self.n_betas

@@ -423,15 +423,54 @@ def shape_block(prep: _Prepared, mom: _Moments, kin: _Kinematics):
     return 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
 
 
+def frame_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics):
+    """H_ff (b×F×F, F = 3K + 3) of the pose step: with J_ij = -[a_ij]× the rotation rows
+    need Q_jl = Σ_i ω a_ij a_ilᵀ, H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik
+    (G_k x̂_i - p_j), so Q is the pair moments carried through the transforms and summed
+    over both subtrees (the Warp solver builds it on its device: kernels/warp_solve.py)."""
+    G, p = kin.transforms, kin.world_pos
+    b, k = G.shape[:2]
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    off = pk != pl
+    mass = mom.mass * np.eye(3)
+    single = sm.single  # b×K×4
+    # rotation block from the pair moments through both joints' transforms
+    gk, gl, Z = G[:, pk], G[:, pl], sm.Z
+    zc = Z[..., 3]  # b×Pn×4
+    t2 = gk @ Z @ np.swapaxes(gl, -1, -2)
+    tl, tr = (gk @ zc[..., None])[..., 0], (gl @ zc[..., None])[..., 0]
+    zeta = Z[..., 3, 3, None]
+    x = np.zeros((b, k, k, 16))
+    x[:, pk, pl] = np.concatenate([t2.reshape(b, -1, 9), tl, tr, zeta], axis=-1)
+    x[:, pl[off], pk[off]] = np.concatenate([np.swapaxes(t2[:, off], -1, -2).reshape(b, -1, 9),
+                                             tr[:, off], tl[:, off], zeta[:, off]], axis=-1)
+    for j in range(k - 1, 0, -1):  # children before parents: both subtrees summed
+        x[:, prep.parents[j]] += x[:, j]
+    for j in range(k - 1, 0, -1):
+        x[:, :, prep.parents[j]] += x[:, :, j]
+    pj, pm = p[:, :, None, :, None], p[:, None, :, None, :]
+    q = (x[..., :9].reshape(b, k, k, 3, 3) - x[..., 9:12, None] * pm - pj * x[..., None, 12:15]
+         + x[..., 15, None, None] * pj * pm)
+    trace = np.einsum("bjlcc->bjl", q)
+    h_pp = trace[:, :, None, :, None] * np.eye(3)[:, None, :] - q.transpose(0, 1, 4, 2, 3)
+    h_pp[:, 1:, :, 1:] += _pose_blend_curvature(prep, kin)
+    # rotation-translation: [Σ_i ω a_ij]×
+    a_sum = _below(prep, (G @ single[..., None])[..., 0]) - p * _below(prep, single[..., 3])[..., None]
+    h_ff = np.zeros((b, 3 * k + 3, 3 * k + 3))
+    h_ff[:, :3 * k, :3 * k] = h_pp.reshape(b, 3 * k, 3 * k)
+    h_ff[:, :3 * k, 3 * k:] = _skew(a_sum).reshape(b, 3 * k, 3)
+    h_ff[:, 3 * k:, :3 * k] = np.swapaxes(h_ff[:, :3 * k, 3 * k:], 1, 2)
+    h_ff[:, 3 * k:, 3 * k:] = mass
+    return h_ff
+
+
 def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool, with_shape_block: bool = True):
+                      with_pose: bool, with_shape: bool, with_frame_block: bool = True,
+                      with_shape_block: bool = True):
     """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S; None unless
-    with_shape_block), g_f, g_s.
-    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass.
-    With J_ij = -[a_ij]× the rotation rows need Q_jl = Σ_i ω a_ij a_ilᵀ:
-    H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik (G_k x̂_i - p_j), so Q is the
-    pair moments carried through the transforms and summed over both subtrees."""
+    only) and shape unknowns β: H_ff (b×F×F; with pose None unless with_frame_block),
+    H_fs (b×F×S), H_ss (b×S×S; None unless with_shape_block), g_f, g_s.
+    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
     G, R, p, D = kin.transforms, kin.world_rot, kin.world_pos, kin.shape_d
     b, k = G.shape[:2]
     s = D.shape[-1]
@@ -442,39 +481,11 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
     h_ts = (np.einsum("bkcd,kds->bcs", R, mom.single[:, :3 * s].reshape(k, 3, s))
             + np.einsum("bk,bkcs->bcs", single[..., 3], D)) if with_shape else None
     if with_pose:
-        pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
-        off = pk != pl
         # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
         lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
         g_p = -_vee(lever)
         g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
-        # rotation block from the pair moments through both joints' transforms
-        gk, gl, Z = G[:, pk], G[:, pl], sm.Z
-        zc = Z[..., 3]  # b×Pn×4
-        t2 = gk @ Z @ np.swapaxes(gl, -1, -2)
-        tl, tr = (gk @ zc[..., None])[..., 0], (gl @ zc[..., None])[..., 0]
-        zeta = Z[..., 3, 3, None]
-        x = np.zeros((b, k, k, 16))
-        x[:, pk, pl] = np.concatenate([t2.reshape(b, -1, 9), tl, tr, zeta], axis=-1)
-        x[:, pl[off], pk[off]] = np.concatenate([np.swapaxes(t2[:, off], -1, -2).reshape(b, -1, 9),
-                                                 tr[:, off], tl[:, off], zeta[:, off]], axis=-1)
-        for j in range(k - 1, 0, -1):  # children before parents: both subtrees summed
-            x[:, prep.parents[j]] += x[:, j]
-        for j in range(k - 1, 0, -1):
-            x[:, :, prep.parents[j]] += x[:, :, j]
-        pj, pm = p[:, :, None, :, None], p[:, None, :, None, :]
-        q = (x[..., :9].reshape(b, k, k, 3, 3) - x[..., 9:12, None] * pm - pj * x[..., None, 12:15]
-             + x[..., 15, None, None] * pj * pm)
-        trace = np.einsum("bjlcc->bjl", q)
-        h_pp = trace[:, :, None, :, None] * np.eye(3)[:, None, :] - q.transpose(0, 1, 4, 2, 3)
-        h_pp[:, 1:, :, 1:] += _pose_blend_curvature(prep, kin)
-        # rotation-translation: [Σ_i ω a_ij]×
-        a_sum = _below(prep, (G @ single[..., None])[..., 0]) - p * _below(prep, single[..., 3])[..., None]
-        h_ff = np.zeros((b, 3 * k + 3, 3 * k + 3))
-        h_ff[:, :3 * k, :3 * k] = h_pp.reshape(b, 3 * k, 3 * k)
-        h_ff[:, :3 * k, 3 * k:] = _skew(a_sum).reshape(b, 3 * k, 3)
-        h_ff[:, 3 * k:, :3 * k] = np.swapaxes(h_ff[:, :3 * k, 3 * k:], 1, 2)
-        h_ff[:, 3 * k:, 3 * k:] = mass
+        h_ff = frame_block(prep, mom, sm, kin) if with_frame_block else None
         g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
     else:
         h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
@@ -556,8 +567,9 @@ def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
         frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        solver.add(sl, kin, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
-                                                solver.needs_shape_block))
+        on_device = solver.device_blocks
+        solver.add(sl, kin, frame_sm, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
+                                                          "frame" not in on_device, "shape" not in on_device))
     step, d_beta = solver.solve()
     if with_shape:
         state.betas = state.betas + d_beta[state.groups]
@@ -643,7 +655,7 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     state = _State(n_frames, prep.n_joints,
                    np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
     chunks = _chunks(n_frames, vertex_pass.frame_bytes)
-    solver = SOLVERS[vertex_pass.name](vertex_pass, groups, prep.pairs, shape_pairs(prep, mom))
+    solver = SOLVERS[vertex_pass.name](vertex_pass, prep, mom, groups, shape_pairs(prep, mom))
     fit_shape = fixed is None
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)

@@ -275,37 +275,64 @@ def test_wrong_types_refused(small_model):
         fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
 
 
-@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
-@pytest.mark.parametrize("with_shape", [True, False])
-def test_warp_solver_matches_host(small_model, rng, with_shape):
-    """The Warp solver (H_ss from the kinematics, the Schur complement over shape groups,
-    chunk by chunk) gives the host solver's step and dβ on random SPD blocks."""
+def _warp_cpu_solver(model, rng, n_frames, groups):
+    """A WarpSolver on Warp's CPU for `model` (random vertex weights) and random
+    kinematics of n_frames: (solver, prep, mom, kin per slice, rot, betas)."""
     import types
 
     import warp as wp
 
     from smplgpu import fit_solve
     from smplgpu.rotations import rodrigues
+    prep = fitting._prepare(model, None)
+    mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
+    rot = rodrigues(rng.normal(0, 0.5, (n_frames, model.n_joints, 3)))
+    betas = rng.normal(0, 1, (n_frames, model.n_betas))
+    device = types.SimpleNamespace(wp=wp, device=wp.get_device("cpu"))
+    solver = fit_solve.WarpSolver(device, prep, mom, groups, fitting.shape_pairs(prep, mom))
+    return solver, prep, mom, (lambda sl: fitting._Kinematics(prep, rot[sl], betas[sl])), betas
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_warp_blocks_match_host(smpl_model, rng):
+    """H_ff (with pose) and H_ss built on the Warp device are fitting's host blocks."""
+    n = 3
+    solver, prep, mom, kin_of, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64))
+    kin = kin_of(slice(0, n))
+    shapes, of_frame = np.unique(betas, axis=0, return_inverse=True)
+    sm = fitting._shape_moments(mom, shapes)
+    of_frame = of_frame.reshape(-1)
+    sm = fitting._ShapeMoments(Z=sm.Z[of_frame], Y=sm.Y[of_frame], single=sm.single[of_frame])
+    h_ff = fitting.frame_block(prep, mom, sm, kin)
+    np.testing.assert_allclose(solver.frame_block(kin, sm).numpy(), h_ff, rtol=0, atol=1e-13 * np.abs(h_ff).max())
+    h_ss = fitting.shape_block(prep, mom, kin)
+    solver.start(3, True)
+    solver.shape_block(kin, solver.h_ss)
+    ours = solver.h_ss.numpy()
+    np.testing.assert_allclose(0.5 * (ours + np.swapaxes(ours, 1, 2)), h_ss, rtol=0, atol=1e-13 * np.abs(h_ss).max())
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+@pytest.mark.parametrize("with_shape", [True, False])
+def test_warp_solver_matches_host(small_model, rng, with_shape):
+    """The Warp solver (H_ss from the kinematics, the Schur complement over shape groups,
+    chunk by chunk) gives the host solver's step and dβ on random SPD frame blocks."""
+    from smplgpu import fit_solve
     n, k, s = 5, small_model.n_joints, small_model.n_betas
     f = 3 * k + 3
-    prep = fitting._prepare(small_model, None)
-    mom = fitting._moments(prep, rng.uniform(0.5, 1.5, small_model.n_verts))
-    rot, betas = rodrigues(rng.normal(0, 0.5, (n, k, 3))), rng.normal(0, 1, (n, s))
-    kin = fitting._Kinematics(prep, rot, betas)
+    groups = np.array([0, 0, 1, 1, 2])
+    warp_solver, prep, mom, kin_of, _ = _warp_cpu_solver(small_model, rng, n, groups)
     a = rng.normal(0, 1, (n, f, f))
     h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
     h_fs, g_f, g_s = 0.1 * rng.normal(0, 1, (n, f, s)), rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
-    h_ss = fitting.shape_block(prep, mom, kin)
-    groups = np.array([0, 0, 1, 1, 2])
-    device = types.SimpleNamespace(wp=wp, device=wp.get_device("cpu"))
     out = []
-    for solver_type in (fit_solve.HostSolver, fit_solve.WarpSolver):
-        solver = solver_type(device, groups, prep.pairs, fitting.shape_pairs(prep, mom))
+    for solver in (fit_solve.HostSolver(None, prep, mom, groups, fitting.shape_pairs(prep, mom)), warp_solver):
         solver.start(f, with_shape)
         for sl in (slice(0, 3), slice(3, 5)):
-            pick = (lambda x: None if x is None or not with_shape else x[sl])  # noqa: E731
-            solver.add(sl, fitting._Kinematics(prep, rot[sl], betas[sl]), h_ff[sl], pick(h_fs),
-                       pick(h_ss) if solver.needs_shape_block else None, g_f[sl], pick(g_s))
+            kin = kin_of(sl)
+            pick = (lambda x: x[sl] if with_shape else None)  # noqa: E731
+            h_ss = fitting.shape_block(prep, mom, kin) if with_shape and "shape" not in solver.device_blocks else None
+            solver.add(sl, kin, None, h_ff[sl], pick(h_fs), h_ss, g_f[sl], pick(g_s))
         out.append(solver.solve())
     (step_host, beta_host), (step_warp, beta_warp) = out
     np.testing.assert_allclose(step_warp, step_host, rtol=0, atol=1e-10 * np.abs(step_host).max())
