@@ -6,8 +6,9 @@ back-substituted. The NumPy spec is fit_solve.HostSolver.
 Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups):
 transforms b×K×12 ([R | t] row-major), world_rot, rot (local) b×K×9 (row-major),
 world_pos b×K×3, shape_d b×K×3×S; below K×K (1 where the column joint is the row
-joint or below it); Z b×Pn×16 and single b×K×4, each frame's shape moments (fitting's
-_ShapeMoments, row-major); the pairs' pair_k, pair_l, phi
+joint or below it); Z Gs×Pn×16, Y Gs×Pn×12×S and single Gs×K×4, the step's shape
+moments of its Gs distinct shapes (fitting's _ShapeMoments, row-major), shape_of b
+each frame's; joint_single K×3×S, Σ_i ω w_ik S_i; the pairs' pair_k, pair_l, phi
 Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); h_ff b×F×F; rhs
 b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products b×(1+S)×(1+S),
 rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
@@ -63,11 +64,12 @@ def shape_block(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dty
 
 @wp.kernel
 def pair_transforms(transforms: wp.array3d(dtype=wp.float64), Z: wp.array3d(dtype=wp.float64),
-                    pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
+                    shape_of: wp.array(dtype=int), pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
                     pair_x: wp.array3d(dtype=wp.float64)):
     # thread per (frame, joint pair (k, l)): the pair's moments through both transforms,
     # [G_k Z G_lᵀ (9, row-major), G_k Z[:, 3] (3), G_l Z[:, 3] (3), Z[3, 3]]
     b, p = wp.tid()
+    g = shape_of[b]
     jk = pair_k[p]
     jl = pair_l[p]
     for c in range(3):
@@ -76,17 +78,17 @@ def pair_transforms(transforms: wp.array3d(dtype=wp.float64), Z: wp.array3d(dtyp
             for r in range(4):
                 gz = wp.float64(0.0)
                 for e in range(4):
-                    gz += transforms[b, jk, 4 * c + e] * Z[b, p, 4 * e + r]
+                    gz += transforms[b, jk, 4 * c + e] * Z[g, p, 4 * e + r]
                 acc += gz * transforms[b, jl, 4 * d + r]
             pair_x[b, p, 3 * c + d] = acc
         left = wp.float64(0.0)
         right = wp.float64(0.0)
         for r in range(4):
-            left += transforms[b, jk, 4 * c + r] * Z[b, p, 4 * r + 3]
-            right += transforms[b, jl, 4 * c + r] * Z[b, p, 4 * r + 3]
+            left += transforms[b, jk, 4 * c + r] * Z[g, p, 4 * r + 3]
+            right += transforms[b, jl, 4 * c + r] * Z[g, p, 4 * r + 3]
         pair_x[b, p, 9 + c] = left
         pair_x[b, p, 12 + c] = right
-    pair_x[b, p, 15] = Z[b, p, 15]
+    pair_x[b, p, 15] = Z[g, p, 15]
 
 
 @wp.kernel
@@ -158,11 +160,12 @@ def rotation_block(pair_x: wp.array3d(dtype=wp.float64), pair_k: wp.array(dtype=
 
 @wp.kernel
 def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.array3d(dtype=wp.float64),
-                     single: wp.array3d(dtype=wp.float64), below: wp.array2d(dtype=int),
-                     mass: wp.float64, h_ff: wp.array3d(dtype=wp.float64)):
+                     single: wp.array3d(dtype=wp.float64), shape_of: wp.array(dtype=int),
+                     below: wp.array2d(dtype=int), mass: wp.float64, h_ff: wp.array3d(dtype=wp.float64)):
     # thread per (frame, joint j): rotation-translation [Σ_i ω a_ij]× and its transpose;
     # joint 0's thread also writes the translation block, mass I
     b, j = wp.tid()
+    g = shape_of[b]
     n_joints = transforms.shape[1]
     a = wp.vec3d()
     weight = wp.float64(0.0)
@@ -171,9 +174,9 @@ def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.arr
             for c in range(3):
                 acc = wp.float64(0.0)
                 for r in range(4):
-                    acc += transforms[b, k, 4 * c + r] * single[b, k, r]
+                    acc += transforms[b, k, 4 * c + r] * single[g, k, r]
                 a[c] = a[c] + acc
-            weight += single[b, k, 3]
+            weight += single[g, k, 3]
     a -= weight * wp.vec3d(world_pos[b, j, 0], world_pos[b, j, 1], world_pos[b, j, 2])
     cross = wp.skew(a)
     t = 3 * n_joints
@@ -183,6 +186,79 @@ def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.arr
             h_ff[b, t + d, 3 * j + c] = cross[c, d]
             if j == 0:
                 h_ff[b, t + c, t + d] = wp.where(c == d, mass, wp.float64(0.0))
+
+
+@wp.kernel
+def gradient_column(g_f: wp.array2d(dtype=wp.float64), rhs: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, frame unknown): g_f as the right-hand sides' first column
+    b, f = wp.tid()
+    rhs[b, f, 0] = g_f[b, f]
+
+
+@wp.kernel
+def joint_coupling(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dtype=wp.float64),
+                   Y: wp.array4d(dtype=wp.float64), Z: wp.array3d(dtype=wp.float64),
+                   shape_of: wp.array(dtype=int), pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
+                   per_joint: wp.array4d(dtype=wp.float64)):
+    # thread per (frame, joint k, beta s): Σ over the pairs that hold k of the other
+    # joint's R Y + Z[:, 3] ⊗ D (4×3, row-major; per_joint zeroed before)
+    b, k, s = wp.tid()
+    g = shape_of[b]
+    for p in range(pair_k.shape[0]):
+        other = int(-1)
+        if pair_k[p] == k:
+            other = pair_l[p]
+        elif pair_l[p] == k:
+            other = pair_k[p]
+        if other >= 0:
+            for r in range(4):
+                for c in range(3):
+                    acc = Z[g, p, 4 * r + 3] * shape_d[b, other, c, s]
+                    for e in range(3):
+                        acc += world_rot[b, other, 3 * c + e] * Y[g, p, 3 * r + e, s]
+                    per_joint[b, k, 3 * r + c, s] = per_joint[b, k, 3 * r + c, s] + acc
+
+
+@wp.kernel
+def coupling_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.array3d(dtype=wp.float64),
+                  per_joint: wp.array4d(dtype=wp.float64), below: wp.array2d(dtype=int),
+                  rhs: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint j, beta s): joint j's rotation rows of H_fs, -vee(E) with
+    # E = Σ_{k below j} (G_k per_joint_k - p_j ⊗ per_joint_k[3]), into rhs column 1 + s
+    b, j, s = wp.tid()
+    e = wp.mat33d()
+    w = wp.vec3d()
+    for k in range(transforms.shape[1]):
+        if below[j, k] != 0:
+            for cp in range(3):
+                for c in range(3):
+                    acc = wp.float64(0.0)
+                    for r in range(4):
+                        acc += transforms[b, k, 4 * cp + r] * per_joint[b, k, 3 * r + c, s]
+                    e[cp, c] = e[cp, c] + acc
+            for c in range(3):
+                w[c] = w[c] + per_joint[b, k, 9 + c, s]
+    e -= wp.outer(wp.vec3d(world_pos[b, j, 0], world_pos[b, j, 1], world_pos[b, j, 2]), w)
+    rhs[b, 3 * j, 1 + s] = e[1, 2] - e[2, 1]
+    rhs[b, 3 * j + 1, 1 + s] = e[2, 0] - e[0, 2]
+    rhs[b, 3 * j + 2, 1 + s] = e[0, 1] - e[1, 0]
+
+
+@wp.kernel
+def translation_coupling(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dtype=wp.float64),
+                         joint_single: wp.array3d(dtype=wp.float64), single: wp.array3d(dtype=wp.float64),
+                         shape_of: wp.array(dtype=int), first_row: int, rhs: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, beta s): the translation rows of H_fs, Σ_k (R_k joint_single_k +
+    # single_k[3] D_k), into rows first_row.. of rhs column 1 + s
+    b, s = wp.tid()
+    g = shape_of[b]
+    for c in range(3):
+        acc = wp.float64(0.0)
+        for k in range(world_rot.shape[1]):
+            for d in range(3):
+                acc += world_rot[b, k, 3 * c + d] * joint_single[k, d, s]
+            acc += single[g, k, 3] * shape_d[b, k, c, s]
+        rhs[b, first_row + c, 1 + s] = acc
 
 
 @wp.kernel

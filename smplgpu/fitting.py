@@ -464,38 +464,17 @@ def frame_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinemat
     return h_ff
 
 
-def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool, with_frame_block: bool = True,
-                      with_shape_block: bool = True):
-    """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F; with pose None unless with_frame_block),
-    H_fs (b×F×S), H_ss (b×S×S; None unless with_shape_block), g_f, g_s.
-    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
+def coupling_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, with_pose: bool):
+    """H_fs (b×F×S): the frame unknowns against β, Σ_i ω J_iᵀ C_i with the shape Jacobian
+    C_i = Σ_k w_ik (R_k S_i + D_k): the rotation rows through the pairs and the tree (with
+    pose), then the translation rows (the Warp solver builds it on its device)."""
     G, R, p, D = kin.transforms, kin.world_rot, kin.world_pos, kin.shape_d
     b, k = G.shape[:2]
     s = D.shape[-1]
-    n = ev.E[..., 3]  # Σ_i w_ik ρ_i
-    g_t = ev.sum_rho
-    mass = mom.mass * np.eye(3)
-    single = sm.single  # b×K×4
     h_ts = (np.einsum("bkcd,kds->bcs", R, mom.single[:, :3 * s].reshape(k, 3, s))
-            + np.einsum("bk,bkcs->bcs", single[..., 3], D)) if with_shape else None
-    if with_pose:
-        # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
-        lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
-        g_p = -_vee(lever)
-        g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
-        h_ff = frame_block(prep, mom, sm, kin) if with_frame_block else None
-        g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
-    else:
-        h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
-    if not with_shape:
-        return h_ff, None, None, g_f, None
-    # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
-    g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
-    h_ss = shape_block(prep, mom, kin) if with_shape_block else None
+            + np.einsum("bk,bkcs->bcs", sm.single[..., 3], D))
     if not with_pose:
-        return h_ff, h_ts, h_ss, g_f, g_s
+        return h_ts
     # rotation-shape: Σ_i ω a_ij ⊗ C_i through the pairs, then the tree
     pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
     off = pk != pl
@@ -513,6 +492,36 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
          - p[..., :, None, None] * _below(prep, per_joint[:, :, 3])[:, :, None])
     h_rs = -_vee(np.moveaxis(e, -1, -3))  # b×K×S×3
     h_fs = np.concatenate([np.swapaxes(h_rs, -1, -2).reshape(b, 3 * k, s), h_ts], axis=1)
+    return h_fs
+
+
+def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
+                      with_pose: bool, with_shape: bool, on_device=()):
+    """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
+    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s;
+    None for those the solver builds on its device (`on_device` names them: "frame",
+    the pose step's H_ff; "coupling", H_fs; "shape", H_ss).
+    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
+    G, p, D = kin.transforms, kin.world_pos, kin.shape_d
+    b, k = G.shape[:2]
+    n = ev.E[..., 3]  # Σ_i w_ik ρ_i
+    g_t = ev.sum_rho
+    mass = mom.mass * np.eye(3)
+    if with_pose:
+        # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
+        lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
+        g_p = -_vee(lever)
+        g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
+        h_ff = frame_block(prep, mom, sm, kin) if "frame" not in on_device else None
+        g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
+    else:
+        h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
+    if not with_shape:
+        return h_ff, None, None, g_f, None
+    # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
+    g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
+    h_fs = coupling_block(prep, mom, sm, kin, with_pose) if "coupling" not in on_device else None
+    h_ss = shape_block(prep, mom, kin) if "shape" not in on_device else None
     return h_ff, h_fs, h_ss, g_f, g_s
 
 
@@ -560,16 +569,15 @@ def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape)
+    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape, sm)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
         frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        on_device = solver.device_blocks
-        solver.add(sl, kin, frame_sm, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
-                                                          "frame" not in on_device, "shape" not in on_device))
+        solver.add(sl, kin, pick, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
+                                                      solver.device_blocks))
     step, d_beta = solver.solve()
     if with_shape:
         state.betas = state.betas + d_beta[state.groups]

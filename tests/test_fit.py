@@ -294,29 +294,41 @@ def _warp_cpu_solver(model, rng, n_frames, groups):
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
-def test_warp_blocks_match_host(smpl_model, rng):
-    """H_ff (with pose) and H_ss built on the Warp device are fitting's host blocks."""
+@pytest.mark.parametrize("with_pose", [True, False])
+def test_warp_blocks_match_host(smpl_model, rng, with_pose):
+    """H_ff (with pose), H_fs and H_ss built on the Warp device are fitting's host blocks
+    (two shapes among three frames)."""
     n = 3
     solver, prep, mom, kin_of, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64))
+    betas[2] = betas[0]
     kin = kin_of(slice(0, n))
+    kin = fitting._Kinematics(prep, kin.rot, betas)
     shapes, of_frame = np.unique(betas, axis=0, return_inverse=True)
     sm = fitting._shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    sm = fitting._ShapeMoments(Z=sm.Z[of_frame], Y=sm.Y[of_frame], single=sm.single[of_frame])
-    h_ff = fitting.frame_block(prep, mom, sm, kin)
-    np.testing.assert_allclose(solver.frame_block(kin, sm).numpy(), h_ff, rtol=0, atol=1e-13 * np.abs(h_ff).max())
-    h_ss = fitting.shape_block(prep, mom, kin)
-    solver.start(3, True)
-    solver.shape_block(kin, solver.h_ss)
+    frame_sm = fitting._ShapeMoments(Z=sm.Z[of_frame], Y=sm.Y[of_frame], single=sm.single[of_frame])
+    f = 3 * smpl_model.n_joints + 3 if with_pose else 3
+    solver.start(f, True, sm)
+    on_device = solver.kinematics(kin, of_frame)
+    close = lambda ours, host: np.testing.assert_allclose(  # noqa: E731
+        ours, host, rtol=0, atol=1e-13 * np.abs(host).max())
+    if with_pose:
+        close(solver.frame_block(on_device).numpy(), fitting.frame_block(prep, mom, frame_sm, kin))
+    g_f = rng.normal(0, 1, (n, f))
+    rhs = solver.right_hand_sides(on_device, g_f).numpy()
+    close(rhs[..., 0], g_f)
+    close(rhs[..., 1:], fitting.coupling_block(prep, mom, frame_sm, kin, with_pose))
+    solver.shape_block(on_device, solver.h_ss)
     ours = solver.h_ss.numpy()
-    np.testing.assert_allclose(0.5 * (ours + np.swapaxes(ours, 1, 2)), h_ss, rtol=0, atol=1e-13 * np.abs(h_ss).max())
+    close(0.5 * (ours + np.swapaxes(ours, 1, 2)), fitting.shape_block(prep, mom, kin))
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 @pytest.mark.parametrize("with_shape", [True, False])
 def test_warp_solver_matches_host(small_model, rng, with_shape):
-    """The Warp solver (H_ss from the kinematics, the Schur complement over shape groups,
-    chunk by chunk) gives the host solver's step and dβ on random SPD frame blocks."""
+    """The Warp solver (H_fs and H_ss from the kinematics, the Schur complement over
+    shape groups, chunk by chunk) gives the host solver's step and dβ on random SPD
+    frame blocks."""
     from smplgpu import fit_solve
     n, k, s = 5, small_model.n_joints, small_model.n_betas
     f = 3 * k + 3
@@ -324,15 +336,18 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
     warp_solver, prep, mom, kin_of, _ = _warp_cpu_solver(small_model, rng, n, groups)
     a = rng.normal(0, 1, (n, f, f))
     h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
-    h_fs, g_f, g_s = 0.1 * rng.normal(0, 1, (n, f, s)), rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
+    g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
+    shapes = fitting._shape_moments(mom, rng.normal(0, 1, (1, s)))  # one shape for every frame
     out = []
     for solver in (fit_solve.HostSolver(None, prep, mom, groups, fitting.shape_pairs(prep, mom)), warp_solver):
-        solver.start(f, with_shape)
+        solver.start(f, with_shape, shapes)
         for sl in (slice(0, 3), slice(3, 5)):
-            kin = kin_of(sl)
-            pick = (lambda x: x[sl] if with_shape else None)  # noqa: E731
-            h_ss = fitting.shape_block(prep, mom, kin) if with_shape and "shape" not in solver.device_blocks else None
-            solver.add(sl, kin, None, h_ff[sl], pick(h_fs), h_ss, g_f[sl], pick(g_s))
+            kin, shape_of = kin_of(sl), np.zeros(sl.stop - sl.start, dtype=np.int64)
+            frame_sm = fitting._ShapeMoments(Z=shapes.Z[shape_of], Y=shapes.Y[shape_of], single=shapes.single[shape_of])
+            on_host = with_shape and solver.device_blocks == ()
+            h_fs = fitting.coupling_block(prep, mom, frame_sm, kin, True) if on_host else None
+            h_ss = fitting.shape_block(prep, mom, kin) if on_host else None
+            solver.add(sl, kin, shape_of, h_ff[sl], h_fs, h_ss, g_f[sl], g_s[sl] if with_shape else None)
         out.append(solver.solve())
     (step_host, beta_host), (step_warp, beta_warp) = out
     np.testing.assert_allclose(step_warp, step_host, rtol=0, atol=1e-10 * np.abs(step_host).max())
