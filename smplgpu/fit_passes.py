@@ -19,11 +19,13 @@ from dataclasses import dataclass
 import numpy as np
 
 # Host memory one frame costs in a chunk: the NumPy-side per-vertex temporaries of the
-# host passes (float64, about 16 per coordinate), and for the Warp pass, which keeps
-# its vertices on the device, what fitting's normal equations take per joint pair
-# (measured: 0.9 MB a frame for SMPL's 24 joints).
+# host passes (float64, about 16 per coordinate); the Warp pass keeps its vertices and
+# (with fit_solve.WarpSolver) the normal equations' blocks on the device, so the host
+# holds a frame's kinematics, moments and gradients, about 40 + 3S float64 a joint
+# (its device share, about 0.4 MB a frame for SMPL, is 1.6 GB at batch 4096).
 HOST_BYTES_PER_COORDINATE = 8 * 16
-SOLVER_BYTES_PER_JOINT_PAIR = 1600
+HOST_BYTES_PER_JOINT_BETA = 8 * 3
+HOST_BYTES_PER_JOINT = 8 * 40
 # Entries of a joint's CSR row per thread of the Warp moments kernel
 SEGMENT = 64
 
@@ -252,7 +254,7 @@ class WarpPass:
         self.target, self.weights = up(target, wp.vec3), up(weights, float)
         self.skin_joints, self.skin_weights = up(prep.skin_joints, int), up(prep.skin_weights, float)
         self.skin_rows, self.part_rows = (self._segments(w) for w in (prep.weights, prep.parts))
-        self.frame_bytes = prep.n_joints ** 2 * SOLVER_BYTES_PER_JOINT_PAIR
+        self.frame_bytes = prep.n_joints * (HOST_BYTES_PER_JOINT + prep.n_betas * HOST_BYTES_PER_JOINT_BETA)
         # a fit's chunks come in two sizes at most: the full one and the last
         self._chunk = Workspaces(self._new_chunk, limit=2).get
 

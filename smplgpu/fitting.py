@@ -28,9 +28,11 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
 The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
 backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
 blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
-too, meshes kept on the device); the small per-frame systems are assembled in float64
-NumPy for all and solved by the backend's solver (fit_solve.py: NumPy on the host, or
-Warp kernels on the Warp pass's device).
+too, meshes kept on the device). The small per-frame systems are the backend's solver's
+(fit_solve.py): numpy and opencl assemble them here (frame_block, coupling_block,
+shape_block: the specification) and solve them in float64 NumPy; warp assembles and
+solves them on its device in float64, and the host keeps the kinematics, the gradients
+and the parameter update.
 """
 from __future__ import annotations
 
@@ -575,7 +577,8 @@ def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
-        frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
+        # a solver that builds the blocks on its device reads the distinct shapes' moments
+        frame_sm = None if solver.device_blocks else _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
         solver.add(sl, kin, pick, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
                                                       solver.device_blocks))
     step, d_beta = solver.solve()
