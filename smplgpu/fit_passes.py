@@ -14,6 +14,7 @@ solved by fit_solve.py.
 from __future__ import annotations
 
 import importlib.resources
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -246,14 +247,22 @@ class WarpPass:
         cols = self.turned_tile[1]
         self.m_pad = -(-m // self.rest_tile[1]) * self.rest_tile[1]
         self.f_pad = -(-n_feat // cols) * cols
-        dirs = np.zeros((self.f_pad, 3 * self.m_pad), np.float32)
-        dirs[:n_feat, :3 * m] = prep.blend_dirs
         up = self._upload
-        self.dirs, self.dirs_t = up(dirs, float), up(dirs.T, float)
-        self.template = up(prep.v_template, wp.vec3)
+        # the model's arrays, uploaded once per prepared model and device (their upload
+        # costs a fit call about 0.1 s on the CPU, as much as hundreds of frames' work)
+        held = _model_arrays.setdefault(prep, {})
+        if self.device.alias not in held:
+            dirs = np.zeros((self.f_pad, 3 * self.m_pad), np.float32)
+            dirs[:n_feat, :3 * m] = prep.blend_dirs
+            held[self.device.alias] = dict(
+                dirs=up(dirs, float), dirs_t=up(dirs.T, float), template=up(prep.v_template, wp.vec3),
+                skin_joints=up(prep.skin_joints, int), skin_weights=up(prep.skin_weights, float),
+                skin_rows=self._segments(prep.weights), part_rows=self._segments(prep.parts))
+        model = held[self.device.alias]
+        self.dirs, self.dirs_t, self.template = model["dirs"], model["dirs_t"], model["template"]
+        self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
+        self.skin_rows, self.part_rows = model["skin_rows"], model["part_rows"]
         self.target, self.weights = up(target, wp.vec3), up(weights, float)
-        self.skin_joints, self.skin_weights = up(prep.skin_joints, int), up(prep.skin_weights, float)
-        self.skin_rows, self.part_rows = (self._segments(w) for w in (prep.weights, prep.parts))
         self.frame_bytes = prep.n_joints * (HOST_BYTES_PER_JOINT + prep.n_betas * HOST_BYTES_PER_JOINT_BETA)
         # a fit's chunks come in two sizes at most: the full one and the last
         self._chunk = Workspaces(self._new_chunk, limit=2).get
@@ -342,6 +351,9 @@ class WarpPass:
         return float32_residual(buf["moments"].numpy(), buf["sums"].numpy(), grad if with_q else grad[:, self.n_pose:],
                                 self.n_pose, self.prep.n_betas, with_q)
 
+
+# prepared model (fitting's, cached per model): {Warp device alias: its uploaded arrays}
+_model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 # backend name: its pass (each imports its library when built)
 PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass, "warp": WarpPass}

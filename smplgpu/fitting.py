@@ -114,7 +114,7 @@ _full_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _prepare(model, indices) -> _Prepared:
-    """Float64 copies of what fitting reads (the full-mesh ones cached per model)."""
+    """Float64 copies of what fitting reads (the whole mesh's cached per model)."""
     full = _full_cache.get(model)
     if full is None:
         f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
@@ -127,6 +127,8 @@ def _prepare(model, indices) -> _Prepared:
                     J_shapedirs=np.einsum("kn,ncs->kcs", reg, shapedirs),
                     skin_joints=joints, skin_weights=weights, weights=f64(model.weights))
         _full_cache[model] = full
+    if indices is None and "prepared" in full:
+        return full["prepared"]
     take = (lambda a: a) if indices is None else (lambda a: a[indices])  # noqa: E731
     parents = model.parents.astype(np.int64)
     k = len(parents)
@@ -151,7 +153,7 @@ def _prepare(model, indices) -> _Prepared:
         gram = flat @ flat.T
     shapedirs = take(full["shapedirs"])
     dirs = np.concatenate([flat, shapedirs.transpose(2, 0, 1).reshape(shapedirs.shape[2], -1)])
-    return _Prepared(
+    prepared = _Prepared(
         v_template=take(full["v_template"]), shapedirs=shapedirs, blend_dirs=dirs,
         blend_dirs_t=np.ascontiguousarray(dirs.T),
         posedirs_gram=gram.reshape(k - 1, 9, k - 1, 9), J_template=full["J_template"],
@@ -159,6 +161,9 @@ def _prepare(model, indices) -> _Prepared:
         weights=dense, weights_t=np.ascontiguousarray(dense.T), skin_joints=joints,
         skin_weights=weights, parts=parts, parts_t=np.ascontiguousarray(parts.T),
         enough=(parts > 0).sum(axis=0) >= MIN_PART_VERTICES, pairs=pairs)
+    if indices is None:  # the whole mesh's, kept with the model's other float64 copies
+        full["prepared"] = prepared
+    return prepared
 
 
 @dataclass(frozen=True, eq=False)
