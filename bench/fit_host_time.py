@@ -1,0 +1,63 @@
+"""The host's share of a fit on Warp's CPU device: wall time less the time inside Warp
+kernel launches (which on the CPU run the kernels in the call), per frame and per
+Gauss-Newton step, after a warm-up fit (model preparation and uploads cached). On a GPU
+the same host work is what the device waits on between kernels.
+
+    python bench/fit_host_time.py --batch 128 256 --json fit_host.json
+"""
+from __future__ import annotations
+
+import argparse
+import cProfile
+import pstats
+import time
+
+import fit as bench_fit
+
+import smplgpu
+from smplgpu import benchmark
+from smplgpu.fitting import fit
+
+
+def host_share(model, verts, table, iterations):
+    """(wall seconds, seconds inside Warp launches) of one fit."""
+    profile = cProfile.Profile()
+    start = time.perf_counter()
+    profile.enable()
+    fit(model, verts, sequences=table, iterations=iterations, backend="warp", device="cpu")
+    profile.disable()
+    wall = time.perf_counter() - start
+    stats = pstats.Stats(profile).stats
+    # launch_tiled calls launch: count launch alone
+    inside = sum(v[3] for k, v in stats.items() if k[2] == "launch" and "warp" in k[0])
+    return wall, inside
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, nargs="+", default=[128, 256])
+    parser.add_argument("--iterations", type=int, default=4)
+    parser.add_argument("--json", help="write the JSON rows here")
+    args = parser.parse_args(argv)
+    import warp as wp
+    wp.config.quiet = True
+    model = smplgpu.synthetic_model(seed=0)
+    steps = 2 + args.iterations  # the closed-form stage's two steps, then the iterations
+    rows = []
+    for batch in args.batch:
+        verts, table, *_ = bench_fit.inputs(model, batch, 0)
+        fit(model, verts[:bench_fit.SEQUENCE_FRAMES], iterations=1, backend="warp", device="cpu")
+        wall, inside = host_share(model, verts, table, args.iterations)
+        host = (wall - inside) / batch
+        rows.append(dict(batch=batch, iterations=args.iterations, wall_ms_per_frame=wall / batch * 1e3,
+                         host_ms_per_frame=host * 1e3, host_ms_per_frame_step=host / steps * 1e3,
+                         date=time.strftime("%Y-%m-%d")))
+        print(f"batch {batch}: wall {wall / batch * 1e3:.2f} ms a frame, host {host * 1e3:.2f} ms a frame, "
+              f"{host / steps * 1e3:.3f} ms a frame per step")
+        if args.json:
+            benchmark.write_json(rows, args.json)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
