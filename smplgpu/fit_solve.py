@@ -123,6 +123,7 @@ class WarpSolver:
         self.h_ss, self.g_s = z(self.n_frames, s, s), z(self.n_frames, s)
         self.reduced_h, self.reduced_g = z(self.n_groups, s, s), z(self.n_groups, s, 1)
         self.beta_solution, self.beta_products = z(self.n_groups, s, 1), z(self.n_groups, 1, 1)
+        self.solved = None  # per step (start): b×F×(1+S), sized by the step's kind
 
     def _up(self, a, dtype=None):
         wp = self.wp
@@ -137,7 +138,7 @@ class WarpSolver:
         self.with_shape, self.n_frame_unknowns = with_shape, n_frame_unknowns
         n_rhs = 1 + self.n_betas if with_shape else 1
         shape = (self.n_frames, n_frame_unknowns, n_rhs)
-        if getattr(self, "solved", None) is None or self.solved.shape != shape:
+        if self.solved is None or self.solved.shape != shape:
             self.solved, self.products = self._zeros(*shape), self._zeros(self.n_frames, n_rhs, n_rhs)
             self.step = self._zeros(self.n_frames, n_frame_unknowns)
         n_shapes, n_pairs = sm.Z.shape[:2]
