@@ -25,33 +25,34 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
    Shape is shared per sequence through a Schur complement, so frames are solved
    independently and a sequence costs one small solve for its β.
 
-The per-vertex passes (rest meshes, residuals, moments) run on a backend: "numpy"
-(float64, the specification) or "opencl" (kernels/fit.cl, float32, the blend-shape
-GEMMs on the host's BLAS); the small per-frame systems are assembled and solved in
-float64 NumPy for both.
+The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
+backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
+blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
+too, meshes kept on the device). The small per-frame systems are the backend's solver's
+(fit_solve.py): numpy and opencl assemble them here (frame_block, coupling_block,
+shape_block: the specification) and solve them in float64 NumPy; warp assembles and
+solves them on its device in float64, and the host keeps the kinematics, the gradients
+and the parameter update.
 """
 from __future__ import annotations
 
-import importlib.resources
 import weakref
 from dataclasses import dataclass
 
 import numpy as np
 
+from .fit_passes import PASSES
+from .fit_solve import SOLVERS
 from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
 
 # Working set of one chunk of frames in the per-vertex passes, in bytes.
 CHUNK_BYTES = 128 << 20
-# Marquardt damping relative to the diagonal, plus an absolute floor: keeps steps of
-# joints that no vertex constrains (a marker subset, a part without vertices) at zero.
-DAMPING = 1e-9
-DAMPING_FLOOR = 1e-12
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
-BACKENDS = ("auto", "numpy", "opencl")
+BACKENDS = ("auto", "numpy", "opencl", "warp")
 
 
 @dataclass
@@ -113,7 +114,7 @@ _full_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _prepare(model, indices) -> _Prepared:
-    """Float64 copies of what fitting reads (the full-mesh ones cached per model)."""
+    """Float64 copies of what fitting reads (the whole mesh's cached per model)."""
     full = _full_cache.get(model)
     if full is None:
         f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
@@ -126,6 +127,8 @@ def _prepare(model, indices) -> _Prepared:
                     J_shapedirs=np.einsum("kn,ncs->kcs", reg, shapedirs),
                     skin_joints=joints, skin_weights=weights, weights=f64(model.weights))
         _full_cache[model] = full
+    if indices is None and "prepared" in full:
+        return full["prepared"]
     take = (lambda a: a) if indices is None else (lambda a: a[indices])  # noqa: E731
     parents = model.parents.astype(np.int64)
     k = len(parents)
@@ -150,7 +153,7 @@ def _prepare(model, indices) -> _Prepared:
         gram = flat @ flat.T
     shapedirs = take(full["shapedirs"])
     dirs = np.concatenate([flat, shapedirs.transpose(2, 0, 1).reshape(shapedirs.shape[2], -1)])
-    return _Prepared(
+    prepared = _Prepared(
         v_template=take(full["v_template"]), shapedirs=shapedirs, blend_dirs=dirs,
         blend_dirs_t=np.ascontiguousarray(dirs.T),
         posedirs_gram=gram.reshape(k - 1, 9, k - 1, 9), J_template=full["J_template"],
@@ -158,6 +161,9 @@ def _prepare(model, indices) -> _Prepared:
         weights=dense, weights_t=np.ascontiguousarray(dense.T), skin_joints=joints,
         skin_weights=weights, parts=parts, parts_t=np.ascontiguousarray(parts.T),
         enough=(parts > 0).sum(axis=0) >= MIN_PART_VERTICES, pairs=pairs)
+    if indices is None:  # the whole mesh's, kept with the model's other float64 copies
+        full["prepared"] = prepared
+    return prepared
 
 
 @dataclass(frozen=True, eq=False)
@@ -396,82 +402,90 @@ def _pose_blend_curvature(prep, kin):
     return (np.swapaxes(f, -1, -2) @ gf).reshape(b, n, 3, n, 3)
 
 
-def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool):
-    """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s.
-    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass.
-    With J_ij = -[a_ij]× the rotation rows need Q_jl = Σ_i ω a_ij a_ilᵀ:
-    H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik (G_k x̂_i - p_j), so Q is the
-    pair moments carried through the transforms and summed over both subtrees."""
-    G, R, p, D = kin.transforms, kin.world_rot, kin.world_pos, kin.shape_d
-    b, k = G.shape[:2]
-    s = D.shape[-1]
-    n = ev.E[..., 3]  # Σ_i w_ik ρ_i
-    g_t = ev.sum_rho
-    mass = mom.mass * np.eye(3)
-    single = sm.single  # b×K×4
-    h_ts = (np.einsum("bkcd,kds->bcs", R, mom.single[:, :3 * s].reshape(k, 3, s))
-            + np.einsum("bk,bkcs->bcs", single[..., 3], D)) if with_shape else None
-    if with_pose:
-        pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
-        off = pk != pl
-        # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
-        lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
-        g_p = -_vee(lever)
-        g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
-        # rotation block from the pair moments through both joints' transforms
-        gk, gl, Z = G[:, pk], G[:, pl], sm.Z
-        zc = Z[..., 3]  # b×Pn×4
-        t2 = gk @ Z @ np.swapaxes(gl, -1, -2)
-        tl, tr = (gk @ zc[..., None])[..., 0], (gl @ zc[..., None])[..., 0]
-        zeta = Z[..., 3, 3, None]
-        x = np.zeros((b, k, k, 16))
-        x[:, pk, pl] = np.concatenate([t2.reshape(b, -1, 9), tl, tr, zeta], axis=-1)
-        x[:, pl[off], pk[off]] = np.concatenate([np.swapaxes(t2[:, off], -1, -2).reshape(b, -1, 9),
-                                                 tr[:, off], tl[:, off], zeta[:, off]], axis=-1)
-        for j in range(k - 1, 0, -1):  # children before parents: both subtrees summed
-            x[:, prep.parents[j]] += x[:, j]
-        for j in range(k - 1, 0, -1):
-            x[:, :, prep.parents[j]] += x[:, :, j]
-        pj, pm = p[:, :, None, :, None], p[:, None, :, None, :]
-        q = (x[..., :9].reshape(b, k, k, 3, 3) - x[..., 9:12, None] * pm - pj * x[..., None, 12:15]
-             + x[..., 15, None, None] * pj * pm)
-        trace = np.einsum("bjlcc->bjl", q)
-        h_pp = trace[:, :, None, :, None] * np.eye(3)[:, None, :] - q.transpose(0, 1, 4, 2, 3)
-        h_pp[:, 1:, :, 1:] += _pose_blend_curvature(prep, kin)
-        # rotation-translation: [Σ_i ω a_ij]×
-        a_sum = _below(prep, (G @ single[..., None])[..., 0]) - p * _below(prep, single[..., 3])[..., None]
-        h_ff = np.zeros((b, 3 * k + 3, 3 * k + 3))
-        h_ff[:, :3 * k, :3 * k] = h_pp.reshape(b, 3 * k, 3 * k)
-        h_ff[:, :3 * k, 3 * k:] = _skew(a_sum).reshape(b, 3 * k, 3)
-        h_ff[:, 3 * k:, :3 * k] = np.swapaxes(h_ff[:, :3 * k, 3 * k:], 1, 2)
-        h_ff[:, 3 * k:, 3 * k:] = mass
-        g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
-    else:
-        h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
-    if not with_shape:
-        return h_ff, None, None, g_f, None
-    # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
-    g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
-    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
-    off = pk != pl
+def shape_pairs(prep: _Prepared, mom: _Moments):
+    """What the shape block reads of the pair moments, per joint pair p = (k, l):
+    phi Pn×3×S×3×S Σ ω w_k w_l S_i ⊗ S_i, psi Pn×3×S Σ ω w_k w_l S_i, zeta Pn
+    Σ ω w_k w_l, and the pair's count in the symmetric sum (1 for k = l, else 2)."""
+    s = prep.n_betas
     ns = 3 * s
-    phi = mom.pair[:, :ns, :ns].reshape(-1, 3, s, 3, s)
-    psi = mom.pair[:, ns + 3, :ns].reshape(-1, 3, s)  # Σ ω w_k w_l S_i
-    zeta = sm.Z[..., 3, 3]
+    return (mom.pair[:, :ns, :ns].reshape(-1, 3, s, 3, s), mom.pair[:, ns + 3, :ns].reshape(-1, 3, s),
+            mom.pair[:, ns + 3, ns + 3], np.where(prep.pairs[:, 0] != prep.pairs[:, 1], 2.0, 1.0))
+
+
+def shape_block(prep: _Prepared, mom: _Moments, kin: _Kinematics):
+    """H_ss (b×S×S) = Σ_i ω C_iᵀ C_i with C_i = Σ_k w_ik (R_k S_i + D_k), through the
+    joint pairs (the Warp solver builds it on its device: kernels/warp_solve.py)."""
+    R, D = kin.world_rot, kin.shape_d
+    b, s = len(R), D.shape[-1]
+    phi, psi, zeta, count = shape_pairs(prep, mom)
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
     rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
     npair = len(pk)
     turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair, 9).transpose(1, 0, 2)
     phi_turn = np.matmul(turn, phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s))
     term = (phi_turn.transpose(1, 0, 2).reshape(b, npair, s, s)
             + np.swapaxes(rk @ psi, -1, -2) @ dl + np.swapaxes(dk, -1, -2) @ (rl @ psi)
-            + zeta[..., None, None] * (np.swapaxes(dk, -1, -2) @ dl))
-    h_ss = np.einsum("p,bpst->bst", np.where(off, 2.0, 1.0), term)
-    h_ss = 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
+            + zeta[:, None, None] * (np.swapaxes(dk, -1, -2) @ dl))
+    h_ss = np.einsum("p,bpst->bst", count, term)
+    return 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
+
+
+def frame_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics):
+    """H_ff (b×F×F, F = 3K + 3) of the pose step: with J_ij = -[a_ij]× the rotation rows
+    need Q_jl = Σ_i ω a_ij a_ilᵀ, H_jl = tr(Q_jl) I - Q_jlᵀ; a_ij = Σ_{k∈desc(j)} w_ik
+    (G_k x̂_i - p_j), so Q is the pair moments carried through the transforms and summed
+    over both subtrees (the Warp solver builds it on its device: kernels/warp_solve.py)."""
+    G, p = kin.transforms, kin.world_pos
+    b, k = G.shape[:2]
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    off = pk != pl
+    mass = mom.mass * np.eye(3)
+    single = sm.single  # b×K×4
+    # rotation block from the pair moments through both joints' transforms
+    gk, gl, Z = G[:, pk], G[:, pl], sm.Z
+    zc = Z[..., 3]  # b×Pn×4
+    t2 = gk @ Z @ np.swapaxes(gl, -1, -2)
+    tl, tr = (gk @ zc[..., None])[..., 0], (gl @ zc[..., None])[..., 0]
+    zeta = Z[..., 3, 3, None]
+    x = np.zeros((b, k, k, 16))
+    x[:, pk, pl] = np.concatenate([t2.reshape(b, -1, 9), tl, tr, zeta], axis=-1)
+    x[:, pl[off], pk[off]] = np.concatenate([np.swapaxes(t2[:, off], -1, -2).reshape(b, -1, 9),
+                                             tr[:, off], tl[:, off], zeta[:, off]], axis=-1)
+    for j in range(k - 1, 0, -1):  # children before parents: both subtrees summed
+        x[:, prep.parents[j]] += x[:, j]
+    for j in range(k - 1, 0, -1):
+        x[:, :, prep.parents[j]] += x[:, :, j]
+    pj, pm = p[:, :, None, :, None], p[:, None, :, None, :]
+    q = (x[..., :9].reshape(b, k, k, 3, 3) - x[..., 9:12, None] * pm - pj * x[..., None, 12:15]
+         + x[..., 15, None, None] * pj * pm)
+    trace = np.einsum("bjlcc->bjl", q)
+    h_pp = trace[:, :, None, :, None] * np.eye(3)[:, None, :] - q.transpose(0, 1, 4, 2, 3)
+    h_pp[:, 1:, :, 1:] += _pose_blend_curvature(prep, kin)
+    # rotation-translation: [Σ_i ω a_ij]×
+    a_sum = _below(prep, (G @ single[..., None])[..., 0]) - p * _below(prep, single[..., 3])[..., None]
+    h_ff = np.zeros((b, 3 * k + 3, 3 * k + 3))
+    h_ff[:, :3 * k, :3 * k] = h_pp.reshape(b, 3 * k, 3 * k)
+    h_ff[:, :3 * k, 3 * k:] = _skew(a_sum).reshape(b, 3 * k, 3)
+    h_ff[:, 3 * k:, :3 * k] = np.swapaxes(h_ff[:, :3 * k, 3 * k:], 1, 2)
+    h_ff[:, 3 * k:, 3 * k:] = mass
+    return h_ff
+
+
+def coupling_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, with_pose: bool):
+    """H_fs (b×F×S): the frame unknowns against β, Σ_i ω J_iᵀ C_i with the shape Jacobian
+    C_i = Σ_k w_ik (R_k S_i + D_k): the rotation rows through the pairs and the tree (with
+    pose), then the translation rows (the Warp solver builds it on its device)."""
+    G, R, p, D = kin.transforms, kin.world_rot, kin.world_pos, kin.shape_d
+    b, k = G.shape[:2]
+    s = D.shape[-1]
+    h_ts = (np.einsum("bkcd,kds->bcs", R, mom.single[:, :3 * s].reshape(k, 3, s))
+            + np.einsum("bk,bkcs->bcs", sm.single[..., 3], D))
     if not with_pose:
-        return h_ff, h_ts, h_ss, g_f, g_s
+        return h_ts
     # rotation-shape: Σ_i ω a_ij ⊗ C_i through the pairs, then the tree
+    pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
+    off = pk != pl
+    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
     zc = sm.Z[..., 3]
     row_k = rl[:, :, None] @ sm.Y + zc[..., None, None] * dl[:, :, None]
     row_l = rk[:, off, None] @ sm.Y[:, off] + zc[:, off, :, None, None] * dk[:, off, None]
@@ -485,185 +499,37 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
          - p[..., :, None, None] * _below(prep, per_joint[:, :, 3])[:, :, None])
     h_rs = -_vee(np.moveaxis(e, -1, -3))  # b×K×S×3
     h_fs = np.concatenate([np.swapaxes(h_rs, -1, -2).reshape(b, 3 * k, s), h_ts], axis=1)
+    return h_fs
+
+
+def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
+                      with_pose: bool, with_shape: bool, on_device=()):
+    """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
+    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s;
+    None for those the solver builds on its device (`on_device` names them: "frame",
+    the pose step's H_ff; "coupling", H_fs; "shape", H_ss).
+    `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
+    G, p, D = kin.transforms, kin.world_pos, kin.shape_d
+    b, k = G.shape[:2]
+    n = ev.E[..., 3]  # Σ_i w_ik ρ_i
+    g_t = ev.sum_rho
+    mass = mom.mass * np.eye(3)
+    if with_pose:
+        # gradient: Σ_i a_ij × ρ_i from the joints' moments, summed up the tree
+        lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
+        g_p = -_vee(lever)
+        g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
+        h_ff = frame_block(prep, mom, sm, kin) if "frame" not in on_device else None
+        g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
+    else:
+        h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
+    if not with_shape:
+        return h_ff, None, None, g_f, None
+    # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
+    g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
+    h_fs = coupling_block(prep, mom, sm, kin, with_pose) if "coupling" not in on_device else None
+    h_ss = shape_block(prep, mom, kin) if "shape" not in on_device else None
     return h_ff, h_fs, h_ss, g_f, g_s
-
-
-def _damped(h):
-    diag = np.einsum("...ii->...i", h)
-    return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
-
-
-# --- the per-vertex passes -------------------------------------------------------------
-
-@dataclass
-class _Residual:
-    """One chunk's per-vertex pass (b frames): E b×K×3×4 Σ_i w_ik ρ_i x̂_iᵀ (ρ_i =
-    ω_i (v_i - y_i)); sum_rho b×3; q b×P Σ_i P_iᵀ B_iᵀ ρ_i (None unless asked; B_i the
-    blended rotation); shape_grad b×S Σ_i S_iᵀ B_iᵀ ρ_i; dist_sum, dist_max b: Σ and
-    max of |v_i - y_i|."""
-
-    E: np.ndarray
-    sum_rho: np.ndarray
-    q: np.ndarray | None
-    shape_grad: np.ndarray
-    dist_sum: np.ndarray
-    dist_max: np.ndarray
-
-
-def _transposed_product(dirs, dirs_t, n_pose, local, with_q):
-    """local (b×3M) times the blend shapes' transpose: all rows (with_q) or the shape
-    rows only, each in the operand order that OpenBLAS runs fast (the other order of
-    these long, thin products measured 10-40× slower)."""
-    return (dirs @ local.T).T if with_q else local @ dirs_t[:, n_pose:]
-
-
-class _NumpyPass:
-    """The per-vertex passes in float64 NumPy: the specification of the kernels."""
-
-    name = "numpy"
-
-    def __init__(self, prep: _Prepared, target, weights, device=None):
-        self.prep, self.target, self.weights = prep, target, weights
-
-    def rest(self, feats):
-        """Rest meshes b×M×3 with the blend shapes of `feats` (b×(P+S))."""
-        prep = self.prep
-        return (feats @ prep.blend_dirs).reshape(len(feats), -1, 3) + prep.v_template
-
-    def part_moments(self, sl, feats):
-        """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
-        with c the part weights."""
-        x = self.rest(feats)
-        b, m = x.shape[:2]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1) * self.weights[sl, :, None]
-        cols = np.concatenate([(self.target[sl][..., :, None] * xh[..., None, :]).reshape(b, m, 12), xh], axis=-1)
-        mom = self.prep.parts_t @ cols
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
-
-    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
-        prep = self.prep
-        x = self.rest(feats)
-        b, m = x.shape[:2]
-        k = prep.n_joints
-        flat = transforms.transpose(1, 0, 2, 3).reshape(k, -1)
-        blend = (prep.weights @ flat).reshape(m, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
-        rb = blend[..., :3]
-        diff = (rb @ x[..., None])[..., 0] + blend[..., 3] + trans[:, None] - self.target[sl]
-        dist = np.linalg.norm(diff, axis=-1)
-        rho = diff * self.weights[sl, :, None]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1)
-        e = prep.weights_t @ (rho[..., :, None] * xh[..., None, :]).reshape(b, m, 12)
-        local = np.einsum("bmcd,bmc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i
-        n_pose = prep.blend_dirs.shape[0] - prep.n_betas
-        grad = _transposed_product(prep.blend_dirs, prep.blend_dirs_t, n_pose, local, with_q)
-        return _Residual(E=e.reshape(b, k, 3, 4), sum_rho=rho.sum(axis=1),
-                         q=grad[:, :n_pose] if with_q else None, shape_grad=grad[:, -prep.n_betas:],
-                         dist_sum=dist.sum(axis=1), dist_max=dist.max(axis=1))
-
-
-def _csr(dense):
-    """M×K weights as rows per joint: (start K+1, vertex, coefficient) of the non-zeros."""
-    vertex, joint = np.nonzero(dense.T)[::-1]
-    order = np.lexsort((vertex, joint))
-    vertex, joint = vertex[order], joint[order]
-    start = np.searchsorted(joint, np.arange(dense.shape[1] + 1))
-    return start, vertex, dense[vertex, joint]
-
-
-class _Float32Pass:
-    """What the float32 backends share: the blend-shape GEMMs in float32 NumPy BLAS
-    (rest meshes in, the transposed product out) and the conversion of their moments."""
-
-    def __init__(self, prep: _Prepared):
-        self.prep = prep
-        self.dirs = prep.blend_dirs.astype(np.float32)
-        self.dirs_t = np.ascontiguousarray(self.dirs.T)  # the transposed product's operand
-        self.template = prep.v_template.astype(np.float32).reshape(-1)
-        self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
-
-    def rest(self, feats):
-        return feats.astype(np.float32) @ self.dirs + self.template  # b×3M
-
-    def finish(self, moments, partial, local, with_q) -> _Residual:
-        grad = _transposed_product(self.dirs, self.dirs_t, self.n_pose, local.reshape(len(local), -1),
-                                   with_q).astype(np.float64)
-        b, k = moments.shape[:2]
-        return _Residual(E=moments[..., :12].reshape(b, k, 3, 4).astype(np.float64),
-                         sum_rho=partial[..., :3].astype(np.float64), q=grad[:, :self.n_pose] if with_q else None,
-                         shape_grad=grad[:, -self.prep.n_betas:], dist_sum=partial[..., 3].astype(np.float64),
-                         dist_max=partial[..., 4].astype(np.float64))
-
-
-class _OpenCLPass(_Float32Pass):
-    """The per-vertex passes in OpenCL C (kernels/fit.cl, float32) on any OpenCL device;
-    the GEMMs on the host's BLAS (on PoCL the same cores)."""
-
-    name = "opencl"
-    VERTEX_BLOCK = 64  # vertices per work-item of fit_residual
-
-    def __init__(self, prep: _Prepared, target, weights, device=None):
-        import pyopencl as cl
-        import pyopencl.array as cla
-
-        from .backends.opencl_backend import find_device
-        super().__init__(prep)
-        self.cl = cl
-        self.ctx = cl.Context([find_device(device)])
-        self.queue = cl.CommandQueue(self.ctx)
-        m, k, t = prep.n_verts, prep.n_joints, prep.skin_joints.shape[1]
-        options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
-        path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
-        try:
-            prg = cl.Program(self.ctx, path.read_text()).build(options=options)
-        except cl.RuntimeError as e:
-            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-        self._residual, self._moments = cl.Kernel(prg, "fit_residual"), cl.Kernel(prg, "fit_moments")
-        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
-            self.queue, np.ascontiguousarray(a, dtype=dtype))
-        self.target, self.weights = self._up(target), self._up(weights)
-        self.skin_joints, self.skin_weights = self._up(prep.skin_joints, np.int32), self._up(prep.skin_weights)
-        csr = lambda w: tuple(self._up(a, d) for a, d in zip(_csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
-        self.skin_csr, self.part_csr = csr(prep.weights), csr(prep.parts)
-        self.n_blocks = -(-m // self.VERTEX_BLOCK)
-        self._cla, self._buffers = cla, {}
-
-    def _chunk(self, b):
-        if b not in self._buffers:
-            m, k, e = self.prep.n_verts, self.prep.n_joints, lambda *s: self._cla.empty(self.queue, s, np.float32)  # noqa: E731
-            self._buffers = {b: dict(rest=e(b, m, 3), rho=e(b, m, 3), local=e(b, m, 3),
-                                     partial=e(b, self.n_blocks, 5), moments=e(b, k, 16))}
-        return self._buffers[b]
-
-    def _launch_moments(self, buf, vec, vec_first, scale, csr, first, b):
-        self._moments(self.queue, (self.prep.n_joints, b), None, buf["rest"].data, vec.data,
-                      self.weights.data, np.int32(scale), *(a.data for a in csr), buf["moments"].data,
-                      np.int32(vec_first), np.int32(first), np.int32(b))
-
-    def _get(self, a):
-        host = np.empty(a.shape, a.dtype)
-        self.cl.enqueue_copy(self.queue, host, a.data, is_blocking=True)
-        return host
-
-    def part_moments(self, sl, feats):
-        b = len(feats)
-        buf = self._chunk(b)
-        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
-        self._launch_moments(buf, self.target, sl.start, 1, self.part_csr, sl.start, b)
-        mom = self._get(buf["moments"]).astype(np.float64)
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
-
-    def residual(self, sl, feats, transforms, trans, with_q) -> _Residual:
-        b = len(feats)
-        buf = self._chunk(b)
-        self.cl.enqueue_copy(self.queue, buf["rest"].data, self.rest(feats))
-        g, t = self._up(transforms.reshape(b, -1)), self._up(trans)
-        self._residual(self.queue, (self.n_blocks, b), None, buf["rest"].data, self.target.data,
-                       self.weights.data, g.data, t.data, self.skin_joints.data, self.skin_weights.data,
-                       buf["rho"].data, buf["local"].data, buf["partial"].data, np.int32(sl.start), np.int32(b))
-        self._launch_moments(buf, buf["rho"], 0, 0, self.skin_csr, sl.start, b)
-        partial = self._get(buf["partial"])
-        partial = np.concatenate([partial[..., :4].sum(axis=1), partial[..., 4:].max(axis=1)], axis=1)
-        return self.finish(self._get(buf["moments"]), partial, self._get(buf["local"]), with_q)
 
 
 # --- the fit ---------------------------------------------------------------------------
@@ -703,42 +569,26 @@ def _kabsch(prep: _Prepared, vertex_pass, state: _State, chunks):
         state.rot[sl] = local
 
 
-def _step(prep, mom, vertex_pass, state, chunks, with_pose, with_shape):
+def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
     """One Gauss-Newton step on every frame; shape shared per group through the Schur
-    complement."""
+    complement (fit_solve.py)."""
     n_frames = len(state.trans)
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    f = 3 * prep.n_joints + 3 if with_pose else 3
-    s = state.betas.shape[1]
-    solved_g = np.empty((n_frames, f))
-    n_groups = int(state.groups.max()) + 1
-    if with_shape:
-        solved_s = np.empty((n_frames, f, s))
-        reduced_h = np.zeros((n_groups, s, s))
-        reduced_g = np.zeros((n_groups, s))
+    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape, sm)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
-        frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        h_ff, h_fs, h_ss, g_f, g_s = _normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape)
-        if not with_shape:
-            solved_g[sl] = np.linalg.solve(_damped(h_ff), g_f[..., None])[..., 0]
-            continue
-        x = np.linalg.solve(_damped(h_ff), np.concatenate([g_f[..., None], h_fs], axis=2))
-        solved_g[sl], solved_s[sl] = x[..., 0], x[..., 1:]
-        h_sf = np.swapaxes(h_fs, 1, 2)
-        np.add.at(reduced_h, state.groups[sl], h_ss - h_sf @ x[..., 1:])
-        np.add.at(reduced_g, state.groups[sl], g_s - (h_sf @ x[..., :1])[..., 0])
+        # a solver that builds the blocks on its device reads the distinct shapes' moments
+        frame_sm = None if solver.device_blocks else _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
+        solver.add(sl, kin, pick, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
+                                                      solver.device_blocks))
+    step, d_beta = solver.solve()
     if with_shape:
-        d_beta = -np.linalg.solve(_damped(reduced_h), reduced_g[..., None])[..., 0]
-        step = -(solved_g + (solved_s @ d_beta[state.groups][..., None])[..., 0])
         state.betas = state.betas + d_beta[state.groups]
-    else:
-        step = -solved_g
     state.trans = state.trans + step[:, -3:]
     if with_pose:
         _rotate(state, prep, step[:, :-3].reshape(n_frames, -1, 3))
@@ -788,10 +638,11 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     vertex_weights: N (or M) or B×N per-vertex weights >= 0 on the squared error
     vertex_indices: M distinct model vertex indices that `vertices` gives, or None
     backend:        where the per-vertex passes run: "numpy" (float64, the reference),
-                    "opencl" (float32, any OpenCL device; PoCL on the CPU) or "auto"
-                    (OpenCL where a platform is, else NumPy)
-    device:         OpenCL "opencl:P:D", or None for its default (must be None for
-                    "numpy" and "auto")
+                    "opencl" (float32, any OpenCL device; PoCL on the CPU), "warp"
+                    (float32, CUDA or Warp's CPU) or "auto" (Warp where a CUDA device
+                    is, else OpenCL where a platform is, else NumPy)
+    device:         OpenCL "opencl:P:D"; Warp "cuda", "cuda:N" or "cpu"; or None for
+                    the backend's default (must be None for "numpy" and "auto")
     Returns a FitResult (NumPy float64; pose B×3K axis-angle, betas B×S, trans B×3,
     per-frame mean and max vertex error in metres, the sequence table).
     """
@@ -815,17 +666,18 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     groups = seq if share_betas else np.arange(n_frames)
 
     prep = _prepare(model, indices)
-    vertex_pass = _vertex_pass(backend, device)(prep, target, weights, device)
+    vertex_pass = PASSES[resolve_backend(backend)](prep, target, weights, device)
     mom = _cached_moments(model, prep, indices, weights)
     state = _State(n_frames, prep.n_joints,
                    np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
-    chunks = _chunks(n_frames, prep.n_verts * 3 * 8 * 16)
+    chunks = _chunks(n_frames, vertex_pass.frame_bytes)
+    solver = SOLVERS[vertex_pass.name](vertex_pass, prep, mom, groups, shape_pairs(prep, mom))
     fit_shape = fixed is None
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)
-        _step(prep, mom, vertex_pass, state, chunks, False, fit_shape)
+        _step(prep, mom, vertex_pass, solver, state, chunks, False, fit_shape)
     for _ in range(iterations):
-        _step(prep, mom, vertex_pass, state, chunks, True, fit_shape)
+        _step(prep, mom, vertex_pass, solver, state, chunks, True, fit_shape)
     error, max_error = _errors(prep, vertex_pass, state, chunks)
     pose = axis_angle_from_matrix(state.rot).reshape(n_frames, -1)
     return FitResult(pose=pose, betas=state.betas, trans=state.trans, error=error,
@@ -852,9 +704,13 @@ def _cached_moments(model, prep, indices, weights) -> _Moments:
 
 
 def resolve_backend(backend: str) -> str:
-    """The backend `fit` runs for `backend` ("auto": OpenCL where a platform is, else NumPy)."""
+    """The backend `fit` runs for `backend` ("auto": Warp where a CUDA device is, else
+    OpenCL where a platform is, else NumPy)."""
     if backend != "auto":
         return backend
+    from .backends import auto_choice
+    if auto_choice()[0][0] == "warp":  # the engine's test for a CUDA device
+        return "warp"
     try:
         import pyopencl as cl
         if cl.get_platforms():
@@ -862,8 +718,3 @@ def resolve_backend(backend: str) -> str:
     except Exception:  # no pyopencl, no ICD loader or no platform
         pass
     return "numpy"
-
-
-def _vertex_pass(backend, device):
-    """The per-vertex pass class of `backend`."""
-    return _OpenCLPass if resolve_backend(backend) == "opencl" else _NumpyPass

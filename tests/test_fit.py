@@ -2,20 +2,19 @@
 procedural motion and random shapes, fitted back, compared as meshes."""
 import numpy as np
 import pytest
-from conftest import BACKENDS
+from conftest import BACKENDS, FIT_TOLERANCE
 
 import smplgpu
-from smplgpu import procedural, reference
+from smplgpu import fitting, procedural, reference
 from smplgpu.fitting import fit
 
 MM = 1e-3
 # The issue's targets: noise-free mean ≤ 0.1 mm and max ≤ 1 mm; with 5 mm noise, mean
 # error to the clean mesh ≤ 1 mm.
 CLEAN_MEAN, CLEAN_MAX, NOISY_MEAN = 0.1 * MM, 1 * MM, 1 * MM
-# Float32 backends against the NumPy float64 fit of the same inputs: fitted meshes
-# (posed by the reference) and the reported per-frame errors, in metres.
-BACKEND_MESH, BACKEND_ERROR = 5e-6, 1e-6
-FIT_BACKENDS = [b for b, _ in BACKENDS if b == "opencl"]
+# every float32 backend and device here: OpenCL's default, Warp's CPU and CUDA devices
+FIT_BACKENDS = [pair for pair in BACKENDS if pair[0] != "numpy"]
+BACKEND_IDS = [b if d is None else f"{b}-{d}" for b, d in FIT_BACKENDS]
 
 
 def motion(model, rng, frames_each=5, kinds=procedural.MOTIONS):
@@ -141,8 +140,8 @@ def test_free_body(rng):
     np.testing.assert_allclose(result.betas, betas, atol=1e-3)
 
 
-@pytest.mark.parametrize("backend", FIT_BACKENDS)
-def test_backend_matches_numpy(smpl_model, rng, backend):
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_backend_matches_numpy(smpl_model, rng, backend, device):
     """Each float32 backend fits what the float64 NumPy path fits, on fresh inputs with
     noise (so the fit does not end at zero residual) and per-frame shapes."""
     pose, _, trans, _, _ = motion(smpl_model, rng, frames_each=2, kinds=("walk", "jump", "wave"))
@@ -150,14 +149,68 @@ def test_backend_matches_numpy(smpl_model, rng, backend):
     verts = reference.forward(smpl_model, pose, betas, trans).vertices
     noisy = verts + rng.normal(0, 2 * MM, verts.shape)
     weights = rng.uniform(0.5, 1.5, smpl_model.n_verts)
-    ours = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend=backend)
+    ours = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend=backend, device=device)
     ref = fit(smpl_model, noisy, share_betas=False, vertex_weights=weights, backend="numpy")
     mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
-    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=BACKEND_MESH)
-    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=BACKEND_ERROR)
-    np.testing.assert_allclose(ours.max_error, ref.max_error, rtol=0, atol=BACKEND_ERROR)
+    tol = FIT_TOLERANCE
+    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=tol["mesh"])
+    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=tol["error"])
+    np.testing.assert_allclose(ours.max_error, ref.max_error, rtol=0, atol=tol["error"])
     err = mesh_error(smpl_model, ours, noisy)
-    np.testing.assert_allclose(ours.error, err.mean(axis=1), rtol=0, atol=BACKEND_ERROR)
+    np.testing.assert_allclose(ours.error, err.mean(axis=1), rtol=0, atol=tol["error"])
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_backend_markers_match_numpy(smpl_model, rng, backend, device):
+    """A vertex subset (markers: a vertex count that fills no whole tile, parts with a
+    few vertices each) fits on each float32 backend as on the NumPy path."""
+    pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "squat"))
+    markers = np.sort(rng.choice(smpl_model.n_verts, 300, replace=False))
+    args = dict(sequences=table, vertex_indices=markers, iterations=6)
+    ours = fit(smpl_model, verts[:, markers], backend=backend, device=device, **args)
+    ref = fit(smpl_model, verts[:, markers], backend="numpy", **args)
+    mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(ours), mesh(ref), rtol=0, atol=FIT_TOLERANCE["mesh"])
+    np.testing.assert_allclose(ours.error, ref.error, rtol=0, atol=FIT_TOLERANCE["error"])
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monkeypatch):
+    """Frames split into chunks of one (each chunk's frames found at its offset among
+    every frame's targets and weights) fit as they do in one chunk."""
+    n = 5
+    pose = rng.normal(0, 0.3, (n, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose, rng.normal(0, 1, (n, small_model.n_betas)),
+                              rng.normal(0, 0.5, (n, 3))).vertices
+    weights = rng.uniform(0.5, 1.5, (n, small_model.n_verts))
+    args = dict(sequences=[[0, 2], [2, 3]], vertex_weights=weights, backend=backend, device=device)
+    whole = fit(small_model, verts, **args)
+    monkeypatch.setattr(fitting, "CHUNK_BYTES", 1)
+    chunked = fit(small_model, verts, **args)
+    # float32 GEMMs round by their operands' shapes, so the two agree to the backends' tolerance
+    mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(chunked), mesh(whole), rtol=0, atol=FIT_TOLERANCE["mesh"])
+    np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
+
+
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_rerun_is_identical(small_model, rng, backend, device):
+    """The float32 backends sum in a fixed order (no atomics): a rerun gives the same bits,
+    which the fit job's identical reruns rely on."""
+    pose = rng.normal(0, 0.3, (3, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose).vertices + rng.normal(0, 1e-3, (3, small_model.n_verts, 3))
+    first, second = (fit(small_model, verts, backend=backend, device=device) for _ in range(2))
+    for key in ("pose", "betas", "trans", "error", "max_error"):
+        np.testing.assert_array_equal(getattr(first, key), getattr(second, key), err_msg=key)
+
+
+def test_auto_picks_warp_on_cuda(monkeypatch):
+    import smplgpu.backends as backends
+    monkeypatch.setattr(backends, "auto_choice", lambda: [("warp", "cuda:0"), ("opencl", None)])
+    assert fitting.resolve_backend("auto") == "warp"
+    monkeypatch.setattr(backends, "auto_choice", lambda: [("opencl", None), ("numpy", None)])
+    assert fitting.resolve_backend("auto") in ("opencl", "numpy")
+    assert fitting.resolve_backend("warp") == "warp"
 
 
 def test_single_frame_rest_pose(small_model):
@@ -198,8 +251,107 @@ def test_bad_inputs_refused_by_name(small_model, kwargs, match):
         fit(small_model, **args)
 
 
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(vertices=np.zeros((2, 59, 3))), r"vertices must be B×60×3, got shape \(2, 59, 3\)"),
+    (dict(vertices=np.zeros((0, 60, 3))), "vertices is empty"),
+    (dict(vertices=np.full((2, 60, 3), np.nan)), "vertices holds NaN or Inf"),
+])
+def test_bad_inputs_refused_on_every_backend(small_model, backend, device, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fit(small_model, backend=backend, device=device, **kwargs)
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_unknown_warp_device_refused(small_model):
+    with pytest.raises(ValueError, match="device 'cuda:99' is not available to Warp"):
+        fit(small_model, np.zeros((1, small_model.n_verts, 3)), backend="warp", device="cuda:99")
+
+
 def test_wrong_types_refused(small_model):
     with pytest.raises(TypeError, match="vertices must hold real numbers"):
         fit(small_model, np.full((1, small_model.n_verts, 3), "x"))
     with pytest.raises(ValueError, match="sequences must be None when vertices is a list"):
         fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
+
+
+def _warp_cpu_solver(model, rng, n_frames, groups):
+    """A WarpSolver on Warp's CPU for `model` (random vertex weights) and random
+    kinematics of n_frames: (solver, prep, mom, kin per slice, rot, betas)."""
+    import types
+
+    import warp as wp
+
+    from smplgpu import fit_solve
+    from smplgpu.rotations import rodrigues
+    prep = fitting._prepare(model, None)
+    mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
+    rot = rodrigues(rng.normal(0, 0.5, (n_frames, model.n_joints, 3)))
+    betas = rng.normal(0, 1, (n_frames, model.n_betas))
+    device = types.SimpleNamespace(wp=wp, device=wp.get_device("cpu"))
+    solver = fit_solve.WarpSolver(device, prep, mom, groups, fitting.shape_pairs(prep, mom))
+    return solver, prep, mom, (lambda sl: fitting._Kinematics(prep, rot[sl], betas[sl])), betas
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+@pytest.mark.parametrize("with_pose", [True, False])
+def test_warp_blocks_match_host(smpl_model, rng, with_pose):
+    """H_ff (with pose), H_fs and H_ss built on the Warp device are fitting's host blocks
+    (two shapes among three frames)."""
+    n = 3
+    solver, prep, mom, kin_of, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64))
+    betas[2] = betas[0]
+    kin = kin_of(slice(0, n))
+    kin = fitting._Kinematics(prep, kin.rot, betas)
+    shapes, of_frame = np.unique(betas, axis=0, return_inverse=True)
+    sm = fitting._shape_moments(mom, shapes)
+    of_frame = of_frame.reshape(-1)
+    frame_sm = fitting._ShapeMoments(Z=sm.Z[of_frame], Y=sm.Y[of_frame], single=sm.single[of_frame])
+    f = 3 * smpl_model.n_joints + 3 if with_pose else 3
+    solver.start(f, True, sm)
+    on_device = solver.kinematics(kin, of_frame)
+    close = lambda ours, host: np.testing.assert_allclose(  # noqa: E731
+        ours, host, rtol=0, atol=1e-13 * np.abs(host).max())
+    if with_pose:
+        close(solver.frame_block(on_device).numpy(), fitting.frame_block(prep, mom, frame_sm, kin))
+    g_f = rng.normal(0, 1, (n, f))
+    rhs = solver.right_hand_sides(on_device, g_f).numpy()
+    close(rhs[..., 0], g_f)
+    close(rhs[..., 1:], fitting.coupling_block(prep, mom, frame_sm, kin, with_pose))
+    solver.shape_block(on_device, solver.h_ss)
+    ours = solver.h_ss.numpy()
+    close(0.5 * (ours + np.swapaxes(ours, 1, 2)), fitting.shape_block(prep, mom, kin))
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+@pytest.mark.parametrize("with_shape", [True, False])
+def test_warp_solver_matches_host(small_model, rng, with_shape):
+    """The Warp solver (H_fs and H_ss from the kinematics, the Schur complement over
+    shape groups, chunk by chunk) gives the host solver's step and dβ on random SPD
+    frame blocks."""
+    from smplgpu import fit_solve
+    n, k, s = 5, small_model.n_joints, small_model.n_betas
+    f = 3 * k + 3
+    groups = np.array([0, 0, 1, 1, 2])
+    warp_solver, prep, mom, kin_of, _ = _warp_cpu_solver(small_model, rng, n, groups)
+    a = rng.normal(0, 1, (n, f, f))
+    h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
+    g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
+    shapes = fitting._shape_moments(mom, rng.normal(0, 1, (1, s)))  # one shape for every frame
+    out = []
+    for solver in (fit_solve.HostSolver(None, prep, mom, groups, fitting.shape_pairs(prep, mom)), warp_solver):
+        solver.start(f, with_shape, shapes)
+        for sl in (slice(0, 3), slice(3, 5)):
+            kin, shape_of = kin_of(sl), np.zeros(sl.stop - sl.start, dtype=np.int64)
+            frame_sm = fitting._ShapeMoments(Z=shapes.Z[shape_of], Y=shapes.Y[shape_of], single=shapes.single[shape_of])
+            on_host = with_shape and solver.device_blocks == ()
+            h_fs = fitting.coupling_block(prep, mom, frame_sm, kin, True) if on_host else None
+            h_ss = fitting.shape_block(prep, mom, kin) if on_host else None
+            solver.add(sl, kin, shape_of, h_ff[sl], h_fs, h_ss, g_f[sl], g_s[sl] if with_shape else None)
+        out.append(solver.solve())
+    (step_host, beta_host), (step_warp, beta_warp) = out
+    np.testing.assert_allclose(step_warp, step_host, rtol=0, atol=1e-10 * np.abs(step_host).max())
+    if with_shape:
+        np.testing.assert_allclose(beta_warp, beta_host, rtol=0, atol=1e-10 * np.abs(beta_host).max())
+    else:
+        assert beta_warp is None and beta_host is None
