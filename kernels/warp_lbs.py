@@ -72,6 +72,7 @@ def forward_kinematics(
     J_template: wp.array(dtype=wp.vec3),  # K
     J_shapedirs: wp.array2d(dtype=wp.vec3),  # K×S
     parents: wp.array(dtype=int),  # K, parent < child
+    n_pose: int,  # pose feature columns: 9(K-1), or 0 when the pose blend is skipped
     transforms: wp.array2d(dtype=mat34),  # out B×K: [R | g - R j]
     joints: wp.array2d(dtype=wp.vec3),  # out B×K
     features: wp.array2d(dtype=Any),  # out B×F: [R_k - I for k >= 1 | betas | 0...]
@@ -82,7 +83,6 @@ def forward_kinematics(
     row = b * (1 - shared_betas)
     # the skinning GEMM's left operand beyond the pose features: betas, then zeros up
     # to the padded width
-    n_pose = 9 * (parents.shape[0] - 1)
     for c in range(n_pose, features.shape[1]):
         value = float(0.0)
         if c < n_pose + betas.shape[1]:
@@ -106,12 +106,13 @@ def forward_kinematics(
             offset = j - rest_joint(J_template, J_shapedirs, betas, row, p)
             world_R = parent_R @ R
             world_t = joints[b, p] + parent_R @ offset
-            for r in range(3):
-                for c in range(3):
-                    identity = float(0.0)
-                    if r == c:
-                        identity = 1.0
-                    store_feature(features, features_lo, b, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
+            if n_pose > 0:
+                for r in range(3):
+                    for c in range(3):
+                        identity = float(0.0)
+                        if r == c:
+                            identity = 1.0
+                        store_feature(features, features_lo, b, (k - 1) * 9 + r * 3 + c, R[r, c] - identity)
         t = world_t - world_R @ j
         transforms[b, k] = mat34(world_R[0, 0], world_R[0, 1], world_R[0, 2], t[0],
                                  world_R[1, 0], world_R[1, 1], world_R[1, 2], t[1],

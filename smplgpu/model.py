@@ -2,6 +2,7 @@
 prepared for the kernels (float32, precomputed joint regression, sparse skin weights)."""
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass, field
 
@@ -89,6 +90,12 @@ class BodyModel:
     @property
     def n_pose_features(self) -> int:
         return self.posedirs.shape[2]
+
+    @functools.cached_property
+    def has_pose_blend(self) -> bool:
+        """False when every pose blend shape is zero (the free body): backends skip the
+        pose blend then, which is most of the skinning's arithmetic."""
+        return bool(np.any(self.posedirs))
 
     @property
     def n_influences(self) -> int:

@@ -31,8 +31,10 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     rest_joints = np.einsum("kn,bnc->bkc", model.J_regressor.astype(np.float64), v_shaped,
                             optimize=True)
     pose_feature = (rot[:, 1:] - np.eye(3)).reshape(b, -1)
-    v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64),
-                                   pose_feature, optimize=True)
+    v_posed = v_shaped
+    if model.has_pose_blend:  # the free body's are all zero: nothing to add
+        v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64),
+                                       pose_feature, optimize=True)
 
     world_rot, world_pos, transforms = forward_kinematics(model.parents, rot, rest_joints)
     vertices = linear_blend(model.weights.astype(np.float64), transforms, v_posed) + trans[:, None]

@@ -91,6 +91,7 @@ def test_procedural_motion(kind, body, tmp_path):
 
 def test_default_body_on_every_backend(engine, body):
     from conftest import BACKENDS  # noqa: F401  (the engine fixture is parametrized over them)
+    assert not body.has_pose_blend  # every backend skips its pose blend
     eng = smplgpu.Engine(body, backend=engine.backend, device=engine.device if engine.backend == "warp" else None)
     seq = procedural.generate("run", seconds=0.5, fps=10.0, seed=1)
     ref = smplgpu.reference.forward(body, seq.pose, np.tile(seq.betas, (5, 1)), seq.trans)

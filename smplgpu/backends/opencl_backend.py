@@ -86,7 +86,7 @@ class OpenCLBackend:
                    f"-DP={model.n_pose_features}", f"-DT={model.n_influences}",
                    f"-DS={model.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
-                   f"-DPOSE_BLEND={int(bool(np.any(model.posedirs)))}", "-cl-mad-enable"]
+                   f"-DPOSE_BLEND={int(model.has_pose_blend)}", "-cl-mad-enable"]
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)

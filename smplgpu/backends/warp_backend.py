@@ -34,6 +34,8 @@ class WarpBackend:
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
         self.model, self.precision = model, precision
+        # a model without pose correctives (the free body) leaves its pose blend out of the GEMM
+        self.n_pose = model.n_pose_features if model.has_pose_blend else 0
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
         self.skin_tile, self.block_dim = _skin_tile_setting()
@@ -122,7 +124,7 @@ class WarpBackend:
         return out
 
     def feature_width(self, n_betas):
-        return warp_lbs.blend_rows(self.model.n_pose_features, n_betas, self.skin_tile[2])
+        return warp_lbs.blend_rows(self.n_pose, n_betas, self.skin_tile[2])
 
     def features_shape(self, batch, n_betas):
         """Rows padded to whole body tiles (the padding rows' vertices are never
@@ -137,8 +139,8 @@ class WarpBackend:
         return self._zeros(shape, self._operand), lo
 
     def blend(self, n_betas):
-        """(F×3N, its TF32 residual or 0×0): posedirs, the first `n_betas` shapedirs,
-        zero rows to F, in the operand type; built per number of betas callers pass, so
+        """(F×3N, its TF32 residual or 0×0): posedirs (none without a pose blend), the
+        first `n_betas` shapedirs, zero rows to F, in the operand type; built per number of betas callers pass, so
         unused components cost nothing. Rows are padded to whole vertex tiles: every
         tile load is in bounds and 16-byte aligned, so it is copied in vector loads."""
         return self._blends.get(n_betas)
@@ -147,9 +149,10 @@ class WarpBackend:
         m = self.model
         cols = 3 * self.skin_tile[1] * -(-m.n_verts // self.skin_tile[1])
         rows = np.zeros((self.feature_width(n_betas), cols), np.float32)
-        p = m.n_pose_features
+        p = self.n_pose
         n = 3 * m.n_verts
-        rows[:p, :n] = m.posedirs.reshape(n, p).T
+        if p:
+            rows[:p, :n] = m.posedirs.reshape(n, p).T
         rows[p:p + n_betas, :n] = m.shapedirs[:, :, :n_betas].reshape(n, n_betas).T
         if self.precision == "fp32":
             hi, lo = warp_lbs.tf32_split(rows)
@@ -163,7 +166,7 @@ class WarpBackend:
         where = {"stream": stream} if stream is not None else {"device": self._device}
         wp.launch(warp_lbs.forward_kinematics, dim=trans.shape[0], **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), trans, self.J_template,
-            self.J_shapedirs, self.parents, transforms, joints, *features])
+            self.J_shapedirs, self.parents, self.n_pose, transforms, joints, *features])
         if vertices is not None:
             tile_bodies, tile_verts, _ = self.skin_tile
             grid = (-(-self.model.n_verts // tile_verts), -(-trans.shape[0] // tile_bodies))
