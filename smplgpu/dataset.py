@@ -6,11 +6,15 @@ import os
 import numpy as np
 
 from .manifest import Manifest
+from .synth_sampling import intrinsics
 
 
 class Dataset:
     """`for shard in Dataset(outdir)` yields each shard as a mapping of arrays
-    (betas, pose, trans, joints, joints2d, cam_K, cam_R, cam_t, bbox, ...)."""
+    (index, gender, betas, pose, trans, joints, joints2d, cam_K, cam_R, cam_t, bbox, ...).
+    Shards store what the settings imply compactly (format 3: gender as a code into
+    the settings' table, no index, intrinsics as cam_focal and cam_center); they are
+    given back decoded, with the stored arrays too."""
 
     def __init__(self, outdir):
         self.outdir = os.fspath(outdir)
@@ -32,7 +36,16 @@ class Dataset:
     def __iter__(self):
         for path in self.shard_files:
             with np.load(path, allow_pickle=False) as shard:
-                yield {k: shard[k] for k in shard.files}
+                yield self._decoded({k: shard[k] for k in shard.files}, path)
+
+    def _decoded(self, shard, path):
+        if "index" in shard:  # format 2 stored every field as it is given
+            return shard
+        first = int(os.path.basename(path)[len("shard_"):-len(".npz")]) * self.settings["shard_size"]
+        codes = shard["gender"]
+        return {"index": np.arange(first, first + len(codes)),
+                **shard, "gender": np.array(self.settings["gender_codes"], dtype="<U7")[codes],
+                "cam_K": intrinsics(shard["cam_focal"], shard["cam_center"])}
 
 
 def open(outdir) -> Dataset:  # noqa: A001 - the documented name, smplgpu.dataset.open

@@ -8,6 +8,7 @@ import io
 import logging
 import os
 import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -21,10 +22,14 @@ from .manifest import Manifest
 from .motion import MotionError, is_shape_only_name, pose_for_model, read_motion
 from .procedural import MOTIONS, STAND_HEIGHT, generate
 from .rotations import axis_angle_from_matrix, rodrigues
+from .synth_device import sampler, split_cameras
+from .synth_sampling import genders, shard_files
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
 log = logging.getLogger("smplgpu")
-FORMAT_VERSION = 2  # of sampling and shard layout: a folder of another version is refused
+# of sampling and shard layout: a folder of another version is refused. 3: counter-based
+# sampling on the device; gender as a code, no index array, intrinsics as focal + center
+FORMAT_VERSION = 3
 
 
 @dataclass
@@ -47,13 +52,15 @@ class SynthSettings:
     precision: str = "fp32"
     ray: str | None = None  # "local", "auto" or a cluster address: shards run on Ray workers
     devices: tuple = ()  # several devices of this host, a worker process each
+    writers: int = 2  # threads writing shards while the device computes the next
 
     def fingerprint(self, library, identity: dict) -> str:
         """What shard contents depend on (not where or how fast they are computed), the
         backend that computes them included: shards of equal fingerprints are
         byte-identical, so a resumed or split run never mixes backends."""
         keep = {k: v for k, v in asdict(self).items()
-                if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices")}
+                if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices",
+                             "writers")}
         keep["model"] = library.fingerprint()
         keep["version"] = FORMAT_VERSION
         keep["compute"] = identity
@@ -92,11 +99,13 @@ def _check(s: SynthSettings):
         raise ValueError(f"--dtype must be float16 or float32, got {s.dtype!r}")
     if s.devices and s.device:
         raise ValueError(f"--devices and --device exclude each other, got --device {s.device}")
+    if not 1 <= s.writers <= 64:
+        raise ValueError(f"--writers must be between 1 and 64, got {s.writers}")
     if s.motion and not os.path.isdir(s.motion):
         raise ValueError(f"--motion must be a folder of motion files, got {s.motion!r}")
 
 
-# --- sampling ---------------------------------------------------------------------------
+# --- sampling: smplgpu.synth_sampling is the specification, synth_device runs it ---------
 
 def procedural_bank(seed: int, fps: float = 30.0, seconds: float = 4.0, per_kind: int = 6):
     """Frames of every procedural motion with several variations: (pose F×72, trans F×3)."""
@@ -110,11 +119,11 @@ _Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # -90° about X
 _warned: set = set()
 
 
-def _motion_frames(rng, files, n, joint_names, count):
-    """n (pose, trans) frames drawn from `count` random motion files."""
-    chosen = rng.choice(len(files), size=min(count, len(files)), replace=False)
-    poses, trans = [], []
-    for i in sorted(chosen):
+def _motion_bank(files, chosen, joint_names):
+    """The frames of motion files `chosen` (pose F×3K, Y-up) and their pelvis heights
+    (STAND_HEIGHT: motion files' own heights are of another world)."""
+    poses = []
+    for i in chosen:
         try:
             seq = read_motion(files[i])
         except MotionError as e:  # a bad file gives no frames; the choice of files stays the same
@@ -129,84 +138,25 @@ def _motion_frames(rng, files, n, joint_names, count):
             pose = pose.copy()
             pose[:, :3] = axis_angle_from_matrix(_Z_UP_TO_Y_UP @ root)
         poses.append(pose)
-        trans.append(seq.trans)
     if not poses:
         raise ValueError("no readable motion file among those drawn for this shard")
-    pose, tr = np.concatenate(poses), np.concatenate(trans)
-    pick = rng.integers(0, len(pose), n)
-    return pose[pick], tr[pick]
-
-
-def sample_cameras(rng, joints, image_size):
-    """Intrinsics and extrinsics (OpenCV: x right, y down, z forward) that keep each
-    body in view: a random direction around it, a random focal length and a distance
-    that makes the body fill 40-85% of the image."""
-    n = len(joints)
-    width, height = image_size
-    focal = rng.uniform(0.8, 1.8, n) * max(width, height)
-    cam_K = np.zeros((n, 3, 3))
-    cam_K[:, 0, 0] = cam_K[:, 1, 1] = focal
-    cam_K[:, 0, 2] = width / 2 + rng.uniform(-0.02, 0.02, n) * width
-    cam_K[:, 1, 2] = height / 2 + rng.uniform(-0.02, 0.02, n) * height
-    cam_K[:, 2, 2] = 1
-    center = 0.5 * (joints.min(axis=1) + joints.max(axis=1))
-    radius = np.linalg.norm(joints - center[:, None], axis=2).max(axis=1) + 0.25  # flesh beyond joints
-    fill = rng.uniform(0.4, 0.85, n)
-    distance = focal * radius / (0.5 * min(width, height) * fill)
-    azimuth = rng.uniform(-np.pi, np.pi, n)
-    elevation = rng.uniform(np.radians(-10), np.radians(35), n)
-    eye = center + distance[:, None] * np.stack(
-        [np.sin(azimuth) * np.cos(elevation), np.sin(elevation), np.cos(azimuth) * np.cos(elevation)], axis=1)
-    forward = center + rng.normal(0, 0.05, (n, 3)) - eye
-    forward /= np.linalg.norm(forward, axis=1, keepdims=True)
-    right = np.cross(forward, [0.0, 1.0, 0.0])
-    right /= np.linalg.norm(right, axis=1, keepdims=True)
-    down = np.cross(forward, right)
-    cam_R = np.stack([right, down, forward], axis=1)  # rows: camera axes in world
-    cam_t = -np.einsum("nij,nj->ni", cam_R, eye)
-    return cam_K, cam_R, cam_t
-
-
-def _projected_planes(points, cam_K, cam_R, cam_t, chunk=128):
-    """Yields (bodies slice, u, v): pixel coordinates of n×P×3 world points under
-    K (R x + t) / depth, in float32 chunks, one coordinate plane at a time (NumPy's
-    fast paths; a B×P×3×3 product would be ten times slower)."""
-    m = np.einsum("nij,njk->nik", cam_K, cam_R).astype(np.float32)  # K R
-    c = np.einsum("nij,nj->ni", cam_K, cam_t).astype(np.float32)  # K t
-    for lo in range(0, len(points), chunk):
-        sl = slice(lo, lo + chunk)
-        x, y, z = (np.ascontiguousarray(points[sl, :, i], dtype=np.float32) for i in range(3))
-        row = lambda r: x * m[sl, r, 0, None] + y * m[sl, r, 1, None] + z * m[sl, r, 2, None] + c[sl, r, None]  # noqa: E731
-        inv_depth = 1.0 / row(2)
-        yield sl, row(0) * inv_depth, row(1) * inv_depth
-
-
-def project(points, cam_K, cam_R, cam_t):
-    """n×P×3 world points to n×P×2 pixels."""
-    out = np.empty(points.shape[:2] + (2,), np.float32)
-    for sl, u, v in _projected_planes(points, cam_K, cam_R, cam_t):
-        out[sl, :, 0], out[sl, :, 1] = u, v
-    return out
-
-
-def projected_bbox(points, cam_K, cam_R, cam_t):
-    """n×4 pixel boxes (x_min, y_min, x_max, y_max) of n×P×3 world points."""
-    out = np.empty((len(points), 4), np.float32)
-    for sl, u, v in _projected_planes(points, cam_K, cam_R, cam_t):
-        out[sl] = np.stack([u.min(axis=1), v.min(axis=1), u.max(axis=1), v.max(axis=1)], axis=1)
-    return out
+    pose = np.concatenate(poses)
+    return pose, np.full(len(pose), STAND_HEIGHT)
 
 
 class _Shards:
-    """Computes shards: one engine per model, inputs sampled per shard from its own RNG."""
+    """Computes shards: one engine and one device sampler per model; every number of a
+    sample drawn from the counter-based generator by its global index."""
 
     def __init__(self, s: SynthSettings, library: ModelLibrary):
         self.s, self.library = s, library
-        self.engines = {}
+        self.engines, self.samplers = {}, {}
+        self.genders = gender_codes(s, library)
         self.bank = None if s.motion else procedural_bank(s.seed)
         self.files = [real for real, _, _ in _motion_files(s.motion)] if s.motion else None
         if self.files is not None and not self.files:
             raise ValueError(f"--motion {s.motion!r} holds no motion files")
+        self._motion = (None, None)  # (shard, its frames), read once for every model
 
     def engine(self, key, model):
         if key not in self.engines:
@@ -214,63 +164,77 @@ class _Shards:
                                        precision=self.s.precision)
         return self.engines[key]
 
+    def _sampler(self, key, model, shard):
+        """The sampler on `key`'s engine, holding the bank that shard `shard` draws from
+        (procedural: one bank for every shard, uploaded once)."""
+        if key not in self.samplers:
+            self.samplers[key] = [sampler(self.engine(key, model), self.s.seed, self.s.image_size), None]
+        entry = self.samplers[key]
+        bank_key = "procedural" if self.files is None else shard
+        if entry[1] != bank_key:
+            if self.files is None:
+                entry[0].set_bank(pose_for_model(self.bank[0], model.joint_names), self.bank[1][:, 1])
+            else:
+                if self._motion[0] != shard:
+                    chosen = shard_files(self.s.seed, shard, len(self.files), self.s.files_per_shard)
+                    self._motion = shard, _motion_bank(self.files, chosen, model.joint_names)
+                entry[0].set_bank(*self._motion[1])
+            entry[1] = bank_key
+        return entry[0]
+
     def make(self, index: int) -> dict:
         s = self.s
         n = min(s.shard_size, s.count - index * s.shard_size)
-        rng = np.random.default_rng([s.seed, index])
-        genders = rng.choice(s.genders, n) if self.library.files else np.full(n, "neutral")
-        chosen = {g: (c.key, c.model) for g in sorted(set(genders)) for c in [self.library.choose(g, "smpl")]}
-        out = {"index": np.arange(index * s.shard_size, index * s.shard_size + n),
-               "gender": genders.astype("<U7")}
-        first_model = next(iter(chosen.values()))[1]
-        k = first_model.n_joints
-        if self.bank is not None:
-            pick = rng.integers(0, len(self.bank[0]), n)
-            pose = pose_for_model(self.bank[0][pick], first_model.joint_names)
-            base_trans = self.bank[1][pick]
-        else:
-            pose, base_trans = _motion_frames(rng, self.files, n, first_model.joint_names, s.files_per_shard)
-        # random global rotation about the vertical, random placement on the ground
-        yaw = rng.uniform(-np.pi, np.pi, n)
-        root = np.einsum("nij,njk->nik", rodrigues(np.stack([np.zeros(n), yaw, np.zeros(n)], 1)),
-                         rodrigues(pose[:, :3]))
-        pose = pose.copy()
-        pose[:, :3] = axis_angle_from_matrix(root)
-        trans = np.column_stack([rng.uniform(-2, 2, n), base_trans[:, 1] if self.bank is not None
-                                 else np.full(n, STAND_HEIGHT), rng.uniform(-2, 2, n)])
-        betas = np.zeros((n, max(m.n_betas for _, m in chosen.values())), np.float32)
-        joints = np.zeros((n, k, 3), np.float32)
-        want_vertices = {"vertices", "vertices2d"} & set(s.outputs) or "bbox" in s.outputs
-        vertices = None
-        for g, (key, model) in chosen.items():
-            rows = np.nonzero(genders == g)[0]
-            b = rng.normal(0, 1, (len(rows), model.n_betas)).astype(np.float32)
-            betas[rows, :model.n_betas] = b
-            eng = self.engine(key, model)
+        first = index * s.shard_size
+        codes = genders(s.seed, first + np.arange(n), self.genders)
+        out = {"gender": codes.astype(np.uint8)}  # an index into the settings' gender table
+        chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
+        n_betas = max(c.model.n_betas for c in chosen.values())
+        for code, c in chosen.items():
+            smp = self._sampler(c.key, c.model, index)
+            rows = np.nonzero(codes == code)[0].astype(np.int32)
             for lo in range(0, len(rows), s.batch):
                 r = rows[lo:lo + s.batch]
-                args = (pose[r].astype(np.float32), betas[r, :model.n_betas], trans[r].astype(np.float32))
-                res = eng.forward(*args) if want_vertices else eng.forward_kinematics(*args)
-                joints[r] = res.joints
-                if want_vertices:
-                    if vertices is None:
-                        vertices = np.zeros((n, model.n_verts, 3), np.float32)
-                    vertices[r] = res.vertices
-        cam_K, cam_R, cam_t = sample_cameras(rng, joints.astype(np.float64), s.image_size)
-        out.update(betas=betas, pose=pose.astype(np.float32), trans=trans.astype(np.float32),
-                   cam_K=cam_K.astype(np.float32), cam_R=cam_R.astype(np.float32),
-                   cam_t=cam_t.astype(np.float32))
-        if "joints" in s.outputs:
-            out["joints"] = joints
-        if "joints2d" in s.outputs:
-            out["joints2d"] = project(joints, cam_K, cam_R, cam_t)
-        if "bbox" in s.outputs:  # of the whole body, not of its joints
-            out["bbox"] = projected_bbox(vertices, cam_K, cam_R, cam_t)
-        if "vertices" in s.outputs:
-            out["vertices"] = vertices.astype(s.dtype)
-        if "vertices2d" in s.outputs:  # pixels: float16 is within 0.25 px below 1024
-            out["vertices2d"] = project(vertices, cam_K, cam_R, cam_t).astype(s.dtype)
+                for name, a in self._batch(smp, self.engine(c.key, c.model), first, r).items():
+                    if name not in out:
+                        width = (n_betas,) if name == "betas" else a.shape[1:]
+                        out[name] = np.zeros((n, *width), a.dtype)
+                    if name == "betas":  # models of a mix may have fewer components
+                        out[name][r, :a.shape[1]] = a
+                    else:
+                        out[name][r] = a
         return out
+
+    def _batch(self, smp, eng, first, rows) -> dict:
+        """One batch of a shard's rows on the device; only the stored arrays come back."""
+        want = set(self.s.outputs)
+        skin = bool(want & {"bbox", "vertices", "vertices2d"})
+        pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
+        run = eng.forward if skin else eng.forward_kinematics
+        res = run(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), skin))
+        cameras, joints2d, boxes = smp.cameras(first, rows, res.joints)
+        vertices2d = None
+        if want & {"bbox", "vertices2d"}:
+            vertices2d = smp.project_vertices(res.vertices, cameras, boxes,
+                                              self.s.dtype if "vertices2d" in want else None)
+        f32 = lambda a: smp.to_numpy(a).astype(np.float32, copy=False)  # noqa: E731
+        part = {"betas": f32(betas), "pose": f32(pose), "trans": f32(trans), **split_cameras(smp.to_numpy(cameras))}
+        if "joints" in want:
+            part["joints"] = f32(res.joints)
+        if "joints2d" in want:
+            part["joints2d"] = f32(joints2d)
+        if "bbox" in want:  # of the whole projected mesh, not of its joints
+            part["bbox"] = smp.boxes_to_numpy(boxes).astype(np.float32, copy=False)
+        if "vertices" in want:
+            part["vertices"] = f32(res.vertices).astype(self.s.dtype)
+        if "vertices2d" in want:  # pixels: float16 is within 0.25 px below 1024
+            part["vertices2d"] = smp.to_numpy(vertices2d)
+        return part
+
+
+def gender_codes(s: SynthSettings, library) -> tuple:
+    """The table a shard's gender codes index: the mix of a model folder, else neutral."""
+    return tuple(s.genders) if library.files else ("neutral",)
 
 
 def shard_name(index: int) -> str:
@@ -305,27 +269,32 @@ def _shard_done(outdir, entry, fp, verify) -> bool:
         return False
 
 
-def _settings_record(manifest, s, fp, outdir):
-    """The first record of a dataset: its settings; a rerun must match them."""
+def _settings_record(manifest, s, fp, outdir, gender_table):
+    """The first record of a dataset: its settings and gender code table; a rerun must
+    match them."""
     if os.path.exists(os.path.join(outdir, "manifest.json")):
         raise ValueError(f"{outdir} holds a dataset of synth format version 1 (manifest.json); this "
                          f"version writes format {FORMAT_VERSION} with other sampling: choose a new -o")
     have = manifest.get("settings")
     if have is None:
         manifest.append("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
-                        shard_size=s.shard_size, fingerprint=fp,
+                        shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
                         settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
+    elif have.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
+                         f"version writes format {FORMAT_VERSION} with other sampling and shard layout: "
+                         "it cannot be resumed, choose a new -o")
     elif have.get("fingerprint") != fp or have.get("count") != s.count:
         raise ValueError(f"{outdir} holds a dataset made with other settings (or another backend, "
                          "device or version); choose a new -o")
 
 
-def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
-    """Compute shard `index` and write it atomically; returns its manifest record. A file
-    at its path that the manifest does not record is kept if it holds exactly this shard,
-    and is otherwise left alone (the shard fails). A full disk stops the job
-    (ValueError); another write error is returned as the shard's failure ({"error": ...})."""
-    arrays = maker.make(index)
+def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
+    """Write shard `index` atomically; returns its manifest record. A file at its path
+    that the manifest does not record is kept if it holds exactly this shard, and is
+    otherwise left alone (the shard fails). A full disk stops the job (ValueError);
+    another write error is returned as the shard's failure ({"error": ...}). Safe on
+    several threads at once (one shard each)."""
     target = os.path.join(outdir, shard_name(index))
     if os.path.lexists(target) and not may_replace:
         buf = io.BytesIO()
@@ -340,8 +309,43 @@ def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str, may_repl
             raise ValueError(f"disk full writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
                              "free; a rerun finishes the rest") from None
         return {"error": e.strerror or str(e)}
-    return {"state": "done", "samples": int(len(arrays["index"])), "sha256": file_hash(target),
+    return {"state": "done", "samples": int(len(arrays["gender"])), "sha256": file_hash(target),
             "size": os.path.getsize(target)}
+
+
+def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
+    """Compute shard `index` and write it (store_shard)."""
+    return store_shard(maker.make(index), outdir, index, job_id, may_replace)
+
+
+class WriterPool:
+    """Shards written by `threads` threads while the caller computes the next: at most
+    `threads` shards wait or are written at once (memory stays bounded); `finished`
+    runs on the caller's thread, in `submit` and `drain`."""
+
+    def __init__(self, threads: int, finished):
+        self.threads, self.finished = threads, finished
+        self.pool = ThreadPoolExecutor(threads, thread_name_prefix="smplgpu-shard-writer")
+        self.pending = []
+
+    def submit(self, index, write) -> None:
+        while len(self.pending) >= self.threads:
+            self._finish_one()
+        self.pending.append((index, self.pool.submit(write)))
+
+    def _finish_one(self):
+        done, _ = wait([f for _, f in self.pending], return_when=FIRST_COMPLETED)
+        for item in [p for p in self.pending if p[1] in done]:
+            self.pending.remove(item)
+            self.finished(item[0], item[1].result())
+
+    def drain(self) -> None:
+        while self.pending:
+            self._finish_one()
+
+    def close(self) -> None:
+        """Wait for the writes under way (a failure elsewhere leaves no thread writing)."""
+        self.pool.shutdown(wait=True)
 
 
 def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSummary:
@@ -360,7 +364,7 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
     if bad:
         raise ValueError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
     first = library.choose("neutral", "smpl")
-    pool = maker = None
+    pool = maker = writers = None
     if s.ray or s.devices:
         from .distributed import start_pool
         pool = start_pool(s.ray, s.devices, s.backend)
@@ -375,7 +379,7 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
         with JobLock(outdir) as lock:
             manifest = Manifest(outdir, "synth")
             try:
-                _settings_record(manifest, s, fp, outdir)
+                _settings_record(manifest, s, fp, outdir, gender_codes(s, library))
                 lock.remove_dead_temporaries()
                 todo = []
                 for i in indices:
@@ -417,15 +421,21 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
                 def run(indices):
                     if pool is not None:
                         pool.run_synth(s, outdir, lock.id, indices, claim, may_replace, finished)
-                    else:
-                        for i in indices:
-                            if claim(i):
-                                finished(i, write_shard(maker, outdir, i, lock.id, may_replace(i)))
+                        return {}
+                    for i in indices:
+                        if claim(i):
+                            arrays, replace = maker.make(i), may_replace(i)
+                            writers.submit(i, lambda i=i, a=arrays, r=replace: store_shard(a, outdir, i, lock.id, r))
+                    writers.drain()
                     return {}
 
+                if pool is None:
+                    writers = WriterPool(s.writers, finished)
                 until_done(todo, run, lambda: busy)
                 bar.close()
             finally:
+                if writers is not None:
+                    writers.close()
                 manifest.close()
     finally:
         if pool is not None:

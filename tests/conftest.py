@@ -15,6 +15,13 @@ TOLERANCE = {"vertices": 2e-5, "joints": 1e-5, "transforms": 1e-5}
 # fp16 does (11 bits) on CUDA and computes in fp32 on the CPU. fp32 mode is held to
 # TOLERANCE. Each mode's measured error on CUDA is in bench/RESULTS.md.
 MODE_VERTEX_TOLERANCE = {"fp32": TOLERANCE["vertices"], "tf32": 5e-4, "fp16": 5e-4, "bf16": 3e-3}
+# synth's float32 sampling (kernels/synth.cl, warp_synth.py) against its float64
+# specification (smplgpu.synth_sampling) from the same generator words: radians (pose,
+# cam_R), unitless (betas), metres (trans, cam_t), pixels (focal, principal point, 2D
+# points and boxes of an image of 640 px). Measured on PoCL and Warp CPU: 5e-7 rad,
+# 1e-6, 6e-8 m, 2e-6 m, 1e-4 px.
+SYNTH_TOLERANCE = {"pose": 5e-6, "betas": 1e-5, "trans": 1e-6, "cam_R": 5e-6, "cam_t": 2e-5,
+                   "cam_focal": 1e-3, "cam_center": 1e-3, "pixels": 2e-3}
 # float32 against another float32 implementation (smplx): both sides round.
 PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
 

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, TOLERANCE
+from conftest import BACKENDS, SYNTH_TOLERANCE, TOLERANCE
 from corpus import write_corpus
 
 import smplgpu
@@ -34,6 +34,7 @@ def test_reprojection_bbox_and_loading(tmp_path):
     seen = 0
     for shard in ds:
         n = len(shard["index"])
+        assert (shard["index"] == np.arange(seen, seen + n)).all() and set(shard["gender"]) == {"neutral"}
         assert shard["betas"].shape == (n, 10) and shard["pose"].shape == (n, 72)
         assert shard["joints"].shape == (n, 24, 3) and shard["joints2d"].shape == (n, 24, 2)
         cam = np.einsum("nij,nkj->nki", shard["cam_R"].astype(np.float64), shard["joints"]) + shard["cam_t"][:, None]
@@ -61,6 +62,9 @@ def test_deterministic_and_splittable(tmp_path):
     run_synth(SynthSettings(outdir=str(c), count=300, shard_size=128, seed=5, progress=False), shards=[2, 0])
     run_synth(SynthSettings(outdir=str(c), count=300, shard_size=128, seed=5, progress=False), shards=[1])
     assert _shard_bytes(a) == _shard_bytes(c)
+    e = tmp_path / "e"  # another batch size: the same samples
+    run_synth(SynthSettings(outdir=str(e), count=300, shard_size=128, seed=5, batch=50, progress=False))
+    assert _shard_bytes(a) == _shard_bytes(e)
     d = tmp_path / "d"
     _synth(d, seed=6)
     assert _shard_bytes(a)["shard_00000.npz"] != _shard_bytes(d)["shard_00000.npz"]
@@ -73,10 +77,27 @@ def test_backends_agree(tmp_path, backend):
     ref, other = tmp_path / "numpy", tmp_path / backend
     _synth(ref, count=40, backend="numpy", seed=2)
     _synth(other, count=40, backend=backend, seed=2, device="cpu" if backend == "warp" else None)
+    px = SYNTH_TOLERANCE["pixels"]
     for x, y in zip(smplgpu.dataset.open(ref), smplgpu.dataset.open(other)):
-        np.testing.assert_array_equal(x["pose"], y["pose"])
+        np.testing.assert_array_equal(x["gender"], y["gender"])
+        for name in ("pose", "betas", "trans", "cam_R", "cam_t", "cam_focal", "cam_center"):
+            np.testing.assert_allclose(x[name], y[name], atol=SYNTH_TOLERANCE[name], rtol=0, err_msg=name)
         np.testing.assert_allclose(x["joints"], y["joints"], atol=TOLERANCE["joints"], rtol=0)
-        np.testing.assert_allclose(x["bbox"], y["bbox"], atol=0.05)
+        # pixels of the bodies' own float32 joints and meshes, which differ by TOLERANCE
+        np.testing.assert_allclose(x["joints2d"], y["joints2d"], atol=10 * px)
+        np.testing.assert_allclose(x["bbox"], y["bbox"], atol=10 * px)
+
+
+def test_old_format_refused_for_resume(tmp_path):
+    out = tmp_path / "d"
+    _synth(out, count=20, outputs=("joints",))
+    manifest = out / "manifest.jsonl"
+    lines = manifest.read_text().splitlines()
+    old = [line.replace('"version": 3', '"version": 2') if '"settings"' in line else line for line in lines]
+    assert old != lines
+    manifest.write_text("\n".join(old) + "\n")
+    with pytest.raises(ValueError, match="format version 2.*cannot be resumed"):
+        _synth(out, count=20, outputs=("joints",))
 
 
 def test_gender_mix_and_motion_corpus(tmp_path):
