@@ -5,8 +5,10 @@ from __future__ import annotations
 import datetime
 import importlib.metadata
 import json
+import os
 import platform
 import statistics
+import tempfile
 import time
 
 import numpy as np
@@ -104,6 +106,24 @@ def copy_bandwidth(device: str, nbytes: int = 1 << 30) -> float:
     seconds, _ = time_call(lambda: wp.copy(dst, src), lambda: wp.synchronize_device(device),
                            min_time=0.0, max_reps=10)
     return 2 * nbytes / seconds
+
+
+def disk_write_rate(folder: str, nbytes: int = 1 << 30, block: int = 8 << 20) -> float:
+    """The disk's sequential write rate in bytes/s, as `dd bs=8M conv=fsync` measures it:
+    `nbytes` of random bytes (not compressible, not sparse) written to a file in
+    `folder` and fsynced, the file removed after."""
+    import numpy as np
+    chunk = np.random.default_rng(0).integers(0, 256, block, dtype=np.uint8).tobytes()
+    fd, path = tempfile.mkstemp(prefix=".smplgpu-disk-rate-", dir=folder)
+    try:
+        t0 = time.perf_counter()
+        with os.fdopen(fd, "wb", buffering=0) as f:
+            for _ in range(max(1, nbytes // block)):
+                f.write(chunk)
+            os.fsync(f.fileno())
+        return max(1, nbytes // block) * block / (time.perf_counter() - t0)
+    finally:
+        os.remove(path)
 
 
 def time_call(run, sync, min_time=0.3, max_reps=50, warmup=2):
