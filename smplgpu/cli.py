@@ -93,7 +93,8 @@ def cmd_synth(args):
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
                              dtype=args.dtype, backend=args.backend, device=args.device,
                              image_size=(args.width, args.height), progress=not args.quiet,
-                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()))
+                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()),
+                             **({"writers": args.writers} if args.writers else {}))
     summary = run_synth(settings, verify=args.verify)
     print(summary.report(args.outdir))
     return 1 if summary.failures else 0
@@ -203,6 +204,8 @@ def build_parser():
     synth.add_argument("--height", type=int, default=512)
     synth.add_argument("--backend", default="auto", choices=["auto", "warp", "opencl", "numpy"])
     synth.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
+    synth.add_argument("--writers", type=int, help="threads writing shards while the device computes "
+                       "the next (default: SynthSettings.writers, 2)")
     synth.add_argument("--verify", action="store_true", help="on resume, check finished shards' SHA-256")
     synth.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _scale_out(synth)

@@ -1,6 +1,8 @@
 """`smplgpu synth`: synthetic human datasets (SURREAL/BEDLAM style) as shards of plain
-NumPy arrays plus a manifest. Shard i depends only on (seed, i, settings): a run killed
-and rerun, or split across machines, gives byte-identical shards."""
+NumPy arrays plus a manifest. Every number of a sample is drawn from the counter-based
+generator (smplgpu.counter_rng) by (seed, global sample index, draw), on the engine's
+device (smplgpu.synth_device): a run killed and rerun, split across machines, or run
+with another batch size, gives byte-identical shards."""
 from __future__ import annotations
 
 import hashlib
@@ -74,6 +76,7 @@ def _motion_files(folder):
 
 
 MAX_IMAGE_SIZE = 1 << 16
+CPU_VERTEX_BYTES = 8 << 20  # skinned vertices of one batch on a CPU device (_Shards._batch_size)
 MAX_SHARD_SIZE = 1 << 20
 MAX_SHARDS = 10_000_000
 
@@ -191,11 +194,12 @@ class _Shards:
         chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
         n_betas = max(c.model.n_betas for c in chosen.values())
         for code, c in chosen.items():
-            smp = self._sampler(c.key, c.model, index)
+            smp, eng = self._sampler(c.key, c.model, index), self.engine(c.key, c.model)
             rows = np.nonzero(codes == code)[0].astype(np.int32)
-            for lo in range(0, len(rows), s.batch):
-                r = rows[lo:lo + s.batch]
-                for name, a in self._batch(smp, self.engine(c.key, c.model), first, r).items():
+            step = self._batch_size(eng)
+            for lo in range(0, len(rows), step):
+                r = rows[lo:lo + step]
+                for name, a in self._batch(smp, eng, first, r).items():
                     if name not in out:
                         width = (n_betas,) if name == "betas" else a.shape[1:]
                         out[name] = np.zeros((n, *width), a.dtype)
@@ -204,6 +208,15 @@ class _Shards:
                     else:
                         out[name][r] = a
         return out
+
+    def _batch_size(self, eng) -> int:
+        """--batch, or on a CPU with meshes to project, as many bodies as fit their
+        vertices in CPU_VERTEX_BYTES: projected while still in the cache, the free body's
+        bbox path ran 1.2-1.6x faster so (52 bodies a batch) than with 4096 on the 2-core
+        Xeon (bench/RESULTS.md)."""
+        if not set(self.s.outputs) & {"bbox", "vertices", "vertices2d"} or eng.device_info["type"] != "cpu":
+            return self.s.batch
+        return max(1, min(self.s.batch, CPU_VERTEX_BYTES // (12 * eng.model.n_verts)))
 
     def _batch(self, smp, eng, first, rows) -> dict:
         """One batch of a shard's rows on the device; only the stored arrays come back."""
