@@ -75,8 +75,9 @@ def test_deterministic_and_splittable(tmp_path):
 @pytest.mark.parametrize("backend", sorted({b for b, _ in BACKENDS} - {"numpy"}))
 def test_backends_agree(tmp_path, backend):
     ref, other = tmp_path / "numpy", tmp_path / backend
-    _synth(ref, count=40, backend="numpy", seed=2)
-    _synth(other, count=40, backend=backend, seed=2, device="cpu" if backend == "warp" else None)
+    every = dict(count=40, seed=2, outputs=("joints", "joints2d", "bbox", "vertices", "vertices2d"))
+    _synth(ref, backend="numpy", **every)
+    _synth(other, backend=backend, device="cpu" if backend == "warp" else None, **every)
     px = SYNTH_TOLERANCE["pixels"]
     for x, y in zip(smplgpu.dataset.open(ref), smplgpu.dataset.open(other)):
         np.testing.assert_array_equal(x["gender"], y["gender"])
@@ -86,6 +87,9 @@ def test_backends_agree(tmp_path, backend):
         # pixels of the bodies' own float32 joints and meshes, which differ by TOLERANCE
         np.testing.assert_allclose(x["joints2d"], y["joints2d"], atol=10 * px)
         np.testing.assert_allclose(x["bbox"], y["bbox"], atol=10 * px)
+        # float16 (the default --dtype) rounds pixels below 1024 to 0.5
+        np.testing.assert_allclose(x["vertices2d"].astype(np.float32), y["vertices2d"], atol=0.5)
+        np.testing.assert_allclose(x["vertices"].astype(np.float32), y["vertices"], atol=2e-3)
 
 
 def test_old_format_refused_for_resume(tmp_path):
