@@ -71,7 +71,24 @@ def _kernel_path(name):
     return importlib.resources.files("smplgpu.kernels").joinpath(name)
 
 
-class OpenCLSampler:
+class _DeviceBuffers:
+    """Buffers reused by every batch of one shape (each batch is read back before the
+    next is sampled), made by the subclass's `_empty(shape, dtype)`."""
+
+    def _buffer(self, name, shape, dtype=np.float32):
+        key = (name, shape, np.dtype(dtype))
+        if key not in self._buffers:
+            self._buffers[key] = self._empty(shape, np.dtype(dtype))
+        return self._buffers[key]
+
+    def outputs(self, n, skin):
+        m = self.model
+        return ForwardOutput(vertices=self._buffer("vertices", (n, m.n_verts, 3)) if skin else None,
+                             joints=self._buffer("joints", (n, m.n_joints, 3)),
+                             transforms=self._buffer("transforms", (n, m.n_joints, 3, 4)))
+
+
+class OpenCLSampler(_DeviceBuffers):
     """kernels/synth.cl on the engine's OpenCL context and queue."""
 
     def __init__(self, engine, seed, image_size):
@@ -93,13 +110,8 @@ class OpenCLSampler:
         self._buffers = {}
         self._half_dummy = cla.empty(self.queue, (1,), np.float16)  # a valid pointer, never written
 
-    def _buffer(self, name, shape, dtype=np.float32):
-        """A device buffer reused by every batch of one shape: each batch is read back
-        before the next is sampled."""
-        key = (name, shape, np.dtype(dtype))
-        if key not in self._buffers:
-            self._buffers[key] = self.cla.empty(self.queue, shape, dtype)
-        return self._buffers[key]
+    def _empty(self, shape, dtype):
+        return self.cla.empty(self.queue, shape, dtype)
 
     def set_bank(self, pose, height):
         up = lambda a: self.cla.to_device(self.queue, np.ascontiguousarray(a, np.float32))  # noqa: E731
@@ -120,12 +132,6 @@ class OpenCLSampler:
                                       np.uint32(len(self.bank[1])), np.int32(n_betas), pose.data,
                                       betas.data, trans.data)
         return pose, betas, trans
-
-    def outputs(self, n, skin):
-        m = self.model
-        return ForwardOutput(vertices=self._buffer("vertices", (n, m.n_verts, 3)) if skin else None,
-                             joints=self._buffer("joints", (n, m.n_joints, 3)),
-                             transforms=self._buffer("transforms", (n, m.n_joints, 3, 4)))
 
     def cameras(self, first, rows, joints):
         n, k = len(rows), self.model.n_joints
@@ -166,7 +172,7 @@ class OpenCLSampler:
         return self.to_numpy(out)
 
 
-class WarpSampler:
+class WarpSampler(_DeviceBuffers):
     """kernels/warp_synth.py on the engine's Warp device (CUDA or CPU)."""
 
     def __init__(self, engine, seed, image_size):
@@ -180,14 +186,8 @@ class WarpSampler:
         self._none2d = {np.dtype(t): wp.empty((0, 0, 0), dtype=t, device=self.device)
                         for t in (wp.float32, wp.float16)}
 
-    def _buffer(self, name, shape, dtype=np.float32):
-        """A device buffer reused by every batch of one shape: each batch is read back
-        before the next is sampled."""
-        key = (name, shape, np.dtype(dtype))
-        if key not in self._buffers:
-            self._buffers[key] = self.wp.empty(shape, dtype=self.wp.dtype_from_numpy(np.dtype(dtype)),
-                                               device=self.device)
-        return self._buffers[key]
+    def _empty(self, shape, dtype):
+        return self.wp.empty(shape, dtype=self.wp.dtype_from_numpy(dtype), device=self.device)
 
     def _launch(self, kernel, dim, inputs):
         self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
@@ -204,12 +204,6 @@ class WarpSampler:
         self._rows.assign(np.ascontiguousarray(rows, np.int32))
         self._launch(self.k.sample_bodies, n, [self.seed, first, self._rows, *self.bank, pose, betas, trans])
         return pose, betas, trans
-
-    def outputs(self, n, skin):
-        m = self.model
-        return ForwardOutput(vertices=self._buffer("vertices", (n, m.n_verts, 3)) if skin else None,
-                             joints=self._buffer("joints", (n, m.n_joints, 3)),
-                             transforms=self._buffer("transforms", (n, m.n_joints, 3, 4)))
 
     def cameras(self, first, rows, joints):
         n, k = len(rows), self.model.n_joints
