@@ -170,3 +170,65 @@ __kernel void hash_draws(ulong seed, __global const ulong *index, uint first_dra
     int i = get_global_id(0), d = get_global_id(1);
     if (i < n && d < n_draws) out[i * n_draws + d] = draw_bits(seed, index[i], first_draw + d);
 }
+
+// Work-item per body: the box of its projected mesh without storing a vertex, the mesh
+// laid out by smplgpu/mesh_blocks.py (models without pose blend shapes): each block of
+// 16 vertices is shape-blended, skinned over its joints' dense weights and projected as
+// float16 vectors. -D S (shape components), JB (joints a block at most).
+// Operators, not fmin()/select(): some CPU runtimes call those builtins out of line.
+#define LESS(a, b) ((a) < (b) ? (a) : (b))
+#define MORE(a, b) ((a) > (b) ? (a) : (b))
+__kernel void mesh_boxes(
+    __global const float16 *block_template,  // blocks×3
+    __global const float16 *block_shapes,    // blocks×S×3
+    __global const float16 *block_weights,   // blocks×JB
+    __global const int *block_joints,        // blocks×JB
+    __global const int *block_count,         // blocks
+    int n_blocks,
+    __global const float *betas,             // n×S
+    __global const float *transforms,        // n×K×12 [R | t] row-major
+    __global const float *trans,             // n×3
+    __global const float *cameras,           // n×CAMERA
+    __global int *boxes,                     // out n×4 ordered ints
+    int n) {
+    int i = get_global_id(0);
+    if (i >= n) return;
+    float beta[S];
+    for (int s = 0; s < S; ++s) beta[s] = betas[i * S + s];
+    float cam[CAMERA];
+    for (int k = 0; k < CAMERA; ++k) cam[k] = cameras[i * CAMERA + k];
+    float3 o = vload3(i, trans);
+    __global const float *G = transforms + (size_t)i * K * 12;
+    float16 u_lo = (float16)(INFINITY), v_lo = u_lo, u_hi = -u_lo, v_hi = -u_lo;
+    for (int b = 0; b < n_blocks; ++b) {
+        float16 x = block_template[3 * b], y = block_template[3 * b + 1], z = block_template[3 * b + 2];
+        __global const float16 *d = block_shapes + (size_t)b * S * 3;
+        for (int s = 0; s < S; ++s) {
+            x += d[3 * s] * beta[s];
+            y += d[3 * s + 1] * beta[s];
+            z += d[3 * s + 2] * beta[s];
+        }
+        float16 px = (float16)(o.x), py = (float16)(o.y), pz = (float16)(o.z);
+        for (int j = 0; j < block_count[b]; ++j) {
+            __global const float *M = G + block_joints[b * JB + j] * 12;
+            float16 w = block_weights[b * JB + j];
+            px += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
+            py += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
+            pz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);
+        }
+        float16 cx = cam[3] * px + cam[4] * py + cam[5] * pz + cam[12];
+        float16 cy = cam[6] * px + cam[7] * py + cam[8] * pz + cam[13];
+        float16 inv = 1.0f / (cam[9] * px + cam[10] * py + cam[11] * pz + cam[14]);
+        float16 u = cam[0] * cx * inv + cam[1], v = cam[0] * cy * inv + cam[2];
+        u_lo = LESS(u, u_lo);
+        u_hi = MORE(u, u_hi);
+        v_lo = LESS(v, v_lo);
+        v_hi = MORE(v, v_hi);
+    }
+    float4 box = (float4)(u_lo.s0, v_lo.s0, u_hi.s0, v_hi.s0);
+    const float *a = (const float *)&u_lo, *b = (const float *)&v_lo;
+    const float *c = (const float *)&u_hi, *e = (const float *)&v_hi;
+    for (int l = 1; l < 16; ++l)
+        box = (float4)(LESS(a[l], box.x), LESS(b[l], box.y), MORE(c[l], box.z), MORE(e[l], box.w));
+    vstore4((int4)(ordered(box.x), ordered(box.y), ordered(box.z), ordered(box.w)), i, boxes);
+}

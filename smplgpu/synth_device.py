@@ -11,6 +11,11 @@ A sampler is built as `Sampler(engine, seed, image_size)` and offers
                                            widens the (emptied) boxes by the projected
                                            mesh; -> vertices2d n×N×2 of `dtype`, or None
     to_numpy(array), boxes_to_numpy(boxes) host copies
+and may offer
+    mesh_boxes(betas, transforms, trans, cameras, boxes)
+                                           the boxes from forward_kinematics' transforms
+                                           without storing the meshes (None: not for
+                                           this model)
 all in the engine's own arrays; `first` is the shard's first global sample index and
 `rows` (int32, n) the shard rows of the batch. A camera is CAMERA float32s: focal,
 principal point (2), R row-major (9), t (3)."""
@@ -21,6 +26,7 @@ import importlib.resources
 import numpy as np
 
 from . import counter_rng, synth_sampling
+from .mesh_blocks import mesh_blocks
 from .outputs import ForwardOutput
 from .synth_sampling import CAMERA, VCHUNK
 
@@ -98,7 +104,11 @@ class OpenCLSampler(_DeviceBuffers):
         self.queue = engine.native_device
         self.seed, self.width, self.height = np.uint64(seed), np.float32(image_size[0]), np.float32(image_size[1])
         self.model = engine.model
-        options = [f"-DK={engine.model.n_joints}", f"-DCAMERA={CAMERA}", f"-DVCHUNK={VCHUNK}",
+        m = engine.model
+        # the box of a mesh without storing it (mesh_blocks): for models without pose blend
+        self.blocks = None if m.has_pose_blend else mesh_blocks(m)
+        options = [f"-DK={m.n_joints}", f"-DCAMERA={CAMERA}", f"-DVCHUNK={VCHUNK}", f"-DS={m.n_betas}",
+                   f"-DJB={1 if self.blocks is None else self.blocks.joints.shape[1]}",
                    *counter_rng.opencl_options(),
                    *(f"-D{k}={float(v)!r}f" for k, v in synth_sampling.KERNEL_CONSTANTS.items())]
         try:
@@ -106,7 +116,11 @@ class OpenCLSampler(_DeviceBuffers):
         except cl.RuntimeError as e:
             raise RuntimeError(f"building {_kernel_path('synth.cl')} with {' '.join(options)} failed:\n{e}") from e
         self.kernels = {name: cl.Kernel(prg, name) for name in
-                        ("sample_bodies", "place_cameras", "project_vertices", "hash_draws")}
+                        ("sample_bodies", "place_cameras", "project_vertices", "hash_draws", "mesh_boxes")}
+        if self.blocks is not None:
+            b = self.blocks
+            self._blocks = [cla.to_device(self.queue, np.ascontiguousarray(a)) for a in
+                            (b.template, b.shapes, b.weights, b.joints, b.count)]
         self._buffers = {}
         self._half_dummy = cla.empty(self.queue, (1,), np.float16)  # a valid pointer, never written
 
@@ -152,6 +166,18 @@ class OpenCLSampler(_DeviceBuffers):
                                          np.int32(n_verts), cameras.data, boxes.data, as_float, as_half,
                                          np.int32(store), np.int32(n))
         return out
+
+    def mesh_boxes(self, betas, transforms, trans, cameras, boxes):
+        """The boxes of the projected meshes from forward_kinematics' transforms, without
+        storing a vertex (mesh_blocks); None when the model has pose blend shapes (use
+        forward and project_vertices)."""
+        if self.blocks is None:
+            return None
+        n = len(betas)
+        self.kernels["mesh_boxes"](self.queue, (n,), None, *(a.data for a in self._blocks),
+                                   np.int32(len(self.blocks.count)), betas.data, transforms.data, trans.data,
+                                   cameras.data, boxes.data, np.int32(n))
+        return boxes
 
     def to_numpy(self, array):
         host = np.empty(array.shape, array.dtype)

@@ -73,3 +73,21 @@ def test_sampling_matches_specification(backend, device, rng):
     uv = spec.project(smp.to_numpy(res.vertices).astype(np.float64), focal, center, cam_R, cam_t)
     np.testing.assert_allclose(smp.to_numpy(vertices2d), uv, atol=px)
     np.testing.assert_allclose(smp.boxes_to_numpy(boxes), spec.bbox(uv), atol=px)
+
+
+@pytest.mark.parametrize("backend,device", [p for p in DEVICE_BACKENDS if p[0] == "opencl"])
+def test_mesh_boxes_without_meshes_match_specification(backend, device, rng):
+    """The free body's boxes from its transforms alone (kernels/synth.cl mesh_boxes)."""
+    seed, first, rows = _seed_and_index(rng)
+    eng = _engine(backend, device)
+    smp = sampler(eng, seed, IMAGE)
+    bank_pose, bank_trans = procedural_bank(int(rng.integers(0, 100)), seconds=1.0, per_kind=2)
+    smp.set_bank(bank_pose, bank_trans[:, 1])
+    pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
+    res = eng.forward_kinematics(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), False))
+    cameras, _, boxes = smp.cameras(first, rows, res.joints)
+    assert smp.mesh_boxes(betas, res.transforms, trans, cameras, boxes) is not None
+    focal, center, cam_R, cam_t = (np.asarray(a, np.float64) for a in split_cameras(smp.to_numpy(cameras)).values())
+    ref = smplgpu.reference.forward(eng.model, smp.to_numpy(pose), smp.to_numpy(betas), smp.to_numpy(trans))
+    want = spec.bbox(spec.project(ref.vertices, focal, center, cam_R, cam_t))
+    np.testing.assert_allclose(smp.boxes_to_numpy(boxes), want, atol=SYNTH_TOLERANCE["pixels"])
