@@ -23,12 +23,14 @@ class MeshBlocks:
 
 
 def _split(points, ids, size):
-    """ids cut into groups of at most `size` by halving along the widest axis."""
+    """ids cut into groups of at most `size` along the widest axis, near halves at
+    multiples of `size`, so that all groups but one are full."""
     if len(ids) <= size:
         return [ids]
     p = points[ids]
     ranked = ids[np.argsort(p[:, int(np.argmax(p.max(axis=0) - p.min(axis=0)))], kind="stable")]
-    return _split(points, ranked[:len(ranked) // 2], size) + _split(points, ranked[len(ranked) // 2:], size)
+    cut = size * -(-len(ids) // (2 * size))
+    return _split(points, ranked[:cut], size) + _split(points, ranked[cut:], size)
 
 
 def mesh_blocks(model) -> MeshBlocks:
