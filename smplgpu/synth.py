@@ -196,7 +196,7 @@ class _Shards:
         for code, c in chosen.items():
             smp, eng = self._sampler(c.key, c.model, index), self.engine(c.key, c.model)
             rows = np.nonzero(codes == code)[0].astype(np.int32)
-            step = self._batch_size(eng)
+            step = self._batch_size(smp, eng)
             for lo in range(0, len(rows), step):
                 r = rows[lo:lo + step]
                 for name, a in self._batch(smp, eng, first, r).items():
@@ -209,24 +209,27 @@ class _Shards:
                         out[name][r] = a
         return out
 
-    @staticmethod
-    def _boxes_alone(smp, eng) -> bool:
-        """Whether the sampler finds boxes from the transforms alone, meshes never stored."""
-        return hasattr(smp, "mesh_boxes") and not eng.model.has_pose_blend
+    def _skins(self, smp, eng) -> bool:
+        """Whether batches go through forward (skinned meshes) rather than
+        forward_kinematics: meshes stored, or boxes the sampler cannot find from the
+        transforms alone (mesh_boxes: models without pose blend shapes, OpenCL)."""
+        want = set(self.s.outputs)
+        boxes_alone = hasattr(smp, "mesh_boxes") and not eng.model.has_pose_blend
+        return bool(want & {"vertices", "vertices2d"}) or ("bbox" in want and not boxes_alone)
 
-    def _batch_size(self, eng) -> int:
-        """--batch, or on a CPU with meshes, as many bodies as fit their vertices in
-        CPU_VERTEX_BYTES: skinned vertices are projected while still in the cache (the
-        free body's bbox path through forward ran 1.2-1.6x faster so, 52 bodies a batch,
-        than with 4096 on the 2-core Xeon), and mesh_boxes ran 1.4x faster too."""
-        if not set(self.s.outputs) & {"bbox", "vertices", "vertices2d"} or eng.device_info["type"] != "cpu":
+    def _batch_size(self, smp, eng) -> int:
+        """--batch, or on a CPU with meshes skinned, as many bodies as fit their vertices
+        in CPU_VERTEX_BYTES: they are projected while still in the cache (the free body's
+        bbox path through forward ran 1.2-1.6x faster so, 52 bodies a batch, than with
+        4096 on the 2-core Xeon; mesh_boxes keeps no mesh and wants big batches)."""
+        if not self._skins(smp, eng) or eng.device_info["type"] != "cpu":
             return self.s.batch
         return max(1, min(self.s.batch, CPU_VERTEX_BYTES // (12 * eng.model.n_verts)))
 
     def _batch(self, smp, eng, first, rows) -> dict:
         """One batch of a shard's rows on the device; only the stored arrays come back."""
         want = set(self.s.outputs)
-        skin = bool(want & {"vertices", "vertices2d"}) or ("bbox" in want and not self._boxes_alone(smp, eng))
+        skin = self._skins(smp, eng)
         pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
         run = eng.forward if skin else eng.forward_kinematics
         res = run(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), skin))
