@@ -144,10 +144,10 @@ def compile_warp_kernels(arch):
     shape and block size that WarpPass launches it with on CUDA, and the solver's
     (kernels/warp_solve.py) at the system sizes of this benchmark's model."""
     import warp as wp
+    from smplgpu.kernels import warp_fit, warp_solve
 
     from smplgpu.fit_passes import WarpPass
     from smplgpu.fit_solve import WarpSolver
-    from smplgpu.kernels import warp_fit, warp_solve
     rest_tile, turned_tile, _, block_dim = WarpPass.TILES["cuda"]
     model = smplgpu.synthetic_model(seed=0)
     modules = [(wp.get_module(warp_fit.__name__), 256),

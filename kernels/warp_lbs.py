@@ -66,6 +66,7 @@ def joint_terms(
     J_shapedirs: wp.array2d(dtype=wp.vec3),  # M·K×S
     model_index: wp.array(dtype=int),  # B: each body's model; empty: one model
     feature_row: wp.array(dtype=int),  # B: each body's row of features; empty: row b
+    n_pose: int,  # pose feature columns: 9(K-1), or 0 when the pose blend is skipped
     local_R: wp.array2d(dtype=wp.mat33),  # out K×B: each joint's rotation
     rest: wp.array2d(dtype=wp.vec3),  # out K×B: rest joints of this body's shape
     features: wp.array2d(dtype=Any),  # out rows×F: [R_k - I for k >= 1 | betas | 0...]
@@ -88,8 +89,7 @@ def joint_terms(
         R = rodrigues(axis_angle[b, k])
     local_R[k, b] = R
     rest[k, b] = rest_joint(J_template, J_shapedirs, betas, row, first_joint + k)
-    n_pose = 9 * (local_R.shape[0] - 1)
-    if k >= 1:
+    if k >= 1 and n_pose > 0:
         for r in range(3):
             for c in range(3):
                 identity = float(0.0)

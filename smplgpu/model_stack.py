@@ -39,6 +39,8 @@ class ModelStack:
         self.n_betas = max(m.n_betas for m in self.models)
         self.n_influences = max(m.n_influences for m in self.models)
         self.parents, self.faces, self.joint_names = first.parents, first.faces, first.joint_names
+        # the pose blend is skipped only when no model of the stack has correctives
+        self.has_pose_blend = any(m.has_pose_blend for m in self.models)
         s, t = self.n_betas, self.n_influences
         stack = lambda get: np.stack([get(m) for m in self.models])  # noqa: E731
         if len(self.models) == 1:  # views of the one model's arrays, no copies

@@ -99,7 +99,7 @@ class OpenCLBackend:
                    f"-DP={models.n_pose_features}", f"-DT={models.n_influences}",
                    f"-DS={models.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
-                   f"-DPOSE_BLEND={int(bool(np.any(models.posedirs)))}",
+                   f"-DPOSE_BLEND={int(models.has_pose_blend)}",
                    f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)

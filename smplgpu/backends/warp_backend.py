@@ -39,6 +39,8 @@ class WarpBackend:
             aot.install(self._device)  # the kernels shipped compiled for this arch, if any
         self.models, self.precision = models, precision
         self.mixed = len(models) > 1
+        # models without pose correctives (the free body) leave the pose blend out of the GEMM
+        self.n_pose = models.n_pose_features if models.has_pose_blend else 0
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
         up = self._upload
         self.skin_tile, self.block_dim = _skin_tile_setting()
@@ -160,7 +162,7 @@ class WarpBackend:
         return max(tile, int(0.5 * self._device.free_memory / per_body) // tile * tile)
 
     def feature_width(self, n_betas):
-        return warp_lbs.blend_rows(self.models.n_pose_features, n_betas, self.skin_tile[2])
+        return warp_lbs.blend_rows(self.n_pose, n_betas, self.skin_tile[2])
 
     def features_shape(self, batch, n_betas):
         """Rows padded to whole row tiles (the padding rows are never skinned), so every
@@ -188,7 +190,7 @@ class WarpBackend:
                      for t in (wp.mat33, wp.vec3, wp.mat33, wp.vec3))
 
     def blend(self, n_betas):
-        """F×C: posedirs, the first `n_betas` shapedirs,
+        """F×C: posedirs (none without a pose blend), the first `n_betas` shapedirs,
         zero rows to F, in the operand type; built per number of betas callers pass, so
         unused components cost nothing. Rows are padded to whole vertex tiles: every
         tile load is in bounds and 16-byte aligned, so it is copied in vector loads."""
@@ -198,9 +200,10 @@ class WarpBackend:
         m = self.models
         width = self.feature_width(n_betas)
         rows = np.zeros((len(m), width, self.blend_columns()), np.float32)  # a model's F rows after another's
-        p = m.n_pose_features
+        p = self.n_pose
         n = 3 * m.n_verts
-        rows[:, :p, :n] = m.posedirs.reshape(len(m), n, p).transpose(0, 2, 1)
+        if p:
+            rows[:, :p, :n] = m.posedirs.reshape(len(m), n, p).transpose(0, 2, 1)
         rows[:, p:p + n_betas, :n] = m.shapedirs[..., :n_betas].reshape(len(m), n, n_betas).transpose(0, 2, 1)
         return self._upload(rows.reshape(len(m) * width, -1), self._operand)
 
@@ -217,7 +220,7 @@ class WarpBackend:
         t = tiles or {"model_index": no, "feature_row": no, "tile_model": no}
         wp.launch(warp_lbs.joint_terms, dim=(self.models.n_joints, b), **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), self.J_template,
-            self.J_shapedirs, t["model_index"], t["feature_row"], local_R, rest, features])
+            self.J_shapedirs, t["model_index"], t["feature_row"], self.n_pose, local_R, rest, features])
         wp.launch(warp_lbs.chain, dim=b, **where, inputs=[
             local_R, rest, self.parents, trans, world_R, world_t, transforms, joints])
         if vertices is not None:
