@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | peers: two calls, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | peers | fit: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 90 python bench/skin_tiles.py --batch 4096,16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -20
 timeout 90 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | tail -40
@@ -33,7 +33,13 @@ if command -v ncu >/dev/null; then
 fi
 timeout 60 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py tests/test_mixed_models.py tests/test_aot.py \
+  tests/test_synth_sampling.py \
   -k "cuda and not tile_setting" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+elif [ "$part" = fit ]; then
+timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
+  | tail -6 | tee "$OUT/tests_fit.txt"
+timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
+  --smplfitter-iterations 1 3 --repeat 2 --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 | quiet | tail -16
 else
 timeout 240 python bench/first_batch.py --json "$OUT/first_batch.json" 2>&1 | tail -3
 timeout 240 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
