@@ -29,9 +29,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--json")
+    ap.add_argument("--shipped-only", action="store_true",
+                    help="skip the run without the shipped kernels (it compiles them: minutes)")
     args = ap.parse_args(argv)
     rows = []
-    for shipped in (True, False):
+    for shipped in (True,) if args.shipped_only else (True, False):
         with tempfile.TemporaryDirectory() as cache:
             env = {**os.environ, "WARP_CACHE_PATH": cache}
             env.pop("SMPLGPU_NO_AOT", None)

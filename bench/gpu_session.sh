@@ -18,23 +18,15 @@ nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=c
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
 part=${1:-kernels}  # kernels | peers | fit: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
-timeout 90 python bench/skin_tiles.py --batch 4096,16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -20
-timeout 90 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | tail -40
-# what bounds the two kernels at batch 16384: the third launch of each is a warm-up's
-if command -v ncu >/dev/null; then
-  for kernel in blend_offsets skin; do
-    timeout 100 ncu --kernel-name regex:"^$kernel" --launch-skip 2 --launch-count 1 \
-      --section SpeedOfLight --section Occupancy --section WarpStateStats --section LaunchStats \
-      --section MemoryWorkloadAnalysis --section ComputeWorkloadAnalysis \
-      python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --precision fp32 --vertex-dtype float32 \
-      > "$OUT/ncu_$kernel.txt" 2>&1
-    grep -E "Duration|Throughput|Occupancy|Registers|Block Limit" "$OUT/ncu_$kernel.txt" | head -24
-  done
-fi
-timeout 60 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
+timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
+timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
+timeout 60 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -2
+timeout 90 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py tests/test_mixed_models.py tests/test_aot.py \
-  tests/test_synth_sampling.py \
-  -k "cuda and not tile_setting" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+  tests/test_synth_sampling.py -k "cuda and not tile_setting" 2>&1 | tail -4 | tee "$OUT/tests.txt"
+timeout 200 python bench/forward.py --backend warp --batch 1,4096,16384 --precision fp32,bf16 \
+  --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
+  | grep -v '^bench' | tail -12
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
