@@ -71,3 +71,18 @@ def test_shipped_bundles_match_the_kernels_of_this_tree():
         with tarfile.open(bundle) as tar:
             got = {name.split("/")[0] for name in tar.getnames()}
         assert got == want, f"{bundle.name} is stale: rebuild with python -m smplgpu.aot"
+
+
+def test_an_unwritable_cache_leaves_the_engine_working(shipped, tmp_path, monkeypatch, caplog):
+    """A cache that cannot take the bundle (read-only, full) costs a compile, never the engine."""
+    def refuse(device):
+        raise OSError(30, "Read-only file system")
+    monkeypatch.setattr(aot, "install", refuse)
+    from smplgpu.backends import warp_backend
+    device = SimpleNamespace(is_cuda=True, arch=42, alias="cuda:0", name="fake", is_cpu=False)
+    monkeypatch.setattr(warp_backend.wp, "get_device", lambda d=None: device)
+    monkeypatch.setattr(warp_backend.wp, "init", lambda: None)
+    with pytest.raises(Exception) as raised:  # the fake device fails later, past the install
+        warp_backend.WarpBackend(None, device="cuda:0")
+    assert "Read-only" not in str(raised.value)
+    assert "shipped kernels were not unpacked" in caplog.text

@@ -2,7 +2,9 @@
 keyed by everything that shapes them; repeated calls on CUDA replay a captured graph."""
 from __future__ import annotations
 
+import logging
 import os
+import tarfile
 import weakref
 
 import numpy as np
@@ -14,6 +16,8 @@ from ..kernels import warp_lbs
 from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
+
+log = logging.getLogger("smplgpu")
 
 # graphs kept per workspace, one per set of caller arrays seen twice in a row
 GRAPHS_PER_WORKSPACE = 2
@@ -36,7 +40,10 @@ class WarpBackend:
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
             self.device_info["arch"] = self._device.arch
-            aot.install(self._device)  # the kernels shipped compiled for this arch, if any
+            try:
+                aot.install(self._device)  # the kernels shipped compiled for this arch, if any
+            except (OSError, tarfile.TarError) as e:  # a read-only or full cache: compile as usual
+                log.warning("smplgpu: the shipped kernels were not unpacked (%s); compiling them", e)
         self.models, self.precision = models, precision
         self.mixed = len(models) > 1
         # models without pose correctives (the free body) leave the pose blend out of the GEMM
