@@ -27,6 +27,13 @@ timeout 90 python -m pytest -q -p no:cacheprovider tests/test_backends.py tests/
 timeout 200 python bench/forward.py --backend warp --batch 1,4096,16384 --precision fp32,bf16 \
   --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
   | grep -v '^bench' | tail -12
+elif [ "$part" = short ]; then  # what a few minutes of device time allow: CUDA tests, modes, the fit
+timeout 70 python -m pytest -q -x -p no:cacheprovider tests/test_mixed_models.py tests/test_engine_modes.py \
+  tests/test_default_body.py tests/test_synth_sampling.py tests/test_fit.py -k "cuda" 2>&1 | tail -4 | tee "$OUT/tests.txt"
+timeout 30 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --precision fp32,bf16 \
+  --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -4
+timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 \
+  --smplfitter-iterations 1 --repeat 1 --json "$OUT/fit_gpu.json" 2>&1 | quiet | tail -8
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
