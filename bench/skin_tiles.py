@@ -43,6 +43,8 @@ def main(argv=None):
     ap.add_argument("--compile-only", action="store_true")
     ap.add_argument("--only", help="one shape, 'rows,columns,k,threads'")
     ap.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
+    ap.add_argument("--model-size", choices=["smpl", "smplx"], default="smpl",
+                    help="synthetic model of SMPL's sizes or SMPL-X's (10475 vertices, 55 joints, 20 betas)")
     args = ap.parse_args(argv)
 
     import warp as wp
@@ -70,7 +72,8 @@ def main(argv=None):
         return 0
 
     from smplgpu.engine import Engine
-    model = synthetic_model()
+    model = synthetic_model() if args.model_size == "smpl" else synthetic_model(n_verts=10475, n_joints=55, n_betas=20)
+    flops = benchmark.blend_flops(model)
     check = benchmark.random_inputs(8, model.n_joints, model.n_betas, seed=1)
     expected = reference.forward(model, *check).vertices
     rows = []
@@ -89,12 +92,16 @@ def main(argv=None):
             seconds, reps = benchmark.time_call(
                 lambda e=engine, x=inputs, d=dtype: e.forward(*x, vertex_dtype=d, check_inputs=False),
                 lambda e=engine: wp.synchronize_device(e.device))
+            peak = benchmark.arithmetic_peak(engine.device_info["name"], precision)
             rows.append({"tile": tile, "block_dim": block_dim, "precision": precision,
                          "vertex_dtype": dtype, "batch": batch, "seconds": seconds,
                          "bodies_per_s": batch / seconds, "max_error_m": error,
+                         "model_size": args.model_size, "blend_flops_per_s": batch * flops / seconds,
+                         "fraction_of_arithmetic_peak": batch * flops / seconds / peak if peak else None,
                          "device_name": engine.device_info["name"], "reps": reps})
+            share = f"  {batch * flops / seconds / peak:6.1%} of {precision} peak" if peak else ""
             print(f"tile {tile} threads {block_dim:4d} {precision} {dtype} B={batch:6d} "
-                  f"{batch / seconds / 1e6:7.3f}M bodies/s  max error {error:.2e} m", flush=True)
+                  f"{batch / seconds / 1e6:7.3f}M bodies/s  max error {error:.2e} m{share}", flush=True)
     if args.json:
         benchmark.write_json(rows, args.json)
     return 0
