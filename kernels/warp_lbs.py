@@ -145,8 +145,9 @@ for _dtype in (wp.float32, wp.float16, wp.bfloat16):
 
 
 def blend_rows(n_pose: int, n_betas: int, tile_k: int) -> int:
-    """Width of the skinning GEMM: pose features and betas, padded to whole K chunks."""
-    return -(-(n_pose + n_betas) // tile_k) * tile_k
+    """Width of the skinning GEMM: pose features and betas, padded to whole K chunks;
+    one chunk (of zeros) at least, for a model without pose blend called without betas."""
+    return max(1, -(-(n_pose + n_betas) // tile_k)) * tile_k
 
 
 

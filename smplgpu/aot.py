@@ -58,15 +58,28 @@ def install(device) -> int:
         return 0
     bundle = bundle_path(wp.__version__, device.arch)
     cache = Path(wp.config.kernel_cache_dir)
-    marker = cache / f".smplgpu-aot-{bundle.name}-{bundle.stat().st_size if bundle.exists() else 0}"
-    if not bundle.exists() or marker.exists():
+    if not bundle.exists() or (cache, bundle) in _INSTALLED:
         return 0
-    cache.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(bundle, "r:xz") as tar:
+        members = [m for m in tar.getmembers() if _safe(m)]
+    # what the cache lacks (a cleared cache lacks it all again): the entries are the check
+    missing = [m for m in members if not (cache / m.name).exists()]
+    added = 0
+    if missing:
+        cache.mkdir(parents=True, exist_ok=True)
+        added = _unpack(bundle, missing, cache)
+    _INSTALLED.add((cache, bundle))
+    return added
+
+
+_INSTALLED: set = set()  # (cache, bundle) checked in this process
+
+
+def _unpack(bundle, members, cache) -> int:
     added = 0
     with tempfile.TemporaryDirectory(dir=cache, prefix=".smplgpu-aot-") as scratch:
         with tarfile.open(bundle, "r:xz") as tar:
-            members = [m for m in tar.getmembers() if _safe(m)]
-            tar.extractall(scratch, members=members)
+            tar.extractall(scratch, members=[tar.getmember(m.name) for m in members])
         for entry in Path(scratch).iterdir():
             target = cache / entry.name
             if target.exists():
@@ -76,7 +89,6 @@ def install(device) -> int:
                 added += 1
             except OSError:  # another process put it there first
                 pass
-    marker.touch()
     return added
 
 

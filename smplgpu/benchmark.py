@@ -75,6 +75,11 @@ PEAKS = {"H100 80GB HBM3": {"fp32": 66.9e12, "tf32": 494.7e12, "fp16": 989.4e12,
          "H200": {"fp32": 66.9e12, "tf32": 494.7e12, "fp16": 989.4e12, "bf16": 989.4e12}}
 
 
+def _on_cuda(runner) -> bool:
+    device = runner.engine.device if isinstance(runner, EngineRunner) else getattr(runner, "device", "")
+    return str(device).startswith("cuda")
+
+
 def arithmetic_peak(device_name: str, precision: str) -> float | None:
     for card, peaks in PEAKS.items():
         if card in device_name:
@@ -83,9 +88,11 @@ def arithmetic_peak(device_name: str, precision: str) -> float | None:
 
 
 def blend_flops(model) -> int:
-    """FLOPs of the blend product a body, features (P + S) by 3N: the bulk of the work
-    (SMPL: 224 × 20670 × 2 = 9.26 MFLOP with the padding; skinning adds ~1 %)."""
-    return 2 * (model.n_pose_features + model.n_betas) * 3 * model.n_verts
+    """FLOPs of the blend product a body, features (P + S) by 3N, P = 0 for a model
+    without pose correctives (its pose blend is skipped): the bulk of the work (SMPL:
+    217 × 20670 × 2 = 8.97 MFLOP; skinning adds ~1 %)."""
+    pose = model.n_pose_features if model.has_pose_blend else 0
+    return 2 * (pose + model.n_betas) * 3 * model.n_verts
 
 
 def copy_bandwidth(device: str, nbytes: int = 1 << 30) -> float:
@@ -173,6 +180,8 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
     a busy machine slows every configuration alike), and `seconds` is their median."""
     from tqdm import tqdm
 
+    if runs < 1:
+        raise ValueError(f"runs must be at least 1, got {runs}")
     runners, skipped = make_runners(model, backends, with_smplx, precisions, vertex_dtypes)
     # the worst case over 64 fresh bodies: each mode's error is reported beside its rate
     check = random_inputs(64, model.n_joints, model.n_betas, seed=1)
@@ -208,7 +217,7 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
                "vertex_bytes_per_s": batch * model.n_verts * vertex_bytes / seconds,
                "blend_flops_per_body": flops, "blend_flops_per_s": batch * flops / seconds,
                "max_error_m": errors[runner.label], "runs": [t for t, _ in measured]}
-        if cuda:  # the bounds of this card, for every row run on it (peers included)
+        if _on_cuda(runner) and cuda:  # the bounds of this card, for the rows run on it (peers included)
             row["copy_bandwidth_bytes_per_s"] = bandwidth[cuda[0]]
             row["fraction_of_copy_bandwidth"] = row["vertex_bytes_per_s"] / bandwidth[cuda[0]]
             peak = arithmetic_peak(runner.device_name, precision)

@@ -20,6 +20,16 @@ def _int_list(text):
     return values
 
 
+def _positive_int(text):
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
 def _choice_list(choices):
     def parse(text):
         values = text.split(",")
@@ -236,7 +246,7 @@ def build_parser():
     bench.add_argument("--model", help="model file (default: synthetic SMPL-size model)")
     bench.add_argument("--no-smplx", action="store_true", help="skip the smplx baseline")
     bench.add_argument("--min-time", type=float, default=0.3, help="seconds per measurement")
-    bench.add_argument("--runs", type=int, default=1,
+    bench.add_argument("--runs", type=_positive_int, default=1,
                        help="time every configuration this many times, interleaved; report the median")
     bench.add_argument("--precision", type=_choice_list(PRECISIONS), default=["fp32"],
                        help=f"comma-separated modes of the Warp CUDA GEMM, among {','.join(PRECISIONS)} "

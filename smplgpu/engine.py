@@ -182,6 +182,12 @@ class Engine:
         part = fits(inputs, skin, vertex_dtype) if fits else inputs.batch
         if part >= inputs.batch:
             return self._run_part(inputs, skin, vertex_dtype, out)
+        # the buffers held for earlier shapes count as free for this one: dropped first,
+        # then every part runs in one workspace (the last padded to the part's size)
+        held = getattr(self._backend, "workspaces", None)
+        if held is not None:
+            held.clear()
+        part = min(fits(inputs, skin, vertex_dtype), inputs.batch)
         m, b = self.model, inputs.batch
         if out is None:
             out = ForwardOutput(np.empty((b, m.n_verts, 3), vertex_dtype) if skin else None,
@@ -189,13 +195,16 @@ class Engine:
                                 np.empty((b, m.n_joints, 3, 4), np.float32))
         for lo in range(0, b, part):
             rows = slice(lo, min(lo + part, b))
+            n = rows.stop - lo
+            cut = lambda a: None if a is None else _padded(a[rows], part)  # noqa: E731
             piece = dataclasses.replace(
-                inputs, pose=inputs.pose[rows], batch=rows.stop - lo,
-                betas=inputs.betas if inputs.betas is None or inputs.shared_betas else inputs.betas[rows],
-                trans=None if inputs.trans is None else inputs.trans[rows],
-                model_index=None if inputs.model_index is None else inputs.model_index[rows])
-            self._run_part(piece, skin, vertex_dtype, ForwardOutput(
-                out.vertices[rows] if skin else None, out.joints[rows], out.transforms[rows]))
+                inputs, pose=cut(inputs.pose), batch=part, trans=cut(inputs.trans),
+                betas=inputs.betas if inputs.betas is None or inputs.shared_betas else cut(inputs.betas),
+                model_index=cut(inputs.model_index))
+            done = self._run_part(piece, skin, vertex_dtype, None)
+            if skin:
+                out.vertices[rows] = done.vertices[:n]
+            out.joints[rows], out.transforms[rows] = done.joints[:n], done.transforms[:n]
         return out
 
     def _run_part(self, inputs, skin, vertex_dtype, out) -> ForwardOutput:
@@ -210,6 +219,14 @@ class Engine:
     def __repr__(self):
         models = self.model if len(self._models) == 1 else list(self._models.names)
         return f"Engine({models!r}, backend={self.backend!r}, device={self.device!r})"
+
+
+def _padded(a, rows):
+    """`a` with zero rows appended up to `rows` (itself when that long): the last part of
+    a split batch runs in the workspace of the others."""
+    if len(a) == rows:
+        return a
+    return np.concatenate([a, np.zeros((rows - len(a),) + a.shape[1:], a.dtype)])
 
 
 def _vertex_dtype(value) -> str:

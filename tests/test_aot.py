@@ -1,6 +1,7 @@
 """Kernels shipped compiled ahead: the bundle unpacks into Warp's kernel cache whole,
 once, refusing paths outside it, and a missing bundle or another arch changes nothing."""
 import io
+import shutil
 import tarfile
 from types import SimpleNamespace
 
@@ -26,6 +27,7 @@ def shipped(tmp_path, monkeypatch):
     monkeypatch.setattr(aot, "aot_dir", lambda: folder)
     monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path / "cache"))
     monkeypatch.delenv(aot.DISABLE_ENV, raising=False)
+    monkeypatch.setattr(aot, "_INSTALLED", set())
     return folder
 
 
@@ -39,7 +41,10 @@ def test_bundle_entries_land_in_the_kernel_cache_once(shipped, tmp_path):
     assert (cache / "wp_mod_abc" / "wp_mod_abc.sm42.cubin").read_bytes() == b"cubin"
     assert not (tmp_path / "escape.cubin").exists() and not (cache / "a").exists()
     assert sorted(p.name for p in cache.iterdir() if not p.name.startswith(".")) == ["wp_mod_abc"]
-    assert aot.install(device) == 0  # the marker: nothing unpacked again
+    assert aot.install(device) == 0  # checked once a process
+    aot._INSTALLED.clear()  # a new process, after the cache was cleared
+    shutil.rmtree(cache / "wp_mod_abc")
+    assert aot.install(device) == 1
 
 
 def test_other_arch_cpu_or_disabled_installs_nothing(shipped, tmp_path, monkeypatch):

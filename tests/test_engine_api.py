@@ -226,9 +226,51 @@ def test_a_batch_beyond_device_memory_runs_in_parts(engine, smpl_model, rng, mon
     monkeypatch.setattr(engine._backend, "forward", lambda inputs, **kw: batches.append(inputs.batch)
                         or forward(inputs, **kw))
     parts = engine.forward(pose, betas, trans)
-    assert batches == [3, 3, 1]
+    assert batches == [3, 3, 3]  # the last part padded: one workspace serves them all
     joints_only = engine.forward_kinematics(pose, betas, trans)
     for name in ("vertices", "joints", "transforms"):
         np.testing.assert_array_equal(getattr(parts, name), getattr(whole, name))
     np.testing.assert_array_equal(joints_only.joints, whole.joints)
     assert joints_only.vertices is None
+
+
+def test_warp_free_body_without_betas(warp_cpu_default, rng):
+    """The free body has no pose correctives; without betas the GEMM has no column left
+    but its zero padding (it used to have none, and building it failed)."""
+    engine, body = warp_cpu_default
+    pose = rng.normal(0, 0.5, (3, 72)).astype(np.float32)
+    for betas in (None, np.zeros((3, 0), np.float32)):
+        got = engine.forward(pose, betas)
+        np.testing.assert_allclose(got.vertices, smplgpu.reference.forward(body, pose).vertices,
+                                   atol=TOLERANCE["vertices"], rtol=0)
+        assert engine.forward_kinematics(pose, betas).vertices is None
+
+
+@pytest.fixture(scope="module")
+def warp_cpu_default():
+    pytest.importorskip("warp")
+    body = smplgpu.load_model("default")
+    return smplgpu.Engine(body, backend="warp", device="cpu"), body
+
+
+def test_warp_converted_inputs_are_kept_alive(warp_cpu, smpl_model, rng):
+    """float64 or strided device inputs go through a converted copy, which the kernels must
+    read while it is alive (a cached view that did not own it read freed memory)."""
+    import warp as wp
+    pose = rng.normal(0, 0.5, (4, 72))
+    betas = rng.normal(0, 1, (4, smpl_model.n_betas))
+    trans = rng.normal(0, 1, (4, 3))
+    expected = smplgpu.reference.forward(smpl_model, pose, betas, trans).vertices
+    for _ in range(3):  # reuse of freed memory shows on a later call
+        args = [wp.array(a, dtype=wp.float64, device="cpu") for a in (pose, betas, trans)]
+        got = warp_cpu.forward(*args).vertices.numpy()
+        np.testing.assert_allclose(got, expected, atol=TOLERANCE["vertices"], rtol=0)
+
+
+def test_strided_torch_out_is_refused(warp_cpu, smpl_model):
+    torch = pytest.importorskip("torch")
+    b, n, k = 2, smpl_model.n_verts, smpl_model.n_joints
+    out = smplgpu.ForwardOutput(torch.zeros(n, b, 3).permute(1, 0, 2), torch.zeros(b, k, 3),
+                                torch.zeros(b, k, 3, 4))
+    with pytest.raises(ValueError, match="out.vertices must be contiguous"):
+        warp_cpu.forward(torch.zeros(b, 72), out=out)

@@ -90,6 +90,10 @@ class Workspaces:
             self._held.popitem(last=False)
         return value
 
+    def clear(self) -> None:
+        """Drop every value (their buffers are freed once nothing else holds them)."""
+        self._held.clear()
+
     def keys(self) -> tuple:
         """Keys held, least recently used first."""
         return tuple(self._held)

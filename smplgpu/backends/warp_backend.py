@@ -91,7 +91,10 @@ class WarpBackend:
             staging = ws.staging[name]
             staging.assign(x.reshape(_scalar_shape(staging)))
             return staging
-        return self._caller_views.get(self._on_device(name, x), *ws.layout[name])
+        arr = self._on_device(name, x)
+        if arr is x:  # the caller's own array: its view is remembered for the next call
+            return self._caller_views.get(arr, *ws.layout[name])
+        return _view(arr, *ws.layout[name])  # a converted copy or a new wrapper: the view owns it
 
     def _on_device(self, name, x, dtype=wp.float32):
         """`x` (Warp, torch or DLPack) as a contiguous Warp array of `dtype` on this device."""
@@ -405,11 +408,14 @@ class _Workspace:
         def view(name, x, shape, dtype):
             if x is None:
                 return None
+            if type(x).__module__.split(".")[0] == "torch" and not x.is_contiguous():
+                # _as_warp would view a contiguous copy, which the kernels would fill instead
+                raise ValueError(f"out.{name} must be contiguous on {be.device}, got a strided tensor")
             arr = be._as_warp(f"out.{name}", x)
             if arr.device != be._device or not arr.is_contiguous:
                 raise ValueError(f"out.{name} must be contiguous on {be.device}, got "
                                  f"{'strided' if not arr.is_contiguous else 'an array'} on {arr.device}")
-            return be._caller_views.get(arr, shape, dtype)
+            return be._caller_views.get(arr, shape, dtype) if arr is x else _view(arr, shape, dtype)
 
         return ForwardOutput(vertices=view("vertices", out.vertices, (b, m.n_verts), self._vertex_type()),
                              joints=view("joints", out.joints, (b, m.n_joints), wp.vec3),
