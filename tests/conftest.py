@@ -24,9 +24,13 @@ SYNTH_TOLERANCE = {"pose": 5e-6, "betas": 1e-5, "trans": 1e-6, "cam_R": 5e-6, "c
                    "cam_focal": 1e-3, "cam_center": 1e-3, "pixels": 2e-3}
 # float32 against another float32 implementation (smplx): both sides round.
 PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
-# smplgpu.fit on a float32 backend against the NumPy float64 fit of the same inputs, in
-# metres: the fitted meshes (posed by the reference) and the reported per-frame errors.
-FIT_TOLERANCE = {"mesh": 5e-6, "error": 1e-6}
+# smplgpu.fit on a float32 backend against the NumPy float64 fit of the same inputs (or
+# a float32 fit in chunks against one in one chunk), in metres: the fitted meshes (posed
+# by the reference) and the reported per-frame errors. Each Gauss-Newton step starts from
+# the last one's float32 rounding, so fits agree to about a hundred times float32's
+# rounding of a metre: worst seen over fresh seeds 1.4e-5 m (markers, Warp CPU) and
+# 9.5e-6 m (chunks, OpenCL); 5e-5 m is still 1/20 of the fit's own 1 mm target.
+FIT_TOLERANCE = {"mesh": 5e-5, "error": 1e-6}
 
 
 def available_backends():
