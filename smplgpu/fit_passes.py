@@ -230,15 +230,9 @@ class WarpPass:
             raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
                               "pip install warp-lang") from e
         from .backends import Workspaces
+        from .backends.warp_backend import warp_device
         from .kernels import warp_fit
-        wp.init()
-        if device is None:
-            device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
-        try:
-            self.device = wp.get_device(device)
-        except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
-            raise ValueError(f"device {device!r} is not available to Warp ({e}); available: "
-                             f"{[d.alias for d in wp.get_devices()]}") from None
+        self.device = warp_device(device)
         self.wp, self.kernels, self.prep = wp, warp_fit, prep
         self.rest_tile, self.turned_tile, self.splits, self.block_dim = self.TILES[
             "cuda" if self.device.is_cuda else "cpu"]

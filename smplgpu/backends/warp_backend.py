@@ -27,15 +27,7 @@ class WarpBackend:
     name = "warp"
 
     def __init__(self, models, device=None, precision="fp32"):
-        wp.init()
-        if device is None:
-            device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
-        try:
-            self._device = wp.get_device(device)
-        except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
-            available = [d.alias for d in wp.get_devices()]
-            raise ValueError(f"device {device!r} is not available to Warp ({e}); "
-                             f"available: {available}") from None
+        self._device = warp_device(device)
         self.device, self.native_device = self._device.alias, self._device
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
@@ -300,6 +292,20 @@ class WarpBackend:
         scalar = wp.float16 if array.dtype == wp.vec3h else wp.float32
         flat = _view(array, _scalar_shape(array), scalar)
         return wp.to_torch(flat) if kind == "torch" else flat
+
+
+def warp_device(device=None):
+    """The Warp device named `device` ("cuda:N", "cpu"; None: the first CUDA device, else
+    the CPU), or a ValueError naming it and the devices Warp has."""
+    wp.init()
+    if device is None:
+        device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    try:
+        return wp.get_device(device)
+    except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
+        available = [d.alias for d in wp.get_devices()]
+        raise ValueError(f"device {device!r} is not available to Warp ({e}); "
+                         f"available: {available}") from None
 
 
 def _skin_tile_setting():
