@@ -1,5 +1,6 @@
 """Shared fixtures. Tolerances for every backend against the float64 reference live here."""
 import importlib.util
+import os
 
 import numpy as np
 import pytest
@@ -89,8 +90,8 @@ def assert_matches_reference(out, ref):
 
 @pytest.fixture
 def rng(request):
-    # fresh random inputs every run; the seed is printed on failure
-    seed = np.random.SeedSequence().entropy % 2**32
+    # fresh random inputs every run; the seed is printed on failure, SMPLGPU_TEST_SEED replays one
+    seed = int(os.environ.get("SMPLGPU_TEST_SEED", np.random.SeedSequence().entropy % 2**32))
     request.node.user_properties.append(("seed", seed))
     print(f"random seed {seed}")
     return np.random.default_rng(seed)

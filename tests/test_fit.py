@@ -296,6 +296,20 @@ def _warp_cpu_solver(model, rng, n_frames, groups):
     return solver, prep, mom, (lambda sl: fitting._Kinematics(prep, rot[sl], betas[sl])), betas
 
 
+def _dominating_frame_blocks(prep, mom, shapes, kin, groups, h_ff):
+    """h_ff + c·H_fs H_fsᵀ per frame, c large enough that each group's Schur complement
+    Σ (H_ss - H_sf H_ff⁻¹ H_fs) stays positive definite (H_sf H_ff⁻¹ H_fs ≤ I/c): random
+    frame blocks beside real coupling blocks may make a system no fit produces, which a
+    Cholesky solve cannot take (the NumPy one can)."""
+    shape_of = np.zeros(len(h_ff), dtype=np.int64)
+    frame_sm = fitting._ShapeMoments(Z=shapes.Z[shape_of], Y=shapes.Y[shape_of], single=shapes.single[shape_of])
+    h_fs = fitting.coupling_block(prep, mom, frame_sm, kin, True)
+    h_ss = fitting.shape_block(prep, mom, kin)
+    c = max(2 * np.sum(groups == g) / np.linalg.eigvalsh(h_ss[groups == g].sum(axis=0)).min()
+            for g in np.unique(groups))
+    return h_ff + c * h_fs @ np.swapaxes(h_fs, 1, 2)
+
+
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 @pytest.mark.parametrize("with_pose", [True, False])
 def test_warp_blocks_match_host(smpl_model, rng, with_pose):
@@ -341,6 +355,8 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
     h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
     g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
     shapes = fitting._shape_moments(mom, rng.normal(0, 1, (1, s)))  # one shape for every frame
+    if with_shape:  # a whole system that is positive definite, as a fit's is
+        h_ff = _dominating_frame_blocks(prep, mom, shapes, kin_of(slice(0, n)), groups, h_ff)
     out = []
     for solver in (fit_solve.HostSolver(None, prep, mom, groups, fitting.shape_pairs(prep, mom)), warp_solver):
         solver.start(f, with_shape, shapes)
