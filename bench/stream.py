@@ -1,5 +1,6 @@
 """End-to-end `smplgpu cache` throughput on a generated corpus of at least 1M frames,
-beside the kernel-only rate, with peak RSS and where the time goes. Writes JSON.
+beside the kernel-only rate and the disk's measured sequential write rate (same run,
+same folder), with peak RSS and where the time goes. Writes JSON.
 
     python bench/stream.py --frames 1000000 --json bench/out/stream_cpu.json
 
@@ -17,7 +18,7 @@ import time
 import numpy as np
 
 from smplgpu import Engine, load_model, synthetic_model
-from smplgpu.benchmark import random_inputs, time_call, versions, write_json
+from smplgpu.benchmark import disk_write_rate, hash_rate, random_inputs, time_call, versions, write_json
 from smplgpu.cache_job import CacheSettings, run_cache
 from smplgpu.procedural import MOTIONS, generate, write_amass_npz
 
@@ -31,6 +32,7 @@ def main():
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--format", default="npy")
     p.add_argument("--dtype", default="float16")
+    p.add_argument("--writers", type=int, default=2, help="the cache job's writer threads")
     p.add_argument("--chunk", type=int, default=100, help="sequences per cache run (then deleted)")
     p.add_argument("--json")
     p.add_argument("--workdir", default=None)
@@ -57,6 +59,8 @@ def main():
     kernel_rate = args.batch / seconds  # NumPy in and out: what the cache job sees
     per_batch = batch_breakdown(eng, args.batch, np.dtype(args.dtype)) if eng.device.startswith("cuda") else {}
 
+    os.makedirs(os.path.join(work, "out"), exist_ok=True)
+    disk = disk_write_rate(os.path.join(work, "out"), nbytes=4 << 30)  # what the outputs could reach
     totals = {"sequences": 0, "frames": 0, "failures": 0}
     stages = {}
     t0 = time.perf_counter()
@@ -64,7 +68,7 @@ def main():
         out = os.path.join(work, "out", chunk)
         s = run_cache([os.path.join(corpus, chunk)], CacheSettings(
             outdir=out, model=model_path, format=args.format, dtype=args.dtype, backend=args.backend,
-            device=args.device, batch=args.batch, progress=sys.stderr.isatty()))
+            device=args.device, batch=args.batch, writers=args.writers, progress=sys.stderr.isatty()))
         totals["sequences"] += s.sequences
         totals["frames"] += s.frames
         totals["failures"] += len(s.failures)
@@ -72,10 +76,14 @@ def main():
             stages[key] = stages.get(key, 0.0) + value
         shutil.rmtree(out)
     wall = time.perf_counter() - t0
+    written = totals["frames"] * model.n_verts * 3 * np.dtype(args.dtype).itemsize
     row = {"bench": "stream", "backend": eng.backend, "device": eng.device, "model": args.model,
            "n_verts": model.n_verts, "format": args.format, "dtype": args.dtype, "batch": args.batch,
            **totals, "wall_s": wall, "frames_per_s": totals["frames"] / wall,
-           "kernel_frames_per_s": kernel_rate, "batch_breakdown_ms": per_batch, "stages_s": stages,
+           "kernel_frames_per_s": kernel_rate, "writers": args.writers,
+           "written_bytes_per_s": written / wall, "disk_write_bytes_per_s": disk,
+           "fraction_of_disk": written / wall / disk, "sha256_bytes_per_s": hash_rate(),
+           "batch_breakdown_ms": per_batch, "stages_s": stages,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            "versions": versions(), "date": time.strftime("%Y-%m-%d")}
     if args.json:
@@ -85,6 +93,8 @@ def main():
     print(f"{totals['frames']} frames, {totals['sequences']} sequences in {wall:.1f} s: "
           f"{row['frames_per_s']:.0f} frames/s end to end, kernels alone {kernel_rate:.0f} frames/s; "
           f"peak RSS {row['peak_rss_mb']:.0f} MB")
+    print(f"written {written / wall / 1e9:.2f} GB/s against the disk's {disk / 1e9:.2f} GB/s "
+          f"({100 * row['fraction_of_disk']:.0f} %); SHA-256 on one thread {row['sha256_bytes_per_s'] / 1e9:.2f} GB/s")
     print("time in stages (s): " + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))
     if per_batch:
         print(f"one batch of {args.batch} on the GPU (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in per_batch.items()))

@@ -124,6 +124,15 @@ def disk_write_rate(folder: str, nbytes: int = 1 << 30, block: int = 8 << 20) ->
         os.remove(path)
 
 
+def hash_rate(nbytes: int = 1 << 28) -> float:
+    """SHA-256 bytes/s on one thread (what one output's hash can keep up with)."""
+    import hashlib
+    data = bytes(nbytes)
+    t0 = time.perf_counter()
+    hashlib.sha256(data).digest()
+    return nbytes / (time.perf_counter() - t0)
+
+
 def time_call(run, sync, min_time=0.3, max_reps=50, warmup=2):
     """Median seconds of one call (synchronised), over repeats filling `min_time`."""
     for _ in range(warmup):

@@ -78,6 +78,7 @@ class CacheSettings:
     batch: int = 1024
     dtype: str = "float32"
     workers: int = 4
+    writers: int = 2  # threads writing outputs, a sequence always on the same one (USD: one)
     strict: bool = False
     progress: bool = True
     up: str = "source"  # "source" keeps the input's axes; "y"/"z" rotate into that convention
@@ -162,6 +163,8 @@ def _check_settings(s: CacheSettings):
         raise JobError(f"--batch must be between 1 and {MAX_BATCH}, got {s.batch}")
     if not 1 <= s.workers <= 256:
         raise JobError(f"--workers must be between 1 and 256, got {s.workers}")
+    if not 1 <= s.writers <= 64:
+        raise JobError(f"--writers must be between 1 and 64, got {s.writers}")
     if s.fps is not None and not (np.isfinite(s.fps) and 0.001 <= s.fps <= 10000):
         raise JobError(f"--fps must be a rate between 0.001 and 10000, got {s.fps}")
     if s.up not in UP_CHOICES:
@@ -388,6 +391,9 @@ class _Job:
         self.topology_done = set()
         self.busy = []  # units another live job held when this one came to them
         self.mutex = threading.Lock()  # the summary is shared by the threads
+        self.topology_mutex = threading.Lock()  # two lanes may open outputs in one folder
+        self.lanes = 1 if s.format == "usd" else s.writers  # pxr authoring stays on one thread
+        self.lane_pool = None  # the writer threads of the `_stream` call running
 
     # --- read ---------------------------------------------------------------------
 
@@ -440,16 +446,33 @@ class _Job:
     # --- write ----------------------------------------------------------------------
 
     def consume(self, batch, vertices):
-        """Writer thread: hand each segment's frames to its sequence's writer. A write
-        error of one output fails that input; a full disk stops the job."""
+        """Writer stage: hand each segment's frames to its sequence's writer. Segments go
+        to lanes by sequence (a sequence's frames stay in order on one lane) and the lanes
+        write at once: one file's writing and hashing alone are slower than a fast disk.
+        Returns when every lane is done, so the batch's vertices may then be reused."""
+        lanes = {}
         for seg in batch.segments:
+            lanes.setdefault(seg.seq % self.lanes, []).append(seg)
+        if len(lanes) == 1:
+            written = [self._write_segments(next(iter(lanes.values())), vertices)]
+        else:
+            futures = [self.lane_pool.submit(self._write_segments, segs, vertices) for segs in lanes.values()]
+            concurrent.futures.wait(futures)
+            written = [f.result() for f in futures]  # the first lane's error, if any
+        self.bar.update(sum(written))
+
+    def _write_segments(self, segments, vertices) -> int:
+        """One lane's segments; returns the frames written. A write error of one output
+        fails that input; a full disk stops the job."""
+        frames = 0
+        for seg in segments:
             if seg.seq in self.failed:
                 continue
             prep = self.meta[seg.seq]
             try:
                 writer = self.open.get(seg.seq) or self._open(prep)
                 writer.write(vertices[seg.offset:seg.offset + seg.count])
-                self.bar.update(seg.count)
+                frames += seg.count
                 if writer.written == prep.n_frames:
                     self._commit(prep, writer)
             except BaseException as e:
@@ -460,6 +483,7 @@ class _Job:
                     raise
                 self.failed.add(seg.seq)
                 self.input_failed(prep.unit, f"writing {prep.unit.out}: {_os_reason(e)}")
+        return frames
 
     def input_failed(self, unit, reason):
         self.ledger.release(unit)
@@ -475,9 +499,10 @@ class _Job:
         resolve_output(self.outdir, prep.unit.rel)  # a link made since the plan
         model = self.models[prep.key]
         fmt = FORMATS[self.s.format]
-        if fmt.needs_topology and (folder, prep.key) not in self.topology_done:
-            self._write_topology(folder, prep.key, model)
-            self.topology_done.add((folder, prep.key))
+        with self.topology_mutex:
+            if fmt.needs_topology and (folder, prep.key) not in self.topology_done:
+                self._write_topology(folder, prep.key, model)
+                self.topology_done.add((folder, prep.key))
         tmp = temporary_path(prep.unit.out, self.ledger.job_id)
         remove_path(tmp)  # left by an attempt of this job that died (a retried task): the unit is ours
         writer = fmt.open(tmp, prep.n_frames, model.n_verts, prep.fps, model.faces, self.s.dtype, prep.up)
@@ -527,7 +552,7 @@ class _Job:
             self.summary.written.append((unit.rel, prep.n_frames, prep.fps, prep.key, prep.note))
 
     def abort(self):
-        for writer in self.open.values():
+        for writer in list(self.open.values()):
             writer.abort()
         self.open.clear()
 
@@ -641,9 +666,14 @@ def until_done(units, run, busy, poll=0.2) -> dict:
 
 def _stream(job: _Job, todo) -> dict:
     """Read ahead on a thread pool, pack, compute and write; returns the stage times."""
+    with concurrent.futures.ThreadPoolExecutor(job.lanes, thread_name_prefix="write") as lanes:
+        job.lane_pool = lanes
+        return _stream_through(job, todo, Pipeline(job.start, job.consume))
+
+
+def _stream_through(job: _Job, todo, pipeline) -> dict:
     s = job.s
     packers, read_time = {}, 0.0
-    pipeline = Pipeline(job.start, job.consume)
     try:
         with concurrent.futures.ThreadPoolExecutor(s.workers, thread_name_prefix="read") as pool:
             def load(unit):

@@ -309,3 +309,26 @@ def test_models_of_one_topology_share_an_engine_and_keep_their_bytes(
                              np.tile(betas, (seq.n_frames, 1)), seq.trans.astype(np.float32)).vertices
         got = np.load(tmp_path / "out" / os.path.relpath(path, root).replace(".npz", ".npy"))
         assert got.tobytes() == want.tobytes(), path
+
+
+def test_writer_lanes_keep_every_byte(tmp_path, model_folder):
+    """Outputs written by several writer threads at once (sequences spread over lanes,
+    small batches so a batch spans several sequences) are the bytes one writer gives."""
+    root = tmp_path / "corpus"
+    write_corpus(root, 12, seed=5, max_frames=40, broken=False)
+    outputs = {}
+    for writers in (1, 3):
+        out = tmp_path / f"writers{writers}"
+        summary = run_cache([root], CacheSettings(outdir=str(out), model=str(model_folder), format="npy",
+                                                  batch=50, writers=writers, backend="numpy", progress=False))
+        assert summary.ok and summary.sequences == 12
+        outputs[writers] = {os.path.relpath(os.path.join(d, f), out): open(os.path.join(d, f), "rb").read()
+                            for d, _, fs in os.walk(out) for f in fs if f != "manifest.jsonl"}
+    assert outputs[1] == outputs[3]
+
+
+@pytest.mark.parametrize("writers", [0, 65])
+def test_writers_out_of_range_refused_by_name(few, tmp_path, writers):
+    from smplgpu.cache_job import JobError
+    with pytest.raises(JobError, match="--writers must be between 1 and 64"):
+        _run(few, tmp_path, "npy", writers=writers)
