@@ -7,6 +7,9 @@ registrations. JSON rows, one per run; --pictures writes the weights and correct
 
     .venv/bin/python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 \\
         --iterations 4 --json bench/results/train_cpu.json
+    python bench/train.py ... --backend warp --device cuda    # the model step on a GPU
+    python bench/train.py --compile-only --arch 90 --cache DIR  # here, no GPU: the Warp
+        training kernels for sm_90 into Warp kernel cache DIR, so a GPU session runs them at once
 """
 import argparse
 import json
@@ -21,6 +24,19 @@ from smplgpu import training, training_data, training_pictures
 from smplgpu.benchmark import write_json
 
 
+def compile_warp_kernels(arch):
+    """The Warp training kernels (kernels/warp_train.py, plain kernels only) for CUDA
+    `arch` into the kernel cache, at wp.launch's block size, ahead of a GPU session."""
+    import warp as wp
+    from smplgpu.kernels import warp_train
+    module = wp.get_module(warp_train.__name__)
+    module.options["block_dim"] = 256  # what wp.launch hashes
+    for use_ptx in (False, True):
+        wp.compile_aot_module(module, arch=arch, use_ptx=use_ptx)
+    print("compiled", module.name, 256, flush=True)
+    return 0
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--verts", type=int, default=6890)
@@ -32,9 +48,24 @@ def main():
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--fit-iterations", type=int, default=5)
     p.add_argument("--max-cg", type=int, default=40)
-    p.add_argument("--json", required=True)
+    p.add_argument("--backend", default="numpy", choices=tuple(training.DATA_TERMS),
+                   help="where the model step runs")
+    p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu")
+    p.add_argument("--json", help="append the JSON row here (required unless --compile-only)")
     p.add_argument("--pictures", help="folder for weights.png and correctives.png")
+    p.add_argument("--cache", help="Warp kernel cache directory")
+    p.add_argument("--compile-only", action="store_true")
+    p.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
     args = p.parse_args()
+    if args.cache or args.compile_only or args.backend == "warp":
+        import warp as wp
+        if args.cache:
+            wp.config.kernel_cache_dir = args.cache
+        wp.init()
+    if args.compile_only:
+        return compile_warp_kernels(args.arch)
+    if not args.json:
+        p.error("--json is required")
 
     base = training_data.subset_model(smplgpu.load_model("default"), args.verts, seed=0)
     truth = training_data.ground_truth(base, seed=1)
@@ -51,7 +82,8 @@ def main():
     start = time.perf_counter()
     result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes,
                             iterations=args.iterations, fit_iterations=args.fit_iterations,
-                            diffusion_steps=2, max_cg=args.max_cg, progress=True)
+                            diffusion_steps=2, max_cg=args.max_cg, backend=args.backend,
+                            device=args.device, progress=True)
     seconds = time.perf_counter() - start
     m = result.model
     held = {name: {"initial": training.evaluate(init, v, s), "trained": training.evaluate(m, v, s),
@@ -63,7 +95,9 @@ def main():
         "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"),
         "vertices": truth.n_verts, "registrations": len(verts), "subjects": args.subjects,
         "shapes": args.shapes, "noise_m": args.noise, "iterations": args.iterations,
-        "max_cg": args.max_cg, "seconds": seconds,
+        "max_cg": args.max_cg, "backend": args.backend, "device": args.device, "seconds": seconds,
+        "seconds_model": sum(r["seconds_model"] for r in result.report["iterations"]),
+        "seconds_pose": sum(r["seconds_pose"] for r in result.report["iterations"]),
         "train_rms_mm": result.report["iterations"][-1]["rms_mm"],
         "held_out": held,
         "trained": training_data.recovery(m, truth, seen_pose, check),
@@ -82,4 +116,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -247,6 +247,14 @@ def pose_features(rot):
     return (rot[:, 1:] - np.eye(3)).reshape(len(rot), -1)
 
 
+def world_rotations(parents, rot):
+    """B×K×3×3 world rotations of B×K×3×3 local ones (parents precede children)."""
+    world = rot.copy()
+    for j in range(1, len(parents)):
+        world[:, j] = world[:, parents[j]] @ rot[:, j]
+    return world
+
+
 def joint_jacobian(parents, world_rot):
     """C (B×K×3×K×3): the skinning translations t_k = g_k − R_k j_k as a linear map of
     the rest joints j (g_k the posed joint: g_k = g_p + R_p (j_k − j_p))."""
@@ -280,11 +288,8 @@ class _Chunk:
     """A block of registrations under fixed poses: everything the linear step reads."""
 
     def __init__(self, parents, weights, rot, trans, target, subj):
-        b = len(rot)
-        world = rot.copy()
-        for j in range(1, len(parents)):
-            world[:, j] = world[:, parents[j]] @ rot[:, j]
-        k = len(parents)
+        b, k = len(rot), len(parents)
+        world = world_rotations(parents, rot)
         self.jac = joint_jacobian(parents, world).reshape(b, 3 * k, 3 * k)
         self.feat = pose_features(rot)
         self.offset = target - trans[:, None]  # the mesh the model must give before trans
@@ -334,6 +339,115 @@ def _chunks(parents, weights, rot, trans, target, subj):
             for sl in _chunk_slices(len(rot), target.shape[1], len(parents))]
 
 
+def joint_blocks(parents, rot, subj, gram, n_subjects):
+    """S×3K×3K: Σ over each subject's registrations of Cᵀ gram C (C the joint Jacobian of
+    its pose), the preconditioner's Ĵ blocks; O(R·K³), once a solve, on the host."""
+    k = len(parents)
+    out = np.zeros((n_subjects, 3 * k, 3 * k))
+    for sl in _chunk_slices(len(rot), 0, k):
+        jac = joint_jacobian(parents, world_rotations(parents, rot[sl])).reshape(-1, 3 * k, 3 * k)
+        np.add.at(out, subj[sl], np.swapaxes(jac, 1, 2) @ gram @ jac)
+    return out
+
+
+class NumpyData:
+    """The data term E_D over every registration under fixed poses, in float64 NumPy
+    chunks (`_Chunk`): the specification of the device's (training_warp.WarpData).
+
+    The protocol of a data term (R registrations sorted by subject, S subjects; lists
+    are (∂/∂T̂ S×N×3, ∂/∂Ĵ S×K×3, ∂/∂𝒫 3N×P) and ∂/∂𝒲 N×C with candidate points):
+        Data(parents, weights, rot R×K×3×3, trans R×3, target R×N×3, subj R, S, device)
+        check_device(device)      the device, or a ValueError naming it (class method)
+        parents, rot, feat R×P, subj R   host copies, for the preconditioner
+        reweight(𝒲)               new skinning weights for the blended rotations
+        forward(𝒲, T̂, Ĵ, 𝒫, points=None, dw=None) -> R×N×3 skinned meshes (trans left
+                                  out), plus Σ_c δw_ic x_ic with the candidate points
+        adjoint(𝒲, resid R×N×3, points=None) -> the transposed map's list
+        gradient(𝒲, T̂, Ĵ, 𝒫, points=None)  adjoint of forward − registrations
+        normal_product(𝒲, d, points=None)  adjoint of forward(d): Aᵀ A d
+        frame_errors(𝒲, T̂, Ĵ, 𝒫) -> R squared errors
+        candidate_points(candidates N×C, T̂, Ĵ, 𝒫) -> points: x_ic = R_c(T̂ + 𝒫f) + t_c
+                                  at these parameters (a data term holds the latest)
+        weight_moments(points) -> (Σ_j x_icᵀ x_il N×C×C, Σ_j x_icᵀ y_i N×C)
+    The sums over registrations of the device data terms run in a fixed order, so a
+    rerun gives identical bits."""
+
+    name = "numpy"
+
+    def __init__(self, parents, weights, rot, trans, target, subj, n_subjects, device=None):
+        self.chunks = _chunks(parents, weights, rot, trans, target, subj)
+        self.parents, self.rot, self.subj, self.n_subjects = parents, rot.copy(), subj.copy(), n_subjects
+        self.feat = pose_features(rot)
+
+    @classmethod
+    def check_device(cls, device):
+        if device is not None:
+            raise ValueError(f"device must be None for backend='numpy', got {device!r}")
+        return None
+
+    def reweight(self, weights):
+        for c in self.chunks:
+            c.reweight(weights)
+
+    def _moved(self, c, x_c, weights, templates, joints, posedirs, dw):
+        out = c.forward(weights, templates, joints, posedirs)
+        if dw is not None:
+            out += np.einsum("bnci,nc->bni", x_c, dw, optimize=True)
+        return out
+
+    def _adjoint(self, c, x_c, weights, resid):
+        out = list(c.adjoint(weights, resid, self.n_subjects))
+        if x_c is not None:
+            out.append(np.einsum("bnci,bni->nc", x_c, resid, optimize=True))
+        return out
+
+    def _over_chunks(self, points, each):
+        """Σ over chunks of each(chunk, its candidate points or None), list by list."""
+        total = None
+        for c, x_c in zip(self.chunks, points or [None] * len(self.chunks)):
+            part = each(c, x_c)
+            total = part if total is None else [t + a for t, a in zip(total, part)]
+        return total
+
+    def forward(self, weights, templates, joints, posedirs, points=None, dw=None):
+        return np.concatenate([self._moved(c, x_c, weights, templates, joints, posedirs, dw)
+                               for c, x_c in zip(self.chunks, points or [None] * len(self.chunks))])
+
+    def adjoint(self, weights, resid, points=None):
+        pieces = iter(np.split(resid, np.cumsum([len(c.subj) for c in self.chunks])[:-1]))
+        return self._over_chunks(points, lambda c, x_c: self._adjoint(c, x_c, weights, next(pieces)))
+
+    def gradient(self, weights, templates, joints, posedirs, points=None):
+        return self._over_chunks(points, lambda c, x_c: self._adjoint(
+            c, x_c, weights, c.forward(weights, templates, joints, posedirs) - c.offset))
+
+    def normal_product(self, weights, d, points=None):
+        dw = d[3] if points is not None else None
+        return self._over_chunks(points, lambda c, x_c: self._adjoint(
+            c, x_c, weights, self._moved(c, x_c, weights, *d[:3], dw)))
+
+    def frame_errors(self, weights, templates, joints, posedirs):
+        return np.concatenate([((c.forward(weights, templates, joints, posedirs) - c.offset) ** 2).sum((1, 2))
+                               for c in self.chunks])
+
+    def candidate_points(self, candidates, templates, joints, posedirs):
+        return [c.candidate_points(candidates, templates, joints, posedirs) for c in self.chunks]
+
+    def weight_moments(self, points):
+        return tuple(self._over_chunks(points, lambda c, x: [
+            np.einsum("bnka,bnla->nkl", x, x, optimize=True),
+            np.einsum("bnka,bna->nk", x, c.offset, optimize=True)]))
+
+
+def _warp_data():
+    from .training_warp import WarpData
+    return WarpData
+
+
+# backend name: its data term's class (imported when asked for)
+DATA_TERMS = {"numpy": lambda: NumpyData, "warp": _warp_data}
+
+
 @dataclass
 class _Priors:
     """What the regularisers read."""
@@ -380,10 +494,9 @@ def _reg_adjoint(pri: _Priors, r_t, r_j, r_near, r_p):
     return d_t, d_j, np.sqrt(lam.P) * r_p
 
 
-def energies(chunks, pri: _Priors, weights, templates, joints, posedirs):
+def energies(data, pri: _Priors, weights, templates, joints, posedirs):
     """The energy terms (unweighted, as the paper writes them) and the total."""
-    e_d = sum(float(((c.forward(weights, templates, joints, posedirs) - c.offset) ** 2).sum())
-              for c in chunks)
+    e_d = float(data.frame_errors(weights, templates, joints, posedirs).sum())
     r_t, r_j, r_near, r_p = _reg_residuals(pri, templates, joints, posedirs, linear=False)
     lam = pri.lam
     e_y = float((r_t ** 2).sum() + (r_j ** 2).sum()) / lam.Y
@@ -394,10 +507,12 @@ def energies(chunks, pri: _Priors, weights, templates, joints, posedirs):
     return {"E_D": e_d, "E_Y": e_y, "E_J": e_j, "E_P": e_p, "E_W": e_w, "E": total}
 
 
-def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_subjects,
+def solve_linear(data, pri: _Priors, weights, templates, joints, posedirs, n_subjects,
                  candidates=None, max_iterations: int = 200, tolerance: float = 1e-5):
     """(T̂, Ĵ, 𝒫) minimising E given the poses and 𝒲: conjugate gradients on the normal
-    equations, preconditioned as the module docstring says.
+    equations, preconditioned as the module docstring says. `data` is a data term
+    (`NumpyData`'s protocol): the products with the data's normal matrix run there, the
+    vectors and the regularisers here.
 
     With `candidates` (N×C), also a step in 𝒲 on those joints, Σ_c δw_ic = 0: the
     Gauss-Newton step of the bilinear (𝒲, T̂ + 𝒫f) problem, linearised at `weights`. A
@@ -410,26 +525,13 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
     lam = pri.lam
     s, k = n_subjects, weights.shape[1]
     with_w = candidates is not None
-    # vertex positions per candidate joint: the map of a weight step (C × the
-    # registrations' coordinates, kept for the whole solve)
-    points = [c.candidate_points(candidates, templates, joints, posedirs) for c in chunks] if with_w else []
+    # vertex positions per candidate joint at the linearisation point: the map of a
+    # weight step (kept by the data term for the whole solve)
+    points = data.candidate_points(candidates, templates, joints, posedirs) if with_w else None
     w_now = np.take_along_axis(weights, candidates, 1) if with_w else None
 
     def on_simplex(dw):
         return dw - dw.mean(axis=1, keepdims=True)  # keeps Σ_c w_ic = 1
-
-    def data_map(c, x_c, d):
-        """d (one step) through chunk c: the moved meshes b×N×3."""
-        out = c.forward(weights, *d[:3])
-        if with_w:
-            out += np.einsum("bnci,nc->bni", x_c, d[3], optimize=True)
-        return out
-
-    def data_adjoint(c, x_c, resid):
-        out = list(c.adjoint(weights, resid, s))
-        if with_w:
-            out.append(np.einsum("bnci,bni->nc", x_c, resid, optimize=True))
-        return out
 
     def regulariser(d, linear):
         out = list(_reg_adjoint(pri, *_reg_residuals(pri, *d[:3], linear=linear)))
@@ -443,27 +545,20 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
         return out
 
     def hessian(d):
-        out = [np.zeros_like(a) for a in d]
-        for c, x_c in zip(chunks, points or [None] * len(chunks)):
-            for o, a in zip(out, data_adjoint(c, x_c, data_map(c, x_c, d))):
-                o += a
+        out = data.normal_product(weights, d, points)
         for o, a in zip(out, regulariser(d, True)):
             o += a
         return finish(out)
 
     # gradient at the current point
     here = [templates, joints, posedirs] + ([w_now] if with_w else [])
-    grad = [np.zeros_like(a) for a in here]
-    for c, x_c in zip(chunks, points or [None] * len(chunks)):
-        for g, a in zip(grad, data_adjoint(c, x_c, c.forward(weights, templates, joints, posedirs) - c.offset)):
-            g += a
+    grad = data.gradient(weights, templates, joints, posedirs, points)
     for g, a in zip(grad, regulariser(here, False)):
         g += a
     grad = finish(grad)
 
     # Preconditioner: the exact Hessian when every blend Σ_k w_ik R_k is a rotation.
-    feat = np.concatenate([c.feat for c in chunks])
-    subj = np.concatenate([c.subj for c in chunks])
+    feat, subj = data.feat, data.subj
     onehot = np.zeros((s, len(subj)))
     onehot[subj, np.arange(len(subj))] = 1.0
     counts = onehot.sum(1)
@@ -475,14 +570,11 @@ def solve_linear(chunks, pri: _Priors, weights, templates, joints, posedirs, n_s
     h_tp[s:, s:] = feat.T @ feat + lam.P * np.eye(n_p)
     inv_tp = np.linalg.inv(h_tp)
     gram = np.kron(weights.T @ weights, np.eye(3))
-    h_j = np.zeros((s, 3 * k, 3 * k))
-    for c in chunks:
-        per = np.swapaxes(c.jac, 1, 2) @ gram @ c.jac
-        np.add.at(h_j, c.subj, per)
+    h_j = joint_blocks(data.parents, data.rot, subj, gram, s)
     h_j += (lam.J + 2 * lam.Y * lam.U) * np.eye(3 * k)
     inv_j = np.linalg.inv(h_j)
     if with_w:  # and the exact per-vertex C×C block of 𝒲 alone
-        h_w = sum(np.einsum("bnka,bnla->nkl", x_c, x_c, optimize=True) for x_c in points)
+        h_w = data.weight_moments(points)[0]
         inv_w = np.linalg.inv(h_w + (lam.W + 1e-12) * np.eye(candidates.shape[1]))
 
     def precondition(r):
@@ -529,16 +621,11 @@ def candidate_joints(prior_weights, influences: int):
     return np.argsort(-prior_weights, axis=1, kind="stable")[:, :influences]
 
 
-def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints):
+def solve_weights(data, candidates, prior, lam_w, templates, posedirs, joints):
     """𝒲 minimising E_D + λ_W ‖𝒲 − 𝒲_I‖² per vertex over its candidate joints, w >= 0,
     Σ w = 1: the equality-constrained optimum on every support, the best feasible kept."""
     n, c = candidates.shape
-    h = np.zeros((n, c, c))
-    g = np.zeros((n, c))
-    for ch in chunks:
-        x = ch.candidate_points(candidates, templates, joints, posedirs)
-        h += np.einsum("bnka,bnla->nkl", x, x, optimize=True)
-        g += np.einsum("bnka,bna->nk", x, ch.offset, optimize=True)
+    h, g = data.weight_moments(data.candidate_points(candidates, templates, joints, posedirs))
     w_prior = np.take_along_axis(prior, candidates, 1)
     h += lam_w * np.eye(c)
     g += lam_w * w_prior
@@ -564,30 +651,27 @@ def solve_weights(chunks, candidates, prior, lam_w, templates, posedirs, joints)
     return weights
 
 
-def model_step(chunks, pri: _Priors, candidates, weights, templates, joints, posedirs, n_subjects,
+def model_step(data, pri: _Priors, candidates, weights, templates, joints, posedirs, n_subjects,
                max_cg: int = 200):
     """One descent step of E in (T̂, Ĵ, 𝒫, 𝒲) with the poses fixed: the joint
     Gauss-Newton step (`solve_linear` with candidates) and the exact 𝒲 projection after
     it, kept if it lowers E; else the exact block solves one after the other ((T̂, Ĵ, 𝒫)
-    given 𝒲, then 𝒲 given them), which never raise it. The chunks end reweighted.
+    given 𝒲, then 𝒲 given them), which never raise it. The data term ends reweighted.
     Returns (𝒲, T̂, Ĵ, 𝒫, energies, CG iterations, whether the joint step was kept)."""
-    before = energies(chunks, pri, weights, templates, joints, posedirs)["E"]
-    t, j, p, _, cg = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+    before = energies(data, pri, weights, templates, joints, posedirs)["E"]
+    t, j, p, _, cg = solve_linear(data, pri, weights, templates, joints, posedirs, n_subjects,
                                   candidates=candidates, max_iterations=max_cg)
-    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
-    for c in chunks:
-        c.reweight(w)
-    e = energies(chunks, pri, w, t, j, p)
+    w = solve_weights(data, candidates, pri.weights, pri.lam.W, t, p, j)
+    data.reweight(w)
+    e = energies(data, pri, w, t, j, p)
     if e["E"] <= before:
         return w, t, j, p, e, cg, True
-    for c in chunks:
-        c.reweight(weights)
-    t, j, p, _, cg_block = solve_linear(chunks, pri, weights, templates, joints, posedirs, n_subjects,
+    data.reweight(weights)
+    t, j, p, _, cg_block = solve_linear(data, pri, weights, templates, joints, posedirs, n_subjects,
                                         max_iterations=max_cg)
-    w = solve_weights(chunks, candidates, pri.weights, pri.lam.W, t, p, j)
-    for c in chunks:
-        c.reweight(w)
-    return w, t, j, p, energies(chunks, pri, w, t, j, p), cg + cg_block, False
+    w = solve_weights(data, candidates, pri.weights, pri.lam.W, t, p, j)
+    data.reweight(w)
+    return w, t, j, p, energies(data, pri, w, t, j, p), cg + cg_block, False
 
 
 # --- joint regressor --------------------------------------------------------------------
@@ -752,12 +836,6 @@ def posed_vertices(model: BodyModel, pose, betas=None, trans=None):
     return c.forward(w, shaped, joints, posedirs) + trans[:, None]
 
 
-def _frame_errors(chunks, weights, templates, joints, posedirs):
-    """Squared data error of every registration (R)."""
-    return np.concatenate([((c.forward(weights, templates, joints, posedirs) - c.offset) ** 2).sum((1, 2))
-                           for c in chunks])
-
-
 def _check_registrations(name, vertices, n_verts):
     try:
         arr = np.asarray(vertices, dtype=np.float64)
@@ -782,7 +860,8 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
           symmetry=None, n_betas: int = 10, iterations: int = 4, influences: int = 4,
           lambdas: Lambdas = Lambdas(), fit_iterations: int = 3, fit_vertices: int | None = None,
           regressor_candidates: int = 64, shape_rounds: int = 2, diffusion_steps: int = 8,
-          max_cg: int = 40, scale_lambdas: bool = True, progress: bool = False, name: str = "trained") -> TrainResult:
+          max_cg: int = 40, scale_lambdas: bool = True, backend: str = "numpy", device: str | None = None,
+          progress: bool = False, name: str = "trained") -> TrainResult:
     """Learn a body model from registrations (the SMPL paper's Section 4).
 
     registrations: R×N×3 multi-pose set, metres, in `init`'s topology
@@ -803,12 +882,20 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                    in a quarter of the time)
     scale_lambdas: weigh the regularisers against the data as the paper's λs do for its
                    1786 × 6890 registration vertices (`Lambdas.scaled`); False: as given
+    backend:       where the model step's per-registration work runs: "numpy" (float64,
+                   the reference) or "warp" (float64 Warp kernels on `device`: "cuda",
+                   "cuda:N" or "cpu"; None: the first CUDA device, else the CPU). The
+                   pose fits run on `smplgpu.fit`'s "auto" backend either way
     Returns a TrainResult (model, JSON-ready report, per-subject T̂ and Ĵ).
     """
     started = time.perf_counter()
     init = load_model(init)
     if not isinstance(lambdas, Lambdas):
         raise TypeError(f"lambdas must be a Lambdas, got {type(lambdas).__name__}")
+    if not isinstance(backend, str) or backend not in DATA_TERMS:
+        raise ValueError(f"backend must be one of {tuple(DATA_TERMS)}, got {backend!r}")
+    data_term = DATA_TERMS[backend]()
+    device = data_term.check_device(device)
     for arg, value, low in (("iterations", iterations, 1), ("n_betas", n_betas, 1),
                             ("influences", influences, 1), ("fit_iterations", fit_iterations, 0),
                             ("regressor_candidates", regressor_candidates, 1),
@@ -865,7 +952,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     posedirs = init.posedirs.astype(np.float64).reshape(-1, init.n_pose_features)
     rot, trans = _rotations(first, k), first.trans
 
-    chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
+    data = data_term(init.parents, weights, rot, trans, verts, subj, n_subj, device)
     history = []
     bar = None
     if progress:
@@ -874,7 +961,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     for it in range(iterations):
         tick = time.perf_counter()
         if it:
-            before = _frame_errors(chunks, weights, templates, joints, posedirs)
+            before = data.frame_errors(weights, templates, joints, posedirs)
             old_rot, old_trans = rot.copy(), trans.copy()
             for s, (start, count) in enumerate(table):
                 sl = slice(start, start + count)
@@ -886,15 +973,15 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                 rot[sl], trans[sl] = _rotations(r, k), r.trans
             # A fit that lands in a worse local minimum keeps the frame's previous pose,
             # so the pose step never raises E_D (block descent stays monotone).
-            after = _frame_errors(_chunks(init.parents, weights, rot, trans, verts, subj),
-                                  weights, templates, joints, posedirs)
+            data = data_term(init.parents, weights, rot, trans, verts, subj, n_subj, device)
+            after = data.frame_errors(weights, templates, joints, posedirs)
             worse = after > before
             rot[worse], trans[worse] = old_rot[worse], old_trans[worse]
+            if worse.any():
+                data = data_term(init.parents, weights, rot, trans, verts, subj, n_subj, device)
         t_pose = time.perf_counter() - tick
-        if it:
-            chunks = _chunks(init.parents, weights, rot, trans, verts, subj)
         weights, templates, joints, posedirs, e, cg, joint = model_step(
-            chunks, pri, candidates, weights, templates, joints, posedirs, n_subj, max_cg)
+            data, pri, candidates, weights, templates, joints, posedirs, n_subj, max_cg)
         row = {"iteration": it + 1, **e, "rms_mm": float(np.sqrt(e["E_D"] / (len(verts) * n)) * 1e3),
                "cg_iterations": cg, "joint_step": joint, "seconds_pose": t_pose,
                "seconds_model": time.perf_counter() - tick - t_pose,
@@ -996,6 +1083,9 @@ def add_train_command(subparsers) -> None:
     p.add_argument("--fit-vertices", type=int, help="fit poses on this many vertices (default all)")
     for key in ("Y", "U", "J", "P", "W"):
         p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(d, key), help=f"λ_{key}")
+    p.add_argument("--backend", default="numpy", choices=tuple(DATA_TERMS),
+                   help="where the model step runs: numpy (float64 reference) or warp (float64 kernels)")
+    p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu (default: a GPU if any)")
     p.add_argument("--report", help="JSON report (default: OUTPUT with .report.json)")
     p.add_argument("--pictures", metavar="DIR",
                    help="write DIR/weights.png (dominant joint) and DIR/correctives.png (‖𝒫_i‖)")
@@ -1030,7 +1120,8 @@ def cmd_train(args) -> int:
                    segmentation=segmentation, symmetry=load(args.symmetry),
                    n_betas=args.betas, iterations=args.iterations, influences=args.influences,
                    lambdas=lambdas, fit_iterations=args.fit_iterations, fit_vertices=args.fit_vertices,
-                   progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])
+                   backend=args.backend, device=args.device, progress=not args.quiet,
+                   name=os.path.splitext(os.path.basename(args.output))[0])
     result.model.save_npz(args.output)
     report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
     write_report(result.report, report_path)

@@ -32,6 +32,14 @@ PEER_TOLERANCE = {key: 2 * tol for key, tol in TOLERANCE.items()}
 # rounding of a metre: worst seen over fresh seeds 1.4e-5 m (markers, Warp CPU) and
 # 9.5e-6 m (chunks, OpenCL); 5e-5 m is still 1/20 of the fit's own 1 mm target.
 FIT_TOLERANCE = {"mesh": 5e-5, "error": 1e-6}
+# smplgpu.train's model step on a float64 device data term (training_warp.WarpData, Warp
+# CPU) against the NumPy one. "map": the data term's products on unit-sized random inputs,
+# relative to the largest entry of each output: both round float64 in another order
+# (measured within 2e-15; sums of a few hundred terms). "adjoint": |<A x, r> − <x, Aᵀ r>|
+# over |A x|·|r|. "held_out_mm": a whole small training's held-out mean error (mm), where
+# the conjugate gradients carry the rounding along (measured 1.1e-6 mm apart at 671
+# vertices, 200 registrations, 2 iterations).
+TRAIN_TOLERANCE = {"map": 1e-12, "adjoint": 1e-12, "held_out_mm": 1e-3}
 
 
 def available_backends():

@@ -3,6 +3,7 @@
 started from the paper's degraded parameters (diffused weights, ring regressor, no 𝒫)."""
 import numpy as np
 import pytest
+from conftest import TRAIN_TOLERANCE
 
 import smplgpu
 from smplgpu import training, training_data
@@ -119,3 +120,122 @@ def test_cli_degraded_start_writes_model_report_and_pictures(truth, tmp_path):
     assert (tmp_path / "out.report.json").exists()
     assert (tmp_path / "pics" / "weights.png").stat().st_size > 0
     assert (tmp_path / "pics" / "correctives.png").stat().st_size > 0
+
+
+# --- the Warp data term (model step) against the NumPy one ------------------------------
+
+def _random_data_inputs(rng, n_regs=7, n_verts=40, n_subjects=3, n_cand=3):
+    """Random chunk inputs of a small tree (5 joints): large and near-zero angles,
+    sparse weights on up to 4 joints, registrations sorted by subject."""
+    from smplgpu.rotations import rodrigues
+    parents = np.array([-1, 0, 1, 0, 3])
+    k = len(parents)
+    angles = rng.normal(0, 1.2, (n_regs, k, 3))
+    angles[0, 1:] *= 1e-7
+    rot = rodrigues(angles)
+    w = rng.random((n_verts, k)) * (rng.random((n_verts, k)) < 0.6)
+    w[np.arange(n_verts), rng.integers(0, k, n_verts)] += 0.2
+    w /= w.sum(axis=1, keepdims=True)
+    return dict(
+        parents=parents, weights=w, rot=rot, trans=rng.normal(size=(n_regs, 3)),
+        target=rng.normal(size=(n_regs, n_verts, 3)),
+        subj=np.sort(rng.integers(0, n_subjects, n_regs)), n_subjects=n_subjects,
+        params=[rng.normal(size=(n_subjects, n_verts, 3)), rng.normal(size=(n_subjects, k, 3)),
+                rng.normal(size=(3 * n_verts, 9 * (k - 1)))],
+        candidates=np.argsort(-w, axis=1, kind="stable")[:, :n_cand],
+        dw=rng.normal(size=(n_verts, n_cand)), resid=rng.normal(size=(n_regs, n_verts, 3)))
+
+
+def _close(got, want, err_msg=""):
+    scale = max(float(np.abs(want).max()), 1.0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=TRAIN_TOLERANCE["map"] * scale, err_msg=err_msg)
+
+
+@pytest.mark.parametrize("chunk_bytes", [None, 1], ids=["one-chunk", "chunk-per-registration"])
+def test_warp_data_term_matches_numpy_chunk(rng, monkeypatch, chunk_bytes):
+    pytest.importorskip("warp")
+    from smplgpu import training_warp
+    if chunk_bytes is not None:  # subjects then span chunks, whose sums add in order
+        monkeypatch.setattr(training_warp, "DEVICE_CHUNK_BYTES", chunk_bytes)
+    a = _random_data_inputs(rng)
+    args = (a["parents"], a["weights"], a["rot"], a["trans"], a["target"], a["subj"], a["n_subjects"])
+    chunk = training._Chunk(*args[:-1])
+    dev = training_warp.WarpData(*args, device="cpu")
+    w, params, s = a["weights"], a["params"], a["n_subjects"]
+    _close(dev.forward(w, *params), chunk.forward(w, *params), "forward")
+    for name, got, want in zip("TJP", dev.adjoint(w, a["resid"]), chunk.adjoint(w, a["resid"], s)):
+        _close(got, want, f"adjoint d{name}")
+    _close(dev.frame_errors(w, *params), ((chunk.forward(w, *params) - chunk.offset) ** 2).sum((1, 2)),
+           "frame errors")
+    # the weight step: candidate points' moments, their map and its transpose
+    x = chunk.candidate_points(a["candidates"], *params)
+    points = dev.candidate_points(a["candidates"], *params)
+    h, g = dev.weight_moments(points)
+    _close(h, np.einsum("bnka,bnla->nkl", x, x), "weight moments h")
+    _close(g, np.einsum("bnka,bna->nk", x, chunk.offset), "weight moments g")
+    other = [p[::-1].copy() for p in params]  # a step away from the linearisation point
+    _close(dev.forward(w, *other, points, a["dw"]),
+           chunk.forward(w, *other) + np.einsum("bnci,nc->bni", x, a["dw"]), "forward with δw")
+    _close(dev.adjoint(w, a["resid"], points)[3], np.einsum("bnci,bni->nc", x, a["resid"]), "adjoint dW")
+    # one reweighting later, the blend follows
+    w2 = np.roll(w, 1, axis=1)
+    dev.reweight(w2)
+    chunk.reweight(w2)
+    _close(dev.forward(w2, *params), chunk.forward(w2, *params), "forward after reweight")
+
+
+def test_warp_data_term_adjoint_is_transpose(rng):
+    pytest.importorskip("warp")
+    from smplgpu import training_warp
+    a = _random_data_inputs(rng)
+    dev = training_warp.WarpData(a["parents"], a["weights"], a["rot"], a["trans"], a["target"], a["subj"],
+                                 a["n_subjects"], device="cpu")
+    w, x = a["weights"], a["params"] + [a["dw"]]
+    points = dev.candidate_points(a["candidates"], *a["params"])
+    ax = dev.forward(w, *x[:3], points, x[3])
+    atr = dev.adjoint(w, a["resid"], points)
+    lhs = float(np.vdot(ax, a["resid"]))
+    rhs = sum(float(np.vdot(xi, gi)) for xi, gi in zip(x, atr))
+    assert abs(lhs - rhs) <= TRAIN_TOLERANCE["adjoint"] * np.linalg.norm(ax) * np.linalg.norm(a["resid"]), (lhs, rhs)
+    # the fused products are the same compositions
+    for got, want in zip(dev.normal_product(w, x, points), dev.adjoint(w, ax, points)):
+        _close(got, want, "normal product")
+
+
+@pytest.fixture(scope="module")
+def small_training(truth):
+    verts, subjects, _, _, betas, _ = training_data.pose_set(truth, 3, 6, seed=10)
+    # new poses of the same subjects: 3 subjects' shape space (2 components) spans them
+    _, held_subjects, held_clean, *_ = training_data.pose_set(truth, 3, 2, seed=11, betas=betas)
+    seg = np.argmax(truth.weights, axis=1)
+    init = training.initial_model(truth, seg, steps=2)
+    kwargs = dict(segmentation=seg, held_out=(held_clean, held_subjects), iterations=2, n_betas=2,
+                  fit_iterations=3, diffusion_steps=2, max_cg=10)
+    return verts, subjects, init, kwargs
+
+
+def test_warp_train_matches_numpy_and_reruns_identically(small_training):
+    pytest.importorskip("warp")
+    verts, subjects, init, kwargs = small_training
+    ref = training.train(verts, subjects, init, **kwargs)
+    runs = [training.train(verts, subjects, init, backend="warp", device="cpu", **kwargs) for _ in range(2)]
+    got, want = runs[0].report["held_out"]["trained"], ref.report["held_out"]["trained"]
+    assert abs(got["mean_mm"] - want["mean_mm"]) <= TRAIN_TOLERANCE["held_out_mm"], (got, want)
+    assert got["mean_mm"] < ref.report["held_out"]["initial"]["mean_mm"]
+    # the device sums run in a fixed order: a rerun gives the same bits
+    a, b = runs
+    for name in ("v_template", "shapedirs", "posedirs", "weights", "J_regressor"):
+        np.testing.assert_array_equal(getattr(a.model, name), getattr(b.model, name), err_msg=name)
+    np.testing.assert_array_equal(a.templates, b.templates)
+    assert [r["E"] for r in a.report["iterations"]] == [r["E"] for r in b.report["iterations"]]
+
+
+def test_bad_backend_and_device_named(small_training):
+    verts, subjects, init, _ = small_training
+    with pytest.raises(ValueError, match="backend must be one of"):
+        training.train(verts, subjects, init, backend="cuda")
+    with pytest.raises(ValueError, match="device must be None for backend='numpy'"):
+        training.train(verts, subjects, init, device="cpu")
+    pytest.importorskip("warp")
+    with pytest.raises(ValueError, match="device 'nowhere:3' is not available to Warp"):
+        training.train(verts, subjects, init, backend="warp", device="nowhere:3")
