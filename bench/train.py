@@ -42,7 +42,8 @@ def main():
     p.add_argument("--verts", type=int, default=6890)
     p.add_argument("--subjects", type=int, default=40)
     p.add_argument("--poses", type=int, default=45, help="per subject (40 × 45 = 1800, the paper's 1786)")
-    p.add_argument("--shapes", type=int, default=3800)
+    p.add_argument("--shapes", type=int, default=3800,
+                   help="multi-shape set size; 0: the shape space from the pose subjects' templates")
     p.add_argument("--held-out", type=int, default=2, help="poses per subject in each held-out set")
     p.add_argument("--noise", type=float, default=0.0, help="metres per axis")
     p.add_argument("--iterations", type=int, default=4)
@@ -74,7 +75,7 @@ def main():
     _, seen_subjects, seen_clean, seen_pose, *_ = training_data.pose_set(
         truth, args.subjects, args.held_out, seed=3, betas=betas)
     _, new_subjects, new_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=6)
-    shapes, _, _ = training_data.shape_set(truth, args.shapes, seed=4, noise=args.noise)
+    shapes = training_data.shape_set(truth, args.shapes, seed=4, noise=args.noise)[0] if args.shapes else None
     seg = np.argmax(truth.weights, axis=1)
     init = training.initial_model(truth, seg, steps=2)
     check = np.random.default_rng(5).normal(0, 1, (50, truth.n_betas))

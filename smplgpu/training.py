@@ -366,6 +366,7 @@ class NumpyData:
         gradient(𝒲, T̂, Ĵ, 𝒫, points=None)  adjoint of forward − registrations
         normal_product(𝒲, d, points=None)  adjoint of forward(d): Aᵀ A d
         frame_errors(𝒲, T̂, Ĵ, 𝒫) -> R squared errors
+        device_bytes              device memory the data term holds
         candidate_points(candidates N×C, T̂, Ĵ, 𝒫) -> points: x_ic = R_c(T̂ + 𝒫f) + t_c
                                   at these parameters (a data term holds the latest)
         weight_moments(points) -> (Σ_j x_icᵀ x_il N×C×C, Σ_j x_icᵀ y_i N×C)
@@ -373,6 +374,7 @@ class NumpyData:
     rerun gives identical bits."""
 
     name = "numpy"
+    device_bytes = 0  # device memory held (none: everything is on the host)
 
     def __init__(self, parents, weights, rot, trans, target, subj, n_subjects, device=None):
         self.chunks = _chunks(parents, weights, rot, trans, target, subj)
@@ -1038,6 +1040,8 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                       "joint_error_mean_mm": float(reg_error.mean() * 1e3),
                       "joint_error_max_mm": float(reg_error.max() * 1e3)},
         "shape": shape_report,
+        "model_step": {"backend": backend, "device": None if device is None else str(device),
+                       "device_bytes": int(data.device_bytes)},
     }
     if held_out is not None:
         if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
