@@ -34,6 +34,12 @@ With the true poses the joint step reaches the regularised optimum in 2 iteratio
 the 2^C supports, the 3×3 blends) is one batched array operation over vertices, the
 shape a Warp or OpenCL kernel with a thread per vertex would take.
 
+The per-registration work of step 2 and 3 (the data term's map, its transpose, the
+weights' moments) sits behind one small protocol (`NumpyData`): float64 NumPy here, or
+float64 Warp kernels on a GPU (`backend="warp"`, smplgpu/training_warp.py), whose sums
+over registrations run in a fixed order; the conjugate gradients' vectors, the
+regularisers and the preconditioner stay on the host, O(S·N + N·P) an iteration.
+
 Then the joint regressor 𝒥: per joint, non-negative least squares over the nearest
 vertices of the mean template, reproducing every subject's Ĵ from its T̂ with a
 sum-to-one row. Shape training, on a multi-shape set: pose each registration with the
