@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | fit | jobs | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -41,14 +41,16 @@ timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda o
 timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
   --smplfitter-iterations 1 3 --repeat 2 --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 | quiet | tail -16
 elif [ "$part" = jobs ]; then  # issue #13: the cache job against the disk, synth on the device
-timeout 170 python bench/stream.py --frames 1000000 --backend warp --batch 4096 --writers 4 \
+timeout 160 python bench/stream.py --frames 1000000 --backend warp --batch 4096 --writers 4 \
   --json "$OUT/stream_h100_f16.json" 2>&1 | quiet | tail -4
-timeout 100 python bench/stream.py --frames 300000 --backend warp --batch 4096 --dtype float32 --writers 4 \
-  --json "$OUT/stream_h100_f32.json" 2>&1 | quiet | tail -4
-timeout 100 python bench/stream.py --frames 300000 --backend warp --batch 4096 --format pc2 --dtype float32 \
+timeout 80 python bench/stream.py --frames 300000 --backend warp --batch 4096 --format pc2 --dtype float32 \
   --writers 4 --json "$OUT/stream_h100_pc2.json" 2>&1 | quiet | tail -4
-timeout 150 python bench/synth.py --backend warp --count 1000000 --bbox-count 200000 --writers 4 \
+timeout 120 python bench/synth.py --backend warp --count 1000000 --bbox-count 200000 --writers 4 \
   --json "$OUT/synth_h100.json" 2>&1 | quiet | tail -6
+elif [ "$part" = train ]; then  # issue #15 at the paper's sizes, the model step's data term on the GPU
+timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 2 \
+  --backend warp --device cuda --json "$OUT/train_h100.json" --pictures "$OUT/train_h100_pictures" 2>&1 \
+  | quiet | tail -20
 else
 timeout 240 python bench/first_batch.py --json "$OUT/first_batch.json" 2>&1 | tail -3
 timeout 240 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
