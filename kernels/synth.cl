@@ -171,64 +171,187 @@ __kernel void hash_draws(ulong seed, __global const ulong *index, uint first_dra
     if (i < n && d < n_draws) out[i * n_draws + d] = draw_bits(seed, index[i], first_draw + d);
 }
 
-// Work-item per body: the box of its projected mesh without storing a vertex, the mesh
-// laid out by smplgpu/mesh_blocks.py (models without pose blend shapes): each block of
-// 16 vertices is shape-blended, skinned over its joints' dense weights and projected as
-// float16 vectors. -D S (shape components), JB (joints a block at most).
+// The box of each body's projected mesh without storing a vertex, the mesh laid out by
+// smplgpu/mesh_blocks.py (models without pose blend shapes). Each group of blocks first
+// bounds its blocks, 16 lanes: the group's transforms applied to each block's
+// representative vertex, blended within the block's range of weights, grown by its
+// radius and projected; the representatives' own pixels give a box of real vertices.
+// Then only the blocks whose bound is not inside the box found so far are
+// shape-blended, skinned over their joints' dense weights and projected, 16 vertices as
+// float16 vectors. A skipped block lies inside: the boxes are those of every vertex,
+// bit for bit. Requires focal > 0 (synth_sampling's cameras).
+// -D S (shape components), JB (joints a block at most), JG (joints a group at most),
+// NG (groups), BB (bodies a work-item: each group's and block's data is read once for
+// BB bodies).
 // Operators, not fmin()/select(): some CPU runtimes call those builtins out of line.
 #define LESS(a, b) ((a) < (b) ? (a) : (b))
 #define MORE(a, b) ((a) > (b) ? (a) : (b))
+// The bound's radius grows by this much of the hull's distance from the camera: far
+// above float32 rounding of both the bound and the vertices (~1e-6 of it), so a block is
+// skipped only when its float32 pixels lie inside the box too.
+#define BOUND_SLACK 1e-4f
+
+// 16 points (x, y, z vectors at base) plus their shape blend (dirs: S×3 vectors).
+void blend_shapes(__global const float16 *base, __global const float16 *dirs, const float *beta,
+                  float16 *x, float16 *y, float16 *z) {
+    float16 a = base[0], b = base[1], c = base[2];
+    for (int s = 0; s < S; ++s) {
+        a += dirs[3 * s] * beta[s];
+        b += dirs[3 * s + 1] * beta[s];
+        c += dirs[3 * s + 2] * beta[s];
+    }
+    *x = a; *y = b; *z = c;
+}
+
+// A transform (camera space, 3×4 row-major) applied to 16 points: one expression for
+// the representatives and the blocks, so both round alike.
+#define APPLY(M, x, y, z, r) ((M)[4 * (r)] * (x) + (M)[4 * (r) + 1] * (y) + (M)[4 * (r) + 2] * (z) + (M)[4 * (r) + 3])
+
+float hmin(float16 a) {
+    float8 b = LESS(a.lo, a.hi);
+    float4 c = LESS(b.lo, b.hi);
+    float2 d = LESS(c.lo, c.hi);
+    return LESS(d.x, d.y);
+}
+
+// Folds pixels into a body's box lanes (u_lo, v_lo, -u_hi, -v_hi).
+void widen(float16 *lanes, float16 u, float16 v) {
+    lanes[0] = LESS(u, lanes[0]);
+    lanes[1] = LESS(v, lanes[1]);
+    lanes[2] = LESS(-u, lanes[2]);
+    lanes[3] = LESS(-v, lanes[3]);
+}
+
+float4 box_of(const float16 *lanes) {
+    return (float4)(hmin(lanes[0]), hmin(lanes[1]), -hmin(lanes[2]), -hmin(lanes[3]));
+}
+
 __kernel void mesh_boxes(
     __global const float16 *block_template,  // blocks×3
     __global const float16 *block_shapes,    // blocks×S×3
     __global const float16 *block_weights,   // blocks×JB
     __global const int *block_joints,        // blocks×JB
     __global const int *block_count,         // blocks
-    int n_blocks,
+    __global const int *group_first,         // NG: its first block
+    __global const int *group_blocks,        // NG: how many blocks (≤ 16)
+    __global const int *group_joints,        // NG×JG, ascending
+    __global const int *group_count,         // NG
+    __global const int *group_dominant,      // NG: where the dominant joint is in its joints
+    __global const float16 *rep,             // NG×3: representative vertices
+    __global const float16 *rep_shapes,      // NG×S×3
+    __global const float16 *rep_weights,     // NG×JG
+    __global const float16 *weight_range,    // NG×JG×2: least, most
+    __global const float16 *radius,          // NG×(1+S): ρ, μ_s
     __global const float *betas,             // n×S
     __global const float *transforms,        // n×K×12 [R | t] row-major
     __global const float *trans,             // n×3
     __global const float *cameras,           // n×CAMERA
     __global int *boxes,                     // out n×4 ordered ints
     int n) {
-    int i = get_global_id(0);
-    if (i >= n) return;
-    float beta[S];
-    for (int s = 0; s < S; ++s) beta[s] = betas[i * S + s];
-    float cam[CAMERA];
-    for (int k = 0; k < CAMERA; ++k) cam[k] = cameras[i * CAMERA + k];
-    float3 o = vload3(i, trans);
-    __global const float *G = transforms + (size_t)i * K * 12;
-    float16 u_lo = (float16)(INFINITY), v_lo = u_lo, u_hi = -u_lo, v_hi = -u_lo;
-    for (int b = 0; b < n_blocks; ++b) {
-        float16 x = block_template[3 * b], y = block_template[3 * b + 1], z = block_template[3 * b + 2];
-        __global const float16 *d = block_shapes + (size_t)b * S * 3;
+    int i0 = get_global_id(0) * BB;
+    if (i0 >= n) return;
+    int nb = min(BB, n - i0);
+    float beta[BB][S], size[BB][S];  // size: |β|
+    float C[BB][K * 12];             // camera rotation × [R | t + trans] + camera t
+    float lens[BB][3];               // focal, principal point
+    for (int q = 0; q < nb; ++q) {
+        int i = i0 + q;
         for (int s = 0; s < S; ++s) {
-            x += d[3 * s] * beta[s];
-            y += d[3 * s + 1] * beta[s];
-            z += d[3 * s + 2] * beta[s];
+            beta[q][s] = betas[i * S + s];
+            size[q][s] = MORE(beta[q][s], -beta[q][s]);
         }
-        float16 px = (float16)(o.x), py = (float16)(o.y), pz = (float16)(o.z);
-        for (int j = 0; j < block_count[b]; ++j) {
-            __global const float *M = G + block_joints[b * JB + j] * 12;
-            float16 w = block_weights[b * JB + j];
-            px += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
-            py += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
-            pz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);
+        __global const float *cam = cameras + i * CAMERA;
+        float3 o = vload3(i, trans);
+        for (int c = 0; c < 3; ++c) lens[q][c] = cam[c];
+        for (int k = 0; k < K; ++k) {
+            __global const float *M = transforms + ((size_t)i * K + k) * 12;
+            float *D = C[q] + k * 12;
+            for (int r = 0; r < 3; ++r) {
+                float a = cam[3 + 3 * r], b = cam[4 + 3 * r], c = cam[5 + 3 * r];
+                for (int col = 0; col < 3; ++col) D[4 * r + col] = a * M[col] + b * M[4 + col] + c * M[8 + col];
+                D[4 * r + 3] = a * (M[3] + o.x) + b * (M[7] + o.y) + c * (M[11] + o.z) + cam[12 + r];
+            }
         }
-        float16 cx = cam[3] * px + cam[4] * py + cam[5] * pz + cam[12];
-        float16 cy = cam[6] * px + cam[7] * py + cam[8] * pz + cam[13];
-        float16 inv = 1.0f / (cam[9] * px + cam[10] * py + cam[11] * pz + cam[14]);
-        float16 u = cam[0] * cx * inv + cam[1], v = cam[0] * cy * inv + cam[2];
-        u_lo = LESS(u, u_lo);
-        u_hi = MORE(u, u_hi);
-        v_lo = LESS(v, v_lo);
-        v_hi = MORE(v, v_hi);
     }
-    float4 box = (float4)(u_lo.s0, v_lo.s0, u_hi.s0, v_hi.s0);
-    const float *a = (const float *)&u_lo, *b = (const float *)&v_lo;
-    const float *c = (const float *)&u_hi, *e = (const float *)&v_hi;
-    for (int l = 1; l < 16; ++l)
-        box = (float4)(LESS(a[l], box.x), LESS(b[l], box.y), MORE(c[l], box.z), MORE(e[l], box.w));
-    vstore4((int4)(ordered(box.x), ordered(box.y), ordered(box.z), ordered(box.w)), i, boxes);
+    float16 lanes[BB][4];      // per body: the box so far, as lanes
+    float16 bound[BB][NG][4];  // per body and group: each block's bound (u_lo, v_lo, u_hi, v_hi)
+    for (int q = 0; q < nb; ++q)
+        for (int c = 0; c < 4; ++c) lanes[q][c] = (float16)(INFINITY);
+    for (int g = 0; g < NG; ++g) {
+        __global const int *J = group_joints + g * JG;
+        int count = group_count[g], d = group_dominant[g];
+        for (int q = 0; q < nb; ++q) {
+            float16 x, y, z, Q[JG][3];
+            blend_shapes(rep + 3 * g, rep_shapes + (size_t)g * S * 3, beta[q], &x, &y, &z);
+            float16 px = 0.0f, py = 0.0f, pz = 0.0f;
+            for (int j = 0; j < count; ++j) {
+                const float *M = C[q] + J[j] * 12;
+                float16 w = rep_weights[g * JG + j];
+                Q[j][0] = APPLY(M, x, y, z, 0);
+                Q[j][1] = APPLY(M, x, y, z, 1);
+                Q[j][2] = APPLY(M, x, y, z, 2);
+                px += w * Q[j][0];
+                py += w * Q[j][1];
+                pz += w * Q[j][2];
+            }
+            float16 inv = 1.0f / pz;
+            float f = lens[q][0];
+            widen(lanes[q], f * px * inv + lens[q][1], f * py * inv + lens[q][2]);
+            float16 lo[3], hi[3];
+            for (int c = 0; c < 3; ++c) lo[c] = hi[c] = Q[d][c];
+            for (int j = 0; j < count; ++j) {
+                float16 least = weight_range[(g * JG + j) * 2], most = weight_range[(g * JG + j) * 2 + 1];
+                for (int c = 0; c < 3; ++c) {
+                    float16 e = Q[j][c] - Q[d][c], a = least * e, b = most * e;
+                    lo[c] += LESS(a, b);
+                    hi[c] += MORE(a, b);
+                }
+            }
+            float16 r = radius[(size_t)g * (1 + S)];
+            for (int s = 0; s < S; ++s) r += radius[(size_t)g * (1 + S) + 1 + s] * size[q][s];
+            r += BOUND_SLACK * (MORE(hi[0], -lo[0]) + MORE(hi[1], -lo[1]) + hi[2]);
+            float16 near = 1.0f / (lo[2] - r), far = 1.0f / (hi[2] + r);
+            float16 xl = lo[0] - r, xh = hi[0] + r, yl = lo[1] - r, yh = hi[1] + r;
+            float16 *out = bound[q][g];
+            out[0] = f * LESS(xl * near, xl * far) + lens[q][1];
+            out[1] = f * LESS(yl * near, yl * far) + lens[q][2];
+            out[2] = f * MORE(xh * near, xh * far) + lens[q][1];
+            out[3] = f * MORE(yh * near, yh * far) + lens[q][2];
+            // behind or through the camera: no bound (NaN compares false: not inside)
+            out[0] = lo[2] - r > 0.0f ? out[0] : (float16)(NAN);
+        }
+    }
+    float4 box[BB];
+    for (int q = 0; q < nb; ++q) box[q] = box_of(lanes[q]);
+    for (int g = 0; g < NG; ++g) {
+        for (int q = 0; q < nb; ++q) {
+            const float16 *bq = bound[q][g];
+            float4 bx = box[q];
+            int16 inside = (bq[0] >= bx.x) & (bq[1] >= bx.y) & (bq[2] <= bx.z) & (bq[3] <= bx.w);
+            const int *in = (const int *)&inside;
+            bool grew = false;
+            float f = lens[q][0];
+            for (int l = 0; l < group_blocks[g]; ++l) {
+                if (in[l]) continue;
+                int b = group_first[g] + l;
+                float16 x, y, z, px = 0.0f, py = 0.0f, pz = 0.0f;
+                blend_shapes(block_template + 3 * b, block_shapes + (size_t)b * S * 3, beta[q], &x, &y, &z);
+                for (int j = 0; j < block_count[b]; ++j) {
+                    const float *M = C[q] + block_joints[b * JB + j] * 12;
+                    float16 w = block_weights[b * JB + j];
+                    px += w * APPLY(M, x, y, z, 0);
+                    py += w * APPLY(M, x, y, z, 1);
+                    pz += w * APPLY(M, x, y, z, 2);
+                }
+                float16 inv = 1.0f / pz;
+                widen(lanes[q], f * px * inv + lens[q][1], f * py * inv + lens[q][2]);
+                grew = true;
+            }
+            if (grew) box[q] = box_of(lanes[q]);
+        }
+    }
+    for (int q = 0; q < nb; ++q) {
+        float4 b = box[q];
+        vstore4((int4)(ordered(b.x), ordered(b.y), ordered(b.z), ordered(b.w)), i0 + q, boxes);
+    }
 }

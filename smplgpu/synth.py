@@ -212,9 +212,9 @@ class _Shards:
     def _skins(self, smp, eng) -> bool:
         """Whether batches go through forward (skinned meshes) rather than
         forward_kinematics: meshes stored, or boxes the sampler cannot find from the
-        transforms alone (mesh_boxes: models without pose blend shapes, OpenCL)."""
+        transforms alone (mesh_boxes: OpenCL, models without pose blend shapes)."""
         want = set(self.s.outputs)
-        boxes_alone = hasattr(smp, "mesh_boxes") and not eng.model.has_pose_blend
+        boxes_alone = getattr(smp, "boxes_from_transforms", False)
         return bool(want & {"vertices", "vertices2d"}) or ("bbox" in want and not boxes_alone)
 
     def _batch_size(self, smp, eng) -> int:

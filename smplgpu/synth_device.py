@@ -14,8 +14,8 @@ A sampler is built as `Sampler(engine, seed, image_size)` and offers
 and may offer
     mesh_boxes(betas, transforms, trans, cameras, boxes)
                                            the boxes from forward_kinematics' transforms
-                                           without storing the meshes (None: not for
-                                           this model)
+                                           without storing the meshes, when its
+                                           `boxes_from_transforms` is true for the model
 all in the engine's own arrays; `first` is the shard's first global sample index and
 `rows` (int32, n) the shard rows of the batch. A camera is CAMERA float32s: focal,
 principal point (2), R row-major (9), t (3)."""
@@ -29,6 +29,13 @@ from . import counter_rng, synth_sampling
 from .mesh_blocks import mesh_blocks
 from .outputs import ForwardOutput
 from .synth_sampling import CAMERA, VCHUNK
+
+# mesh_boxes: bodies a work-item (its groups' and blocks' data is read once for them; on
+# the 2-core Xeon with PoCL 4 ran 7-11% faster than 1, 8 no faster than 4) and the most
+# private memory its bounds may take a work-item (BODIES × groups × 256 bytes). PoCL keeps
+# a work-item's private arrays for its whole work-group, so work-groups are of one item.
+MESH_BODIES = 4
+MESH_BOUND_BYTES = 64 * 1024
 
 
 def split_cameras(cameras: np.ndarray) -> dict:
@@ -106,9 +113,16 @@ class OpenCLSampler(_DeviceBuffers):
         self.model = engine.model
         m = engine.model
         # the box of a mesh without storing it (mesh_blocks): for models without pose blend
-        self.blocks = None if m.has_pose_blend else mesh_blocks(m)
+        # whose bounds fit a work-item
+        b = None if m.has_pose_blend else mesh_blocks(m)
+        per_body = 0 if b is None else 256 * len(b.group_first)
+        self.blocks = b = None if b is None or per_body > MESH_BOUND_BYTES else b
+        self.boxes_from_transforms = b is not None
+        self._mesh_bodies = 1 if b is None else min(MESH_BODIES, MESH_BOUND_BYTES // per_body)
         options = [f"-DK={m.n_joints}", f"-DCAMERA={CAMERA}", f"-DVCHUNK={VCHUNK}", f"-DS={m.n_betas}",
-                   f"-DJB={1 if self.blocks is None else self.blocks.joints.shape[1]}",
+                   f"-DJB={1 if b is None else b.joints.shape[1]}",
+                   f"-DJG={1 if b is None else b.group_joints.shape[1]}",
+                   f"-DNG={1 if b is None else len(b.group_first)}", f"-DBB={self._mesh_bodies}",
                    *counter_rng.opencl_options(),
                    *(f"-D{k}={float(v)!r}f" for k, v in synth_sampling.KERNEL_CONSTANTS.items())]
         try:
@@ -117,10 +131,11 @@ class OpenCLSampler(_DeviceBuffers):
             raise RuntimeError(f"building {_kernel_path('synth.cl')} with {' '.join(options)} failed:\n{e}") from e
         self.kernels = {name: cl.Kernel(prg, name) for name in
                         ("sample_bodies", "place_cameras", "project_vertices", "hash_draws", "mesh_boxes")}
-        if self.blocks is not None:
-            b = self.blocks
+        if b is not None:
             self._blocks = [cla.to_device(self.queue, np.ascontiguousarray(a)) for a in
-                            (b.template, b.shapes, b.weights, b.joints, b.count)]
+                            (b.template, b.shapes, b.weights, b.joints, b.count, b.group_first, b.group_blocks,
+                             b.group_joints, b.group_count, b.group_dominant, b.rep, b.rep_shapes, b.rep_weights,
+                             b.weight_range, b.radius)]
         self._buffers = {}
         self._half_dummy = cla.empty(self.queue, (1,), np.float16)  # a valid pointer, never written
 
@@ -169,14 +184,13 @@ class OpenCLSampler(_DeviceBuffers):
 
     def mesh_boxes(self, betas, transforms, trans, cameras, boxes):
         """The boxes of the projected meshes from forward_kinematics' transforms, without
-        storing a vertex (mesh_blocks); None when the model has pose blend shapes (use
-        forward and project_vertices)."""
+        storing a vertex (mesh_blocks); None unless boxes_from_transforms (models with
+        pose blend shapes, or too many vertices: use forward and project_vertices)."""
         if self.blocks is None:
             return None
         n = len(betas)
-        self.kernels["mesh_boxes"](self.queue, (n,), None, *(a.data for a in self._blocks),
-                                   np.int32(len(self.blocks.count)), betas.data, transforms.data, trans.data,
-                                   cameras.data, boxes.data, np.int32(n))
+        self.kernels["mesh_boxes"](self.queue, (-(-n // self._mesh_bodies),), (1,), *(a.data for a in self._blocks),
+                                   betas.data, transforms.data, trans.data, cameras.data, boxes.data, np.int32(n))
         return boxes
 
     def to_numpy(self, array):

@@ -7,6 +7,7 @@ from conftest import BACKENDS, SYNTH_TOLERANCE
 import smplgpu
 from smplgpu import counter_rng
 from smplgpu import synth_sampling as spec
+from smplgpu.mesh_blocks import mesh_blocks
 from smplgpu.synth import procedural_bank
 from smplgpu.synth_device import sampler, split_cameras
 
@@ -75,10 +76,51 @@ def test_sampling_matches_specification(backend, device, rng):
     np.testing.assert_allclose(smp.boxes_to_numpy(boxes), spec.bbox(uv), atol=px)
 
 
+def test_mesh_block_bounds_hold(rng):
+    """mesh_blocks' layout in float64: the blocks cover the mesh once, and every posed
+    vertex lies in its block's bound (mesh_blocks' docstring), for shapes and poses well
+    beyond what synth samples."""
+    model = smplgpu.load_model("default")
+    b = mesh_blocks(model)
+    covered = np.zeros(model.n_verts, int)
+    for ids in b.vertices:
+        covered[np.unique(ids)] += 1
+    assert (covered == 1).all()
+    n = 16
+    betas = 3 * rng.standard_normal((n, model.n_betas))
+    pose = rng.normal(0, 0.8, (n, 3 * model.n_joints))
+    trans = rng.normal(0, 1, (n, 3))
+    ref = smplgpu.reference.forward(model, pose, betas, trans)
+    size = np.abs(betas)
+    for g in range(len(b.group_first)):
+        joints = b.group_joints[g, :b.group_count[g]]
+        blocks = b.group_first[g] + np.arange(b.group_blocks[g])
+        rep = b.rep[g][None] + np.einsum("scl,ns->ncl", b.rep_shapes[g], betas)  # n×3×lanes
+        assert all(np.isin(b.rep[g][:, lane], b.template[blk]).all()
+                   for lane, blk in enumerate(blocks))  # a vertex of its own block
+        assert all(set(b.joints[blk, :b.count[blk]]) <= set(joints) for blk in blocks)
+        G = ref.transforms[:, joints]  # n×J×3×4
+        Q = np.einsum("njab,nbl->njal", G[..., :3], rep) + (G[..., 3] + trans[:, None])[..., None]
+        d = Q[:, b.group_dominant[g]]
+        e = Q - d[:, None]
+        least, most = b.weight_range[g, :len(joints), 0], b.weight_range[g, :len(joints), 1]
+        lo = d + np.minimum(least[None, :, None] * e, most[None, :, None] * e).sum(axis=1)
+        hi = d + np.maximum(least[None, :, None] * e, most[None, :, None] * e).sum(axis=1)
+        r = b.radius[g, 0] + np.einsum("sl,ns->nl", b.radius[g, 1:], size)  # n×lanes
+        for lane, blk in enumerate(blocks):
+            posed = ref.vertices[:, b.vertices[blk]]  # n×BLOCK×3
+            low, high = (lo[..., lane] - r[:, lane:lane + 1])[:, None], (hi[..., lane] + r[:, lane:lane + 1])[:, None]
+            assert ((posed >= low - 1e-9) & (posed <= high + 1e-9)).all(), (g, lane)
+
+
 @pytest.mark.parametrize("backend,device", [p for p in DEVICE_BACKENDS if p[0] == "opencl"])
-def test_mesh_boxes_without_meshes_match_specification(backend, device, rng):
-    """The free body's boxes from its transforms alone (kernels/synth.cl mesh_boxes)."""
-    seed, first, rows = _seed_and_index(rng)
+@pytest.mark.parametrize("close", [False, True], ids=["sampled-cameras", "close-cameras"])
+def test_mesh_boxes_without_meshes_match_specification(backend, device, rng, close):
+    """The free body's boxes from its transforms alone (kernels/synth.cl mesh_boxes, which
+    skips blocks whose bound lies inside the box): 400 bodies, with synth's cameras and
+    with cameras moved to 1.5 m from the body (strong perspective)."""
+    seed, first, _ = _seed_and_index(rng)
+    rows = np.arange(400, dtype=np.int32)
     eng = _engine(backend, device)
     smp = sampler(eng, seed, IMAGE)
     bank_pose, bank_trans = procedural_bank(int(rng.integers(0, 100)), seconds=1.0, per_kind=2)
@@ -86,6 +128,13 @@ def test_mesh_boxes_without_meshes_match_specification(backend, device, rng):
     pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
     res = eng.forward_kinematics(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), False))
     cameras, _, boxes = smp.cameras(first, rows, res.joints)
+    if close:  # the eye 1.5 m from the middle of the joints, looking at it
+        host = smp.to_numpy(cameras)
+        joints = smp.to_numpy(res.joints)
+        mid = 0.5 * (joints.min(axis=1) + joints.max(axis=1))
+        R = host[:, 3:12].reshape(-1, 3, 3)
+        host[:, 12:15] = -np.einsum("nij,nj->ni", R, mid - 1.5 * R[:, 2])
+        cameras.set(host)
     assert smp.mesh_boxes(betas, res.transforms, trans, cameras, boxes) is not None
     focal, center, cam_R, cam_t = (np.asarray(a, np.float64) for a in split_cameras(smp.to_numpy(cameras)).values())
     ref = smplgpu.reference.forward(eng.model, smp.to_numpy(pose), smp.to_numpy(betas), smp.to_numpy(trans))
