@@ -171,15 +171,16 @@ __kernel void hash_draws(ulong seed, __global const ulong *index, uint first_dra
     if (i < n && d < n_draws) out[i * n_draws + d] = draw_bits(seed, index[i], first_draw + d);
 }
 
-// The box of each body's projected mesh without storing a vertex, the mesh laid out by
-// smplgpu/mesh_blocks.py (models without pose blend shapes). Each group of blocks first
-// bounds its blocks, 16 lanes: the group's transforms applied to each block's
-// representative vertex, blended within the block's range of weights, grown by its
-// radius and projected; the representatives' own pixels give a box of real vertices.
-// Then only the blocks whose bound is not inside the box found so far are
+// Work-item per BB bodies, work-groups of one work-item (PoCL keeps private arrays for a
+// whole work-group): the box of each body's projected mesh without storing a vertex, the
+// mesh laid out by smplgpu/mesh_blocks.py (models without pose blend shapes). Each group
+// of blocks first bounds its blocks, 16 lanes: the group's transforms applied to each
+// block's representative vertex, blended within the block's range of weights, grown by
+// its radius and projected; the representatives' own pixels give a box of real
+// vertices. Then only the blocks whose bound is not inside the box found so far are
 // shape-blended, skinned over their joints' dense weights and projected, 16 vertices as
-// float16 vectors. A skipped block lies inside: the boxes are those of every vertex,
-// bit for bit. Requires focal > 0 (synth_sampling's cameras).
+// float16 (16-lane float32) vectors. A skipped block lies inside: the boxes are those of
+// every vertex, bit for bit. Requires focal > 0 (synth_sampling's cameras).
 // -D S (shape components), JB (joints a block at most), JG (joints a group at most),
 // NG (groups), BB (bodies a work-item: each group's and block's data is read once for
 // BB bodies).
@@ -300,6 +301,7 @@ __kernel void mesh_boxes(
             float16 lo[3], hi[3];
             for (int c = 0; c < 3; ++c) lo[c] = hi[c] = Q[d][c];
             for (int j = 0; j < count; ++j) {
+                if (j == d) continue;  // the reference itself
                 float16 least = weight_range[(g * JG + j) * 2], most = weight_range[(g * JG + j) * 2 + 1];
                 for (int c = 0; c < 3; ++c) {
                     float16 e = Q[j][c] - Q[d][c], a = least * e, b = most * e;
