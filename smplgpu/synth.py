@@ -15,8 +15,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .cache_job import find_motion_files, until_done
-from .engine import Engine
+from .cache_job import find_motion_files, topology_engine, until_done
 from .fingerprint import compute_identity, digest
 from .jobfiles import JobLock, atomic_write, file_hash, free_bytes, is_disk_full, prepare_output_folder
 from .library import ModelLibrary
@@ -148,8 +147,10 @@ def _motion_bank(files, chosen, joint_names):
 
 
 class _Shards:
-    """Computes shards: one engine and one device sampler per model; every number of a
-    sample drawn from the counter-based generator by its global index."""
+    """Computes shards: one engine per topology holding the mix's models of it (female
+    and male of a family pose in one launch, each body indexing its model) and one
+    device sampler per engine; every number of a sample drawn from the counter-based
+    generator by its global index."""
 
     def __init__(self, s: SynthSettings, library: ModelLibrary):
         self.s, self.library = s, library
@@ -159,28 +160,28 @@ class _Shards:
         self.files = [real for real, _, _ in _motion_files(s.motion)] if s.motion else None
         if self.files is not None and not self.files:
             raise ValueError(f"--motion {s.motion!r} holds no motion files")
-        self._motion = (None, None)  # (shard, its frames), read once for every model
+        self._motion = (None, None)  # (shard, its frames), read once for every engine
 
-    def engine(self, key, model):
-        if key not in self.engines:
-            self.engines[key] = Engine(model, backend=self.s.backend, device=self.s.device,
-                                       precision=self.s.precision)
-        return self.engines[key]
+    def engine(self, key):
+        """(engine key, the Engine of model `key`'s topology, `key`'s index in it)."""
+        return topology_engine(self.engines, self.library, key, self.s)
 
-    def _sampler(self, key, model, shard):
-        """The sampler on `key`'s engine, holding the bank that shard `shard` draws from
+    def _sampler(self, key, shard):
+        """The sampler on engine `key`, holding the bank that shard `shard` draws from
         (procedural: one bank for every shard, uploaded once)."""
+        eng = self.engines[key]
         if key not in self.samplers:
-            self.samplers[key] = [sampler(self.engine(key, model), self.s.seed, self.s.image_size), None]
+            self.samplers[key] = [sampler(eng, self.s.seed, self.s.image_size), None]
         entry = self.samplers[key]
         bank_key = "procedural" if self.files is None else shard
         if entry[1] != bank_key:
+            names = eng.model.joint_names  # one topology: its models' joints are one list
             if self.files is None:
-                entry[0].set_bank(pose_for_model(self.bank[0], model.joint_names), self.bank[1][:, 1])
+                entry[0].set_bank(pose_for_model(self.bank[0], names), self.bank[1][:, 1])
             else:
                 if self._motion[0] != shard:
                     chosen = shard_files(self.s.seed, shard, len(self.files), self.s.files_per_shard)
-                    self._motion = shard, _motion_bank(self.files, chosen, model.joint_names)
+                    self._motion = shard, _motion_bank(self.files, chosen, names)
                 entry[0].set_bank(*self._motion[1])
             entry[1] = bank_key
         return entry[0]
@@ -193,17 +194,24 @@ class _Shards:
         out = {"gender": codes.astype(np.uint8)}  # an index into the settings' gender table
         chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
         n_betas = max(c.model.n_betas for c in chosen.values())
+        groups = {}  # engine key -> {gender code: (model index in the engine, its betas)}
         for code, c in chosen.items():
-            smp, eng = self._sampler(c.key, c.model, index), self.engine(c.key, c.model)
-            rows = np.nonzero(codes == code)[0].astype(np.int32)
+            key, _, m = self.engine(c.key)
+            groups.setdefault(key, {})[code] = m, c.model.n_betas
+        for key, members in groups.items():
+            smp, eng = self._sampler(key, index), self.engines[key]
+            rows = np.nonzero(np.isin(codes, list(members)))[0].astype(np.int32)
             step = self._batch_size(smp, eng)
             for lo in range(0, len(rows), step):
                 r = rows[lo:lo + step]
-                for name, a in self._batch(smp, eng, first, r).items():
+                model = np.array([members[c][0] for c in codes[r]], np.int32)
+                for name, a in self._batch(smp, eng, first, r, model).items():
                     if name not in out:
                         width = (n_betas,) if name == "betas" else a.shape[1:]
                         out[name] = np.zeros((n, *width), a.dtype)
-                    if name == "betas":  # models of a mix may have fewer components
+                    if name == "betas":  # a model's betas beyond its own components stay 0
+                        widths = np.array([members[c][1] for c in codes[r]])
+                        a = np.where(np.arange(a.shape[1]) < widths[:, None], a, 0).astype(a.dtype)
                         out[name][r, :a.shape[1]] = a
                     else:
                         out[name][r] = a
@@ -226,13 +234,17 @@ class _Shards:
             return self.s.batch
         return max(1, min(self.s.batch, CPU_VERTEX_BYTES // (12 * eng.model.n_verts)))
 
-    def _batch(self, smp, eng, first, rows) -> dict:
-        """One batch of a shard's rows on the device; only the stored arrays come back."""
+    def _batch(self, smp, eng, first, rows, model) -> dict:
+        """One batch of a shard's rows on the device (`model`: each row's model in the
+        engine); only the stored arrays come back. Betas are drawn as wide as the
+        engine's widest model: a narrower model's extra components meet zero blend
+        shapes, and the generator draws each component alike at any width."""
         want = set(self.s.outputs)
         skin = self._skins(smp, eng)
         pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
         run = eng.forward if skin else eng.forward_kinematics
-        res = run(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), skin))
+        res = run(pose, betas, trans, model=model if len(eng.models) > 1 else None, check_inputs=False,
+                  out=smp.outputs(len(rows), skin))
         cameras, joints2d, boxes = smp.cameras(first, rows, res.joints)
         vertices2d = None
         if "bbox" in want and not skin:
@@ -394,7 +406,7 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
         identity = pool.identity(s, first)
     else:
         maker = _Shards(s, library)
-        identity = compute_identity(maker.engine(first.key, first.model))
+        identity = compute_identity(maker.engine(first.key)[1])
     fp = s.fingerprint(library, identity)
     summary = SynthSummary(failures=[])
     t0 = time.perf_counter()

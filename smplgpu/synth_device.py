@@ -112,9 +112,9 @@ class OpenCLSampler(_DeviceBuffers):
         self.seed, self.width, self.height = np.uint64(seed), np.float32(image_size[0]), np.float32(image_size[1])
         self.model = engine.model
         m = engine.model
-        # the box of a mesh without storing it (mesh_blocks): for models without pose blend
-        # whose bounds fit a work-item
-        b = None if m.has_pose_blend else mesh_blocks(m)
+        # the box of a mesh without storing it (mesh_blocks): for an engine of one model
+        # without pose blend whose bounds fit a work-item
+        b = None if m.has_pose_blend or len(engine.models) > 1 else mesh_blocks(m)
         per_body = 0 if b is None else 256 * len(b.group_first)
         self.blocks = b = None if b is None or per_body > MESH_BOUND_BYTES else b
         self.boxes_from_transforms = b is not None

@@ -136,3 +136,29 @@ def test_resume_after_sigkill(tmp_path):
     subprocess.run(args + ["-o", str(killed)], check=True, capture_output=True)
     assert _shard_bytes(tmp_path / "clean") == _shard_bytes(killed)
     assert not [f for f in os.listdir(killed) if f.startswith(".tmp")]
+
+
+@pytest.mark.parametrize("backend", ["numpy", "opencl"])
+def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
+    """Female and male of one topology pose in one engine (each body indexing its model):
+    every sample's mesh and joints are what its own model's engine gives, bit for bit,
+    and a model with fewer shape components stores zeros beyond them."""
+    models = tmp_path / "models"
+    models.mkdir()
+    own = {"male": smplgpu.synthetic_model(n_betas=10, seed=1),
+           "female": smplgpu.synthetic_model(n_betas=16, seed=2)}
+    for g, m in own.items():
+        m.save_npz(models / f"SMPL_{g.upper()}.npz")
+    out = tmp_path / "d"
+    _synth(out, count=60, shard_size=60, model=str(models), backend=backend,
+           outputs=("joints", "joints2d", "bbox", "vertices"), dtype="float32")
+    shard = next(iter(smplgpu.dataset.open(out)))
+    assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
+    for g, m in own.items():
+        rows = shard["gender"] == g
+        betas = shard["betas"][rows]
+        assert (betas[:, m.n_betas:] == 0).all()
+        alone = smplgpu.Engine(m, backend=backend).forward(shard["pose"][rows], betas[:, :m.n_betas],
+                                                           shard["trans"][rows])
+        np.testing.assert_array_equal(shard["vertices"][rows], alone.vertices, err_msg=g)
+        np.testing.assert_array_equal(shard["joints"][rows], alone.joints, err_msg=g)
