@@ -140,17 +140,18 @@ def device_name(device):
 
 def compile_warp_kernels(arch):
     """The Warp fit kernels for CUDA `arch` into the kernel cache, ahead of a GPU session:
-    the plain kernels' module at wp.launch's block size, each tiled kernel's at the tile
-    shape and block size that WarpPass launches it with on CUDA, and the solver's
+    the plain kernels' modules (the passes', the parameters' and the solver's) at
+    wp.launch's block size, each tiled kernel's at the tile shape and block size that
+    WarpPass launches it with on CUDA, and the solver's eliminate kernels
     (kernels/warp_solve.py) at the system sizes of this benchmark's model."""
     import warp as wp
-    from smplgpu.kernels import warp_fit, warp_solve
+    from smplgpu.kernels import warp_fit, warp_fit_params, warp_solve
 
     from smplgpu.fit_passes import WarpPass
     from smplgpu.fit_solve import WarpSolver
     rest_tile, turned_tile, _, block_dim = WarpPass.TILES["cuda"]
     model = smplgpu.synthetic_model(seed=0)
-    modules = [(wp.get_module(warp_fit.__name__), 256),
+    modules = [(wp.get_module(warp_fit.__name__), 256), (wp.get_module(warp_fit_params.__name__), 256),
                (warp_fit.blend_rest_kernel(*rest_tile).module, block_dim),
                (warp_fit.blend_transposed_kernel(*turned_tile).module, block_dim),
                (wp.get_module(warp_solve.__name__), 256)]

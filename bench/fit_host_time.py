@@ -3,7 +3,7 @@ kernel launches (which on the CPU run the kernels in the call), per frame and pe
 Gauss-Newton step, after a warm-up fit (model preparation and uploads cached). On a GPU
 the same host work is what the device waits on between kernels.
 
-    python bench/fit_host_time.py --batch 128 256 --json fit_host.json
+    python bench/fit_host_time.py --batch 256 1024 --json fit_host.json
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def host_share(model, verts, table, iterations):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batch", type=int, nargs="+", default=[128, 256])
+    parser.add_argument("--batch", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--json", help="write the JSON rows here")
     args = parser.parse_args(argv)

@@ -1,17 +1,21 @@
-"""Warp kernels of smplgpu.fit's Gauss-Newton solve (float64, as the host solver):
-per frame the damped frame block is factored and eliminated, per shape group the
-reduced shape system is summed over its frames and solved, then every frame's step is
-back-substituted. The NumPy spec is fit_solve.HostSolver.
+"""Warp kernels of smplgpu.fit's Gauss-Newton solve (float64, as the host solver): the
+step's shape moments of its distinct shapes, the gradients from the per-vertex pass's
+results, the blocks; per frame the damped frame block is factored and eliminated, per
+shape group the reduced shape system is summed over its frames and solved, then every
+frame's step is back-substituted. The NumPy spec is fitting.py (_shape_moments,
+_normal_equations and the blocks) and fit_solve.HostSolver.
 
-Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups):
-transforms b×K×12 ([R | t] row-major), world_rot, rot (local) b×K×9 (row-major),
-world_pos b×K×3, shape_d b×K×3×S; below K×K (1 where the column joint is the row
-joint or below it); Z Gs×Pn×16, Y Gs×Pn×12×S and single Gs×K×4, the step's shape
-moments of its Gs distinct shapes (fitting's _ShapeMoments, row-major), shape_of b
+Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups,
+Gs distinct shapes, D = 3S + 4): transforms b×K×12 ([R | t] row-major), world_rot, rot
+(local) b×K×9 (row-major), world_pos b×K×3, shape_d b×K×3×S; below K×K (1 where the
+column joint is the row joint or below it); pair Pn×D×D and single K×D, the pair
+moments (fitting._Moments); Z Gs×Pn×16, Y Gs×Pn×12×S and single Gs×K×4, the step's
+shape moments of its Gs distinct shapes (fitting._ShapeMoments, row-major), shape_of b
 each frame's; joint_single K×3×S, Σ_i ω w_ik S_i; the pairs' pair_k, pair_l, phi
-Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); h_ff b×F×F; rhs
-b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products b×(1+S)×(1+S),
-rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
+Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); the per-vertex pass's
+moments b×K×16 (E row-major 3×4, then 4 unused), sums b×5, grad b×(P+S) (float32);
+h_ff b×F×F; rhs b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products
+b×(1+S)×(1+S), rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
 import functools
 
 import warp as wp
@@ -98,15 +102,16 @@ def pose_blend_jacobian(rot: wp.array3d(dtype=wp.float64), world_rot: wp.array3d
     # by δ (world frame) changes its local rotation by R_j [R_world_jᵀ δ]×
     b, i = wp.tid()
     j = i + 1
-    for a in range(3):
-        axis = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
-        axis[a] = wp.float64(1.0)
-        turned = wp.mat33d(rot[b, j, 0], rot[b, j, 1], rot[b, j, 2], rot[b, j, 3], rot[b, j, 4],
-                           rot[b, j, 5], rot[b, j, 6], rot[b, j, 7], rot[b, j, 8]) * wp.skew(axis)
-        for r in range(3):
-            for s in range(3):
-                for c in range(3):
-                    jac[b, j, 3 * r + s, c] = jac[b, j, 3 * r + s, c] + turned[r, s] * world_rot[b, j, 3 * c + a]
+    local = wp.mat33d(rot[b, j, 0], rot[b, j, 1], rot[b, j, 2], rot[b, j, 3], rot[b, j, 4],
+                      rot[b, j, 5], rot[b, j, 6], rot[b, j, 7], rot[b, j, 8])
+    x = local * wp.skew(wp.vec3d(wp.float64(1.0), wp.float64(0.0), wp.float64(0.0)))
+    y = local * wp.skew(wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0)))
+    z = local * wp.skew(wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(1.0)))
+    for r in range(3):
+        for s in range(3):
+            for c in range(3):
+                jac[b, j, 3 * r + s, c] = (x[r, s] * world_rot[b, j, 3 * c] + y[r, s] * world_rot[b, j, 3 * c + 1]
+                                           + z[r, s] * world_rot[b, j, 3 * c + 2])
 
 
 @wp.kernel
@@ -188,11 +193,141 @@ def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.arr
                 h_ff[b, t + c, t + d] = wp.where(c == d, mass, wp.float64(0.0))
 
 
+@wp.func
+def vee(m: wp.mat33d):
+    # twice the axial vector of m's antisymmetric part (fitting._vee)
+    return wp.vec3d(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+
+
 @wp.kernel
-def gradient_column(g_f: wp.array2d(dtype=wp.float64), rhs: wp.array3d(dtype=wp.float64)):
-    # thread per (frame, frame unknown): g_f as the right-hand sides' first column
-    b, f = wp.tid()
-    rhs[b, f, 0] = g_f[b, f]
+def gradient_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.array3d(dtype=wp.float64),
+                  world_rot: wp.array3d(dtype=wp.float64), rot: wp.array3d(dtype=wp.float64),
+                  moments: wp.array3d(dtype=float), sums: wp.array2d(dtype=float),
+                  grad: wp.array2d(dtype=float), below: wp.array2d(dtype=int), with_pose: int,
+                  rhs: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint j; one joint without pose): g_f into rhs column 0, joint
+    # j's rotation rows -vee(Σ_{k below j} G_k E_kᵀ - p_j ⊗ Σ n_k) plus the pose blend
+    # shapes' R_world_j vee(R_jᵀ Q_j) (Q_j = q's 3×3 of joint j); joint 0's thread the
+    # translation rows Σ ρ (fitting._normal_equations)
+    b, j = wp.tid()
+    f = rhs.shape[1]
+    if with_pose != 0:
+        lever = wp.mat33d()
+        n = wp.vec3d()
+        for k in range(transforms.shape[1]):
+            if below[j, k] != 0:
+                for c in range(3):
+                    for d in range(3):
+                        acc = wp.float64(0.0)
+                        for r in range(4):
+                            acc += transforms[b, k, 4 * c + r] * wp.float64(moments[b, k, 4 * d + r])
+                        lever[c, d] = lever[c, d] + acc
+                    n[c] = n[c] + wp.float64(moments[b, k, 4 * c + 3])
+        lever -= wp.outer(wp.vec3d(world_pos[b, j, 0], world_pos[b, j, 1], world_pos[b, j, 2]), n)
+        g = -vee(lever)
+        if j >= 1:
+            q = wp.mat33d()
+            for r in range(3):
+                for c in range(3):
+                    q[r, c] = wp.float64(grad[b, 9 * (j - 1) + 3 * r + c])
+            local = wp.mat33d(rot[b, j, 0], rot[b, j, 1], rot[b, j, 2], rot[b, j, 3], rot[b, j, 4],
+                              rot[b, j, 5], rot[b, j, 6], rot[b, j, 7], rot[b, j, 8])
+            world = wp.mat33d(world_rot[b, j, 0], world_rot[b, j, 1], world_rot[b, j, 2], world_rot[b, j, 3],
+                              world_rot[b, j, 4], world_rot[b, j, 5], world_rot[b, j, 6], world_rot[b, j, 7],
+                              world_rot[b, j, 8])
+            g += world * vee(wp.transpose(local) * q)
+        for c in range(3):
+            rhs[b, 3 * j + c, 0] = g[c]
+    if j == 0:
+        for c in range(3):
+            rhs[b, f - 3 + c, 0] = wp.float64(sums[b, c])
+
+
+@wp.kernel
+def shape_gradient(shape_d: wp.array4d(dtype=wp.float64), moments: wp.array3d(dtype=float),
+                   grad: wp.array2d(dtype=float), n_pose: int, g_s: wp.array2d(dtype=wp.float64)):
+    # thread per (frame, beta s): g_s = Σ_i S_iᵀ B_iᵀ ρ_i (the transposed product's shape
+    # column) + Σ_k D_kᵀ n_k
+    b, s = wp.tid()
+    acc = wp.float64(grad[b, n_pose + s])
+    for k in range(shape_d.shape[1]):
+        for c in range(3):
+            acc += shape_d[b, k, c, s] * wp.float64(moments[b, k, 4 * c + 3])
+    g_s[b, s] = acc
+
+
+@wp.kernel
+def mass_block(mass: wp.float64, h: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, row, column): the frame block without pose, mass I (damped in
+    # place after, so written again every step)
+    b, r, c = wp.tid()
+    h[b, r, c] = wp.where(r == c, mass, wp.float64(0.0))
+
+
+@wp.func
+def shaped_index(c: int, t: int, n_betas: int):
+    # the t-th feature of coordinate c of the shaped rest vertex [T + S β; 1] among a
+    # moment's D = 3S + 4 features [S_i (3S, row-major), T_i, 1]: β_t's, then T's (or 1's)
+    if c == 3:
+        return 3 * n_betas + 3
+    if t < n_betas:
+        return c * n_betas + t
+    return 3 * n_betas + c
+
+
+@wp.func
+def shaped_coef(betas: wp.array2d(dtype=wp.float64), row: int, c: int, t: int):
+    # its coefficient: β_t, 1 for the template (or the homogeneous 1), 0 where c = 3 has none
+    n_betas = betas.shape[1]
+    if t == n_betas:
+        return wp.float64(1.0)
+    if c == 3:
+        return wp.float64(0.0)
+    return betas[row, t]
+
+
+@wp.kernel
+def shape_moments(pair: wp.array3d(dtype=wp.float64), betas: wp.array2d(dtype=wp.float64),
+                  slot_frame: wp.array(dtype=int), Z: wp.array3d(dtype=wp.float64),
+                  Y: wp.array4d(dtype=wp.float64)):
+    # thread per (shape, joint pair, entry): the pair moments (Pn×D×D) contracted with
+    # the shape's rest vertex (its β: betas of frame slot_frame[shape]); entries 0..15
+    # Z[a, c] = Σ h_a h_c pair, then Y[(3c + e)S + s] = Σ pair[eS + s, :] h_c
+    # (fitting._shape_moments)
+    g, p, e = wp.tid()
+    row = slot_frame[g]
+    n_betas = betas.shape[1]
+    acc = wp.float64(0.0)
+    if e < 16:
+        a = e // 4
+        c = e - 4 * a
+        for t in range(n_betas + 1):
+            ca = shaped_coef(betas, row, a, t)
+            ia = shaped_index(a, t, n_betas)
+            for u in range(n_betas + 1):
+                acc += ca * shaped_coef(betas, row, c, u) * pair[p, ia, shaped_index(c, u, n_betas)]
+        Z[g, p, e] = acc
+    else:
+        y = e - 16
+        s = y % n_betas
+        ce = y // n_betas
+        c = ce // 3
+        axis = ce - 3 * c
+        for u in range(n_betas + 1):
+            acc += shaped_coef(betas, row, c, u) * pair[p, axis * n_betas + s, shaped_index(c, u, n_betas)]
+        Y[g, p, ce, s] = acc
+
+
+@wp.kernel
+def shape_singles(single: wp.array2d(dtype=wp.float64), betas: wp.array2d(dtype=wp.float64),
+                  slot_frame: wp.array(dtype=int), out: wp.array3d(dtype=wp.float64)):
+    # thread per (shape, joint, coordinate of x̂): Σ_i ω w_ik x̂_i from the K×D singles
+    g, k, c = wp.tid()
+    row = slot_frame[g]
+    acc = wp.float64(0.0)
+    for u in range(betas.shape[1] + 1):
+        acc += shaped_coef(betas, row, c, u) * single[k, shaped_index(c, u, betas.shape[1])]
+    out[g, k, c] = acc
 
 
 @wp.kernel
@@ -201,22 +336,23 @@ def joint_coupling(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(
                    shape_of: wp.array(dtype=int), pair_k: wp.array(dtype=int), pair_l: wp.array(dtype=int),
                    per_joint: wp.array4d(dtype=wp.float64)):
     # thread per (frame, joint k, beta s): Σ over the pairs that hold k of the other
-    # joint's R Y + Z[:, 3] ⊗ D (4×3, row-major; per_joint zeroed before)
+    # joint's R Y + Z[:, 3] ⊗ D (4×3, row-major)
     b, k, s = wp.tid()
     g = shape_of[b]
-    for p in range(pair_k.shape[0]):
-        other = int(-1)
-        if pair_k[p] == k:
-            other = pair_l[p]
-        elif pair_l[p] == k:
-            other = pair_k[p]
-        if other >= 0:
-            for r in range(4):
-                for c in range(3):
-                    acc = Z[g, p, 4 * r + 3] * shape_d[b, other, c, s]
+    for r in range(4):
+        for c in range(3):
+            acc = wp.float64(0.0)
+            for p in range(pair_k.shape[0]):
+                other = int(-1)
+                if pair_k[p] == k:
+                    other = pair_l[p]
+                elif pair_l[p] == k:
+                    other = pair_k[p]
+                if other >= 0:
+                    acc += Z[g, p, 4 * r + 3] * shape_d[b, other, c, s]
                     for e in range(3):
                         acc += world_rot[b, other, 3 * c + e] * Y[g, p, 3 * r + e, s]
-                    per_joint[b, k, 3 * r + c, s] = per_joint[b, k, 3 * r + c, s] + acc
+            per_joint[b, k, 3 * r + c, s] = acc
 
 
 @wp.kernel

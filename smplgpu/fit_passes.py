@@ -1,4 +1,5 @@
-"""The per-vertex passes of `smplgpu.fit`, one class per backend behind one protocol:
+"""The per-vertex passes of `smplgpu.fit`, one class per backend. The host loop's
+passes (numpy, opencl) share one protocol:
 
     Pass(prep, target, weights, device)   prep: fitting's model data for the M fitted
                                           vertices; target B×M×3, weights B×M: every frame
@@ -9,7 +10,8 @@
 
 `feats` are the frames' blend-shape coefficients (b×(P+S)); the small per-frame
 systems built from what the passes return are fitting's (float64 NumPy) and are
-solved by fit_solve.py.
+solved by fit_solve.py. WarpPass is the device-resident loop's (fit_device.py): the
+same passes on device arrays, its results left on the device.
 """
 from __future__ import annotations
 
@@ -20,13 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 # Host memory one frame costs in a chunk: the NumPy-side per-vertex temporaries of the
-# host passes (float64, about 16 per coordinate); the Warp pass keeps its vertices and
-# (with fit_solve.WarpSolver) the normal equations' blocks on the device, so the host
-# holds a frame's kinematics, moments and gradients, about 40 + 3S float64 a joint
-# (its device share, about 0.4 MB a frame for SMPL, is 1.6 GB at batch 4096).
+# host passes (float64, about 16 per coordinate).
 HOST_BYTES_PER_COORDINATE = 8 * 16
-HOST_BYTES_PER_JOINT_BETA = 8 * 3
-HOST_BYTES_PER_JOINT = 8 * 40
 # Entries of a joint's CSR row per thread of the Warp moments kernel
 SEGMENT = 64
 
@@ -212,9 +209,10 @@ class OpenCLPass(Float32Pass):
 
 class WarpPass:
     """The per-vertex passes and both blend-shape GEMMs as Warp kernels
-    (kernels/warp_fit.py, float32) on "cuda:N" or "cpu". Targets and vertex weights are
-    uploaded once and a chunk's meshes stay on the device: per chunk only the frames'
-    features, transforms and trans go up, and their moments and sums come back."""
+    (kernels/warp_fit.py, float32) on "cuda:N" or "cpu", device-resident (fit_device's
+    loop): targets and vertex weights are uploaded once, the blend-shape features come
+    from the parameters on the device, and the results (WarpResidual) stay there. One
+    workspace, sized once per fit for its largest chunk, serves every chunk."""
 
     name = "warp"
     # (bodies, vertices, K chunk) of blend_rest, (bodies, columns, K chunk) of
@@ -229,7 +227,6 @@ class WarpPass:
         except ImportError as e:
             raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
                               "pip install warp-lang") from e
-        from .backends import Workspaces
         from .backends.warp_backend import warp_device
         from .kernels import warp_fit
         self.device = warp_device(device)
@@ -257,9 +254,11 @@ class WarpPass:
         self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
         self.skin_rows, self.part_rows = model["skin_rows"], model["part_rows"]
         self.target, self.weights = up(target, wp.vec3), up(weights, float)
-        self.frame_bytes = prep.n_joints * (HOST_BYTES_PER_JOINT + prep.n_betas * HOST_BYTES_PER_JOINT_BETA)
-        # a fit's chunks come in two sizes at most: the full one and the last
-        self._chunk = Workspaces(self._new_chunk, limit=2).get
+        self.n_segments = max(self.skin_rows["n_segments"], self.part_rows["n_segments"])
+        # device bytes of a frame's share of the workspace (float32 values)
+        self.frame_bytes = 4 * (3 * m * 2 + 3 * self.m_pad + self.f_pad * (2 + self.splits)
+                                + self.kernels.LANES * self.kernels.PARTIALS + 16 * (self.n_segments + prep.n_joints))
+        self.buf = None
 
     def _segments(self, weights):
         """M×K weights as CSR rows per joint cut into segments of at most SEGMENT
@@ -274,80 +273,94 @@ class WarpPass:
         return dict(kernel=(up(segment_start, int), up(vertex, int), up(coef, float)),
                     joint_start=up(joint_start, int), n_segments=int(joint_start[-1]))
 
-    def _moments(self, buf, rows, vec, scale_by_weight, vec_first, first):
-        """fit_moments over `rows` (a _segments table) into buf["moments"] (b×K×16)."""
-        b, k = buf["rest"].shape[0], self.prep.n_joints
-        segments = buf["segments"][:, :rows["n_segments"]]
-        self._launch(self.kernels.fit_moments, (rows["n_segments"], b), [
-            buf["rest"], vec, self.weights, scale_by_weight, *rows["kernel"], vec_first, first, segments])
-        self._launch(self.kernels.sum_segments, (k, b), [segments, rows["joint_start"], buf["moments"]])
-
     def _upload(self, a, dtype):
         wp = self.wp
         host = np.ascontiguousarray(a, dtype=np.int32 if dtype is int else np.float32)
         return wp.array(host, dtype=dtype, device=self.device)
 
-    def _new_chunk(self, b):
-        """Device buffers of a chunk of b frames; GEMM operands padded to whole body
-        tiles, their padding rows and columns zero."""
+    def allocate(self, chunk):
+        """The workspace for chunks of up to `chunk` frames; GEMM operands padded to whole
+        body tiles, their padding columns zero (rows past a chunk's frames hold an earlier
+        chunk's values, which only reach output rows no one reads)."""
         wp, m, k = self.wp, self.prep.n_verts, self.prep.n_joints
-        rows = -(-b // self.rest_tile[0]) * self.rest_tile[0]
+        rows = -(-chunk // self.rest_tile[0]) * self.rest_tile[0]
         z = lambda *shape, dtype=float: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
-        n_segments = max(self.skin_rows["n_segments"], self.part_rows["n_segments"])
-        return dict(
-            features=z(rows, self.f_pad), rest=z(b, m, dtype=wp.vec3), rho=z(b, m, dtype=wp.vec3),
-            turned=z(rows, 3 * self.m_pad), partial=z(b, self.kernels.LANES, self.kernels.PARTIALS),
-            sums=z(b, self.kernels.PARTIALS), segments=z(b, n_segments, 16), moments=z(b, k, 16),
-            splits=z(self.splits * rows, self.f_pad), grad=z(rows, self.f_pad),
-            transforms=z(b, k, dtype=self.kernels.mat34), trans=z(b, dtype=wp.vec3),
-            host_features=np.zeros((b, self.f_pad), np.float32))
+        self.buf = dict(
+            features=z(rows, self.f_pad), rest=z(chunk, m, dtype=wp.vec3), rho=z(chunk, m, dtype=wp.vec3),
+            turned=z(rows, 3 * self.m_pad), partial=z(chunk, self.kernels.LANES, self.kernels.PARTIALS),
+            sums=z(chunk, self.kernels.PARTIALS), segments=z(chunk, self.n_segments, 16), moments=z(chunk, k, 16),
+            splits=z(self.splits * rows, self.f_pad), grad=z(rows, self.f_pad))
 
     def _launch(self, kernel, dim, inputs):
         self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
-    def _rest(self, buf, feats):
-        buf["host_features"][:, :self.n_feat] = feats
-        buf["features"][:len(feats)].assign(buf["host_features"])
+    def _moments(self, b, rows, vec, scale_by_weight, vec_first, first):
+        """fit_moments over `rows` (a _segments table) into buf["moments"] (b×K×16)."""
+        buf, k = self.buf, self.prep.n_joints
+        segments = buf["segments"][:b, :rows["n_segments"]]
+        self._launch(self.kernels.fit_moments, (rows["n_segments"], b), [
+            buf["rest"], vec, self.weights, scale_by_weight, *rows["kernel"], vec_first, first, segments])
+        self._launch(self.kernels.sum_segments, (k, b), [segments, rows["joint_start"], buf["moments"]])
+
+    def _body_tiles(self, b):
+        return -(-b // self.rest_tile[0])
+
+    def rest(self, first, b, rot, betas, feature_kernel):
+        """Rest meshes of frames first..first+b into buf["rest"]: their features from
+        rot (B×K×9) and betas (B×S) by `feature_kernel` (kernels/warp_fit_params.py),
+        then the blend-shape GEMM."""
+        buf = self.buf
+        self._launch(feature_kernel, (b, self.n_feat), [rot, betas, first, buf["features"]])
         tile_bodies, tile_verts, tile_k = self.rest_tile
         self.wp.launch_tiled(self.kernels.blend_rest_kernel(*self.rest_tile), device=self.device,
-                             dim=(self.m_pad // tile_verts, buf["features"].shape[0] // tile_bodies),
-                             inputs=[buf["features"], self.dirs, self.template, buf["rest"]],
+                             dim=(self.m_pad // tile_verts, self._body_tiles(b)),
+                             inputs=[buf["features"], self.dirs, self.template, buf["rest"][:b]],
                              block_dim=self.block_dim)
 
-    def part_moments(self, sl, feats):
-        b = len(feats)
-        buf = self._chunk(b)
-        self._rest(buf, feats)
-        self._moments(buf, self.part_rows, self.target, 1, sl.start, sl.start)
-        mom = buf["moments"].numpy().astype(np.float64)
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+    def part_moments(self, first, b):
+        """Kabsch moments per part of the rest meshes (b×K×16 on the device: Σ_i c_ik ω_i
+        y_i x̂_iᵀ, 12 row-major, then Σ_i c_ik ω_i x̂_i, c the part weights)."""
+        self._moments(b, self.part_rows, self.target, 1, first, first)
+        return self.buf["moments"]
 
-    def residual(self, sl, feats, transforms, trans, with_q) -> Residual:
-        b = len(feats)
-        buf, kern = self._chunk(b), self.kernels
-        self._rest(buf, feats)
-        buf["transforms"].assign(transforms.astype(np.float32))
-        buf["trans"].assign(trans.astype(np.float32))
+    def residual(self, first, b, transforms, trans, with_q, with_shape):
+        """The residual pass of the rest meshes posed by transforms (b×K mat34) and trans
+        (b vec3): a WarpResidual on the device; the transposed product's pose columns
+        when with_q, its shape columns when with_shape (else neither)."""
+        buf, kern = self.buf, self.kernels
         self._launch(kern.fit_residual, (b, kern.LANES), [
-            buf["rest"], self.target, self.weights, buf["transforms"], buf["trans"], self.skin_joints,
-            self.skin_weights, sl.start, buf["rho"], buf["turned"], buf["partial"]])
+            buf["rest"], self.target, self.weights, transforms, trans, self.skin_joints,
+            self.skin_weights, first, buf["rho"], buf["turned"], buf["partial"]])
         self._launch(kern.sum_partials, b, [buf["partial"], buf["sums"]])
-        self._moments(buf, self.skin_rows, buf["rho"], 0, 0, sl.start)
-        # the transposed product: every column with_q, else the tiles of the shape columns
-        tile_bodies, cols, _ = self.turned_tile
-        first_tile = 0 if with_q else self.n_pose // cols
-        self.wp.launch_tiled(kern.blend_transposed_kernel(*self.turned_tile), device=self.device,
-                             dim=(self.f_pad // cols - first_tile, buf["turned"].shape[0] // tile_bodies, self.splits),
-                             inputs=[buf["turned"], self.dirs_t, first_tile, buf["splits"]], block_dim=self.block_dim)
-        self._launch(kern.sum_splits, (b, self.f_pad - first_tile * cols),
-                     [buf["splits"], first_tile * cols, buf["grad"]])
-        grad = buf["grad"][:b].numpy()[:, :self.n_feat]
-        return float32_residual(buf["moments"].numpy(), buf["sums"].numpy(), grad if with_q else grad[:, self.n_pose:],
-                                self.n_pose, self.prep.n_betas, with_q)
+        if with_q or with_shape:
+            self._moments(b, self.skin_rows, buf["rho"], 0, 0, first)
+            # every column with_q, else the tiles of the shape columns
+            tile_bodies, cols, _ = self.turned_tile
+            first_tile = 0 if with_q else self.n_pose // cols
+            self.wp.launch_tiled(kern.blend_transposed_kernel(*self.turned_tile), device=self.device,
+                                 dim=(self.f_pad // cols - first_tile, self._body_tiles(b), self.splits),
+                                 inputs=[buf["turned"], self.dirs_t, first_tile, buf["splits"]],
+                                 block_dim=self.block_dim)
+            self._launch(kern.sum_splits, (b, self.f_pad - first_tile * cols),
+                         [buf["splits"], first_tile * cols, buf["grad"]])
+        return WarpResidual(moments=buf["moments"], sums=buf["sums"], grad=buf["grad"], n_pose=self.n_pose)
+
+
+@dataclass
+class WarpResidual:
+    """A chunk's residual pass on the Warp device (float32, rows of its b frames first):
+    moments b×K×16 (E, 12 row-major, then 4 unused), sums b×5 (Σρ, Σ|v - y|,
+    max |v - y|), grad Bp×Fp the transposed blend product (pose columns 0..n_pose, then
+    the shape columns)."""
+
+    moments: object
+    sums: object
+    grad: object
+    n_pose: int
 
 
 # prepared model (fitting's, cached per model): {Warp device alias: its uploaded arrays}
 _model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
-# backend name: its pass (each imports its library when built)
-PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass, "warp": WarpPass}
+# host-loop backend name: its pass (each imports its library when built)
+PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass}

@@ -1,18 +1,15 @@
 """The Gauss-Newton solve of `smplgpu.fit`: frame unknowns (joint turns, trans) per
-frame, β per shape group, one protocol for every backend:
+frame, β per shape group. HostSolver (float64 NumPy, the numpy and opencl backends':
+the specification) takes the blocks fitting._normal_equations builds, chunk by chunk:
 
-    Solver(vertex_pass, prep, mom, groups, shape_pairs)   once per fit: fitting's model
-                        data and pair moments, groups B (a shape group per frame),
-                        shape_pairs what fitting.shape_pairs gives (the shape block's)
-    device_blocks       the blocks the solver builds itself: "frame" (H_ff with pose),
-                        "coupling" (H_fs), "shape" (H_ss); add() gets None for those
-    start(n_frame_unknowns, with_shape, sm)   before each step's chunks, with the
-                        step's shape moments of its distinct shapes
-    add(sl, kin, shape_of, h_ff, h_fs, h_ss, g_f, g_s)   a chunk's kinematics, each
-                        frame's shape (an index into sm) and blocks
-                        (fitting._normal_equations; h_fs, h_ss, g_s None when β is
-                        held fixed)
+    HostSolver(groups, n_betas)         once per fit: groups B, a shape group per frame
+    start(n_frame_unknowns, with_shape) before each step's chunks
+    add(sl, h_ff, h_fs, h_ss, g_f, g_s) a chunk's blocks (h_fs, h_ss, g_s None when β
+                                        is held fixed)
     solve() -> (step B×F, dβ G×S or None)  the step that adds to the parameters
+
+WarpSolver (float64 Warp kernels) builds the blocks itself on the device from what
+fit_device leaves there, and leaves its step there.
 
 Shape couples the frames of a group (a sequence sharing β), so the frames are not
 solved alone: each frame's block is eliminated (Schur complement), x_g = H_ff⁻¹ g_f,
@@ -23,8 +20,6 @@ meet, so a frame costs one F×F factorisation, on the host (HostSolver, float64 
 the specification) or on the device in Warp (WarpSolver, float64 too).
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -39,27 +34,13 @@ def damped(h):
     return h + (DAMPING * diag + DAMPING_FLOOR)[..., None] * np.eye(h.shape[-1])
 
 
-@dataclass
-class DeviceKinematics:
-    """fitting's _Kinematics of a chunk as Warp arrays (WarpSolver.kinematics)."""
-
-    transforms: object
-    world_pos: object
-    world_rot: object
-    rot: object
-    shape_d: object
-    shape_of: object  # b: each frame's shape, an index into the step's distinct shapes
-
-
 class HostSolver:
     """The solve in float64 NumPy, chunk by chunk (the numpy and opencl backends')."""
 
-    device_blocks = ()
+    def __init__(self, groups, n_betas):
+        self.groups, self.n_betas = groups, n_betas
 
-    def __init__(self, vertex_pass, prep, mom, groups, shape_pairs):
-        self.groups, self.n_betas = groups, shape_pairs[1].shape[-1]
-
-    def start(self, n_frame_unknowns, with_shape, sm):
+    def start(self, n_frame_unknowns, with_shape):
         n_frames, s = len(self.groups), self.n_betas
         self.with_shape = with_shape
         self.solved_g = np.empty((n_frames, n_frame_unknowns))
@@ -68,7 +49,7 @@ class HostSolver:
             self.solved_s = np.empty((n_frames, n_frame_unknowns, s))
             self.reduced_h, self.reduced_g = np.zeros((n_groups, s, s)), np.zeros((n_groups, s))
 
-    def add(self, sl, kin, shape_of, h_ff, h_fs, h_ss, g_f, g_s):
+    def add(self, sl, h_ff, h_fs, h_ss, g_f, g_s):
         if not self.with_shape:
             self.solved_g[sl] = np.linalg.solve(damped(h_ff), g_f[..., None])[..., 0]
             return
@@ -87,13 +68,18 @@ class HostSolver:
 
 class WarpSolver:
     """The same solve as Warp kernels (kernels/warp_solve.py) on the Warp pass's device,
-    H_ss built there too from the chunk's kinematics: a thread per entry of a frame's
+    device-resident: every block built there from the kinematics and the per-vertex
+    pass's results that fit_device leaves on the device, the step (B×F) and the groups'
+    dβ (-beta_solution, G×S) left there for its update. A thread per entry of a frame's
     H_ss sums the joint pairs, a block per frame factors its damped H_ff and eliminates
     it, a thread per entry of a group's reduced system sums it over the group's frames
-    in order, a block per group solves it, a thread per frame unknown back-substitutes."""
+    in order, a block per group solves it, a thread per frame unknown back-substitutes.
+    Every array is sized once per fit (chunk-sized where a chunk's frames use it)."""
 
     BLOCK_DIM = 64  # threads per block of the eliminate kernels on CUDA
-    device_blocks = ("frame", "coupling", "shape")
+    # float64 values a frame holds in the chunk workspaces and the fit's arrays, per
+    # joint pair, per joint-beta, per (frame unknown)², per frame unknown-beta
+    PER_PAIR, PER_JOINT_BETA, PER_UNKNOWN2, PER_UNKNOWN_BETA = 16, 12 + 3, 1, 3
 
     @staticmethod
     def system_shapes(n_joints, n_betas):
@@ -102,28 +88,47 @@ class WarpSolver:
         groups' shape systems."""
         return [(f, rhs) for f in (3, 3 * n_joints + 3) for rhs in (1, 1 + n_betas)] + [(n_betas, 1)]
 
-    def __init__(self, vertex_pass, prep, mom, groups, shape_pairs):
+    @classmethod
+    def frame_bytes(cls, prep):
+        """Device bytes a frame costs (chunk workspaces and the fit's per-frame arrays)."""
+        k, s, n_pairs = prep.n_joints, prep.n_betas, len(prep.pairs)
+        f = 3 * k + 3
+        return 8 * (cls.PER_PAIR * n_pairs + cls.PER_JOINT_BETA * k * s + 2 * cls.PER_UNKNOWN2 * f * f
+                    + cls.PER_UNKNOWN_BETA * f * (1 + s) + 27 * k)
+
+    def __init__(self, warp_pass, prep, mom, shape_pairs, groups, slots, chunk):
+        """groups B: each frame's shape group; slots (slot_of B, slot_frame Gs): each
+        frame's distinct shape and a frame of each (its β), the shapes whose moments a
+        step builds; chunk: the most frames a chunk has."""
         from .kernels import warp_solve
-        self.wp, self.kernels, self.device = vertex_pass.wp, warp_solve, vertex_pass.device
+        self.wp, self.kernels, self.device = warp_pass.wp, warp_solve, warp_pass.device
         phi, psi, zeta, count = shape_pairs
-        n_pairs, s = psi.shape[0], psi.shape[-1]
+        n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
         self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
-        up = self._up
+        self.n_joints, self.chunk = k, chunk
+        up, z = self._up, self._zeros
         self.group = up(groups, int)
         order = np.argsort(groups, kind="stable")  # each group's frames in frame order
         self.group_start = up(np.searchsorted(groups[order], np.arange(self.n_groups + 1)), int)
         self.group_frames = up(order, int)
+        self.slot_of, self.slot_frame = up(slots[0], int), up(slots[1], int)
         self.pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
         self.pairs = (*self.pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count))
+        self.pair_moments, self.joint_moments = up(mom.pair), up(mom.single)
         self.below, self.mass = up(prep.below, int), float(mom.mass)
-        self.joint_single = up(mom.single[:, :3 * s].reshape(prep.n_joints, 3, s))
-        k = prep.n_joints
+        self.joint_single = up(mom.single[:, :3 * s].reshape(k, 3, s))
         self.posedirs_gram = up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1)))
-        z = self._zeros
+        n_slots = len(slots[1])
+        self.Z, self.Y, self.single = z(n_slots, n_pairs, 16), z(n_slots, n_pairs, 12, s), z(n_slots, k, 4)
         self.h_ss, self.g_s = z(self.n_frames, s, s), z(self.n_frames, s)
         self.reduced_h, self.reduced_g = z(self.n_groups, s, s), z(self.n_groups, s, 1)
         self.beta_solution, self.beta_products = z(self.n_groups, s, 1), z(self.n_groups, 1, 1)
-        self.solved = None  # per step (start): b×F×(1+S), sized by the step's kind
+        # the same as G×S rows, for the kernels that read them so
+        self.beta_rows, self.reduced_rows = (a.reshape((self.n_groups, s))
+                                             for a in (self.beta_solution, self.reduced_g))
+        self.pair_x, self.jac = z(chunk, n_pairs, 16), z(chunk, k, 9, 3)
+        self.per_joint = z(chunk, k, 12, s)
+        self._kinds = {}  # (frame unknowns, with shape): that kind of step's arrays
 
     def _up(self, a, dtype=None):
         wp = self.wp
@@ -134,16 +139,53 @@ class WarpSolver:
     def _zeros(self, *shape):
         return self.wp.zeros(shape, dtype=self.wp.float64, device=self.device)
 
-    def start(self, n_frame_unknowns, with_shape, sm):
-        self.with_shape, self.n_frame_unknowns = with_shape, n_frame_unknowns
-        n_rhs = 1 + self.n_betas if with_shape else 1
-        shape = (self.n_frames, n_frame_unknowns, n_rhs)
-        if self.solved is None or self.solved.shape != shape:
-            self.solved, self.products = self._zeros(*shape), self._zeros(self.n_frames, n_rhs, n_rhs)
-            self.step = self._zeros(self.n_frames, n_frame_unknowns)
-        n_shapes, n_pairs = sm.Z.shape[:2]
-        self.Z, self.single = self._up(sm.Z.reshape(n_shapes, n_pairs, 16)), self._up(sm.single)
-        self.Y = self._up(sm.Y.reshape(n_shapes, n_pairs, 12, self.n_betas))
+    def _launch(self, kernel, dim, inputs):
+        self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
+
+    def start(self, with_pose, with_shape, betas):
+        """Before a step's chunks: its kind's arrays (made on its first step) and, when
+        they are read, the shape moments of the distinct shapes from betas (B×S on the
+        device)."""
+        self.with_pose, self.with_shape = with_pose, with_shape
+        f = 3 * self.n_joints + 3 if with_pose else 3
+        key = (f, with_shape)
+        if key not in self._kinds:
+            n_rhs, z = 1 + self.n_betas if with_shape else 1, self._zeros
+            self._kinds[key] = dict(h_ff=z(self.chunk, f, f), rhs=z(self.chunk, f, n_rhs),
+                                    solved=z(self.n_frames, f, n_rhs), products=z(self.n_frames, n_rhs, n_rhs),
+                                    step=z(self.n_frames, f))
+        self.arrays = self._kinds[key]
+        self.step = self.arrays["step"]
+        if with_pose or with_shape:
+            kern, n_slots, n_pairs = self.kernels, self.Z.shape[0], self.Z.shape[1]
+            self._launch(kern.shape_moments, (n_slots, n_pairs, 16 + 12 * self.n_betas),
+                         [self.pair_moments, betas, self.slot_frame, self.Z, self.Y])
+            self._launch(kern.shape_singles, (n_slots, self.n_joints, 4),
+                         [self.joint_moments, betas, self.slot_frame, self.single])
+
+    def add(self, first, kin, res):
+        """A chunk's frames first.. (kin: their kinematics, views; res: the per-vertex
+        pass's moments, sums and transposed product): blocks built, frames eliminated."""
+        b = kin.world_rot.shape[0]
+        rhs = self.arrays["rhs"][:b]
+        self._launch(self.kernels.gradient_rows, (b, self.n_joints if self.with_pose else 1), [
+            kin.transforms, kin.world_pos, kin.world_rot, kin.rot, res.moments, res.sums, res.grad,
+            self.below, int(self.with_pose), rhs])
+        h_ff = self.frame_block(kin) if self.with_pose else self.arrays["h_ff"][:b]
+        if not self.with_pose:
+            self._launch(self.kernels.mass_block, h_ff.shape, [self.mass, h_ff])
+        rows = slice(first, first + b)
+        if self.with_shape:
+            self.right_hand_sides(kin, rhs)
+            self.shape_block(kin, self.h_ss[rows])
+            self._launch(self.kernels.shape_gradient, (b, self.n_betas),
+                         [kin.shape_d, res.moments, res.grad, res.n_pose, self.g_s[rows]])
+        self.eliminate_frames(first, h_ff, rhs)
+
+    def eliminate_frames(self, first, h_ff, rhs):
+        """H_ff⁻¹ [g_f | H_fs] of the frames first.. (h_ff damped in place)."""
+        rows = slice(first, first + h_ff.shape[0])
+        self._eliminate(h_ff, rhs, self.arrays["solved"][rows], self.arrays["products"][rows])
 
     def _eliminate(self, h, rhs, solved, products):
         wp, k = self.wp, self.kernels
@@ -153,84 +195,52 @@ class WarpSolver:
                         device=self.device, block_dim=self.BLOCK_DIM if self.device.is_cuda else 1)
 
     def frame_block(self, kin):
-        """H_ff with pose (b×F×F) on the device from the chunk's kinematics
-        (`kinematics`): the pairs through their transforms, then the subtrees' sums with
-        the pose blend curvature, then the translation rows."""
-        wp, kern = self.wp, self.kernels
+        """H_ff with pose (b×F×F, a view of the chunk's workspace) from the chunk's
+        kinematics: the pairs through their transforms, then the subtrees' sums with the
+        pose blend curvature, then the translation rows."""
+        kern = self.kernels
         b, k = kin.world_rot.shape[:2]
         n_pairs = self.Z.shape[1]
-        transforms, world_pos, world_rot, shape_of = kin.transforms, kin.world_pos, kin.world_rot, kin.shape_of
-        pair_x, jac = self._zeros(b, n_pairs, 16), self._zeros(b, k, 9, 3)
-        h_ff = self._zeros(b, 3 * k + 3, 3 * k + 3)
-        wp.launch(kern.pair_transforms, dim=(b, n_pairs), device=self.device,
-                  inputs=[transforms, self.Z, shape_of, *self.pair_joints, pair_x])
-        wp.launch(kern.pose_blend_jacobian, dim=(b, k - 1), device=self.device,
-                  inputs=[kin.rot, world_rot, jac])
-        wp.launch(kern.rotation_block, dim=(b, k, k), device=self.device,
-                  inputs=[pair_x, *self.pair_joints, self.below, world_pos, jac, self.posedirs_gram, h_ff])
-        wp.launch(kern.translation_rows, dim=(b, k), device=self.device,
-                  inputs=[transforms, world_pos, self.single, shape_of, self.below, self.mass, h_ff])
+        pair_x, jac, h_ff = self.pair_x[:b], self.jac[:b], self.arrays["h_ff"][:b]
+        self._launch(kern.pair_transforms, (b, n_pairs),
+                     [kin.transforms, self.Z, kin.shape_of, *self.pair_joints, pair_x])
+        self._launch(kern.pose_blend_jacobian, (b, k - 1), [kin.rot, kin.world_rot, jac])
+        self._launch(kern.rotation_block, (b, k, k),
+                     [pair_x, *self.pair_joints, self.below, kin.world_pos, jac, self.posedirs_gram, h_ff])
+        self._launch(kern.translation_rows, (b, k), [kin.transforms, kin.world_pos, self.single, kin.shape_of,
+                                                     self.below, self.mass, h_ff])
         return h_ff
 
-    def kinematics(self, kin, shape_of):
-        """A chunk's kinematics (fitting's) and its frames' shapes (indices into start()'s
-        shapes) on the device: transforms b×K×12, world_pos b×K×3, world_rot and rot
-        b×K×9, shape_d b×K×3×S (float64), shape_of b."""
+    def right_hand_sides(self, kin, rhs):
+        """H_fs into rhs's columns 1.. (b×F×(1+S)): its rotation rows (with pose) through
+        the pairs and the tree, then its translation rows."""
+        kern = self.kernels
         b, k = kin.world_rot.shape[:2]
-        return DeviceKinematics(self._up(kin.transforms.reshape(b, k, 12)), self._up(kin.world_pos),
-                                self._up(kin.world_rot.reshape(b, k, 9)), self._up(kin.rot.reshape(b, k, 9)),
-                                self._up(kin.shape_d), self._up(shape_of, int))
-
-    def right_hand_sides(self, kin, g_f):
-        """[g_f | H_fs] (b×F×(1+S), or b×F×1 with β fixed) on the device: H_fs's rotation
-        rows (with pose) through the pairs and the tree, then its translation rows."""
-        wp, kern = self.wp, self.kernels
-        b, k = kin.world_rot.shape[:2]
-        f, s = g_f.shape[1], self.n_betas
-        rhs = self._zeros(b, f, 1 + s if self.with_shape else 1)
-        wp.launch(kern.gradient_column, dim=(b, f), device=self.device, inputs=[self._up(g_f), rhs])
-        if not self.with_shape:
-            return rhs
-        transforms, world_pos, world_rot, shape_d = kin.transforms, kin.world_pos, kin.world_rot, kin.shape_d
-        shape_of = kin.shape_of
+        f, s = rhs.shape[1], self.n_betas
         if f > 3:
-            per_joint = self._zeros(b, k, 12, s)
-            wp.launch(kern.joint_coupling, dim=(b, k, s), device=self.device,
-                      inputs=[world_rot, shape_d, self.Y, self.Z, shape_of, *self.pair_joints, per_joint])
-            wp.launch(kern.coupling_rows, dim=(b, k, s), device=self.device,
-                      inputs=[transforms, world_pos, per_joint, self.below, rhs])
-        wp.launch(kern.translation_coupling, dim=(b, s), device=self.device,
-                  inputs=[world_rot, shape_d, self.joint_single, self.single, shape_of, f - 3, rhs])
-        return rhs
-
-    def add(self, sl, kin, shape_of, h_ff, h_fs, h_ss, g_f, g_s):
-        rows = slice(sl.start, sl.stop)
-        kin = self.kinematics(kin, shape_of)
-        h_ff = self.frame_block(kin) if h_ff is None else self._up(h_ff)
-        self._eliminate(h_ff, self.right_hand_sides(kin, g_f), self.solved[rows], self.products[rows])
-        if self.with_shape:
-            self.shape_block(kin, self.h_ss[rows])
-            self.g_s[rows].assign(g_s)
+            per_joint = self.per_joint[:b]
+            self._launch(kern.joint_coupling, (b, k, s), [kin.world_rot, kin.shape_d, self.Y, self.Z, kin.shape_of,
+                                                         *self.pair_joints, per_joint])
+            self._launch(kern.coupling_rows, (b, k, s), [kin.transforms, kin.world_pos, per_joint, self.below, rhs])
+        self._launch(kern.translation_coupling, (b, s), [kin.world_rot, kin.shape_d, self.joint_single, self.single,
+                                                          kin.shape_of, f - 3, rhs])
 
     def shape_block(self, kin, out):
-        """H_ss of the chunk's frames (kinematics on the device) into `out` (b×S×S on
-        the device), unsymmetrised (reduce_groups takes its symmetric part)."""
-        b = len(kin.world_rot)
-        self.wp.launch(self.kernels.shape_block, dim=(b, self.n_betas, self.n_betas), device=self.device,
-                       inputs=[kin.world_rot, kin.shape_d, *self.pairs, out])
+        """H_ss of the chunk's frames into `out` (b×S×S on the device), unsymmetrised
+        (reduce_groups takes its symmetric part)."""
+        b = kin.world_rot.shape[0]
+        self._launch(self.kernels.shape_block, (b, self.n_betas, self.n_betas),
+                     [kin.world_rot, kin.shape_d, *self.pairs, out])
 
     def solve(self):
-        wp, k, s = self.wp, self.kernels, self.n_betas
+        """The step (self.step, B×F) and the groups' shape solutions (self.beta_solution,
+        G×S×1, or beta_rows G×S: dβ = -it), on the device."""
+        k, s = self.kernels, self.n_betas
+        solved = self.arrays["solved"]
         if self.with_shape:
-            wp.launch(k.reduce_groups, dim=(self.n_groups, s * (s + 1)), device=self.device, inputs=[
-                self.h_ss, self.g_s, self.products, self.group_start, self.group_frames,
-                self.reduced_h, self.reduced_g.reshape((self.n_groups, s))])
+            self._launch(k.reduce_groups, (self.n_groups, s * (s + 1)), [
+                self.h_ss, self.g_s, self.arrays["products"], self.group_start, self.group_frames,
+                self.reduced_h, self.reduced_rows])
             self._eliminate(self.reduced_h, self.reduced_g, self.beta_solution, self.beta_products)
-        wp.launch(k.back_substitute, dim=self.step.shape, device=self.device,
-                  inputs=[self.solved, self.beta_solution.reshape((self.n_groups, s)), self.group, self.step])
-        d_beta = -self.beta_solution.numpy()[..., 0] if self.with_shape else None
-        return self.step.numpy(), d_beta
-
-
-# backend name: its solver
-SOLVERS = {"numpy": HostSolver, "opencl": HostSolver, "warp": WarpSolver}
+        self._launch(k.back_substitute, self.step.shape,
+                     [solved, self.beta_rows, self.group, self.step])

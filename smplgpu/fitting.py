@@ -28,11 +28,11 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
 The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
 backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
 blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
-too, meshes kept on the device). The small per-frame systems are the backend's solver's
-(fit_solve.py): numpy and opencl assemble them here (frame_block, coupling_block,
-shape_block: the specification) and solve them in float64 NumPy; warp assembles and
-solves them on its device in float64, and the host keeps the kinematics, the gradients
-and the parameter update.
+too). For numpy and opencl the rest is this module's host loop: it assembles the small
+per-frame systems (frame_block, coupling_block, shape_block: the specification) and
+fit_solve.HostSolver solves them in float64 NumPy. For warp the whole loop is resident
+on the Warp device (fit_device.py): parameters, kinematics, gradients, blocks, solve
+and update in Warp kernels, float64 but for the per-vertex passes.
 """
 from __future__ import annotations
 
@@ -42,13 +42,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fit_passes import PASSES
-from .fit_solve import SOLVERS
+from .fit_solve import HostSolver
 from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
 
-# Working set of one chunk of frames in the per-vertex passes, in bytes.
+# Working set of one chunk of frames in the per-vertex passes, in bytes: on the host
+# (numpy, opencl) and on a Warp device (whose chunk holds a whole batch of 4096 SMPL
+# frames, about 0.4 MB each, in one)
 CHUNK_BYTES = 128 << 20
+DEVICE_CHUNK_BYTES = 2 << 30
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
@@ -503,11 +506,10 @@ def coupling_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kine
 
 
 def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool, on_device=()):
+                      with_pose: bool, with_shape: bool):
     """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s;
-    None for those the solver builds on its device (`on_device` names them: "frame",
-    the pose step's H_ff; "coupling", H_fs; "shape", H_ss).
+    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s
+    (the Warp solver builds the same on its device: kernels/warp_solve.py).
     `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
     G, p, D = kin.transforms, kin.world_pos, kin.shape_d
     b, k = G.shape[:2]
@@ -519,7 +521,7 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
         lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
         g_p = -_vee(lever)
         g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
-        h_ff = frame_block(prep, mom, sm, kin) if "frame" not in on_device else None
+        h_ff = frame_block(prep, mom, sm, kin)
         g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
     else:
         h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
@@ -527,8 +529,8 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
         return h_ff, None, None, g_f, None
     # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
     g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
-    h_fs = coupling_block(prep, mom, sm, kin, with_pose) if "coupling" not in on_device else None
-    h_ss = shape_block(prep, mom, kin) if "shape" not in on_device else None
+    h_fs = coupling_block(prep, mom, sm, kin, with_pose)
+    h_ss = shape_block(prep, mom, kin)
     return h_ff, h_fs, h_ss, g_f, g_s
 
 
@@ -576,16 +578,14 @@ def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape, sm)
+    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
-        # a solver that builds the blocks on its device reads the distinct shapes' moments
-        frame_sm = None if solver.device_blocks else _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        solver.add(sl, kin, pick, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
-                                                      solver.device_blocks))
+        frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
+        solver.add(sl, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape))
     step, d_beta = solver.solve()
     if with_shape:
         state.betas = state.betas + d_beta[state.groups]
@@ -666,22 +666,41 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     groups = seq if share_betas else np.arange(n_frames)
 
     prep = _prepare(model, indices)
-    vertex_pass = PASSES[resolve_backend(backend)](prep, target, weights, device)
     mom = _cached_moments(model, prep, indices, weights)
-    state = _State(n_frames, prep.n_joints,
-                   np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
-    chunks = _chunks(n_frames, vertex_pass.frame_bytes)
-    solver = SOLVERS[vertex_pass.name](vertex_pass, prep, mom, groups, shape_pairs(prep, mom))
-    fit_shape = fixed is None
+    betas0 = np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy()
+    name = resolve_backend(backend)
+    rot, fitted, trans, error, max_error = LOOPS[name](name, prep, mom, target, weights, betas0, groups,
+                                                       fixed is None, iterations, device)
+    pose = axis_angle_from_matrix(rot).reshape(n_frames, -1)
+    return FitResult(pose=pose, betas=fitted, trans=trans, error=error, max_error=max_error,
+                     sequences=table)
+
+
+def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
+    """The fit with the per-vertex passes on backend `name` and everything else in
+    float64 NumPy: (rot B×K×3×3, betas, trans, error, max_error)."""
+    vertex_pass = PASSES[name](prep, target, weights, device)
+    state = _State(len(target), prep.n_joints, betas, groups)
+    chunks = _chunks(len(target), vertex_pass.frame_bytes)
+    solver = HostSolver(groups, prep.n_betas)
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)
         _step(prep, mom, vertex_pass, solver, state, chunks, False, fit_shape)
     for _ in range(iterations):
         _step(prep, mom, vertex_pass, solver, state, chunks, True, fit_shape)
     error, max_error = _errors(prep, vertex_pass, state, chunks)
-    pose = axis_angle_from_matrix(state.rot).reshape(n_frames, -1)
-    return FitResult(pose=pose, betas=state.betas, trans=state.trans, error=error,
-                     max_error=max_error, sequences=table)
+    return state.rot, state.betas, state.trans, error, max_error
+
+
+def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
+    """The same fit resident on a Warp device (fit_device.py)."""
+    from .fit_device import fit_on_device
+    return fit_on_device(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape,
+                         iterations, device, DEVICE_CHUNK_BYTES)
+
+
+# backend name: the loop that fits on it
+LOOPS = {"numpy": _host_loop, "opencl": _host_loop, "warp": _device_loop}
 
 
 _moment_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

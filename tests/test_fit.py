@@ -189,6 +189,7 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
     args = dict(sequences=[[0, 2], [2, 3]], vertex_weights=weights, backend=backend, device=device)
     whole = fit(small_model, verts, **args)
     monkeypatch.setattr(fitting, "CHUNK_BYTES", 1)
+    monkeypatch.setattr(fitting, "DEVICE_CHUNK_BYTES", 1)
     chunked = fit(small_model, verts, **args)
     # float32 GEMMs round by their operands' shapes, so the two agree to the backends' tolerance
     mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
@@ -278,22 +279,39 @@ def test_wrong_types_refused(small_model):
         fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
 
 
-def _warp_cpu_solver(model, rng, n_frames, groups):
-    """A WarpSolver on Warp's CPU for `model` (random vertex weights) and random
-    kinematics of n_frames: (solver, prep, mom, kin per slice, rot, betas)."""
+def _warp_cpu_solver(model, rng, n_frames, groups, slots):
+    """A WarpSolver on Warp's CPU for `model` (random vertex weights) and, for random
+    parameters of n_frames, their kinematics built on the device: (solver, prep, mom,
+    host kinematics, device kinematics, betas on the device)."""
     import types
 
     import warp as wp
 
-    from smplgpu import fit_solve
+    from smplgpu import fit_device, fit_solve
+    from smplgpu.kernels import warp_fit_params as kern
+    from smplgpu.kernels.warp_lbs import mat34
     from smplgpu.rotations import rodrigues
     prep = fitting._prepare(model, None)
     mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
-    rot = rodrigues(rng.normal(0, 0.5, (n_frames, model.n_joints, 3)))
-    betas = rng.normal(0, 1, (n_frames, model.n_betas))
-    device = types.SimpleNamespace(wp=wp, device=wp.get_device("cpu"))
-    solver = fit_solve.WarpSolver(device, prep, mom, groups, fitting.shape_pairs(prep, mom))
-    return solver, prep, mom, (lambda sl: fitting._Kinematics(prep, rot[sl], betas[sl])), betas
+    k, s = model.n_joints, model.n_betas
+    rot = rodrigues(rng.normal(0, 0.5, (n_frames, k, 3)))
+    betas = rng.normal(0, 1, (n_frames, s))
+    betas = betas[slots[1][slots[0]]]  # equal within a shape slot: its frame's
+    cpu = wp.get_device("cpu")
+    solver = fit_solve.WarpSolver(types.SimpleNamespace(wp=wp, device=cpu), prep, mom, fitting.shape_pairs(prep, mom),
+                                  groups, slots, n_frames)
+    f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
+    z = lambda *shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=cpu)  # noqa: E731
+    parents = wp.array(prep.parents.astype(np.int32), dtype=int, device=cpu)
+    dev = fit_device.DeviceKinematics(z(n_frames, k, 12), z(n_frames, k, 3), z(n_frames, k, 9),
+                                      f64(rot.reshape(n_frames, k, 9)), z(n_frames, k, 3, s), solver.slot_of,
+                                      z(n_frames, k, dtype=mat34), z(n_frames, dtype=wp.vec3))
+    betas_dev, js = f64(betas), f64(prep.J_shapedirs)
+    wp.launch(kern.kinematics, dim=n_frames, device=cpu, inputs=[
+        dev.rot, betas_dev, z(n_frames, 3), parents, f64(prep.J_template), js, z(n_frames, k, 3),
+        dev.world_rot, dev.world_pos, dev.transforms, dev.transforms32, dev.trans32])
+    wp.launch(kern.shape_derivative, dim=(n_frames, s), device=cpu, inputs=[dev.world_rot, parents, js, dev.shape_d])
+    return solver, prep, mom, fitting._Kinematics(prep, rot, betas), dev, betas_dev
 
 
 def _dominating_frame_blocks(prep, mom, shapes, kin, groups, h_ff):
@@ -301,41 +319,51 @@ def _dominating_frame_blocks(prep, mom, shapes, kin, groups, h_ff):
     Σ (H_ss - H_sf H_ff⁻¹ H_fs) stays positive definite (H_sf H_ff⁻¹ H_fs ≤ I/c): random
     frame blocks beside real coupling blocks may make a system no fit produces, which a
     Cholesky solve cannot take (the NumPy one can)."""
-    shape_of = np.zeros(len(h_ff), dtype=np.int64)
-    frame_sm = fitting._ShapeMoments(Z=shapes.Z[shape_of], Y=shapes.Y[shape_of], single=shapes.single[shape_of])
-    h_fs = fitting.coupling_block(prep, mom, frame_sm, kin, True)
+    h_fs = fitting.coupling_block(prep, mom, shapes, kin, True)
     h_ss = fitting.shape_block(prep, mom, kin)
     c = max(2 * np.sum(groups == g) / np.linalg.eigvalsh(h_ss[groups == g].sum(axis=0)).min()
             for g in np.unique(groups))
-    return h_ff + c * h_fs @ np.swapaxes(h_fs, 1, 2)
+    return h_ff + c * h_fs @ np.swapaxes(h_fs, 1, 2), h_fs, h_ss
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 @pytest.mark.parametrize("with_pose", [True, False])
 def test_warp_blocks_match_host(smpl_model, rng, with_pose):
-    """H_ff (with pose), H_fs and H_ss built on the Warp device are fitting's host blocks
-    (two shapes among three frames)."""
-    n = 3
-    solver, prep, mom, kin_of, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64))
-    betas[2] = betas[0]
-    kin = kin_of(slice(0, n))
-    kin = fitting._Kinematics(prep, kin.rot, betas)
-    shapes, of_frame = np.unique(betas, axis=0, return_inverse=True)
-    sm = fitting._shape_moments(mom, shapes)
-    of_frame = of_frame.reshape(-1)
-    frame_sm = fitting._ShapeMoments(Z=sm.Z[of_frame], Y=sm.Y[of_frame], single=sm.single[of_frame])
-    f = 3 * smpl_model.n_joints + 3 if with_pose else 3
-    solver.start(f, True, sm)
-    on_device = solver.kinematics(kin, of_frame)
+    """The kinematics, shape moments, gradients and blocks H_ff (with pose), H_fs and
+    H_ss built on the Warp device are fitting's host ones (two shapes among three
+    frames)."""
+    from smplgpu.fit_passes import Residual, WarpResidual
+    n, k, s = 3, smpl_model.n_joints, smpl_model.n_betas
+    slots = (np.array([0, 1, 0]), np.array([0, 1]))
+    solver, prep, mom, kin, dev, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64), slots)
     close = lambda ours, host: np.testing.assert_allclose(  # noqa: E731
         ours, host, rtol=0, atol=1e-13 * np.abs(host).max())
+    close(dev.transforms.numpy(), kin.transforms.reshape(n, k, 12))
+    close(dev.world_pos.numpy(), kin.world_pos)
+    close(dev.shape_d.numpy(), kin.shape_d)
+    solver.start(with_pose, True, betas)
+    sm = fitting._shape_moments(mom, betas.numpy()[slots[1]])
+    close(solver.Z.numpy(), sm.Z.reshape(2, -1, 16))
+    close(solver.Y.numpy(), sm.Y.reshape(2, len(prep.pairs), 12, s))
+    close(solver.single.numpy(), sm.single)
+    frame_sm = fitting._ShapeMoments(Z=sm.Z[slots[0]], Y=sm.Y[slots[0]], single=sm.single[slots[0]])
     if with_pose:
-        close(solver.frame_block(on_device).numpy(), fitting.frame_block(prep, mom, frame_sm, kin))
-    g_f = rng.normal(0, 1, (n, f))
-    rhs = solver.right_hand_sides(on_device, g_f).numpy()
+        close(solver.frame_block(dev).numpy(), fitting.frame_block(prep, mom, frame_sm, kin))
+    # the gradients from a per-vertex pass's (random) results
+    n_pose = 9 * (k - 1)
+    moments, sums = rng.normal(0, 1, (n, k, 16)).astype(np.float32), rng.normal(0, 1, (n, 5)).astype(np.float32)
+    grad = rng.normal(0, 1, (n, n_pose + s)).astype(np.float32)
+    wp = solver.wp
+    res = WarpResidual(*(wp.array(a, dtype=float, device=solver.device) for a in (moments, sums, grad)), n_pose)
+    solver.add(0, dev, res)
+    ev = Residual(E=moments[..., :12].reshape(n, k, 3, 4).astype(np.float64), sum_rho=sums[:, :3].astype(np.float64),
+                  q=grad[:, :n_pose].astype(np.float64), shape_grad=grad[:, n_pose:].astype(np.float64),
+                  dist_sum=None, dist_max=None)
+    *_, g_f, g_s = fitting._normal_equations(prep, mom, frame_sm, kin, ev, with_pose, True)
+    rhs = solver.arrays["rhs"].numpy()
     close(rhs[..., 0], g_f)
     close(rhs[..., 1:], fitting.coupling_block(prep, mom, frame_sm, kin, with_pose))
-    solver.shape_block(on_device, solver.h_ss)
+    close(solver.g_s.numpy(), g_s)
     ours = solver.h_ss.numpy()
     close(0.5 * (ours + np.swapaxes(ours, 1, 2)), fitting.shape_block(prep, mom, kin))
 
@@ -343,34 +371,42 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 @pytest.mark.parametrize("with_shape", [True, False])
 def test_warp_solver_matches_host(small_model, rng, with_shape):
-    """The Warp solver (H_fs and H_ss from the kinematics, the Schur complement over
-    shape groups, chunk by chunk) gives the host solver's step and dβ on random SPD
+    """The Warp solver's elimination (the Schur complement over shape groups, chunk by
+    chunk, then the back-substitution) gives the host solver's step and dβ on random SPD
     frame blocks."""
     from smplgpu import fit_solve
     n, k, s = 5, small_model.n_joints, small_model.n_betas
     f = 3 * k + 3
     groups = np.array([0, 0, 1, 1, 2])
-    warp_solver, prep, mom, kin_of, _ = _warp_cpu_solver(small_model, rng, n, groups)
+    slots = (np.zeros(n, dtype=np.int64), np.array([0]))  # one shape for every frame
+    warp_solver, prep, mom, kin, dev, betas = _warp_cpu_solver(small_model, rng, n, groups, slots)
     a = rng.normal(0, 1, (n, f, f))
     h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
     g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
-    shapes = fitting._shape_moments(mom, rng.normal(0, 1, (1, s)))  # one shape for every frame
+    h_fs = h_ss = None
     if with_shape:  # a whole system that is positive definite, as a fit's is
-        h_ff = _dominating_frame_blocks(prep, mom, shapes, kin_of(slice(0, n)), groups, h_ff)
-    out = []
-    for solver in (fit_solve.HostSolver(None, prep, mom, groups, fitting.shape_pairs(prep, mom)), warp_solver):
-        solver.start(f, with_shape, shapes)
-        for sl in (slice(0, 3), slice(3, 5)):
-            kin, shape_of = kin_of(sl), np.zeros(sl.stop - sl.start, dtype=np.int64)
-            frame_sm = fitting._ShapeMoments(Z=shapes.Z[shape_of], Y=shapes.Y[shape_of], single=shapes.single[shape_of])
-            on_host = with_shape and solver.device_blocks == ()
-            h_fs = fitting.coupling_block(prep, mom, frame_sm, kin, True) if on_host else None
-            h_ss = fitting.shape_block(prep, mom, kin) if on_host else None
-            solver.add(sl, kin, shape_of, h_ff[sl], h_fs, h_ss, g_f[sl], g_s[sl] if with_shape else None)
-        out.append(solver.solve())
-    (step_host, beta_host), (step_warp, beta_warp) = out
+        shapes = fitting._shape_moments(mom, betas.numpy()[:1])
+        h_ff, h_fs, h_ss = _dominating_frame_blocks(prep, mom, fitting._ShapeMoments(
+            Z=shapes.Z[slots[0]], Y=shapes.Y[slots[0]], single=shapes.single[slots[0]]), kin, groups, h_ff)
+    host = fit_solve.HostSolver(groups, s)
+    host.start(f, with_shape)
+    warp_solver.start(True, with_shape, betas)
+    wp = warp_solver.wp
+    up = lambda x: wp.array(np.ascontiguousarray(x), dtype=wp.float64, device=warp_solver.device)  # noqa: E731
+    for sl in (slice(0, 3), slice(3, 5)):
+        part = lambda x: None if x is None else x[sl]  # noqa: E731
+        host.add(sl, h_ff[sl], part(h_fs), part(h_ss), g_f[sl], g_s[sl] if with_shape else None)
+        rhs = g_f[sl, :, None] if not with_shape else np.concatenate([g_f[sl, :, None], h_fs[sl]], axis=2)
+        if with_shape:
+            warp_solver.h_ss[sl].assign(h_ss[sl])
+            warp_solver.g_s[sl].assign(g_s[sl])
+        warp_solver.eliminate_frames(sl.start, up(h_ff[sl]), up(rhs))
+    step_host, beta_host = host.solve()
+    warp_solver.solve()
+    step_warp = warp_solver.step.numpy()
     np.testing.assert_allclose(step_warp, step_host, rtol=0, atol=1e-10 * np.abs(step_host).max())
     if with_shape:
+        beta_warp = -warp_solver.beta_rows.numpy()
         np.testing.assert_allclose(beta_warp, beta_host, rtol=0, atol=1e-10 * np.abs(beta_host).max())
     else:
-        assert beta_warp is None and beta_host is None
+        assert beta_host is None
