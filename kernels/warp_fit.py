@@ -69,6 +69,15 @@ def fit_residual(
 
 
 @wp.kernel
+def count_nonfinite(target: wp.array2d(dtype=wp.vec3), count: wp.array(dtype=int)):
+    # thread per (frame, vertex): NaN or Inf counted (an integer atomic: any order gives
+    # the same count)
+    b, v = wp.tid()
+    if not wp.isfinite(target[b, v]):
+        wp.atomic_add(count, 0, 1)
+
+
+@wp.kernel
 def sum_partials(partial: wp.array3d(dtype=float), sums: wp.array2d(dtype=float)):
     # thread per body: the lanes' sums added and their maxima taken, lane by lane
     b = wp.tid()

@@ -1,7 +1,8 @@
 """Warp kernels of smplgpu.fit's parameters on the device (float64, as the host's
 NumPy): the blend-shape features, the kinematics and their shape derivative, the
-closed-form start's Kabsch rotations and the Gauss-Newton update. The NumPy spec is
-fitting.py (_features, _Kinematics, _kabsch, _rotate).
+closed-form start's Kabsch rotations, the Gauss-Newton update, the errors and the
+pose's axis-angle read-back. The NumPy spec is fitting.py (_features, _Kinematics,
+_kabsch, _rotate, _errors) and rotations.axis_angle_from_matrix.
 
 Layouts (B frames of the fit, b of a chunk, K joints, S betas, F frame unknowns):
 rot (local), world_rot B×K×9 and transforms B×K×12 ([R | t] row-major), world_pos,
@@ -194,3 +195,39 @@ def store_errors(sums: wp.array2d(dtype=float), first: int, n_verts: int,
     b = wp.tid()
     error[first + b] = wp.float64(sums[b, 3]) / wp.float64(n_verts)
     max_error[first + b] = wp.float64(sums[b, 4])
+
+
+@wp.kernel
+def axis_angle(rot: wp.array3d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
+    # thread per (frame, joint): the local rotation as axis-angle (rotations.
+    # axis_angle_from_matrix: Shepperd's quaternion from the largest of its 4 candidate
+    # components, then angle in [0, π]) into out[b, 3k..3k+2]
+    b, k = wp.tid()
+    m = load33(rot, b, k)
+    one = wp.float64(1.0)
+    two = wp.float64(2.0)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    best = int(0)
+    top = one + tr
+    for i in range(1, 4):
+        cand = one + two * m[i - 1, i - 1] - tr
+        if cand > top:
+            best = i
+            top = cand
+    q = wp.vec4d(one + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+    if best == 1:
+        q = wp.vec4d(m[2, 1] - m[1, 2], top, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0])
+    elif best == 2:
+        q = wp.vec4d(m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], top, m[1, 2] + m[2, 1])
+    elif best == 3:
+        q = wp.vec4d(m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], top)
+    q = q / (two * wp.sqrt(wp.max(top, wp.float64(1e-300))))
+    if q[0] < wp.float64(0.0):
+        q = -q
+    axis = wp.vec3d(q[1], q[2], q[3])
+    s = wp.length(axis)
+    factor = two  # angle / sin(angle / 2), its limit as s -> 0
+    if s > wp.float64(1e-12):
+        factor = two * wp.atan2(s, q[0]) / s
+    for c in range(3):
+        out[b, 3 * k + c] = axis[c] * factor

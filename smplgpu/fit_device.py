@@ -7,9 +7,9 @@ update stay on the device, and only the fitted parameters and errors come back. 
 array is sized once per fit, so a step costs the host a fixed number of launches per
 chunk of frames (one chunk unless the frames outgrow the chunk budget).
 
-    fit_on_device(prep, mom, shape_pairs, target, weights, betas, groups, fit_shape,
-                  iterations, device, chunk_bytes)
-        -> (rot B×K×3×3, betas B×S, trans B×3, error B, max_error B), NumPy float64
+    DeviceFit(prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, device,
+              chunk_bytes).fit(iterations)
+        -> (pose B×3K axis-angle, betas B×S, trans B×3, error B, max_error B), NumPy float64
 
 The kernels of the parameters are kernels/warp_fit_params.py.
 """
@@ -50,7 +50,8 @@ def shape_slots(groups, fixed_betas):
 
 
 class DeviceFit:
-    """One fit's parameters, kinematics, pass and solver on the Warp device."""
+    """One fit's parameters, kinematics, pass and solver on the Warp device: betas B×S
+    the start (or the fixed shape unless fit_shape), groups B the shape groups."""
 
     def __init__(self, prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, device,
                  chunk_bytes):
@@ -64,7 +65,7 @@ class DeviceFit:
         chunk = int(max(1, min(n, chunk_bytes // per_frame)))
         self.vertex_pass.allocate(chunk)
         self.solver = WarpSolver(self.vertex_pass, prep, mom, shape_pairs, groups,
-                                 shape_slots(groups, None if fit_shape else betas), chunk)
+                                 shape_slots(groups, None if fit_shape else betas), fit_shape, chunk)
         f64 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64,  # noqa: E731
                                  device=self.device)
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=int, device=self.device)  # noqa: E731
@@ -76,7 +77,7 @@ class DeviceFit:
         self.rest_joints, self.world_rot, self.world_pos = z(n, k, 3), z(n, k, 9), z(n, k, 3)
         self.transforms, self.shape_d = z(n, k, 12), z(n, k, 3, s)
         self.transforms32, self.trans32 = z(n, k, dtype=self.vertex_pass.kernels.mat34), z(n, dtype=wp.vec3)
-        self.error, self.max_error = z(n), z(n)
+        self.error, self.max_error, self.pose = z(n), z(n), z(n, 3 * k)
         # each chunk's (first frame, frames, kinematics views), made once
         self.chunks = []
         for first in range(0, n, chunk):
@@ -113,7 +114,7 @@ class DeviceFit:
         """One Gauss-Newton step on every frame (fitting._step)."""
         with_shape, solver = self.fit_shape, self.solver
         self.kinematics(with_shape)
-        solver.start(with_pose, with_shape, self.betas)
+        solver.start(with_pose, self.betas)
         for first, b, kin in self.chunks:
             self.vertex_pass.rest(first, b, self.rot, self.betas, self.kernels.features)
             res = self.vertex_pass.residual(first, b, kin.transforms32, kin.trans32, with_pose, with_shape)
@@ -133,20 +134,19 @@ class DeviceFit:
                                                         self.max_error])
 
     def results(self):
-        """(rot B×K×3×3, betas, trans, error, max_error) in NumPy."""
-        return (self.rot.numpy().reshape(self.n_frames, -1, 3, 3), self.betas.numpy(), self.trans.numpy(),
-                self.error.numpy(), self.max_error.numpy())
+        """(pose B×3K axis-angle, betas, trans, error, max_error) in NumPy."""
+        self._launch(self.kernels.axis_angle, (self.n_frames, self.prep.n_joints), [self.rot, self.pose])
+        return (self.pose.numpy(), self.betas.numpy(), self.trans.numpy(), self.error.numpy(),
+                self.max_error.numpy())
 
 
-def fit_on_device(prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, iterations, device,
-                  chunk_bytes):
-    """The fit on a Warp device (see the module's docstring); betas B×S the start (or the
-    fixed shape unless fit_shape), groups B the shape groups."""
-    run = DeviceFit(prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, device, chunk_bytes)
-    for _ in range(2):
-        run.kabsch()
-        run.step(False)
-    for _ in range(iterations):
-        run.step(True)
-    run.errors()
-    return run.results()
+    def fit(self, iterations):
+        """The closed-form start (twice: Kabsch, then a shape and trans step), the pose
+        iterations and the errors: results()."""
+        for _ in range(2):
+            self.kabsch()
+            self.step(False)
+        for _ in range(iterations):
+            self.step(True)
+        self.errors()
+        return self.results()

@@ -253,7 +253,13 @@ class WarpPass:
         self.dirs, self.dirs_t, self.template = model["dirs"], model["dirs_t"], model["template"]
         self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
         self.skin_rows, self.part_rows = model["skin_rows"], model["part_rows"]
-        self.target, self.weights = up(target, wp.vec3), up(weights, float)
+        self.target = up(target, wp.vec3)
+        if weights.strides[0] == 0:  # one row for every frame: uploaded once, read with row stride 0
+            self._weight_row = up(weights[0], float)
+            self.weights = wp.array(ptr=self._weight_row.ptr, dtype=float, shape=weights.shape,
+                                    strides=(0, 4), device=self.device)
+        else:
+            self.weights = up(weights, float)
         self.n_segments = max(self.skin_rows["n_segments"], self.part_rows["n_segments"])
         # device bytes of a frame's share of the workspace (float32 values)
         self.frame_bytes = 4 * (3 * m * 2 + 3 * self.m_pad + self.f_pad * (2 + self.splits)
@@ -277,6 +283,12 @@ class WarpPass:
         wp = self.wp
         host = np.ascontiguousarray(a, dtype=np.int32 if dtype is int else np.float32)
         return wp.array(host, dtype=dtype, device=self.device)
+
+    def targets_finite(self):
+        """Whether every target is finite (a scan on the device; one value comes back)."""
+        flag = self.wp.zeros(1, dtype=int, device=self.device)
+        self._launch(self.kernels.count_nonfinite, self.target.shape, [self.target, flag])
+        return int(flag.numpy()[0]) == 0
 
     def allocate(self, chunk):
         """The workspace for chunks of up to `chunk` frames; GEMM operands padded to whole

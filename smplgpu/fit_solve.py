@@ -77,9 +77,6 @@ class WarpSolver:
     Every array is sized once per fit (chunk-sized where a chunk's frames use it)."""
 
     BLOCK_DIM = 64  # threads per block of the eliminate kernels on CUDA
-    # float64 values a frame holds in the chunk workspaces and the fit's arrays, per
-    # joint pair, per joint-beta, per (frame unknown)², per frame unknown-beta
-    PER_PAIR, PER_JOINT_BETA, PER_UNKNOWN2, PER_UNKNOWN_BETA = 16, 12 + 3, 1, 3
 
     @staticmethod
     def system_shapes(n_joints, n_betas):
@@ -88,24 +85,26 @@ class WarpSolver:
         groups' shape systems."""
         return [(f, rhs) for f in (3, 3 * n_joints + 3) for rhs in (1, 1 + n_betas)] + [(n_betas, 1)]
 
-    @classmethod
-    def frame_bytes(cls, prep):
-        """Device bytes a frame costs (chunk workspaces and the fit's per-frame arrays)."""
+    @staticmethod
+    def frame_bytes(prep):
+        """Device bytes a frame costs at most: its share of the chunk workspaces (pair_x,
+        jac, per_joint, h_ff, rhs), its rows of the fit's arrays (solved, products, h_ss,
+        g_s, step, shape_d) and a shape's moments (one a frame when β is per frame)."""
         k, s, n_pairs = prep.n_joints, prep.n_betas, len(prep.pairs)
         f = 3 * k + 3
-        return 8 * (cls.PER_PAIR * n_pairs + cls.PER_JOINT_BETA * k * s + 2 * cls.PER_UNKNOWN2 * f * f
-                    + cls.PER_UNKNOWN_BETA * f * (1 + s) + 27 * k)
+        return 8 * (n_pairs * (16 + 16 + 12 * s) + 27 * k + 15 * k * s + f * f + 2 * f * (1 + s)
+                    + (1 + s) ** 2 + s * s + s + f + 4 * k)
 
-    def __init__(self, warp_pass, prep, mom, shape_pairs, groups, slots, chunk):
+    def __init__(self, warp_pass, prep, mom, shape_pairs, groups, slots, with_shape, chunk):
         """groups B: each frame's shape group; slots (slot_of B, slot_frame Gs): each
         frame's distinct shape and a frame of each (its β), the shapes whose moments a
-        step builds; chunk: the most frames a chunk has."""
+        step builds; with_shape: β is fitted; chunk: the most frames a chunk has."""
         from .kernels import warp_solve
         self.wp, self.kernels, self.device = warp_pass.wp, warp_solve, warp_pass.device
         phi, psi, zeta, count = shape_pairs
         n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
         self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
-        self.n_joints, self.chunk = k, chunk
+        self.n_joints, self.with_shape = k, with_shape
         up, z = self._up, self._zeros
         self.group = up(groups, int)
         order = np.argsort(groups, kind="stable")  # each group's frames in frame order
@@ -128,7 +127,11 @@ class WarpSolver:
                                              for a in (self.beta_solution, self.reduced_g))
         self.pair_x, self.jac = z(chunk, n_pairs, 16), z(chunk, k, 9, 3)
         self.per_joint = z(chunk, k, 12, s)
-        self._kinds = {}  # (frame unknowns, with shape): that kind of step's arrays
+        # frame unknowns (without pose, with pose): that kind of step's arrays
+        n_rhs = 1 + s if with_shape else 1
+        self._kinds = {f: dict(h_ff=z(chunk, f, f), rhs=z(chunk, f, n_rhs), solved=z(self.n_frames, f, n_rhs),
+                               products=z(self.n_frames, n_rhs, n_rhs), step=z(self.n_frames, f))
+                       for f in (3, 3 * k + 3)}
 
     def _up(self, a, dtype=None):
         wp = self.wp
@@ -142,21 +145,13 @@ class WarpSolver:
     def _launch(self, kernel, dim, inputs):
         self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
-    def start(self, with_pose, with_shape, betas):
-        """Before a step's chunks: its kind's arrays (made on its first step) and, when
-        they are read, the shape moments of the distinct shapes from betas (B×S on the
-        device)."""
-        self.with_pose, self.with_shape = with_pose, with_shape
-        f = 3 * self.n_joints + 3 if with_pose else 3
-        key = (f, with_shape)
-        if key not in self._kinds:
-            n_rhs, z = 1 + self.n_betas if with_shape else 1, self._zeros
-            self._kinds[key] = dict(h_ff=z(self.chunk, f, f), rhs=z(self.chunk, f, n_rhs),
-                                    solved=z(self.n_frames, f, n_rhs), products=z(self.n_frames, n_rhs, n_rhs),
-                                    step=z(self.n_frames, f))
-        self.arrays = self._kinds[key]
+    def start(self, with_pose, betas):
+        """Before a step's chunks: its kind's arrays and, when they are read, the shape
+        moments of the distinct shapes from betas (B×S on the device)."""
+        self.with_pose = with_pose
+        self.arrays = self._kinds[3 * self.n_joints + 3 if with_pose else 3]
         self.step = self.arrays["step"]
-        if with_pose or with_shape:
+        if with_pose or self.with_shape:
             kern, n_slots, n_pairs = self.kernels, self.Z.shape[0], self.Z.shape[1]
             self._launch(kern.shape_moments, (n_slots, n_pairs, 16 + 12 * self.n_betas),
                          [self.pair_moments, betas, self.slot_frame, self.Z, self.Y])

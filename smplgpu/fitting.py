@@ -222,14 +222,15 @@ def _shape_moments(mom: _Moments, betas) -> _ShapeMoments:
     return _ShapeMoments(Z=z, Y=y, single=_shaped(np.broadcast_to(mom.single, (g,) + mom.single.shape), betas))
 # --- input checks ---------------------------------------------------------------------
 
-def _as_float_array(name, x, ndim_desc):
+def _as_float_array(name, x, ndim_desc, keep_float32=False):
+    """x as float64 (or float32 kept as it is, with keep_float32)."""
     try:
         arr = np.asarray(x)
     except Exception as e:  # ragged lists and objects numpy cannot read
         raise TypeError(f"{name} must be an array ({ndim_desc}), got {type(x).__name__}") from e
     if arr.dtype.kind not in "fiu":
         raise TypeError(f"{name} must hold real numbers ({ndim_desc}), got dtype {arr.dtype}")
-    return arr.astype(np.float64)
+    return arr if keep_float32 and arr.dtype == np.float32 else arr.astype(np.float64)
 
 
 def _check_finite(name, arr):
@@ -238,15 +239,17 @@ def _check_finite(name, arr):
         raise ValueError(f"{name} holds NaN or Inf (first at index {tuple(int(i) for i in bad)})")
 
 
-def _check_vertices(vertices, sequences, n_expected):
-    """(B×M×3 float64 array, C×2 start/count table)."""
+def _check_vertices(vertices, sequences, n_expected, check_finite=True):
+    """(B×M×3 float64 array, or float32 as given, C×2 start/count table); the scan for
+    NaN and Inf left to the caller unless check_finite (a pass over every frame, which
+    the Warp loop runs on its device after the upload)."""
     if isinstance(vertices, (list, tuple)):
         if sequences is not None:
             raise ValueError("sequences must be None when vertices is a list of sequences "
                              "(the list gives them)")
         if not vertices:
             raise ValueError("vertices is an empty list; expected at least one T×N×3 sequence")
-        parts = [_as_float_array(f"vertices[{i}]", v, "T×N×3") for i, v in enumerate(vertices)]
+        parts = [_as_float_array(f"vertices[{i}]", v, "T×N×3", True) for i, v in enumerate(vertices)]
         for i, v in enumerate(parts):
             if v.ndim != 3 or v.shape[1:] != (n_expected, 3) or v.shape[0] == 0:
                 raise ValueError(f"vertices[{i}] must be T×{n_expected}×3 with T >= 1, got shape "
@@ -256,14 +259,15 @@ def _check_vertices(vertices, sequences, n_expected):
         arr = np.concatenate(parts)
         name = "vertices"
     else:
-        arr = _as_float_array("vertices", vertices, "B×N×3")
+        arr = _as_float_array("vertices", vertices, "B×N×3", True)
         if arr.ndim != 3 or arr.shape[1:] != (n_expected, 3):
             raise ValueError(f"vertices must be B×{n_expected}×3, got shape {arr.shape}")
         if arr.shape[0] == 0:
             raise ValueError("vertices is empty (0 frames); expected at least one")
         table = _check_sequences(sequences, arr.shape[0])
         name = "vertices"
-    _check_finite(name, arr)
+    if check_finite:
+        _check_finite(name, arr)
     return arr, table
 
 
@@ -321,8 +325,9 @@ def _check_betas(betas, n_frames, n_betas):
 
 
 def _check_vertex_weights(vertex_weights, n_frames, n_verts):
+    """B×N float64; weights equal in every frame as a broadcast view (row stride 0)."""
     if vertex_weights is None:
-        return np.ones((n_frames, n_verts))
+        return np.broadcast_to(np.ones(n_verts), (n_frames, n_verts))
     arr = _as_float_array("vertex_weights", vertex_weights, "N or B×N")
     if arr.shape not in ((n_verts,), (n_frames, n_verts)):
         raise ValueError(f"vertex_weights must be {n_verts} or {n_frames}×{n_verts}, got shape "
@@ -655,7 +660,8 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     indices = _check_indices(vertex_indices, model.n_verts)
     n_given = model.n_verts if indices is None else len(indices)
-    target, table = _check_vertices(vertices, sequences, n_given)
+    name = resolve_backend(backend)
+    target, table = _check_vertices(vertices, sequences, n_given, check_finite=name != "warp")
     n_frames = len(target)
     fixed = _check_betas(betas, n_frames, model.n_betas)
     weights = _check_vertex_weights(vertex_weights, n_frames, n_given)
@@ -668,17 +674,16 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     prep = _prepare(model, indices)
     mom = _cached_moments(model, prep, indices, weights)
     betas0 = np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy()
-    name = resolve_backend(backend)
-    rot, fitted, trans, error, max_error = LOOPS[name](name, prep, mom, target, weights, betas0, groups,
+    pose, fitted, trans, error, max_error = LOOPS[name](name, prep, mom, target, weights, betas0, groups,
                                                        fixed is None, iterations, device)
-    pose = axis_angle_from_matrix(rot).reshape(n_frames, -1)
     return FitResult(pose=pose, betas=fitted, trans=trans, error=error, max_error=max_error,
                      sequences=table)
 
 
 def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
     """The fit with the per-vertex passes on backend `name` and everything else in
-    float64 NumPy: (rot B×K×3×3, betas, trans, error, max_error)."""
+    float64 NumPy: (pose B×3K axis-angle, betas, trans, error, max_error)."""
+    target = target.astype(np.float64, copy=False)
     vertex_pass = PASSES[name](prep, target, weights, device)
     state = _State(len(target), prep.n_joints, betas, groups)
     chunks = _chunks(len(target), vertex_pass.frame_bytes)
@@ -689,14 +694,19 @@ def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, itera
     for _ in range(iterations):
         _step(prep, mom, vertex_pass, solver, state, chunks, True, fit_shape)
     error, max_error = _errors(prep, vertex_pass, state, chunks)
-    return state.rot, state.betas, state.trans, error, max_error
+    pose = axis_angle_from_matrix(state.rot).reshape(len(target), -1)
+    return pose, state.betas, state.trans, error, max_error
 
 
 def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
-    """The same fit resident on a Warp device (fit_device.py)."""
-    from .fit_device import fit_on_device
-    return fit_on_device(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape,
-                         iterations, device, DEVICE_CHUNK_BYTES)
+    """The same fit resident on a Warp device (fit_device.py), the targets' scan for NaN
+    and Inf there too."""
+    from .fit_device import DeviceFit
+    run = DeviceFit(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape, device,
+                    DEVICE_CHUNK_BYTES)
+    if not run.vertex_pass.targets_finite():
+        _check_finite("vertices", target)  # raises, naming the first
+    return run.fit(iterations)
 
 
 # backend name: the loop that fits on it
@@ -709,7 +719,7 @@ _moment_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 def _cached_moments(model, prep, indices, weights) -> _Moments:
     """The pair moments for the frames' mean vertex weights; those of the whole mesh with
     equal weights are kept per model."""
-    mean = weights.mean(axis=0)
+    mean = weights[0] if weights.strides[0] == 0 else weights.mean(axis=0)  # one row for all frames
     uniform = indices is None and np.all(mean == mean[0])
     if uniform and model in _moment_cache:
         unit = _moment_cache[model]

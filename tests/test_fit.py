@@ -279,7 +279,7 @@ def test_wrong_types_refused(small_model):
         fit(small_model, [np.zeros((1, small_model.n_verts, 3))], sequences=[[0, 1]])
 
 
-def _warp_cpu_solver(model, rng, n_frames, groups, slots):
+def _warp_cpu_solver(model, rng, n_frames, groups, slots, with_shape=True):
     """A WarpSolver on Warp's CPU for `model` (random vertex weights) and, for random
     parameters of n_frames, their kinematics built on the device: (solver, prep, mom,
     host kinematics, device kinematics, betas on the device)."""
@@ -299,7 +299,7 @@ def _warp_cpu_solver(model, rng, n_frames, groups, slots):
     betas = betas[slots[1][slots[0]]]  # equal within a shape slot: its frame's
     cpu = wp.get_device("cpu")
     solver = fit_solve.WarpSolver(types.SimpleNamespace(wp=wp, device=cpu), prep, mom, fitting.shape_pairs(prep, mom),
-                                  groups, slots, n_frames)
+                                  groups, slots, with_shape, n_frames)
     f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
     z = lambda *shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=cpu)  # noqa: E731
     parents = wp.array(prep.parents.astype(np.int32), dtype=int, device=cpu)
@@ -341,7 +341,7 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
     close(dev.transforms.numpy(), kin.transforms.reshape(n, k, 12))
     close(dev.world_pos.numpy(), kin.world_pos)
     close(dev.shape_d.numpy(), kin.shape_d)
-    solver.start(with_pose, True, betas)
+    solver.start(with_pose, betas)
     sm = fitting._shape_moments(mom, betas.numpy()[slots[1]])
     close(solver.Z.numpy(), sm.Z.reshape(2, -1, 16))
     close(solver.Y.numpy(), sm.Y.reshape(2, len(prep.pairs), 12, s))
@@ -379,7 +379,7 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
     f = 3 * k + 3
     groups = np.array([0, 0, 1, 1, 2])
     slots = (np.zeros(n, dtype=np.int64), np.array([0]))  # one shape for every frame
-    warp_solver, prep, mom, kin, dev, betas = _warp_cpu_solver(small_model, rng, n, groups, slots)
+    warp_solver, prep, mom, kin, dev, betas = _warp_cpu_solver(small_model, rng, n, groups, slots, with_shape)
     a = rng.normal(0, 1, (n, f, f))
     h_ff = a @ np.swapaxes(a, 1, 2) + f * np.eye(f)
     g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
@@ -390,7 +390,7 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
             Z=shapes.Z[slots[0]], Y=shapes.Y[slots[0]], single=shapes.single[slots[0]]), kin, groups, h_ff)
     host = fit_solve.HostSolver(groups, s)
     host.start(f, with_shape)
-    warp_solver.start(True, with_shape, betas)
+    warp_solver.start(True, betas)
     wp = warp_solver.wp
     up = lambda x: wp.array(np.ascontiguousarray(x), dtype=wp.float64, device=warp_solver.device)  # noqa: E731
     for sl in (slice(0, 3), slice(3, 5)):
@@ -410,3 +410,54 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
         np.testing.assert_allclose(beta_warp, beta_host, rtol=0, atol=1e-10 * np.abs(beta_host).max())
     else:
         assert beta_host is None
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_warp_parameter_kernels_match_host(small_model, rng):
+    """The device loop's parameter kernels are fitting's host steps: the Kabsch rotation
+    of random part moments, the update R_j ← R_j exp(W_jᵀ δ_j) with trans and the
+    group's dβ, and the axis-angle read-back (near 0 and π too)."""
+    import warp as wp
+
+    from smplgpu.kernels import warp_fit_params as kern
+    from smplgpu.rotations import axis_angle_from_matrix, rodrigues
+    cpu = wp.get_device("cpu")
+    f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
+    n, k, s = 4, small_model.n_joints, small_model.n_betas
+    prep = fitting._prepare(small_model, None)
+    close = lambda ours, host: np.testing.assert_allclose(ours, host, rtol=0, atol=1e-12)  # noqa: E731
+    # Kabsch: random moments [Σ ω y x̂ᵀ | Σ ω x̂] of positive mass (Σ ω), some of
+    # whose closest orthogonal matrices are reflections
+    moments = rng.normal(0, 1, (n, k, 16)).astype(np.float32)
+    moments[..., 15] = rng.uniform(0.5, 2, (n, k))
+    world = wp.zeros((n, k, 9), dtype=wp.float64, device=cpu)
+    wp.launch(kern.kabsch_parts, dim=(n, k), inputs=[wp.array(moments, dtype=float, device=cpu), world], device=cpu)
+    m = moments.astype(np.float64)
+    cov = m[..., :12].reshape(n, k, 3, 4)
+    cov = cov[..., :3] - cov[..., 3, None] * (m[..., None, 12:15] / m[..., 15, None, None])
+    u, _, vt = np.linalg.svd(cov)
+    d = np.sign(np.linalg.det(u @ vt))
+    expect = u @ (np.stack([np.ones_like(d), np.ones_like(d), d], -1)[..., None] * vt)
+    np.testing.assert_allclose(world.numpy().reshape(n, k, 3, 3), expect, rtol=0, atol=1e-9)
+    # the update against fitting._rotate
+    aa = rng.normal(0, 1, (n, k, 3))
+    aa[0, 0], aa[1, 0], aa[2, 0] = 0, [np.pi, 0, 0], [1e-13, 0, 0]
+    rot = rodrigues(aa)
+    step = rng.normal(0, 0.1, (n, 3 * k + 3))
+    beta_solution, group = rng.normal(0, 1, (2, s)), np.array([0, 0, 1, 1])
+    betas, trans = rng.normal(0, 1, (n, s)), rng.normal(0, 1, (n, 3))
+    world_rot = fitting._world_rotations(prep.parents, rot)
+    rot_d, betas_d, trans_d = f64(rot.reshape(n, k, 9)), f64(betas), f64(trans)
+    wp.launch(kern.update, dim=(n, k), device=cpu, inputs=[
+        f64(step), f64(beta_solution), wp.array(group.astype(np.int32), dtype=int, device=cpu),
+        f64(world_rot.reshape(n, k, 9)), 1, 1, rot_d, betas_d, trans_d])
+    state = fitting._State(n, k, betas, group)
+    state.rot = rot
+    fitting._rotate(state, prep, step[:, :-3].reshape(n, k, 3))
+    close(rot_d.numpy().reshape(n, k, 3, 3), state.rot)
+    close(trans_d.numpy(), trans + step[:, -3:])
+    close(betas_d.numpy(), betas - beta_solution[group])
+    # axis-angle read-back
+    pose = wp.zeros((n, 3 * k), dtype=wp.float64, device=cpu)
+    wp.launch(kern.axis_angle, dim=(n, k), inputs=[f64(rot.reshape(n, k, 9)), pose], device=cpu)
+    close(pose.numpy(), axis_angle_from_matrix(rot).reshape(n, -1))
