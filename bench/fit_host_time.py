@@ -17,6 +17,7 @@ import pstats
 import time
 
 import fit as bench_fit
+import numpy as np
 
 import smplgpu
 from smplgpu import benchmark
@@ -56,6 +57,7 @@ def main(argv=None):
     rows = []
     for batch in args.batch:
         verts, table, *_ = bench_fit.inputs(model, batch, 0)
+        verts = verts.astype(np.float32)  # what a vertex cache holds, as bench/fit.py fits
         fit(model, verts[:bench_fit.SEQUENCE_FRAMES], iterations=1, backend="warp", device="cpu")
         wall, inside, loop, launches = host_share(model, verts, table, args.iterations)
         host, loop_host = (wall - inside) / batch, (loop - inside) / batch
