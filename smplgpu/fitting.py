@@ -28,11 +28,11 @@ tree, over joint pairs once per call, or over chunks of frames to bound memory):
 The per-vertex passes (rest meshes, residuals, moments; fit_passes.py) run on a
 backend: "numpy" (float64, the specification), "opencl" (kernels/fit.cl, float32, the
 blend-shape GEMMs on the host's BLAS) or "warp" (kernels/warp_fit.py, float32, the GEMMs
-too, meshes kept on the device). The small per-frame systems are the backend's solver's
-(fit_solve.py): numpy and opencl assemble them here (frame_block, coupling_block,
-shape_block: the specification) and solve them in float64 NumPy; warp assembles and
-solves them on its device in float64, and the host keeps the kinematics, the gradients
-and the parameter update.
+too). For numpy and opencl the rest is this module's host loop: it assembles the small
+per-frame systems (frame_block, coupling_block, shape_block: the specification) and
+fit_solve.HostSolver solves them in float64 NumPy. For warp the whole loop is resident
+on the Warp device (fit_device.py): parameters, kinematics, gradients, blocks, solve
+and update in Warp kernels, float64 but for the per-vertex passes.
 """
 from __future__ import annotations
 
@@ -42,13 +42,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fit_passes import PASSES
-from .fit_solve import SOLVERS
+from .fit_solve import HostSolver
 from .loaders import load_model
 from .reference import forward_kinematics
 from .rotations import axis_angle_from_matrix, rodrigues
 
-# Working set of one chunk of frames in the per-vertex passes, in bytes.
+# Working set of one chunk of frames in the per-vertex passes, in bytes: on the host
+# (numpy, opencl) and on a Warp device (whose chunk holds a whole batch of 4096 SMPL
+# frames, about 0.4 MB each, in one)
 CHUNK_BYTES = 128 << 20
+DEVICE_CHUNK_BYTES = 2 << 30
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
@@ -219,14 +222,15 @@ def _shape_moments(mom: _Moments, betas) -> _ShapeMoments:
     return _ShapeMoments(Z=z, Y=y, single=_shaped(np.broadcast_to(mom.single, (g,) + mom.single.shape), betas))
 # --- input checks ---------------------------------------------------------------------
 
-def _as_float_array(name, x, ndim_desc):
+def _as_float_array(name, x, ndim_desc, keep_float32=False):
+    """x as float64 (or float32 kept as it is, with keep_float32)."""
     try:
         arr = np.asarray(x)
     except Exception as e:  # ragged lists and objects numpy cannot read
         raise TypeError(f"{name} must be an array ({ndim_desc}), got {type(x).__name__}") from e
     if arr.dtype.kind not in "fiu":
         raise TypeError(f"{name} must hold real numbers ({ndim_desc}), got dtype {arr.dtype}")
-    return arr.astype(np.float64)
+    return arr if keep_float32 and arr.dtype == np.float32 else arr.astype(np.float64)
 
 
 def _check_finite(name, arr):
@@ -235,15 +239,17 @@ def _check_finite(name, arr):
         raise ValueError(f"{name} holds NaN or Inf (first at index {tuple(int(i) for i in bad)})")
 
 
-def _check_vertices(vertices, sequences, n_expected):
-    """(B×M×3 float64 array, C×2 start/count table)."""
+def _check_vertices(vertices, sequences, n_expected, check_finite=True):
+    """(B×M×3 float64 array, or float32 as given, C×2 start/count table); the scan for
+    NaN and Inf left to the caller unless check_finite (a pass over every frame, which
+    the Warp loop runs on its device after the upload)."""
     if isinstance(vertices, (list, tuple)):
         if sequences is not None:
             raise ValueError("sequences must be None when vertices is a list of sequences "
                              "(the list gives them)")
         if not vertices:
             raise ValueError("vertices is an empty list; expected at least one T×N×3 sequence")
-        parts = [_as_float_array(f"vertices[{i}]", v, "T×N×3") for i, v in enumerate(vertices)]
+        parts = [_as_float_array(f"vertices[{i}]", v, "T×N×3", True) for i, v in enumerate(vertices)]
         for i, v in enumerate(parts):
             if v.ndim != 3 or v.shape[1:] != (n_expected, 3) or v.shape[0] == 0:
                 raise ValueError(f"vertices[{i}] must be T×{n_expected}×3 with T >= 1, got shape "
@@ -253,14 +259,15 @@ def _check_vertices(vertices, sequences, n_expected):
         arr = np.concatenate(parts)
         name = "vertices"
     else:
-        arr = _as_float_array("vertices", vertices, "B×N×3")
+        arr = _as_float_array("vertices", vertices, "B×N×3", True)
         if arr.ndim != 3 or arr.shape[1:] != (n_expected, 3):
             raise ValueError(f"vertices must be B×{n_expected}×3, got shape {arr.shape}")
         if arr.shape[0] == 0:
             raise ValueError("vertices is empty (0 frames); expected at least one")
         table = _check_sequences(sequences, arr.shape[0])
         name = "vertices"
-    _check_finite(name, arr)
+    if check_finite:
+        _check_finite(name, arr)
     return arr, table
 
 
@@ -318,8 +325,9 @@ def _check_betas(betas, n_frames, n_betas):
 
 
 def _check_vertex_weights(vertex_weights, n_frames, n_verts):
+    """B×N float64; weights equal in every frame as a broadcast view (row stride 0)."""
     if vertex_weights is None:
-        return np.ones((n_frames, n_verts))
+        return np.broadcast_to(np.ones(n_verts), (n_frames, n_verts))
     arr = _as_float_array("vertex_weights", vertex_weights, "N or B×N")
     if arr.shape not in ((n_verts,), (n_frames, n_verts)):
         raise ValueError(f"vertex_weights must be {n_verts} or {n_frames}×{n_verts}, got shape "
@@ -503,11 +511,10 @@ def coupling_block(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kine
 
 
 def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _Kinematics, ev,
-                      with_pose: bool, with_shape: bool, on_device=()):
+                      with_pose: bool, with_shape: bool):
     """Gauss-Newton blocks for one chunk, frame unknowns [δ_0..δ_{K-1}, trans] (or trans
-    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s;
-    None for those the solver builds on its device (`on_device` names them: "frame",
-    the pose step's H_ff; "coupling", H_fs; "shape", H_ss).
+    only) and shape unknowns β: H_ff (b×F×F), H_fs (b×F×S), H_ss (b×S×S), g_f, g_s
+    (the Warp solver builds the same on its device: kernels/warp_solve.py).
     `sm` holds each frame's shape moments (indexed per frame), `ev` the per-vertex pass."""
     G, p, D = kin.transforms, kin.world_pos, kin.shape_d
     b, k = G.shape[:2]
@@ -519,7 +526,7 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
         lever = _below(prep, G @ np.swapaxes(ev.E, -1, -2)) - p[..., :, None] * _below(prep, n)[..., None, :]
         g_p = -_vee(lever)
         g_p[:, 1:] += _pose_blend_gradient(kin, ev.q)
-        h_ff = frame_block(prep, mom, sm, kin) if "frame" not in on_device else None
+        h_ff = frame_block(prep, mom, sm, kin)
         g_f = np.concatenate([g_p.reshape(b, 3 * k), g_t], axis=1)
     else:
         h_ff, g_f = np.broadcast_to(mass, (b, 3, 3)), g_t
@@ -527,8 +534,8 @@ def _normal_equations(prep: _Prepared, mom: _Moments, sm: _ShapeMoments, kin: _K
         return h_ff, None, None, g_f, None
     # shape Jacobian C_i = Σ_k w_ik (R_k S_i + D_k)
     g_s = ev.shape_grad + np.einsum("bkcs,bkc->bs", D, n)
-    h_fs = coupling_block(prep, mom, sm, kin, with_pose) if "coupling" not in on_device else None
-    h_ss = shape_block(prep, mom, kin) if "shape" not in on_device else None
+    h_fs = coupling_block(prep, mom, sm, kin, with_pose)
+    h_ss = shape_block(prep, mom, kin)
     return h_ff, h_fs, h_ss, g_f, g_s
 
 
@@ -576,16 +583,14 @@ def _step(prep, mom, vertex_pass, solver, state, chunks, with_pose, with_shape):
     shapes, of_frame = np.unique(state.betas, axis=0, return_inverse=True)
     sm = _shape_moments(mom, shapes)
     of_frame = of_frame.reshape(-1)
-    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape, sm)
+    solver.start(3 * prep.n_joints + 3 if with_pose else 3, with_shape)
     for sl in chunks:
         kin = _Kinematics(prep, state.rot[sl], state.betas[sl])
         ev = vertex_pass.residual(sl, _features(state.rot[sl], state.betas[sl]), kin.transforms,
                                   state.trans[sl], with_pose)
         pick = of_frame[sl]
-        # a solver that builds the blocks on its device reads the distinct shapes' moments
-        frame_sm = None if solver.device_blocks else _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
-        solver.add(sl, kin, pick, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape,
-                                                      solver.device_blocks))
+        frame_sm = _ShapeMoments(Z=sm.Z[pick], Y=sm.Y[pick], single=sm.single[pick])
+        solver.add(sl, *_normal_equations(prep, mom, frame_sm, kin, ev, with_pose, with_shape))
     step, d_beta = solver.solve()
     if with_shape:
         state.betas = state.betas + d_beta[state.groups]
@@ -655,7 +660,8 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
         raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
     indices = _check_indices(vertex_indices, model.n_verts)
     n_given = model.n_verts if indices is None else len(indices)
-    target, table = _check_vertices(vertices, sequences, n_given)
+    name = resolve_backend(backend)
+    target, table = _check_vertices(vertices, sequences, n_given, check_finite=name != "warp")
     n_frames = len(target)
     fixed = _check_betas(betas, n_frames, model.n_betas)
     weights = _check_vertex_weights(vertex_weights, n_frames, n_given)
@@ -666,22 +672,45 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     groups = seq if share_betas else np.arange(n_frames)
 
     prep = _prepare(model, indices)
-    vertex_pass = PASSES[resolve_backend(backend)](prep, target, weights, device)
     mom = _cached_moments(model, prep, indices, weights)
-    state = _State(n_frames, prep.n_joints,
-                   np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy(), groups)
-    chunks = _chunks(n_frames, vertex_pass.frame_bytes)
-    solver = SOLVERS[vertex_pass.name](vertex_pass, prep, mom, groups, shape_pairs(prep, mom))
-    fit_shape = fixed is None
+    betas0 = np.zeros((n_frames, model.n_betas)) if fixed is None else fixed.copy()
+    pose, fitted, trans, error, max_error = LOOPS[name](name, prep, mom, target, weights, betas0, groups,
+                                                       fixed is None, iterations, device)
+    return FitResult(pose=pose, betas=fitted, trans=trans, error=error, max_error=max_error,
+                     sequences=table)
+
+
+def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
+    """The fit with the per-vertex passes on backend `name` and everything else in
+    float64 NumPy: (pose B×3K axis-angle, betas, trans, error, max_error)."""
+    target = target.astype(np.float64, copy=False)
+    vertex_pass = PASSES[name](prep, target, weights, device)
+    state = _State(len(target), prep.n_joints, betas, groups)
+    chunks = _chunks(len(target), vertex_pass.frame_bytes)
+    solver = HostSolver(groups, prep.n_betas)
     for _ in range(2):
         _kabsch(prep, vertex_pass, state, chunks)
         _step(prep, mom, vertex_pass, solver, state, chunks, False, fit_shape)
     for _ in range(iterations):
         _step(prep, mom, vertex_pass, solver, state, chunks, True, fit_shape)
     error, max_error = _errors(prep, vertex_pass, state, chunks)
-    pose = axis_angle_from_matrix(state.rot).reshape(n_frames, -1)
-    return FitResult(pose=pose, betas=state.betas, trans=state.trans, error=error,
-                     max_error=max_error, sequences=table)
+    pose = axis_angle_from_matrix(state.rot).reshape(len(target), -1)
+    return pose, state.betas, state.trans, error, max_error
+
+
+def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
+    """The same fit resident on a Warp device (fit_device.py), the targets' scan for NaN
+    and Inf there too."""
+    from .fit_device import DeviceFit
+    run = DeviceFit(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape, device,
+                    DEVICE_CHUNK_BYTES)
+    if not run.vertex_pass.targets_finite():
+        _check_finite("vertices", target)  # raises, naming the first
+    return run.fit(iterations)
+
+
+# backend name: the loop that fits on it
+LOOPS = {"numpy": _host_loop, "opencl": _host_loop, "warp": _device_loop}
 
 
 _moment_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
@@ -690,7 +719,7 @@ _moment_cache: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 def _cached_moments(model, prep, indices, weights) -> _Moments:
     """The pair moments for the frames' mean vertex weights; those of the whole mesh with
     equal weights are kept per model."""
-    mean = weights.mean(axis=0)
+    mean = weights[0] if weights.strides[0] == 0 else weights.mean(axis=0)  # one row for all frames
     uniform = indices is None and np.all(mean == mean[0])
     if uniform and model in _moment_cache:
         unit = _moment_cache[model]
