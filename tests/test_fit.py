@@ -286,10 +286,10 @@ def _warp_cpu_solver(model, rng, n_frames, groups, slots, with_shape=True):
     import types
 
     import warp as wp
-
-    from smplgpu import fit_device, fit_solve
     from smplgpu.kernels import warp_fit_params as kern
     from smplgpu.kernels.warp_lbs import mat34
+
+    from smplgpu import fit_device, fit_solve
     from smplgpu.rotations import rodrigues
     prep = fitting._prepare(model, None)
     mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
@@ -418,8 +418,8 @@ def test_warp_parameter_kernels_match_host(small_model, rng):
     of random part moments, the update R_j ← R_j exp(W_jᵀ δ_j) with trans and the
     group's dβ, and the axis-angle read-back (near 0 and π too)."""
     import warp as wp
-
     from smplgpu.kernels import warp_fit_params as kern
+
     from smplgpu.rotations import axis_angle_from_matrix, rodrigues
     cpu = wp.get_device("cpu")
     f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
