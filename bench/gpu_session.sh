@@ -33,7 +33,7 @@ timeout 70 python -m pytest -q -x -p no:cacheprovider tests/test_mixed_models.py
 timeout 30 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
 timeout 45 python bench/skin_tiles.py --only 128,64,32,128 --batch 8192 --model-size smplx --vertex-dtype float32 \
   --json "$OUT/skin_tiles_smplx.json" 2>&1 | quiet | tail -4
-timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 \
+timeout 120 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
   --smplfitter-iterations 1 --repeat 1 --json "$OUT/fit_gpu.json" 2>&1 | quiet | tail -8
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
