@@ -32,7 +32,7 @@ def main():
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--format", default="npy")
     p.add_argument("--dtype", default="float16")
-    p.add_argument("--writers", type=int, default=2, help="the cache job's writer threads")
+    p.add_argument("--writers", type=int, help="the cache job's writer threads (default: its own)")
     p.add_argument("--chunk", type=int, default=100, help="sequences per cache run (then deleted)")
     p.add_argument("--json")
     p.add_argument("--workdir", default=None)
@@ -68,7 +68,8 @@ def main():
         out = os.path.join(work, "out", chunk)
         s = run_cache([os.path.join(corpus, chunk)], CacheSettings(
             outdir=out, model=model_path, format=args.format, dtype=args.dtype, backend=args.backend,
-            device=args.device, batch=args.batch, writers=args.writers, progress=sys.stderr.isatty()))
+            device=args.device, batch=args.batch, progress=sys.stderr.isatty(),
+            **({"writers": args.writers} if args.writers else {})))
         totals["sequences"] += s.sequences
         totals["frames"] += s.frames
         totals["failures"] += len(s.failures)
@@ -80,7 +81,7 @@ def main():
     row = {"bench": "stream", "backend": eng.backend, "device": eng.device, "model": args.model,
            "n_verts": model.n_verts, "format": args.format, "dtype": args.dtype, "batch": args.batch,
            **totals, "wall_s": wall, "frames_per_s": totals["frames"] / wall,
-           "kernel_frames_per_s": kernel_rate, "writers": args.writers,
+           "kernel_frames_per_s": kernel_rate, "writers": args.writers or CacheSettings("").writers,
            "written_bytes_per_s": written / wall, "disk_write_bytes_per_s": disk,
            "fraction_of_disk": written / wall / disk, "sha256_bytes_per_s": hash_rate(),
            "batch_breakdown_ms": per_batch, "stages_s": stages,

@@ -78,7 +78,9 @@ class CacheSettings:
     batch: int = 1024
     dtype: str = "float32"
     workers: int = 4
-    writers: int = 2  # threads writing outputs, a sequence always on the same one (USD: one)
+    # threads writing outputs, a sequence always on the same one (USD: one): a lane per
+    # 4 cores, up to 4 (on 2 cores a second lane took CPU from the kernels: 10-15% slower)
+    writers: int = field(default_factory=lambda: max(1, min(4, (os.cpu_count() or 1) // 4)))
     strict: bool = False
     progress: bool = True
     up: str = "source"  # "source" keeps the input's axes; "y"/"z" rotate into that convention

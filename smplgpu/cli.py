@@ -84,9 +84,10 @@ def cmd_cache(args):
     from .cache_job import CacheSettings, run_cache
     settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
                              backend=args.backend, device=args.device, batch=args.batch,
-                             dtype=args.dtype, workers=args.workers, writers=args.writers, strict=args.strict,
+                             dtype=args.dtype, workers=args.workers, strict=args.strict,
                              progress=not args.quiet, up=args.up, verify=args.verify,
-                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()))
+                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()),
+                             **({"writers": args.writers} if args.writers is not None else {}))
     summary = run_cache(args.motion, settings)
     print(summary.report())
     return 0 if summary.ok else 1
@@ -170,8 +171,9 @@ def build_parser():
     cache.add_argument("--dtype", default="float32", choices=["float32", "float16"],
                        help="vertex dtype (float16 for --format npy)")
     cache.add_argument("--workers", type=int, default=4, help="reader threads")
-    cache.add_argument("--writers", type=int, default=2,
-                       help="threads writing outputs, several files at once (USD: one)")
+    cache.add_argument("--writers", type=int,
+                       help="threads writing outputs, several files at once (USD: one; default: one per "
+                       "4 cores, up to 4)")
     cache.add_argument("--strict", action="store_true", help="stop at the first bad file")
     cache.add_argument("--up", default="source", choices=list(UP_CHOICES),
                        help="source: keep the input's axes (AMASS is Z-up) and declare them in USD; "
