@@ -212,7 +212,7 @@ class _Shards:
                     if name == "betas":  # a model's betas beyond its own components stay 0
                         widths = np.array([members[c][1] for c in codes[r]])
                         a = np.where(np.arange(a.shape[1]) < widths[:, None], a, 0).astype(a.dtype)
-                        out[name][r, :a.shape[1]] = a
+                        out[name][r] = a[:, :n_betas]  # the engine may hold a wider model not drawn
                     else:
                         out[name][r] = a
         return out

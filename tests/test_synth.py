@@ -146,7 +146,7 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
     models = tmp_path / "models"
     models.mkdir()
     own = {"male": smplgpu.synthetic_model(n_betas=10, seed=1),
-           "female": smplgpu.synthetic_model(n_betas=16, seed=2)}
+           "female": smplgpu.synthetic_model(n_betas=16, seed=1)}  # one seed: one topology
     for g, m in own.items():
         m.save_npz(models / f"SMPL_{g.upper()}.npz")
     out = tmp_path / "d"
@@ -162,3 +162,28 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
                                                            shard["trans"][rows])
         np.testing.assert_array_equal(shard["vertices"][rows], alone.vertices, err_msg=g)
         np.testing.assert_array_equal(shard["joints"][rows], alone.joints, err_msg=g)
+
+
+def test_gender_mix_beside_a_wider_model_of_the_topology(tmp_path):
+    """A model folder whose neutral (not in the mix) has more shape components than the
+    mix's models: it shares their engine, yet the stored betas are as wide as the widest
+    model drawn, and each sample is still its own model's, bit for bit."""
+    models = tmp_path / "models"
+    models.mkdir()
+    own = {"male": smplgpu.synthetic_model(n_betas=10, seed=1),
+           "female": smplgpu.synthetic_model(n_betas=16, seed=1)}  # one seed: one topology
+    for g, m in {**own, "neutral": smplgpu.synthetic_model(n_betas=20, seed=1)}.items():
+        m.save_npz(models / f"SMPL_{g.upper()}.npz")
+    out = tmp_path / "d"
+    summary = _synth(out, count=40, shard_size=40, model=str(models), backend="numpy",
+                     outputs=("joints", "vertices"), dtype="float32")
+    assert not summary.failures
+    shard = next(iter(smplgpu.dataset.open(out)))
+    assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
+    for g, m in own.items():
+        rows = shard["gender"] == g
+        betas = shard["betas"][rows]
+        assert (betas[:, m.n_betas:] == 0).all()
+        alone = smplgpu.Engine(m, backend="numpy").forward(shard["pose"][rows], betas[:, :m.n_betas],
+                                                           shard["trans"][rows])
+        np.testing.assert_array_equal(shard["vertices"][rows], alone.vertices, err_msg=g)
