@@ -233,13 +233,18 @@ def _as_float_array(name, x, ndim_desc, keep_float32=False):
     return arr if keep_float32 and arr.dtype == np.float32 else arr.astype(np.float64)
 
 
-def _check_finite(name, arr):
+def _check_finite(name, arr, as_float32=False):
+    """NaN and Inf refused by name; with as_float32, as the float32 copy that the float32
+    backends fit (a finite value beyond float32's range is Inf there)."""
+    if as_float32 and arr.dtype != np.float32:
+        with np.errstate(over="ignore"):
+            arr = arr.astype(np.float32)
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name} holds NaN or Inf (first at index {tuple(int(i) for i in bad)})")
 
 
-def _check_vertices(vertices, sequences, n_expected, check_finite=True):
+def _check_vertices(vertices, sequences, n_expected, check_finite=True, as_float32=False):
     """(B×M×3 float64 array, or float32 as given, C×2 start/count table); the scan for
     NaN and Inf left to the caller unless check_finite (a pass over every frame, which
     the Warp loop runs on its device after the upload)."""
@@ -267,7 +272,7 @@ def _check_vertices(vertices, sequences, n_expected, check_finite=True):
         table = _check_sequences(sequences, arr.shape[0])
         name = "vertices"
     if check_finite:
-        _check_finite(name, arr)
+        _check_finite(name, arr, as_float32)
     return arr, table
 
 
@@ -661,7 +666,8 @@ def fit(model, vertices, *, sequences=None, betas=None, share_betas: bool = True
     indices = _check_indices(vertex_indices, model.n_verts)
     n_given = model.n_verts if indices is None else len(indices)
     name = resolve_backend(backend)
-    target, table = _check_vertices(vertices, sequences, n_given, check_finite=name != "warp")
+    target, table = _check_vertices(vertices, sequences, n_given, check_finite=name != "warp",
+                                    as_float32=name != "numpy")
     n_frames = len(target)
     fixed = _check_betas(betas, n_frames, model.n_betas)
     weights = _check_vertex_weights(vertex_weights, n_frames, n_given)
@@ -705,7 +711,7 @@ def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, ite
     run = DeviceFit(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape, device,
                     DEVICE_CHUNK_BYTES)
     if not run.vertex_pass.targets_finite():
-        _check_finite("vertices", target)  # raises, naming the first
+        _check_finite("vertices", target, as_float32=True)  # raises, naming the first
     return run.fit(iterations)
 
 

@@ -266,6 +266,16 @@ def test_bad_inputs_refused_on_every_backend(small_model, backend, device, kwarg
         fit(small_model, backend=backend, device=device, **kwargs)
 
 
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_targets_beyond_float32_refused(small_model, backend, device):
+    """Finite float64 targets that the float32 backends' copy turns into Inf are refused
+    by name, not fitted into NaN parameters."""
+    verts = np.zeros((2, small_model.n_verts, 3))
+    verts[1, 7, 2] = 1e39
+    with pytest.raises(ValueError, match=r"vertices holds NaN or Inf \(first at index \(1, 7, 2\)\)"):
+        fit(small_model, verts, backend=backend, device=device)
+
+
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 def test_unknown_warp_device_refused(small_model):
     with pytest.raises(ValueError, match="device 'cuda:99' is not available to Warp"):
