@@ -127,10 +127,12 @@ class WarpSolver:
                                              for a in (self.beta_solution, self.reduced_g))
         self.pair_x, self.jac = z(chunk, n_pairs, 16), z(chunk, k, 9, 3)
         self.per_joint = z(chunk, k, 12, s)
-        # frame unknowns (without pose, with pose): that kind of step's arrays
+        # frame unknowns (without pose, with pose): that kind of step's arrays; the
+        # products' shape is the same for both, so they share one
         n_rhs = 1 + s if with_shape else 1
+        products = z(self.n_frames, n_rhs, n_rhs)
         self._kinds = {f: dict(h_ff=z(chunk, f, f), rhs=z(chunk, f, n_rhs), solved=z(self.n_frames, f, n_rhs),
-                               products=z(self.n_frames, n_rhs, n_rhs), step=z(self.n_frames, f))
+                               products=products, step=z(self.n_frames, f))
                        for f in (3, 3 * k + 3)}
 
     def _up(self, a, dtype=None):

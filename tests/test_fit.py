@@ -379,6 +379,18 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_warp_solver_step_kinds_share_the_products(small_model, rng):
+    """The B×(1+S)×(1+S) products do not depend on the step's kind, so both kinds write
+    one array (WarpSolver.frame_bytes counts one): at S = 300 it is 0.7 MB a frame."""
+    n = 4
+    solver, *_, betas = _warp_cpu_solver(small_model, rng, n, np.arange(n), (np.arange(n), np.arange(n)))
+    solver.start(False, betas)
+    without_pose = solver.arrays["products"]
+    solver.start(True, betas)
+    assert solver.arrays["products"] is without_pose
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 @pytest.mark.parametrize("with_shape", [True, False])
 def test_warp_solver_matches_host(small_model, rng, with_shape):
     """The Warp solver's elimination (the Schur complement over shape groups, chunk by
