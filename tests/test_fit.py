@@ -266,6 +266,16 @@ def test_bad_inputs_refused_on_every_backend(small_model, backend, device, kwarg
         fit(small_model, backend=backend, device=device, **kwargs)
 
 
+@pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
+def test_targets_beyond_float32_refused(small_model, backend, device):
+    """Finite float64 targets that the float32 backends' copy turns into Inf are refused
+    by name, not fitted into NaN parameters."""
+    verts = np.zeros((2, small_model.n_verts, 3))
+    verts[1, 7, 2] = 1e39
+    with pytest.raises(ValueError, match=r"vertices holds NaN or Inf \(first at index \(1, 7, 2\)\)"):
+        fit(small_model, verts, backend=backend, device=device)
+
+
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
 def test_unknown_warp_device_refused(small_model):
     with pytest.raises(ValueError, match="device 'cuda:99' is not available to Warp"):
@@ -366,6 +376,18 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
     close(solver.g_s.numpy(), g_s)
     ours = solver.h_ss.numpy()
     close(0.5 * (ours + np.swapaxes(ours, 1, 2)), fitting.shape_block(prep, mom, kin))
+
+
+@pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
+def test_warp_solver_step_kinds_share_the_products(small_model, rng):
+    """The B×(1+S)×(1+S) products do not depend on the step's kind, so both kinds write
+    one array (WarpSolver.frame_bytes counts one): at S = 300 it is 0.7 MB a frame."""
+    n = 4
+    solver, *_, betas = _warp_cpu_solver(small_model, rng, n, np.arange(n), (np.arange(n), np.arange(n)))
+    solver.start(False, betas)
+    without_pose = solver.arrays["products"]
+    solver.start(True, betas)
+    assert solver.arrays["products"] is without_pose
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
