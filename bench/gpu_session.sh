@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -35,6 +35,12 @@ timeout 45 python bench/skin_tiles.py --only 128,64,32,128 --batch 8192 --model-
   --json "$OUT/skin_tiles_smplx.json" 2>&1 | quiet | tail -4
 timeout 120 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
   --smplfitter-iterations 1 --repeat 1 --json "$OUT/fit_gpu.json" 2>&1 | quiet | tail -8
+elif [ "$part" = min ]; then  # the least that tells: the merged kernels on CUDA, the fit against smplfitter
+timeout 80 python -m pytest -q -p no:cacheprovider tests/test_mixed_models.py tests/test_engine_modes.py \
+  tests/test_backends.py tests/test_synth_sampling.py tests/test_fit.py -k "cuda" 2>&1 | tail -4 | tee "$OUT/tests.txt"
+timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 \
+  --smplfitter-iterations 1 --repeat 1 --json "$OUT/fit_gpu.json" 2>&1 | quiet | tail -8
+timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
