@@ -52,6 +52,11 @@ from .rotations import axis_angle_from_matrix, rodrigues
 # frames, about 0.4 MB each, in one)
 CHUNK_BYTES = 128 << 20
 DEVICE_CHUNK_BYTES = 2 << 30
+# Device bytes of the arrays a Warp fit keeps for every frame at once (parameters,
+# kinematics, the solver's per-frame rows): beyond it the frames are fitted in runs of
+# whole shape groups, one after the other, each run a fit of its own (groups share
+# nothing), so a long corpus or a 300-component model does not exhaust the device.
+DEVICE_FIT_BYTES = 16 << 30
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
@@ -706,13 +711,34 @@ def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, itera
 
 def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
     """The same fit resident on a Warp device (fit_device.py), the targets' scan for NaN
-    and Inf there too."""
+    and Inf there too; in runs of whole shape groups when every frame at once would
+    hold more than DEVICE_FIT_BYTES."""
     from .fit_device import DeviceFit
-    run = DeviceFit(prep, mom, shape_pairs(prep, mom), target, weights, betas, groups, fit_shape, device,
-                    DEVICE_CHUNK_BYTES)
-    if not run.vertex_pass.targets_finite():
-        _check_finite("vertices", target, as_float32=True)  # raises, naming the first
-    return run.fit(iterations)
+    from .fit_solve import WarpSolver
+    pairs, parts = shape_pairs(prep, mom), []
+    for run in group_runs(groups, DEVICE_FIT_BYTES // WarpSolver.frame_bytes(prep)):
+        _, local = np.unique(groups[run], return_inverse=True)  # the run's groups from 0
+        fitter = DeviceFit(prep, mom, pairs, target[run], weights[run], betas[run], local.reshape(-1),
+                           fit_shape, device, DEVICE_CHUNK_BYTES)
+        if not fitter.vertex_pass.targets_finite():
+            _check_finite("vertices", target, as_float32=True)  # raises, naming the first
+        parts.append(fitter.fit(iterations))
+        del fitter  # its device arrays go before the next run's are made
+    return tuple(np.concatenate(a) for a in zip(*parts))
+
+
+def group_runs(groups, max_frames: int) -> list:
+    """Slices of consecutive frames, each of whole shape groups (`groups` B, a group's
+    frames consecutive) and at most max_frames frames unless one group alone has more."""
+    bounds = np.flatnonzero(np.diff(groups)) + 1  # where a group starts
+    starts, runs, first = np.concatenate([[0], bounds]), [], 0
+    ends = np.concatenate([bounds, [len(groups)]])
+    for start, end in zip(starts, ends):
+        if end - first > max_frames and start > first:
+            runs.append(slice(first, int(start)))
+            first = int(start)
+    runs.append(slice(first, len(groups)))
+    return runs
 
 
 # backend name: the loop that fits on it

@@ -199,6 +199,36 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
     np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
 
 
+def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rng, monkeypatch):
+    """Beyond DEVICE_FIT_BYTES a Warp fit runs whole shape groups one run after the other:
+    each sequence's shape and every frame come out as from one run over every frame."""
+    counts = [2, 3, 1, 2]
+    n = sum(counts)
+    pose = rng.normal(0, 0.3, (n, 3 * small_model.n_joints))
+    betas = np.repeat(rng.normal(0, 1, (len(counts), small_model.n_betas)), counts, axis=0)
+    verts = reference.forward(small_model, pose, betas, rng.normal(0, 0.5, (n, 3))).vertices
+    table = np.stack([np.cumsum(counts) - counts, counts], 1)
+    args = dict(sequences=table, backend="warp", device="cpu")
+    whole = fit(small_model, verts, **args)
+    from smplgpu.fit_solve import WarpSolver
+    frame = WarpSolver.frame_bytes(fitting._prepare(small_model, None))
+    monkeypatch.setattr(fitting, "DEVICE_FIT_BYTES", 3 * frame)  # runs of frames [0, 2), [2, 5), [5, 8)
+    assert fitting.group_runs(np.repeat(np.arange(4), counts), 3) == [slice(0, 2), slice(2, 5), slice(5, 8)]
+    runs = fit(small_model, verts, **args)
+    mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
+    np.testing.assert_allclose(mesh(runs), mesh(whole), rtol=0, atol=FIT_TOLERANCE["mesh"])
+    np.testing.assert_allclose(runs.betas, whole.betas, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(runs.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
+
+
+def test_group_runs_keep_groups_whole():
+    groups = np.repeat(np.arange(5), [4, 1, 1, 6, 2])
+    runs = fitting.group_runs(groups, 5)
+    assert runs == [slice(0, 5), slice(5, 6), slice(6, 12), slice(12, 14)]  # the 6-frame group alone
+    assert fitting.group_runs(groups, 100) == [slice(0, 14)]
+    assert fitting.group_runs(np.arange(3), 1) == [slice(0, 1), slice(1, 2), slice(2, 3)]
+
+
 @pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
 def test_rerun_is_identical(small_model, rng, backend, device):
     """The float32 backends sum in a fixed order (no atomics): a rerun gives the same bits,
