@@ -187,9 +187,11 @@ __kernel void hash_draws(ulong seed, __global const ulong *index, uint first_dra
 // Operators, not fmin()/select(): some CPU runtimes call those builtins out of line.
 #define LESS(a, b) ((a) < (b) ? (a) : (b))
 #define MORE(a, b) ((a) > (b) ? (a) : (b))
-// The bound's radius grows by this much of the hull's distance from the camera: far
-// above float32 rounding of both the bound and the vertices (~1e-6 of it), so a block is
-// skipped only when its float32 pixels lie inside the box too.
+// The bound's radius grows by this much of the hull's distance from the camera and of
+// the representative's distance from the model's origin (the vertices round at both
+// sizes: a template far from the origin rounds coarser than the camera-space hull):
+// far above float32 rounding of both (~1e-6 of them), so a block is skipped only when
+// its float32 pixels lie inside the box too.
 #define BOUND_SLACK 1e-4f
 
 // 16 points (x, y, z vectors at base) plus their shape blend (dirs: S×3 vectors).
@@ -311,7 +313,8 @@ __kernel void mesh_boxes(
             }
             float16 r = radius[(size_t)g * (1 + S)];
             for (int s = 0; s < S; ++s) r += radius[(size_t)g * (1 + S) + 1 + s] * size[q][s];
-            r += BOUND_SLACK * (MORE(hi[0], -lo[0]) + MORE(hi[1], -lo[1]) + hi[2]);
+            r += BOUND_SLACK * (MORE(hi[0], -lo[0]) + MORE(hi[1], -lo[1]) + hi[2]
+                                + MORE(x, -x) + MORE(y, -y) + MORE(z, -z));
             float16 near = 1.0f / (lo[2] - r), far = 1.0f / (hi[2] + r);
             float16 xl = lo[0] - r, xh = hi[0] + r, yl = lo[1] - r, yh = hi[1] + r;
             float16 *out = bound[q][g];

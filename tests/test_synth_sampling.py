@@ -140,3 +140,31 @@ def test_mesh_boxes_without_meshes_match_specification(backend, device, rng, clo
     ref = smplgpu.reference.forward(eng.model, smp.to_numpy(pose), smp.to_numpy(betas), smp.to_numpy(trans))
     want = spec.bbox(spec.project(ref.vertices, focal, center, cam_R, cam_t))
     np.testing.assert_allclose(smp.boxes_to_numpy(boxes), want, atol=SYNTH_TOLERANCE["pixels"])
+
+
+@pytest.mark.parametrize("shift", [0.0, 3e5], ids=["template-at-origin", "template-300km-away"])
+def test_mesh_boxes_skip_only_what_skinning_every_block_agrees_with(shift):
+    """The skip is exact in float32 too: boxes equal those of skinning every block (the
+    radii made infinite), also for a template far from the model's origin, where the
+    vertices round coarser than the camera-space bound (0.9-3.8 px off before the slack
+    grew with the representative's distance from the origin)."""
+    import dataclasses
+
+    import pyopencl.array as cla
+    base = smplgpu.load_model("default")
+    model = dataclasses.replace(base, v_template=base.v_template + shift)
+    eng = smplgpu.Engine(model, backend="opencl")
+    smp = sampler(eng, 7, IMAGE)
+    bank_pose, bank_trans = procedural_bank(3, seconds=1.0, per_kind=2)
+    smp.set_bank(bank_pose, bank_trans[:, 1])
+    rows = np.arange(400, dtype=np.int32)
+    pose, betas, trans = smp.sample(0, rows, model.n_betas)
+    res = eng.forward_kinematics(pose, betas, trans, check_inputs=False, out=smp.outputs(len(rows), False))
+    boxes = []
+    for _ in range(2):
+        cameras, _, box = smp.cameras(0, rows, res.joints)
+        smp.mesh_boxes(betas, res.transforms, trans, cameras, box)
+        boxes.append(smp.boxes_to_numpy(box))
+        radius = smp._blocks[-1]  # mesh_blocks' radii: infinite ones skip no block
+        smp._blocks[-1] = cla.to_device(smp.queue, np.full(radius.shape, np.inf, radius.dtype))
+    np.testing.assert_array_equal(boxes[0], boxes[1])
