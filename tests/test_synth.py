@@ -152,6 +152,12 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
     out = tmp_path / "d"
     _synth(out, count=60, shard_size=60, model=str(models), backend=backend,
            outputs=("joints", "joints2d", "bbox", "vertices"), dtype="float32")
+    _each_sample_is_its_own_models(out, own, backend)
+
+
+def _each_sample_is_its_own_models(out, own, backend):
+    """Shards of a female/male mix: betas as wide as the widest model drawn (16), zeros
+    beyond a model's own, meshes and joints bit for bit its own model's engine's."""
     shard = next(iter(smplgpu.dataset.open(out)))
     assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
     for g, m in own.items():
@@ -178,12 +184,4 @@ def test_gender_mix_beside_a_wider_model_of_the_topology(tmp_path):
     summary = _synth(out, count=40, shard_size=40, model=str(models), backend="numpy",
                      outputs=("joints", "vertices"), dtype="float32")
     assert not summary.failures
-    shard = next(iter(smplgpu.dataset.open(out)))
-    assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
-    for g, m in own.items():
-        rows = shard["gender"] == g
-        betas = shard["betas"][rows]
-        assert (betas[:, m.n_betas:] == 0).all()
-        alone = smplgpu.Engine(m, backend="numpy").forward(shard["pose"][rows], betas[:, :m.n_betas],
-                                                           shard["trans"][rows])
-        np.testing.assert_array_equal(shard["vertices"][rows], alone.vertices, err_msg=g)
+    _each_sample_is_its_own_models(out, own, "numpy")
