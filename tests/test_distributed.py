@@ -46,7 +46,8 @@ def data(tmp_path_factory):
 def test_ray_cache_and_synth_equal_a_local_run(cluster, data, tmp_path):
     root, settings = data
     summary = run_cache([root / "in"], CacheSettings(outdir=str(tmp_path / "ray"), ray="auto", **settings))
-    assert summary.ok and summary.sequences == 40 and len(summary.workers) == 2
+    assert summary.ok, summary.failures
+    assert summary.sequences == 40 and len(summary.workers) == 2
     assert tree(tmp_path / "ray") == tree(root / "clean")
     kw = dict(count=60, shard_size=10, backend="numpy", progress=False)
     run_synth(SynthSettings(outdir=str(tmp_path / "synth_local"), **kw))
@@ -58,7 +59,8 @@ def test_a_worker_process_per_device_equals_a_local_run(data, tmp_path):
     root, settings = data
     summary = run_cache([root / "in"], CacheSettings(outdir=str(tmp_path / "dev"), devices=("cpu", "cpu"),
                                                      **settings))
-    assert summary.ok and len(summary.workers) == 2 and tree(tmp_path / "dev") == tree(root / "clean")
+    assert summary.ok, summary.failures  # the reasons in full (a CI run once failed one input)
+    assert len(summary.workers) == 2 and tree(tmp_path / "dev") == tree(root / "clean")
 
 
 def _workers():
