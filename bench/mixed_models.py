@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 import smplgpu
-from smplgpu.benchmark import random_inputs, versions, write_json
+from smplgpu.benchmark import provenance, random_inputs, write_json
 
 NAMES = ("female", "male", "neutral")
 
@@ -69,8 +69,7 @@ def main():
             per_cpu_s = batch / float(np.median(cpu[name]))
             rows.append({"bench": "mixed_models", "backend": spec, "run": name, "batch": batch,
                          "bodies_per_s": rate, "bodies_per_cpu_s": per_cpu_s,
-                         "device_name": mixed.device_info["name"], "versions": versions(),
-                         "date": time.strftime("%Y-%m-%d")})
+                         "device_name": mixed.device_info["name"], **provenance()})
             print(f"{spec:9s} {name:38s} batch {batch:5d} {rate:9.0f} bodies/s {per_cpu_s:9.0f} bodies/CPU-s")
     if args.json:
         write_json(rows, args.json)

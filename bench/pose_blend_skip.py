@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 import smplgpu
-from smplgpu.benchmark import random_inputs, versions, write_json
+from smplgpu.benchmark import provenance, random_inputs, write_json
 
 
 def main():
@@ -41,8 +41,7 @@ def main():
         rate = args.batch / float(np.median(times))
         rows.append({"bench": "pose_blend_skip", "run": name, "backend": args.backend, "batch": args.batch,
                      "bodies_per_s": rate,
-                     "device_name": engine.device_info["name"], "versions": versions(),
-                     "date": time.strftime("%Y-%m-%d")})
+                     "device_name": engine.device_info["name"], **provenance()})
         print(f"{name:20s} {rate:8.0f} bodies/s")
     if args.json:
         write_json(rows, args.json)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from smplgpu import synthetic_model
-from smplgpu.benchmark import versions, write_json
+from smplgpu.benchmark import provenance, write_json
 from smplgpu.cache_job import CacheSettings, run_cache
 from smplgpu.procedural import MOTIONS, generate, write_amass_npz
 
@@ -58,8 +58,7 @@ def main():
         wall = time.perf_counter() - t0
         rows.append({"bench": "scale_out", "run": name, "frames": summary.frames, "wall_s": wall,
                      "frames_per_s": summary.frames / wall, "workers": len(summary.workers) or 1,
-                     "backend": args.backend, "batch": args.batch, "versions": versions(),
-                     "date": time.strftime("%Y-%m-%d")})
+                     "backend": args.backend, "batch": args.batch, **provenance()})
         print(f"{name:10s} {summary.frames} frames in {wall:.1f} s: {summary.frames / wall:.0f} frames/s "
               f"({rows[-1]['workers']} workers)")
     for name in runs:

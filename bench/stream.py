@@ -18,8 +18,8 @@ import time
 import numpy as np
 
 from smplgpu import Engine, load_model, synthetic_model
-from smplgpu.benchmark import disk_write_rate, hash_rate, random_inputs, time_call, versions, write_json
-from smplgpu.cache_job import CacheSettings, run_cache
+from smplgpu.benchmark import disk_write_rate, hash_rate, provenance, random_inputs, time_call, write_json
+from smplgpu.cache_job import CacheSettings, default_writers, run_cache
 from smplgpu.procedural import MOTIONS, generate, write_amass_npz
 
 
@@ -81,12 +81,12 @@ def main():
     row = {"bench": "stream", "backend": eng.backend, "device": eng.device, "model": args.model,
            "n_verts": model.n_verts, "format": args.format, "dtype": args.dtype, "batch": args.batch,
            **totals, "wall_s": wall, "frames_per_s": totals["frames"] / wall,
-           "kernel_frames_per_s": kernel_rate, "writers": args.writers or CacheSettings("").writers,
+           "kernel_frames_per_s": kernel_rate, "writers": args.writers or default_writers(),
            "written_bytes_per_s": written / wall, "disk_write_bytes_per_s": disk,
            "fraction_of_disk": written / wall / disk, "sha256_bytes_per_s": hash_rate(),
            "batch_breakdown_ms": per_batch, "stages_s": stages,
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           "versions": versions(), "date": time.strftime("%Y-%m-%d")}
+           **provenance()}
     if args.json:
         write_json(row, args.json)
     if not args.workdir:

@@ -13,7 +13,7 @@ import sys
 import tempfile
 import time
 
-from smplgpu.benchmark import disk_write_rate, versions, write_json
+from smplgpu.benchmark import disk_write_rate, provenance, write_json
 from smplgpu.synth import SynthSettings, run_synth
 
 
@@ -41,7 +41,7 @@ def main():
         rows.append({"bench": "synth", "outputs": list(outputs), "count": count, "wall_s": wall,
                      "samples_per_s": count / wall, "bytes": size, "bytes_per_sample": size / count,
                      "bytes_per_s": size / wall, "disk_write_bytes_per_s": disk, "backend": args.backend,
-                     "writers": args.writers, "versions": versions(), "date": time.strftime("%Y-%m-%d")})
+                     "writers": args.writers, **provenance()})
         print(f"{count} samples ({', '.join(outputs)}): {wall:.1f} s, {count / wall:.0f} samples/s, "
               f"{size / 1e6:.0f} MB ({size / count:.0f} B a sample), {size / wall / 1e6:.1f} MB/s "
               f"({100 * size / wall / disk:.1f}% of the disk's)")

@@ -33,6 +33,11 @@ def versions() -> dict:
     return out
 
 
+def provenance() -> dict:
+    """What every benchmark row records of where it ran: package versions and the date."""
+    return {"versions": versions(), "date": time.strftime("%Y-%m-%d")}
+
+
 def random_inputs(batch: int, n_joints: int, n_betas: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     return (rng.normal(0, 0.8, (batch, 3 * n_joints)).astype(np.float32),

@@ -67,6 +67,12 @@ _UP_ROTATION = {("z", "y"): np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
                 ("y", "z"): np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])}
 
 
+def default_writers() -> int:
+    """Writer lanes (a sequence always on the same one; USD: one): one per 4 cores, up to
+    4; on 2 cores a second lane took CPU from the kernels (10-15% slower)."""
+    return max(1, min(4, (os.cpu_count() or 1) // 4))
+
+
 @dataclass
 class CacheSettings:
     outdir: str
@@ -78,9 +84,7 @@ class CacheSettings:
     batch: int = 1024
     dtype: str = "float32"
     workers: int = 4
-    # threads writing outputs, a sequence always on the same one (USD: one): a lane per
-    # 4 cores, up to 4 (on 2 cores a second lane took CPU from the kernels: 10-15% slower)
-    writers: int = field(default_factory=lambda: max(1, min(4, (os.cpu_count() or 1) // 4)))
+    writers: int = field(default_factory=default_writers)  # threads writing outputs
     strict: bool = False
     progress: bool = True
     up: str = "source"  # "source" keeps the input's axes; "y"/"z" rotate into that convention

@@ -194,23 +194,25 @@ class _Shards:
         out = {"gender": codes.astype(np.uint8)}  # an index into the settings' gender table
         chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
         n_betas = max(c.model.n_betas for c in chosen.values())
-        groups = {}  # engine key -> {gender code: (model index in the engine, its betas)}
+        groups = {}  # engine key -> the gender codes it poses
+        model_of = np.zeros(len(self.genders), np.int32)  # per gender code: its model in its engine
+        width_of = np.zeros(len(self.genders), np.int64)  # and that model's shape components
         for code, c in chosen.items():
-            key, _, m = self.engine(c.key)
-            groups.setdefault(key, {})[code] = m, c.model.n_betas
+            key, _, model_of[code] = self.engine(c.key)
+            width_of[code] = c.model.n_betas
+            groups.setdefault(key, []).append(code)
         for key, members in groups.items():
             smp, eng = self._sampler(key, index), self.engines[key]
-            rows = np.nonzero(np.isin(codes, list(members)))[0].astype(np.int32)
+            rows = np.nonzero(np.isin(codes, members))[0].astype(np.int32)
             step = self._batch_size(smp, eng)
             for lo in range(0, len(rows), step):
                 r = rows[lo:lo + step]
-                model = np.array([members[c][0] for c in codes[r]], np.int32)
-                for name, a in self._batch(smp, eng, first, r, model).items():
+                for name, a in self._batch(smp, eng, first, r, model_of[codes[r]]).items():
                     if name not in out:
                         width = (n_betas,) if name == "betas" else a.shape[1:]
                         out[name] = np.zeros((n, *width), a.dtype)
                     if name == "betas":  # a model's betas beyond its own components stay 0
-                        widths = np.array([members[c][1] for c in codes[r]])
+                        widths = width_of[codes[r]]
                         a = np.where(np.arange(a.shape[1]) < widths[:, None], a, 0).astype(a.dtype)
                         out[name][r] = a[:, :n_betas]  # the engine may hold a wider model not drawn
                     else:
