@@ -1,11 +1,13 @@
 // smplgpu OpenCL kernels (OpenCL C 1.2, float32; float16 vertices as storage only).
 // Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
-// pose features, T influences per vertex, S shape components in the model, VB vertices
-// and BT bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero;
+// pose features, S shape components in the model, VB vertices (a multiple of 16) and BT
+// bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero;
 // MIXED 1 when the model data holds several models of this topology (stacked, model
 // first) and each body names its own; 0 for one model, whose code is as it always was.
-// Layouts: xyz data packed [.., 3] (vload3/vstore3); blend shapes component-major with
-// packed xyz rows: shapedirs[m][s][3v + c], posedirs[m][p][3v + c], rows padded to 3·NPAD.
+// Layouts: joint data packed [.., 3] (vload3/vstore3); the template and the blend shapes
+// component-major with rows planar per block of 16 vertices, padded to 3·NPAD:
+// shapedirs[m][s][48·(v / 16) + 16c + v % 16], posedirs and v_template alike; vertices out
+// packed [B][N][3].
 
 float3 rest_joint(__global const float *J_template, __global const float *J_shapedirs,
                   __global const float *betas, int n_betas, int k) {
@@ -103,7 +105,10 @@ __kernel void forward_kinematics(
 // a blocked matrix product: 3*VB columns of each blend-shape row are loaded as float16
 // vectors once per tile of BT bodies, and a work-item walks all its bodies over the same
 // columns, so on a CPU its slice of posedirs stays in cache (posedirs is read from memory
-// once per call, not once per body).
+// once per call, not once per body). Rows are planar per block of 16 vertices (16 x, then
+// 16 y, then 16 z), so the skinning runs on 16 vertices at once: per block, each joint
+// that any of its vertices uses adds its 3×4 transform, scaled by a 16-lane weight vector
+// (zero for the vertices it does not move), to the blended transforms (the sum of w·G).
 // The hot loops use operators and aligned vector loads, not fma()/vload16()/dot():
 // some CPU runtimes (PoCL builds among them) call those builtins, min() too, out of line.
 #define CH (3 * VB / 16)  // float16 chunks per work-item (VB is a multiple of 16)
@@ -129,8 +134,12 @@ __kernel void skin_vertices(
     __global const float *v_template,   // M×3·NPAD (zero-padded)
     __global const float *shapedirs,    // M×S×3·NPAD
     __global const float *posedirs,     // M×P×3·NPAD
-    __global const int *skin_joints,    // M×N×T
-    __global const float *skin_weights, // M×N×T
+    __global const int *block_vertex,   // NPAD: the vertex of each lane of each block of 16
+    __global const int *block_size,     // NPAD/16: how many of its lanes are its own (the
+                                        // rest repeat them, or pad: 0)
+    __global const int *block_start,    // M·NPAD/16 + 1: each block's first (joint, weights) pair
+    __global const int *block_joint,    // pairs: the joint
+    __global const float *block_weight, // pairs × 16: its weight at each vertex of the block
     __global const float *betas, int n_betas, int shared_betas,
     __global const float *pose_feature, // B×P
     __global const float *transforms,   // B×K×12
@@ -150,8 +159,7 @@ __kernel void skin_vertices(
         __global const float *tmpl = v_template + m * 3 * NPAD;
         __global const float *shape_rows = shapedirs + m * S * 3 * NPAD;
         __global const float *pose_rows = posedirs + m * P * 3 * NPAD;
-        __global const int *joints_of = skin_joints + m * N * T;
-        __global const float *weights_of = skin_weights + m * N * T;
+        int block0 = m * (NPAD / 16) + chunk * (VB / 16);  // the chunk's first block of 16
         int rb[BT];  // the bodies whose inputs the tile reads (padding: a stand-in, never written)
         UNROLL for (int t = 0; t < BT; ++t) rb[t] = READ_BODY(b0 + t);
         float16 acc[BT][CH];
@@ -177,30 +185,36 @@ __kernel void skin_vertices(
         UNROLL for (int t = 0; t < BT; ++t) {
             int b = BODY(b0 + t);
             if (b0 + t < last && IS_BODY(b)) {
-                float16 tile[CH];
-                UNROLL for (int c = 0; c < CH; ++c) tile[c] = acc[t][c];
-                const float *xs = (const float *)tile;
                 __global const float *tb = trans + 3 * b;
-                for (int u = 0; u < VB; ++u) {
-                    int v = chunk * VB + u;
-                    if (v < N) {
-                        float x = xs[3 * u], y = xs[3 * u + 1], z = xs[3 * u + 2];
-                        float ox = tb[0], oy = tb[1], oz = tb[2];
-                        for (int i = 0; i < T; ++i) {
-                            __global const float *M = transforms + (b * K + joints_of[v * T + i]) * 12;
-                            float w = weights_of[v * T + i];
-                            ox += w * (M[0] * x + M[1] * y + M[2] * z + M[3]);
-                            oy += w * (M[4] * x + M[5] * y + M[6] * z + M[7]);
-                            oz += w * (M[8] * x + M[9] * y + M[10] * z + M[11]);
-                        }
-                        size_t o = 3 * ((size_t)b * N + v);
-                        if (half_out) {  // storage-only half: no cl_khr_fp16 needed
-                            vstore_half_rte(ox, o, vertices_half);
-                            vstore_half_rte(oy, o + 1, vertices_half);
-                            vstore_half_rte(oz, o + 2, vertices_half);
-                        } else {
-                            vertices[o] = ox; vertices[o + 1] = oy; vertices[o + 2] = oz;
-                        }
+                __global const float *G = transforms + b * K * 12;
+                for (int sb = 0; sb < VB / 16; ++sb) {
+                    float16 x = acc[t][3 * sb], y = acc[t][3 * sb + 1], z = acc[t][3 * sb + 2];
+                    float16 a[12];  // the block's blended transforms, a lane per vertex
+                    UNROLL for (int i = 0; i < 12; ++i) a[i] = (float16)(0.0f);
+                    int q_end = block_start[block0 + sb + 1];
+                    for (int q = block_start[block0 + sb]; q < q_end; ++q) {
+                        __global const float *M = G + block_joint[q] * 12;
+                        float16 w = ((rows16)block_weight)[q];
+                        UNROLL for (int i = 0; i < 12; ++i) a[i] += w * M[i];
+                    }
+                    float16 o[3];
+                    o[0] = a[0] * x + a[1] * y + a[2] * z + a[3] + tb[0];
+                    o[1] = a[4] * x + a[5] * y + a[6] * z + a[7] + tb[1];
+                    o[2] = a[8] * x + a[9] * y + a[10] * z + a[11] + tb[2];
+                    const float *os = (const float *)o;
+                    int blk = chunk * (VB / 16) + sb;
+                    __global const int *vs = block_vertex + 16 * blk;
+                    int n_out = block_size[blk];
+                    if (half_out) {  // storage-only half: no cl_khr_fp16 needed
+                        __global half *hb = vertices_half + 3 * (size_t)b * N;
+                        for (int u = 0; u < n_out; ++u)
+                            for (int c = 0; c < 3; ++c)
+                                vstore_half_rte(os[16 * c + u], 3 * vs[u] + c, hb);
+                    } else {
+                        __global float *fb = vertices + 3 * (size_t)b * N;
+                        for (int u = 0; u < n_out; ++u)
+                            for (int c = 0; c < 3; ++c)
+                                fb[3 * vs[u] + c] = os[16 * c + u];
                     }
                 }
             }

@@ -68,17 +68,35 @@ def _up(x):
     return np.where(x32 < x, np.nextafter(x32, np.float32(np.inf)), x32)
 
 
+def _dominant_blocks(model):
+    """[(joint, [vertex ids of a block, ...]), ...]: the vertices whose largest weight is
+    the joint's, halved in space down to blocks of at most BLOCK, in runs of at most
+    GROUP blocks; every vertex is in one block."""
+    rest = np.asarray(model.v_template, np.float64)
+    dominant = np.asarray(model.weights).argmax(axis=1)
+    packed = []
+    for k in range(model.n_joints):
+        cut = _split(rest, np.nonzero(dominant == k)[0], BLOCK) if (dominant == k).any() else []
+        packed += [(k, cut[i:i + GROUP]) for i in range(0, len(cut), GROUP)]
+    return packed
+
+
+def skinning_blocks(model):
+    """The vertices in blocks of at most BLOCK that share few joints (for kernels that
+    skin a block as vectors of BLOCK lanes): (ids, size), ids blocks×BLOCK int32 (a
+    short block repeats its vertices) and size the real vertices of each block."""
+    cut = [g for _, blocks in _dominant_blocks(model) for g in blocks]
+    ids = np.array([np.resize(g, BLOCK) for g in cut], np.int32)
+    return ids, np.array([len(g) for g in cut], np.int32)
+
+
 def mesh_blocks(model) -> MeshBlocks:
     """Blocks of vertices with one dominant joint, halved in space down to BLOCK, in
     groups of GROUP blocks of one dominant joint."""
     rest = np.asarray(model.v_template, np.float64)
     shapedirs = np.asarray(model.shapedirs, np.float64)
     w = np.asarray(model.weights, np.float64)
-    dominant = w.argmax(axis=1)
-    packed = []  # (dominant joint, its blocks' vertex ids)
-    for k in range(model.n_joints):
-        cut = _split(rest, np.nonzero(dominant == k)[0], BLOCK) if (dominant == k).any() else []
-        packed += [(k, cut[i:i + GROUP]) for i in range(0, len(cut), GROUP)]
+    packed = _dominant_blocks(model)
     cut = [g for _, blocks in packed for g in blocks]
     ids = np.array([np.resize(g, BLOCK) for g in cut])  # short blocks repeat their vertices
     used = [np.nonzero(w[g].any(axis=0))[0] for g in cut]

@@ -1,7 +1,7 @@
 """Every backend against the float64 reference on fresh random inputs."""
 import numpy as np
 import pytest
-from conftest import TOLERANCE, assert_matches_reference
+from conftest import BACKENDS, TOLERANCE, assert_matches_reference
 
 import smplgpu
 from smplgpu.rotations import rodrigues
@@ -135,3 +135,29 @@ def test_submitted_float16_vertices_are_the_rounded_float32_ones(engine, rng):
         np.testing.assert_array_equal(out.vertices, full.astype(np.float16))
     with pytest.raises(ValueError, match="vertex_dtype"):
         engine.submit(pose, vertex_dtype="float64")
+
+
+@pytest.mark.parametrize("backend", BACKENDS, ids=lambda p: p[0] if p[1] is None else f"{p[0]}-{p[1]}")
+def test_any_skinning_weights_and_vertex_order(backend, rng):
+    """Kernels that skin blocks of neighbouring vertices as vectors (OpenCL) regroup the
+    vertices: weights dense over every joint or on one joint alone, a vertex count that is
+    no multiple of 16 and a shuffled vertex order all skin as the reference does, in
+    float32 and float16."""
+    base = smplgpu.synthetic_model(n_verts=203, n_joints=7, n_betas=3, seed=int(rng.integers(1 << 30)))
+    weights = rng.random((203, 7)) * (rng.random((203, 7)) < 0.6)
+    weights[:5] = rng.random((5, 7)) + 0.01  # dense
+    weights[5:9] = np.eye(7)[rng.integers(0, 7, 4)]  # one joint
+    weights[weights.sum(1) == 0, 0] = 1
+    weights /= weights.sum(1, keepdims=True)
+    order = rng.permutation(203)
+    model = smplgpu.BodyModel(v_template=base.v_template[order], shapedirs=base.shapedirs[order],
+                              posedirs=base.posedirs[order], J_regressor=base.J_regressor[:, order],
+                              weights=weights, parents=base.parents, faces=base.faces)
+    engine = smplgpu.Engine(model, backend=backend[0], device=backend[1])
+    pose, betas, trans = random_inputs(rng, 9, n_betas=3)
+    pose = pose[:, :21]
+    ref = smplgpu.reference.forward(model, pose, betas, trans)
+    full = engine.forward(pose, betas, trans)
+    assert_matches_reference(full, ref)
+    half = engine.forward(pose, betas, trans, vertex_dtype="float16").vertices
+    np.testing.assert_array_equal(np.asarray(half), np.asarray(full.vertices).astype(np.float16))

@@ -8,6 +8,7 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from ..inputs import out_of_range
+from ..mesh_blocks import BLOCK, skinning_blocks
 from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import WorkspaceKey, Workspaces
@@ -67,6 +68,29 @@ def _device_type(dev) -> str:
     return "accelerator"
 
 
+def planar_rows(rows, ids):
+    """M×R×N×3 per-vertex xyz rows as M×R×blocks×3×16: the vertices of `ids` (blocks×16),
+    each block stored as 16 x, 16 y, 16 z (the skinning kernel's lanes)."""
+    return rows[:, :, ids].transpose(0, 1, 2, 4, 3)
+
+
+def block_influences(skin_joints, skin_weights, ids):
+    """The skinning weights of each stacked model (M×N×T) per block of `ids` (blocks×16):
+    every joint some vertex of the block uses, with its weight at each of the 16 (zero
+    elsewhere). Returns (start, joint, weight): block i's pairs are start[i]:start[i+1]
+    of joint (int32) and weight (pairs×16, float32); blocks run model-major."""
+    m, n, _ = skin_joints.shape
+    k = int(skin_joints.max()) + 1
+    dense = np.zeros((m, n, k))  # the weights of the stacked models, dense over joints
+    for i in range(m):
+        np.add.at(dense[i], (np.arange(n)[:, None], skin_joints[i]), skin_weights[i])
+    blocks = dense[:, ids].reshape(-1, 16, k).transpose(0, 2, 1)  # block × joint × lane
+    used = np.any(blocks != 0, axis=2)
+    start = np.concatenate([[0], np.cumsum(used.sum(1))])
+    block_id, joint = np.nonzero(used)
+    return start, joint, blocks[block_id, joint]
+
+
 def item_runs(tile_model, per_item) -> np.ndarray:
     """Each work-item run's first slot, then the end (int32): runs of at most `per_item`
     slots (a multiple of BODY_TILE) over the tiles of `tile_model` (BodyTiles), none
@@ -93,11 +117,16 @@ class OpenCLBackend:
         self.models, self.tile = models, (VERTEX_TILE, BODY_TILE)
         self.device_info = {"name": self._dev.name.strip(), "type": _device_type(self._dev),
                             "compute_units": self._dev.max_compute_units}
-        self.n_chunks = -(-models.n_verts // VERTEX_TILE)
-        npad = self.n_chunks * VERTEX_TILE
+        # vertices in blocks of 16 that share few joints (model 0's: every model of the
+        # stack has the topology, and the order only changes the speed), chunks of them
+        ids, size = skinning_blocks(models.models[0])
+        per_chunk = VERTEX_TILE // BLOCK
+        self.n_chunks = -(-len(ids) // per_chunk)
+        pad = self.n_chunks * per_chunk - len(ids)
+        ids, size = np.pad(ids, ((0, pad), (0, 0))), np.pad(size, (0, pad))  # empty blocks
+        npad = ids.size
         options = [f"-DK={models.n_joints}", f"-DN={models.n_verts}", f"-DNPAD={npad}",
-                   f"-DP={models.n_pose_features}", f"-DT={models.n_influences}",
-                   f"-DS={models.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
+                   f"-DP={models.n_pose_features}", f"-DS={models.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
                    f"-DPOSE_BLEND={int(models.has_pose_blend)}",
                    f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
@@ -105,15 +134,15 @@ class OpenCLBackend:
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._fk, self._skin = build_kernels(self.ctx, options)
         up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-        rows = lambda a: np.pad(a.transpose(0, 3, 1, 2), ((0, 0), (0, 0), (0, npad - a.shape[1]), (0, 0)))  # noqa: E731
-        self.v_template = up(np.pad(models.v_template, ((0, 0), (0, npad - models.n_verts), (0, 0))))
-        self.shapedirs = up(rows(models.shapedirs))  # M×S×NPAD×3
-        self.posedirs = up(rows(models.posedirs))  # M×P×NPAD×3
+        self.v_template = up(planar_rows(models.v_template[:, None], ids))  # M×1×blocks×3×16
+        self.shapedirs = up(planar_rows(models.shapedirs.transpose(0, 3, 1, 2), ids))  # M×S×…
+        self.posedirs = up(planar_rows(models.posedirs.transpose(0, 3, 1, 2), ids))  # M×P×…
+        self.block_vertex, self.block_size = up(ids, np.int32), up(size, np.int32)
         self.J_template = up(models.J_template)
         self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
         self.parents = up(models.parents, np.int32)
-        self.skin_joints = up(models.skin_joints, np.int32)
-        self.skin_weights = up(models.skin_weights)
+        start, joint, weight = block_influences(models.skin_joints, models.skin_weights, ids)
+        self.block_start, self.block_joint, self.block_weight = up(start, np.int32), up(joint, np.int32), up(weight)
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
         self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -176,8 +205,9 @@ class OpenCLBackend:
                  ws.pose_feature.data, np.int32(b))
         if skin:
             self._skin(self.queue, (self.n_chunks, runs), (1, 1), self.v_template.data,
-                       self.shapedirs.data, self.posedirs.data, self.skin_joints.data,
-                       self.skin_weights.data, betas.data, np.int32(n_betas), shared,
+                       self.shapedirs.data, self.posedirs.data, self.block_vertex.data,
+                       self.block_size.data, self.block_start.data,
+                       self.block_joint.data, self.block_weight.data, betas.data, np.int32(n_betas), shared,
                        ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
                        out.vertices.data, tables["slot_body"].data, tables["tile_model"].data,
                        tables["run_start"].data,
