@@ -183,7 +183,8 @@ class OpenCLBackend:
                                   for name, a in zip(("vertices", "joints", "transforms"),
                                                      (out.vertices, out.joints, out.transforms))))
         else:
-            out = ws.outputs if ws.key.host else ws.new_outputs()
+            out = (ws.new_outputs() if not ws.key.host else ws.host_outputs() if ws.outputs is None
+                   else ws.outputs)
         shared = np.int32(ws.key.shared_betas)
         tables = dict.fromkeys(("model_index", "slot_body", "tile_model", "run_start"), self._no_index)
         slots = b
@@ -223,6 +224,14 @@ class OpenCLBackend:
         return max(BODY_TILE, -(-batch // runs // BODY_TILE) * BODY_TILE)
 
     def to_numpy(self, array, into=None):
+        written = getattr(array, "host_memory", None)  # the kernels wrote host memory itself
+        if written is not None and into is None:
+            # mapping orders the kernels' writes before the host reads (on a CPU device
+            # it is the same memory, nothing is copied)
+            view, _ = cl.enqueue_map_buffer(self.queue, array.data, cl.map_flags.READ, 0,
+                                            written.shape, written.dtype, is_blocking=True)
+            view.base.release(self.queue)
+            return written
         # not array.get(): it files its copy event, which holds the host array, on the
         # (reused) device array, so a dozen old outputs would stay alive
         host = np.empty(array.shape, array.dtype) if into is None else into
@@ -260,11 +269,24 @@ class _Workspace:
             "model_index": cla.empty(q, (b,), np.int32), "slot_body": cla.empty(q, (capacity,), np.int32),
             "tile_model": cla.empty(q, (capacity // BODY_TILE,), np.int32),
             "run_start": cla.empty(q, (capacity // BODY_TILE + 1,), np.int32)}  # a run is a tile or more
-        self.outputs = self.new_outputs() if key.host else None
+        # NumPy callers' outputs, copied back each call; a CPU device writes new ones in place
+        self.outputs = self.new_outputs() if key.host and not backend._cpu else None
 
-    def new_outputs(self):
+    def new_outputs(self, array=cla.empty):
         m, b, q = self._backend.models, self.key.batch, self._backend.queue
         return ForwardOutput(
-            vertices=cla.empty(q, (b, m.n_verts, 3), self.key.vertex_dtype) if self.key.skin else None,
-            joints=cla.empty(q, (b, m.n_joints, 3), np.float32),
-            transforms=cla.empty(q, (b, m.n_joints, 3, 4), np.float32))
+            vertices=array(q, (b, m.n_verts, 3), self.key.vertex_dtype) if self.key.skin else None,
+            joints=array(q, (b, m.n_joints, 3), np.float32),
+            transforms=array(q, (b, m.n_joints, 3, 4), np.float32))
+
+    def host_outputs(self):
+        """New NumPy outputs that a CPU device's kernels write in place: each a device
+        array over the NumPy array's memory (`host_memory`), which to_numpy returns
+        without a copy (21 MB at batch 256 of SMPL: 2-3 ms of a 22 ms call)."""
+        def over_host(q, shape, dtype):
+            host = np.empty(shape, dtype)
+            buf = cl.Buffer(q.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=host)
+            array = cla.Array(q, shape, dtype, data=buf)
+            array.host_memory = host
+            return array
+        return self.new_outputs(over_host)
