@@ -90,6 +90,19 @@ def skinning_blocks(model):
     return ids, np.array([len(g) for g in cut], np.int32)
 
 
+def block_influences(weights, ids):
+    """The skinning weights of stacked models (M×N×K, dense) per block of `ids`
+    (blocks×BLOCK vertex ids): every joint some vertex of the block uses, with its weight
+    at each of the block's lanes (zero at the others). Returns (start, joint, weight):
+    block i's pairs are start[i]:start[i+1] of joint (int) and weight (pairs×BLOCK,
+    float64); the blocks of model 0 come first, then model 1's, and so on."""
+    blocks = weights[:, ids].reshape(-1, BLOCK, weights.shape[2]).transpose(0, 2, 1)  # block × joint × lane
+    used = np.any(blocks != 0, axis=2)
+    start = np.concatenate([[0], np.cumsum(used.sum(1))])
+    block_id, joint = np.nonzero(used)
+    return start, joint, blocks[block_id, joint]
+
+
 def mesh_blocks(model) -> MeshBlocks:
     """Blocks of vertices with one dominant joint, halved in space down to BLOCK, in
     groups of GROUP blocks of one dominant joint."""
@@ -99,13 +112,13 @@ def mesh_blocks(model) -> MeshBlocks:
     packed = _dominant_blocks(model)
     cut = [g for _, blocks in packed for g in blocks]
     ids = np.array([np.resize(g, BLOCK) for g in cut])  # short blocks repeat their vertices
-    used = [np.nonzero(w[g].any(axis=0))[0] for g in cut]
-    width = max(len(u) for u in used)
-    joints = np.zeros((len(cut), width), np.int32)
-    weights = np.zeros((len(cut), width, BLOCK), np.float32)
-    for b, u in enumerate(used):
-        joints[b, :len(u)] = u
-        weights[b, :len(u)] = model.weights[ids[b]][:, u].T
+    start, joint, weight = block_influences(w[None], ids)
+    count = np.diff(start)
+    slot = np.arange(len(joint)) - np.repeat(start[:-1], count)  # each pair's place in its block
+    block = np.repeat(np.arange(len(ids)), count)
+    joints = np.zeros((len(ids), count.max()), np.int32)
+    weights = np.zeros((len(ids), count.max(), BLOCK), np.float32)
+    joints[block, slot], weights[block, slot] = joint, weight
 
     # per block: its most central vertex, the radius around it, its range of weights
     points = rest[ids]
@@ -138,7 +151,7 @@ def mesh_blocks(model) -> MeshBlocks:
     rep = rep[lane]
     return MeshBlocks(vertices=ids, template=np.ascontiguousarray(model.v_template[ids].transpose(0, 2, 1)),
                       shapes=np.ascontiguousarray(model.shapedirs[ids].transpose(0, 3, 2, 1)),
-                      weights=weights, joints=joints, count=np.array([len(u) for u in used], np.int32),
+                      weights=weights, joints=joints, count=count.astype(np.int32),
                       group_first=first, group_blocks=n_blocks, group_joints=group_joints,
                       group_count=real.sum(axis=1).astype(np.int32), group_dominant=reference,
                       rep=np.ascontiguousarray(model.v_template[rep].transpose(0, 2, 1)),

@@ -8,7 +8,7 @@ import pyopencl as cl
 import pyopencl.array as cla
 
 from ..inputs import out_of_range
-from ..mesh_blocks import BLOCK, skinning_blocks
+from ..mesh_blocks import BLOCK, block_influences, skinning_blocks
 from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import WorkspaceKey, Workspaces
@@ -74,23 +74,6 @@ def planar_rows(rows, ids):
     return rows[:, :, ids].transpose(0, 1, 2, 4, 3)
 
 
-def block_influences(skin_joints, skin_weights, ids):
-    """The skinning weights of each stacked model (M×N×T) per block of `ids` (blocks×16):
-    every joint some vertex of the block uses, with its weight at each of the 16 (zero
-    elsewhere). Returns (start, joint, weight): block i's pairs are start[i]:start[i+1]
-    of joint (int32) and weight (pairs×16, float32); blocks run model-major."""
-    m, n, _ = skin_joints.shape
-    k = int(skin_joints.max()) + 1
-    dense = np.zeros((m, n, k))  # the weights of the stacked models, dense over joints
-    for i in range(m):
-        np.add.at(dense[i], (np.arange(n)[:, None], skin_joints[i]), skin_weights[i])
-    blocks = dense[:, ids].reshape(-1, 16, k).transpose(0, 2, 1)  # block × joint × lane
-    used = np.any(blocks != 0, axis=2)
-    start = np.concatenate([[0], np.cumsum(used.sum(1))])
-    block_id, joint = np.nonzero(used)
-    return start, joint, blocks[block_id, joint]
-
-
 def item_runs(tile_model, per_item) -> np.ndarray:
     """Each work-item run's first slot, then the end (int32): runs of at most `per_item`
     slots (a multiple of BODY_TILE) over the tiles of `tile_model` (BodyTiles), none
@@ -141,7 +124,7 @@ class OpenCLBackend:
         self.J_template = up(models.J_template)
         self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
         self.parents = up(models.parents, np.int32)
-        start, joint, weight = block_influences(models.skin_joints, models.skin_weights, ids)
+        start, joint, weight = block_influences(np.stack([m.weights for m in models.models]), ids)
         self.block_start, self.block_joint, self.block_weight = up(start, np.int32), up(joint, np.int32), up(weight)
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
         self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
