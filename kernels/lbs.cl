@@ -120,14 +120,14 @@ typedef __global const float16 *rows16;  // 3·NPAD rows start 64-byte aligned
 #define BODY(slot) slot_body[slot]
 #define IS_BODY(b) ((b) >= 0)
 #define READ_BODY(slot) (slot_body[slot] < 0 ? 0 : slot_body[slot])  // padding reads body 0, never written
-#define RUN_FIRST run_start[get_global_id(1)]
-#define RUN_LAST run_start[get_global_id(1) + 1]
+#define RUN_FIRST run_start[run0 + get_global_id(1)]
+#define RUN_LAST run_start[run0 + get_global_id(1) + 1]
 #else
 #define TILE_MODEL(b0) 0
 #define BODY(slot) (slot)
 #define IS_BODY(b) 1
 #define READ_BODY(slot) CLAMP(slot, batch - 1)
-#define RUN_FIRST (get_global_id(1) * bodies_per_item)
+#define RUN_FIRST ((run0 + get_global_id(1)) * bodies_per_item)
 #define RUN_LAST CLAMP(first + bodies_per_item, batch)
 #endif
 __kernel void skin_vertices(
@@ -149,7 +149,8 @@ __kernel void skin_vertices(
     __global const int *slot_body,      // slots: the body in each (-1: padding), when MIXED
     __global const int *tile_model,     // slots / BT: each tile's model, when MIXED
     __global const int *run_start,      // runs + 1: each run's first slot, then the end, when MIXED
-    int half_out, int bodies_per_item, int batch) {  // batch: the number of slots
+    int half_out, int bodies_per_item, int batch,  // batch: the number of slots
+    int run0) {  // the launch's first run
     int chunk = get_global_id(0);
     int col = chunk * CH;  // in float16 units
     int first = RUN_FIRST;

@@ -56,9 +56,10 @@ ORDERS = {
 
 @pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("backend, device", BACKENDS, ids=BACKEND_IDS)
-def test_mixed_batch_is_per_model_engines(backend, device, family, order, rng):
+@pytest.mark.parametrize("b", [11, 600], ids=["batch11", "batch600"])
+def test_mixed_batch_is_per_model_engines(backend, device, family, order, b, rng):
+    """600 bodies: the OpenCL CPU path skins them in several launches of runs."""
     mixed, single = engines(backend, device, family)
-    b = 11
     idx = ORDERS[order](rng, b)
     pose, betas, trans = random_inputs(rng, b, 10)
     out = mixed.forward(pose, betas, trans, model=idx)

@@ -17,6 +17,9 @@ from . import WorkspaceKey, Workspaces
 # bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).
 VERTEX_TILE = 16
 BODY_TILE = 4
+# A CPU launch's bodies at most: 256 SMPL bodies' vertices are 21 MB; batches of 1024 in
+# four launches ran about 1.3x faster than in one (bench/RESULTS.md)
+CPU_RUN_BODIES = 256
 
 
 def _source():
@@ -187,24 +190,31 @@ class OpenCLBackend:
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
                  self.parents.data, tables["model_index"].data, out.transforms.data, out.joints.data,
                  ws.pose_feature.data, np.int32(b))
-        if skin:
-            self._skin(self.queue, (self.n_chunks, runs), (1, 1), self.v_template.data,
+        step = self._runs_per_launch(per_item)
+        for run0 in range(0, runs if skin else 0, step):  # a launch per CPU_RUN_BODIES on a CPU
+            self._skin(self.queue, (self.n_chunks, min(runs - run0, step)), (1, 1), self.v_template.data,
                        self.shapedirs.data, self.posedirs.data, self.block_vertex.data,
                        self.block_size.data, self.block_start.data,
                        self.block_joint.data, self.block_weight.data, betas.data, np.int32(n_betas), shared,
                        ws.pose_feature.data, out.transforms.data, trans.data, out.vertices.data,
                        out.vertices.data, tables["slot_body"].data, tables["tile_model"].data,
                        tables["run_start"].data,
-                       np.int32(vertex_dtype == "float16"), np.int32(per_item), np.int32(slots))
+                       np.int32(vertex_dtype == "float16"), np.int32(per_item), np.int32(slots), np.int32(run0))
         return out
+
+    def _runs_per_launch(self, per_item):
+        # a CPU runtime may interleave a launch's runs; separate launches of about
+        # CPU_RUN_BODIES bodies keep the outputs written at once to 21 MB (SMPL)
+        return max(1, CPU_RUN_BODIES // per_item) if self._cpu else 1 << 30
 
     def _bodies_per_item(self, batch):
         if not self._cpu:
             return BODY_TILE
-        # enough work-items for every core, each over as many bodies as possible
+        # enough work-items for every core, each over as many bodies as possible, up to
+        # CPU_RUN_BODIES (see _runs_per_launch)
         items_wanted = 8 * self._dev.max_compute_units
         runs = max(1, -(-items_wanted // self.n_chunks))
-        return max(BODY_TILE, -(-batch // runs // BODY_TILE) * BODY_TILE)
+        return max(BODY_TILE, min(CPU_RUN_BODIES, -(-batch // runs // BODY_TILE) * BODY_TILE))
 
     def to_numpy(self, array, into=None):
         written = getattr(array, "host_memory", None)  # the kernels wrote host memory itself
