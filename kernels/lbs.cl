@@ -1,5 +1,6 @@
 // smplgpu OpenCL kernels (OpenCL C 1.2, float32; float16 vertices as storage only).
-// Compile-time sizes (-D): K joints, N vertices, NPAD = N rounded up to VB, P = 9(K-1)
+// Compile-time sizes (-D): K joints, N vertices, NPAD = 16 × the blocks (the vertices
+// regrouped in blocks of at most 16, padded to whole chunks of VB), P = 9(K-1)
 // pose features, S shape components in the model, VB vertices (a multiple of 16) and BT
 // bodies per skinning tile; POSE_BLEND 0 when the pose blend shapes are all zero;
 // MIXED 1 when the model data holds several models of this topology (stacked, model

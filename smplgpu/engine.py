@@ -260,6 +260,9 @@ def _check_out(out, inputs, model, skin, vertex_dtype) -> None:
         got_shape = _scalar_shape(x)
         if got_shape != shape or dtype not in got_dtype:
             raise ValueError(f"out.{name} must be {shape} {dtype}, got {got_shape} {got_dtype}")
+        if isinstance(x, np.ndarray) and not (x.flags.c_contiguous and x.flags.writeable):
+            raise ValueError(f"out.{name} must be a writeable C-contiguous NumPy array "
+                             f"(got {'a read-only' if not x.flags.writeable else 'a strided'} one)")
 
 
 def _scalar_shape(x) -> tuple:

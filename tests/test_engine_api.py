@@ -1,7 +1,7 @@
 """The Engine's contract: input checking, device arrays in and out, backend choice."""
 import numpy as np
 import pytest
-from conftest import TOLERANCE
+from conftest import TOLERANCE, assert_matches_reference
 
 import smplgpu
 
@@ -274,3 +274,34 @@ def test_strided_torch_out_is_refused(warp_cpu, smpl_model):
                                 torch.zeros(b, k, 3, 4))
     with pytest.raises(ValueError, match="out.vertices must be contiguous"):
         warp_cpu.forward(torch.zeros(b, 72), out=out)
+
+
+@pytest.mark.parametrize("make", ["read-only", "strided", "fortran"])
+def test_numpy_out_that_cannot_take_the_outputs_is_refused(engine, smpl_model, make):
+    """A NumPy `out` of the right shape and dtype that is read-only, a strided view or
+    Fortran-ordered is refused by name (a C-order copy would scramble a Fortran array)."""
+    b, n, k = 2, smpl_model.n_verts, smpl_model.n_joints
+    vertices = {"read-only": lambda: np.zeros((b, n, 3), np.float32),
+                "strided": lambda: np.zeros((b, n, 6), np.float32)[..., ::2],
+                "fortran": lambda: np.zeros((b, n, 3), np.float32, order="F")}[make]()
+    vertices.flags.writeable = make != "read-only"
+    out = smplgpu.ForwardOutput(vertices, np.zeros((b, k, 3), np.float32), np.zeros((b, k, 3, 4), np.float32))
+    with pytest.raises(ValueError, match="out.vertices must be a writeable C-contiguous"):
+        engine.forward(np.zeros((b, 72), np.float32), out=out)
+
+
+def test_opencl_outputs_dropped_before_they_are_read_leave_memory_alone(opencl_engine, smpl_model, rng):
+    """On a CPU device the kernels write new NumPy outputs in place: outputs dropped
+    before anything waited for them (an error on the way) must not be written after
+    their memory is freed and handed out again."""
+    import gc
+    backend = opencl_engine._backend
+    b = 64
+    pose = rng.normal(0, 0.5, (b, 72)).astype(np.float32)
+    for _ in range(10):
+        backend.forward(opencl_engine._inputs(pose, None, None, None, True))  # dropped at once
+        gc.collect()
+        fresh = np.zeros((b, smpl_model.n_verts, 3), np.float32)  # likely the memory just freed
+        backend.queue.finish()
+        assert not fresh.any()
+    assert_matches_reference(opencl_engine.forward(pose), smplgpu.reference.forward(smpl_model, pose))

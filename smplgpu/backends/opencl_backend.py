@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.resources
+import weakref
 
 import numpy as np
 import pyopencl as cl
@@ -218,13 +219,16 @@ class OpenCLBackend:
 
     def to_numpy(self, array, into=None):
         written = getattr(array, "host_memory", None)  # the kernels wrote host memory itself
-        if written is not None and into is None:
+        if written is not None:
             # mapping orders the kernels' writes before the host reads (on a CPU device
             # it is the same memory, nothing is copied)
             view, _ = cl.enqueue_map_buffer(self.queue, array.data, cl.map_flags.READ, 0,
                                             written.shape, written.dtype, is_blocking=True)
             view.base.release(self.queue)
-            return written
+            if into is None:
+                return written
+            np.copyto(into, written)
+            return into
         # not array.get(): it files its copy event, which holds the host array, on the
         # (reused) device array, so a dozen old outputs would stay alive
         host = np.empty(array.shape, array.dtype) if into is None else into
@@ -278,8 +282,12 @@ class _Workspace:
         without a copy (21 MB at batch 256 of SMPL: 2-3 ms of a 22 ms call)."""
         def over_host(q, shape, dtype):
             host = np.empty(shape, dtype)
-            buf = cl.Buffer(q.context, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=host)
+            # read and written: the chain reads the transforms it wrote, the skinning too
+            buf = cl.Buffer(q.context, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR, hostbuf=host)
             array = cla.Array(q, shape, dtype, data=buf)
             array.host_memory = host
+            # dropped before to_numpy waited for the kernels (an error on the way, a caller
+            # of the backend alone): they finish before the host memory can be freed
+            weakref.finalize(array, q.finish)
             return array
         return self.new_outputs(over_host)
