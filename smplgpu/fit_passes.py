@@ -111,9 +111,12 @@ class Float32Pass:
     def __init__(self, prep):
         self.prep = prep
         self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
-        self.dirs = prep.blend_dirs.astype(np.float32)
-        self.dirs_t = np.ascontiguousarray(self.dirs.T)  # the transposed product's operand
-        self.template = prep.v_template.astype(np.float32).reshape(-1)
+        held = _model_arrays.setdefault(prep, {})
+        if "float32" not in held:  # 36 MB of float32 copies: made once per prepared model
+            dirs = prep.blend_dirs.astype(np.float32)
+            held["float32"] = dict(dirs=dirs, dirs_t=np.ascontiguousarray(dirs.T),  # the transposed product's operand
+                                   template=prep.v_template.astype(np.float32).reshape(-1))
+        self.dirs, self.dirs_t, self.template = (held["float32"][k] for k in ("dirs", "dirs_t", "template"))
         self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
 
     def rest(self, feats):
@@ -149,22 +152,35 @@ class OpenCLPass(Float32Pass):
         from .backends.opencl_backend import find_device
         super().__init__(prep)
         self.cl = cl
-        self.ctx = cl.Context([find_device(device)])
-        self.queue = cl.CommandQueue(self.ctx)
-        m, k, t = prep.n_verts, prep.n_joints, prep.skin_joints.shape[1]
-        options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
-        path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
-        try:
-            prg = cl.Program(self.ctx, path.read_text()).build(options=options)
-        except cl.RuntimeError as e:
-            raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-        self._residual, self._moments = cl.Kernel(prg, "fit_residual"), cl.Kernel(prg, "fit_moments")
+        # the context, program and model arrays, made once per prepared model and device
+        # (a new context and build cost a fit call about 80 ms on the CPU)
+        held = _model_arrays.setdefault(prep, {})
+        key, m = ("opencl", device), prep.n_verts
+        if key not in held:
+            ctx = cl.Context([find_device(device)])
+            queue = cl.CommandQueue(ctx)
+            k, t = prep.n_joints, prep.skin_joints.shape[1]
+            options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
+            path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
+            try:
+                prg = cl.Program(ctx, path.read_text()).build(options=options)
+            except cl.RuntimeError as e:
+                raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
+            up = lambda a, dtype=np.float32: cla.to_device(queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
+            rows = lambda w: tuple(up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
+            held[key] = dict(ctx=ctx, queue=queue, program=prg, skin_joints=up(prep.skin_joints, np.int32),
+                             skin_weights=up(prep.skin_weights), skin_csr=rows(prep.weights),
+                             part_csr=rows(prep.parts))
+        model = held[key]
+        self.ctx, self.queue = model["ctx"], model["queue"]
+        # kernels of this pass's own (their arguments are set per launch)
+        self._residual = cl.Kernel(model["program"], "fit_residual")
+        self._moments = cl.Kernel(model["program"], "fit_moments")
         self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
             self.queue, np.ascontiguousarray(a, dtype=dtype))
         self.target, self.weights = self._up(target), self._up(weights)
-        self.skin_joints, self.skin_weights = self._up(prep.skin_joints, np.int32), self._up(prep.skin_weights)
-        rows = lambda w: tuple(self._up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
-        self.skin_csr, self.part_csr = rows(prep.weights), rows(prep.parts)
+        self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
+        self.skin_csr, self.part_csr = model["skin_csr"], model["part_csr"]
         self.n_blocks = -(-m // self.VERTEX_BLOCK)
         self._cla, self._buffers = cla, {}
 
