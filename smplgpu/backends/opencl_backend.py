@@ -138,7 +138,9 @@ class OpenCLBackend:
         """Input `name` (NumPy or a PyOpenCL array of this context) as float32 device
         memory: NumPy is copied into the workspace's staging buffer."""
         if isinstance(x, np.ndarray):
-            cl.enqueue_copy(self.queue, ws.staging[name].data, x)
+            # not blocking (a wait costs a CPU device 50-80 µs): PyOpenCL keeps x alive
+            # until the copy has run, and the queue runs it before the kernels
+            cl.enqueue_copy(self.queue, ws.staging[name].data, x, is_blocking=False)
             return ws.staging[name]
         x = self._own_array(name, x)
         if x.dtype != np.float32 or not x.flags.c_contiguous:
@@ -185,7 +187,7 @@ class OpenCLBackend:
             runs = len(run_start) - 1
             for name, host in (("model_index", inputs.model_index), ("slot_body", tiles.slot_body),
                                ("tile_model", tiles.tile_model), ("run_start", run_start)):
-                cl.enqueue_copy(self.queue, ws.tiles[name].data, host)
+                cl.enqueue_copy(self.queue, ws.tiles[name].data, host, is_blocking=False)
                 tables[name] = ws.tiles[name]
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
@@ -201,6 +203,11 @@ class OpenCLBackend:
                        out.vertices.data, tables["slot_body"].data, tables["tile_model"].data,
                        tables["run_start"].data,
                        np.int32(vertex_dtype == "float16"), np.int32(per_item), np.int32(slots), np.int32(run0))
+        for array in (out.vertices, out.joints, out.transforms):
+            if getattr(array, "host_memory", None) is not None:
+                # mapped now, waited for in to_numpy: one wait for all the outputs
+                array.mapped = cl.enqueue_map_buffer(self.queue, array.data, cl.map_flags.READ, 0,
+                                                     array.shape, array.dtype, is_blocking=False)
         return out
 
     def _runs_per_launch(self, per_item):
@@ -220,10 +227,10 @@ class OpenCLBackend:
     def to_numpy(self, array, into=None):
         written = getattr(array, "host_memory", None)  # the kernels wrote host memory itself
         if written is not None:
-            # mapping orders the kernels' writes before the host reads (on a CPU device
-            # it is the same memory, nothing is copied)
-            view, _ = cl.enqueue_map_buffer(self.queue, array.data, cl.map_flags.READ, 0,
-                                            written.shape, written.dtype, is_blocking=True)
+            # the map (enqueued after the kernels) orders their writes before the host
+            # reads; on a CPU device it is the same memory, nothing is copied
+            view, mapped = array.mapped
+            mapped.wait()
             view.base.release(self.queue)
             if into is None:
                 return written
