@@ -210,6 +210,22 @@ class OpenCLBackend:
                                                      array.shape, array.dtype, is_blocking=False)
         return out
 
+    def max_batch(self, inputs, skin, vertex_dtype):
+        """The most bodies of NumPy input one call may run: every buffer within the
+        device's largest allocation (CL_DEVICE_MAX_MEM_ALLOC_SIZE; beyond it buffers
+        cannot be made) and, on a GPU, a workspace within half the device's memory.
+        The engine runs larger batches in parts of this size."""
+        m = self.models
+        n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
+        buffers = [4 * m.n_joints * 12, 4 * m.n_joints * 3, 4 * max(m.n_pose_features, 1),  # a body's
+                   4 * (m.n_joints * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)]
+        if skin:
+            buffers.append(m.n_verts * 3 * (2 if vertex_dtype == "float16" else 4))
+        fit = self._dev.max_mem_alloc_size // max(buffers)
+        if not self._cpu:  # device memory; a CPU's outputs are the host memory the caller asked for
+            fit = min(fit, int(0.5 * self._dev.global_mem_size) // sum(buffers))
+        return max(BODY_TILE, fit // BODY_TILE * BODY_TILE)
+
     def _runs_per_launch(self, per_item):
         # a CPU runtime may interleave a launch's runs; separate launches of about
         # CPU_RUN_BODIES bodies keep the outputs written at once to 21 MB (SMPL)
