@@ -312,7 +312,7 @@ def test_opencl_outputs_dropped_before_they_are_read_leave_memory_alone(opencl_e
 
 
 OPENCL_BEYOND_ONE_BUFFER = """
-import numpy as np, pyopencl as cl, smplgpu
+import numpy as np, pyopencl as cl, pyopencl.array, smplgpu
 dev = cl.get_platforms()[0].get_devices()[0]
 model = smplgpu.synthetic_model()
 bytes_per_body = model.n_verts * 12
@@ -322,6 +322,13 @@ out = smplgpu.Engine(model, backend="opencl").forward(pose)
 rows = [0, b // 2, b - 1]
 ref = smplgpu.reference.forward(model, pose[rows])
 print(b, out.vertices.shape[0], float(np.abs(out.vertices[rows] - ref.vertices).max()))
+engine = smplgpu.Engine(model, backend="opencl")
+try:  # device arrays cannot be split for the caller: refused by name
+    engine.forward(cl.array.to_device(engine.native_device, pose))
+except ValueError as e:
+    assert str(e).startswith("pose: a batch of"), e
+else:
+    raise AssertionError("no error for device arrays beyond the largest buffer")
 """
 
 

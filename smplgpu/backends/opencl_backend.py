@@ -162,6 +162,12 @@ class OpenCLBackend:
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         b = inputs.batch
+        fit = self.max_batch(inputs, skin, vertex_dtype)
+        if out is None and b > fit:  # NumPy callers get parts (Engine); device arrays cannot
+            raise ValueError(f"pose: a batch of {b} bodies needs more memory than one call on this OpenCL "
+                             f"device may take (largest buffer {self._dev.max_mem_alloc_size / 2**30:.2f} GiB"
+                             f"{'' if self._cpu else f', memory {self._dev.global_mem_size / 2**30:.1f} GiB'}): "
+                             f"at most {fit} bodies a call with device arrays (NumPy inputs run in parts)")
         ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, "fp32"))
         pose = self._device_array("pose", inputs.pose, ws)
         n_betas = ws.key.n_betas
