@@ -312,17 +312,20 @@ def test_opencl_outputs_dropped_before_they_are_read_leave_memory_alone(opencl_e
 
 
 OPENCL_BEYOND_ONE_BUFFER = """
+import sys
 import numpy as np, pyopencl as cl, pyopencl.array, smplgpu
-dev = cl.get_platforms()[0].get_devices()[0]
+from smplgpu.backends.opencl_backend import find_device
+device = sys.argv[1]
+dev = find_device(device)
 model = smplgpu.synthetic_model()
 bytes_per_body = model.n_verts * 12
 b = dev.max_mem_alloc_size // bytes_per_body + 50  # one vertices buffer cannot hold them
 pose = np.random.default_rng(0).normal(0, 0.3, (b, 72)).astype(np.float32)
-out = smplgpu.Engine(model, backend="opencl").forward(pose)
+out = smplgpu.Engine(model, backend="opencl", device=device).forward(pose)
 rows = [0, b // 2, b - 1]
 ref = smplgpu.reference.forward(model, pose[rows])
 print(b, out.vertices.shape[0], float(np.abs(out.vertices[rows] - ref.vertices).max()))
-engine = smplgpu.Engine(model, backend="opencl")
+engine = smplgpu.Engine(model, backend="opencl", device=device)
 try:  # device arrays cannot be split for the caller: refused by name
     engine.forward(cl.array.to_device(engine.native_device, pose))
 except ValueError as e:
@@ -336,11 +339,13 @@ def test_opencl_batch_beyond_the_largest_buffer_runs_in_parts(opencl_engine):
     """A batch whose vertices exceed the device's largest buffer (PoCL limited to 1 GB,
     so 256 MB a buffer: about 3300 SMPL bodies) runs in parts instead of failing to
     make the buffer."""
-    if "Portable Computing Language" not in opencl_engine._backend._dev.platform.name:
-        pytest.skip("the memory limit is set through PoCL's POCL_MEMORY_LIMIT")
+    pocl_cpu = ("Portable Computing Language" in opencl_engine._backend._dev.platform.name
+                and opencl_engine.device_info["type"] == "cpu")
+    if not pocl_cpu:
+        pytest.skip("the memory limit is set through POCL_MEMORY_LIMIT, on PoCL's CPU device")
     env = dict(os.environ, POCL_MEMORY_LIMIT="1")
-    run = subprocess.run([sys.executable, "-c", OPENCL_BEYOND_ONE_BUFFER], env=env, capture_output=True,
-                         text=True, timeout=300)
+    run = subprocess.run([sys.executable, "-c", OPENCL_BEYOND_ONE_BUFFER, opencl_engine.device], env=env,
+                         capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-2000:]
     b, got, err = run.stdout.split()
     assert int(got) == int(b) and float(err) <= TOLERANCE["vertices"]

@@ -133,20 +133,28 @@ class OpenCLBackend:
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
         self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
+        self._copies = []  # host->device copies not known to have run (see _keep)
 
     def _device_array(self, name, x, ws):
         """Input `name` (NumPy or a PyOpenCL array of this context) as float32 device
         memory: NumPy is copied into the workspace's staging buffer."""
         if isinstance(x, np.ndarray):
-            # not blocking (a wait costs a CPU device 50-80 µs): PyOpenCL keeps x alive
-            # until the copy has run, and the queue runs it before the kernels
-            cl.enqueue_copy(self.queue, ws.staging[name].data, x, is_blocking=False)
+            # not blocking (a wait costs a CPU device 50-80 µs); the queue runs it before the kernels
+            self._keep(cl.enqueue_copy(self.queue, ws.staging[name].data, x, is_blocking=False))
             return ws.staging[name]
         x = self._own_array(name, x)
         if x.dtype != np.float32 or not x.flags.c_contiguous:
             x = x.astype(np.float32).copy() if x.flags.c_contiguous else cla.to_device(
                 self.queue, np.ascontiguousarray(x.get(), dtype=np.float32))
         return x
+
+    def _keep(self, copy):
+        """Hold a copy's event: PyOpenCL's NannyEvent keeps the host array alive and waits
+        for the copy when dropped, so dropping it at once would block. Events of copies
+        that have run are let go here, the rest when to_numpy has waited for the queue."""
+        done = cl.command_execution_status.COMPLETE
+        self._copies = [e for e in self._copies if e.command_execution_status != done]
+        self._copies.append(copy)
 
     def _own_array(self, name, x):
         if not isinstance(x, cla.Array):
@@ -193,7 +201,7 @@ class OpenCLBackend:
             runs = len(run_start) - 1
             for name, host in (("model_index", inputs.model_index), ("slot_body", tiles.slot_body),
                                ("tile_model", tiles.tile_model), ("run_start", run_start)):
-                cl.enqueue_copy(self.queue, ws.tiles[name].data, host, is_blocking=False)
+                self._keep(cl.enqueue_copy(self.queue, ws.tiles[name].data, host, is_blocking=False))
                 tables[name] = ws.tiles[name]
         self._fk(self.queue, (b,), None, pose.data, np.int32(inputs.pose_is_matrix), betas.data,
                  np.int32(n_betas), shared, trans.data, self.J_template.data, self.J_shapedirs.data,
@@ -253,6 +261,7 @@ class OpenCLBackend:
             # reads; on a CPU device it is the same memory, nothing is copied
             view, mapped = array.mapped
             mapped.wait()
+            self._copies.clear()  # the queue ran them before the map
             view.base.release(self.queue)
             if into is None:
                 return written
@@ -262,6 +271,7 @@ class OpenCLBackend:
         # (reused) device array, so a dozen old outputs would stay alive
         host = np.empty(array.shape, array.dtype) if into is None else into
         cl.enqueue_copy(self.queue, host, array.data, wait_for=array.events, is_blocking=True)
+        self._copies.clear()  # the in-order queue ran them before this copy
         return host
 
     def nonfinite(self, named):
