@@ -12,7 +12,7 @@ from ..inputs import out_of_range
 from ..mesh_blocks import BLOCK, block_influences, skinning_blocks
 from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
-from . import WorkspaceKey, Workspaces
+from . import WORKSPACE_LIMIT, WorkspaceKey, Workspaces
 
 # Skinning tile: VERTEX_TILE vertices (3·16 floats, three float16 vectors) by BODY_TILE
 # bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).
@@ -227,7 +227,8 @@ class OpenCLBackend:
     def max_batch(self, inputs, skin, vertex_dtype):
         """The most bodies of NumPy input one call may run: every buffer within the
         device's largest allocation (CL_DEVICE_MAX_MEM_ALLOC_SIZE; beyond it buffers
-        cannot be made) and, on a GPU, a workspace within half the device's memory.
+        cannot be made) and, on a GPU, as many workspaces as are held within half the
+        device's memory (OpenCL tells no free memory).
         The engine runs larger batches in parts of this size."""
         m = self.models
         n_betas = 0 if inputs.betas is None else inputs.betas.shape[-1]
@@ -236,8 +237,9 @@ class OpenCLBackend:
         if skin:
             buffers.append(m.n_verts * 3 * (2 if vertex_dtype == "float16" else 4))
         fit = self._dev.max_mem_alloc_size // max(buffers)
-        if not self._cpu:  # device memory; a CPU's outputs are the host memory the caller asked for
-            fit = min(fit, int(0.5 * self._dev.global_mem_size) // sum(buffers))
+        if not self._cpu:  # device memory, shared by the workspaces held (their outputs too);
+            # a CPU's outputs are the host memory the caller asked for
+            fit = min(fit, int(0.5 * self._dev.global_mem_size) // WORKSPACE_LIMIT // sum(buffers))
         return max(BODY_TILE, fit // BODY_TILE * BODY_TILE)
 
     def _runs_per_launch(self, per_item):
