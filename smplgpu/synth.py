@@ -323,7 +323,7 @@ def _settings_record(manifest, s, fp, outdir, gender_table):
                          "it cannot be resumed, choose a new -o")
     elif have.get("fingerprint") != fp or have.get("count") != s.count:
         raise ValueError(f"{outdir} holds a dataset made with other settings (or another backend, "
-                         "device or version); choose a new -o")
+                         "device, version or build of the kernels); choose a new -o")
 
 
 def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace: bool) -> dict:

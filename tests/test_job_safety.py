@@ -230,6 +230,29 @@ def test_another_backend_is_another_fingerprint(tmp_path, model_path):
                                 progress=False))
 
 
+def test_changed_kernels_are_another_fingerprint(tmp_path, model_path, monkeypatch):
+    """A rerun whose kernel or backend source changed (same version string, another
+    commit) redoes the outputs instead of keeping files of the old kernels beside new ones;
+    the digest follows every kernel file's bytes."""
+    import shutil
+
+    from smplgpu import fingerprint
+    corpus(tmp_path / "in", n=2)
+    cache([tmp_path / "in"], tmp_path / "out", model_path)
+    clean = tree(tmp_path / "out")
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path).skipped == 2
+    monkeypatch.setattr(fingerprint, "code_digest", lambda: "another build")
+    again = cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert again.sequences == 2 and again.skipped == 0 and tree(tmp_path / "out") == clean
+    monkeypatch.undo()
+    kernels = tmp_path / "kernels"
+    shutil.copytree(str(fingerprint.importlib.resources.files("smplgpu.kernels")), kernels)
+    monkeypatch.setattr(fingerprint.importlib.resources, "files", lambda package: kernels)
+    before = fingerprint.code_digest()
+    (kernels / "lbs.cl").write_bytes((kernels / "lbs.cl").read_bytes() + b"\n")
+    assert fingerprint.code_digest() != before
+
+
 # --- one bad file fails alone ------------------------------------------------------------
 
 def test_bad_files_fail_alone_and_named(tmp_path, model_path):
