@@ -432,19 +432,24 @@ def shape_pairs(prep: _Prepared, mom: _Moments):
 
 def shape_block(prep: _Prepared, mom: _Moments, kin: _Kinematics):
     """H_ss (b×S×S) = Σ_i ω C_iᵀ C_i with C_i = Σ_k w_ik (R_k S_i + D_k), through the
-    joint pairs (the Warp solver builds it on its device: kernels/warp_solve.py)."""
+    joint pairs (the Warp solver builds it on its device: kernels/warp_solve.py). The
+    sum over pairs is two GEMMs a frame: each pair's term is vec(R_kᵀR_l)·φ plus
+    [R_k ψ; D_k]ᵀ [D_l; R_l ψ + ζ D_l], stacked over the pairs."""
     R, D = kin.world_rot, kin.shape_d
     b, s = len(R), D.shape[-1]
     phi, psi, zeta, count = shape_pairs(prep, mom)
     pk, pl = prep.pairs[:, 0], prep.pairs[:, 1]
-    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
     npair = len(pk)
-    turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair, 9).transpose(1, 0, 2)
-    phi_turn = np.matmul(turn, phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s))
-    term = (phi_turn.transpose(1, 0, 2).reshape(b, npair, s, s)
-            + np.swapaxes(rk @ psi, -1, -2) @ dl + np.swapaxes(dk, -1, -2) @ (rl @ psi)
-            + zeta[:, None, None] * (np.swapaxes(dk, -1, -2) @ dl))
-    h_ss = np.einsum("p,bpst->bst", count, term)
+    rk, rl, dk, dl = R[:, pk], R[:, pl], D[:, pk], D[:, pl]
+    turn = (np.swapaxes(rk, -1, -2) @ rl).reshape(b, npair * 9)
+    phi_c = (count[:, None, None] * phi.transpose(0, 1, 3, 2, 4).reshape(npair, 9, s * s)).reshape(npair * 9, s * s)
+    def turned_psi(r):  # R ψ_p for each frame, as one product a pair (b×Pn×3×S)
+        return np.matmul(r.transpose(1, 0, 2, 3).reshape(npair, 3 * b, 3), psi).reshape(
+            npair, b, 3, s).transpose(1, 0, 2, 3)
+    left = count[:, None, None] * np.concatenate([turned_psi(rk), dk], axis=2)  # b×Pn×6×S
+    right = np.concatenate([dl, turned_psi(rl) + zeta[:, None, None] * dl], axis=2)
+    h_ss = (turn @ phi_c).reshape(b, s, s) + np.swapaxes(left.reshape(b, 6 * npair, s), 1, 2) @ right.reshape(
+        b, 6 * npair, s)
     return 0.5 * (h_ss + np.swapaxes(h_ss, 1, 2))
 
 
