@@ -155,9 +155,10 @@ class OpenCLPass(Float32Pass):
         # the context, program and model arrays, made once per prepared model and device
         # (a new context and build cost a fit call about 80 ms on the CPU)
         held = _model_arrays.setdefault(prep, {})
-        key, m = ("opencl", device), prep.n_verts
+        dev, m = find_device(device), prep.n_verts
+        key = ("opencl", dev.int_ptr)  # None and "opencl:0:0" may name one device
         if key not in held:
-            ctx = cl.Context([find_device(device)])
+            ctx = cl.Context([dev])
             queue = cl.CommandQueue(ctx)
             k, t = prep.n_joints, prep.skin_joints.shape[1]
             options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
