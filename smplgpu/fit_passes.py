@@ -159,26 +159,26 @@ class OpenCLPass(Float32Pass):
         key = ("opencl", dev.int_ptr)  # None and "opencl:0:0" may name one device
         if key not in held:
             ctx = cl.Context([dev])
-            queue = cl.CommandQueue(ctx)
-            k, t = prep.n_joints, prep.skin_joints.shape[1]
-            options = [f"-DK={k}", f"-DM={m}", f"-DT={t}", f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
-            path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
-            try:
-                prg = cl.Program(ctx, path.read_text()).build(options=options)
-            except cl.RuntimeError as e:
-                raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-            up = lambda a, dtype=np.float32: cla.to_device(queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-            rows = lambda w: tuple(up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
-            held[key] = dict(ctx=ctx, queue=queue, program=prg, skin_joints=up(prep.skin_joints, np.int32),
-                             skin_weights=up(prep.skin_weights), skin_csr=rows(prep.weights),
-                             part_csr=rows(prep.parts))
+            held[key] = dict(ctx=ctx, queue=cl.CommandQueue(ctx))
         model = held[key]
         self.ctx, self.queue = model["ctx"], model["queue"]
+        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
+            self.queue, np.ascontiguousarray(a, dtype=dtype))
+        if "program" not in model:
+            options = [f"-DK={prep.n_joints}", f"-DM={m}", f"-DT={prep.skin_joints.shape[1]}",
+                       f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
+            path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
+            try:
+                prg = cl.Program(self.ctx, path.read_text()).build(options=options)
+            except cl.RuntimeError as e:
+                raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
+            rows = lambda w: tuple(self._up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
+            model.update(program=prg, skin_joints=self._up(prep.skin_joints, np.int32),
+                         skin_weights=self._up(prep.skin_weights), skin_csr=rows(prep.weights),
+                         part_csr=rows(prep.parts))
         # kernels of this pass's own (their arguments are set per launch)
         self._residual = cl.Kernel(model["program"], "fit_residual")
         self._moments = cl.Kernel(model["program"], "fit_moments")
-        self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
-            self.queue, np.ascontiguousarray(a, dtype=dtype))
         self.target, self.weights = self._up(target), self._up(weights)
         self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
         self.skin_csr, self.part_csr = model["skin_csr"], model["part_csr"]

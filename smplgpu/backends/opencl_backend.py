@@ -119,6 +119,7 @@ class OpenCLBackend:
                    f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
+        self._max_alloc, self._memory = self._dev.max_mem_alloc_size, self._dev.global_mem_size  # read once
         self._fk, self._skin = build_kernels(self.ctx, options)
         up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
         self.v_template = up(planar_rows(models.v_template[:, None], ids))  # M×1×blocks×3×16
@@ -170,12 +171,14 @@ class OpenCLBackend:
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         b = inputs.batch
-        fit = self.max_batch(inputs, skin, vertex_dtype)
-        if out is None and b > fit:  # NumPy callers get parts (Engine); device arrays cannot
-            raise ValueError(f"pose: a batch of {b} bodies needs more memory than one call on this OpenCL "
-                             f"device may take (largest buffer {self._dev.max_mem_alloc_size / 2**30:.2f} GiB"
-                             f"{'' if self._cpu else f', memory {self._dev.global_mem_size / 2**30:.1f} GiB'}): "
-                             f"at most {fit} bodies a call with device arrays (NumPy inputs run in parts)")
+        if inputs.kind != "numpy" and out is None:  # NumPy batches come in parts of max_batch (Engine)
+            fit = self.max_batch(inputs, skin, vertex_dtype)
+            if b > fit:
+                raise ValueError(
+                    f"pose: a batch of {b} bodies needs more memory than one call on this OpenCL device "
+                    f"may take (largest buffer {self._max_alloc / 2**30:.2f} GiB"
+                    f"{'' if self._cpu else f', memory {self._memory / 2**30:.1f} GiB'}): at most {fit} "
+                    "bodies a call with device arrays (NumPy inputs run in parts)")
         ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, "fp32"))
         pose = self._device_array("pose", inputs.pose, ws)
         n_betas = ws.key.n_betas
@@ -185,9 +188,10 @@ class OpenCLBackend:
             out = ForwardOutput(*(None if a is None else self._own_array(f"out.{name}", a)
                                   for name, a in zip(("vertices", "joints", "transforms"),
                                                      (out.vertices, out.joints, out.transforms))))
-        else:
-            out = (ws.new_outputs() if not ws.key.host else ws.host_outputs() if ws.outputs is None
-                   else ws.outputs)
+        elif not ws.key.host:
+            out = ws.new_outputs()
+        else:  # NumPy callers: a CPU device writes new host arrays, others reuse the workspace's
+            out = ws.host_outputs() if self._cpu else ws.outputs
         shared = np.int32(ws.key.shared_betas)
         tables = dict.fromkeys(("model_index", "slot_body", "tile_model", "run_start"), self._no_index)
         slots = b
@@ -236,10 +240,10 @@ class OpenCLBackend:
                    4 * (m.n_joints * (9 if inputs.pose_is_matrix else 3) + n_betas + 3)]
         if skin:
             buffers.append(m.n_verts * 3 * (2 if vertex_dtype == "float16" else 4))
-        fit = self._dev.max_mem_alloc_size // max(buffers)
+        fit = self._max_alloc // max(buffers)
         if not self._cpu:  # device memory, shared by the workspaces held (their outputs too);
             # a CPU's outputs are the host memory the caller asked for
-            fit = min(fit, int(0.5 * self._dev.global_mem_size) // WORKSPACE_LIMIT // sum(buffers))
+            fit = min(fit, int(0.5 * self._memory) // WORKSPACE_LIMIT // sum(buffers))
         return max(BODY_TILE, fit // BODY_TILE * BODY_TILE)
 
     def _runs_per_launch(self, per_item):
@@ -252,7 +256,7 @@ class OpenCLBackend:
             return BODY_TILE
         # enough work-items for every core, each over as many bodies as possible, up to
         # CPU_RUN_BODIES (see _runs_per_launch)
-        items_wanted = 8 * self._dev.max_compute_units
+        items_wanted = 8 * self.device_info["compute_units"]
         runs = max(1, -(-items_wanted // self.n_chunks))
         return max(BODY_TILE, min(CPU_RUN_BODIES, -(-batch // runs // BODY_TILE) * BODY_TILE))
 
