@@ -41,6 +41,8 @@ timeout 80 python -m pytest -q -p no:cacheprovider tests/test_mixed_models.py te
 timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 \
   --smplfitter-iterations 1 --repeat 1 --json "$OUT/fit_gpu.json" 2>&1 | quiet | tail -8
 timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
+timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
+  | grep -v "^kernel memcpy\|^kernel memset" | tail -30
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"

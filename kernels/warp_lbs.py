@@ -235,11 +235,26 @@ for _vec in (wp.vec3, wp.vec3h):
 # fastest of bench/skin_tiles.py's shapes on an H100 at batch 16384 (bench/RESULTS.md)
 SKIN_TILE = (128, 64, 32)
 SKIN_BLOCK_DIM = 128
+# batches of at most this many bodies (one model) run the GEMM in tiles this tall: a
+# 128-row tile at batch 1 multiplies 127 rows of zeros, and the call's latency waits for it
+SMALL_BATCH_ROWS = 16
+
+
+@wp.func
+def out_of_range(x: wp.array(dtype=float), i: int, limit: float) -> bool:
+    # NaN fails the comparison too
+    return i < x.shape[0] and not (wp.abs(x[i]) <= limit)
 
 
 @wp.kernel
-def count_nonfinite(x: wp.array(dtype=float), counts: wp.array(dtype=int), slot: int, limit: float):
-    # thread per element; for checking device inputs (NaN fails the comparison too)
+def count_nonfinite(pose: wp.array(dtype=float), betas: wp.array(dtype=float), trans: wp.array(dtype=float),
+                    limits: wp.vec3, counts: wp.array(dtype=int)):
+    # thread per element of the largest input, the three inputs in one launch (the
+    # check is on the latency path of every checked call); counts: pose, betas, trans
     i = wp.tid()
-    if not (wp.abs(x[i]) <= limit):
-        wp.atomic_add(counts, slot, 1)
+    if out_of_range(pose, i, limits[0]):
+        wp.atomic_add(counts, 0, 1)
+    if out_of_range(betas, i, limits[1]):
+        wp.atomic_add(counts, 1, 1)
+    if out_of_range(trans, i, limits[2]):
+        wp.atomic_add(counts, 2, 1)

@@ -65,6 +65,20 @@ def test_warp_arrays_in_warp_arrays_out(warp_cpu, smpl_model):
         warp_cpu.forward(wp.array(nan_pose, device="cpu"))
 
 
+@pytest.mark.parametrize("name, value", [("pose", np.nan), ("betas", np.inf), ("trans", 2e6), ("betas", -2e4)])
+def test_warp_device_inputs_are_checked_in_one_launch_each_named(warp_cpu, name, value):
+    # the three inputs share one kernel sized by the largest: the last value of the
+    # shorter ones (betas, trans) must be reached too, and only the bad one named
+    wp = pytest.importorskip("warp")
+    arrays = {"pose": np.zeros((3, 72), np.float32), "betas": np.zeros((3, 10), np.float32),
+              "trans": np.zeros((3, 3), np.float32)}
+    arrays[name][-1, -1] = value
+    with pytest.raises(ValueError, match=f"^{name} holds NaN"):
+        warp_cpu.forward(**{k: wp.array(a, device="cpu") for k, a in arrays.items()})
+    arrays[name][-1, -1] = 0
+    warp_cpu.forward(**{k: wp.array(a, device="cpu") for k, a in arrays.items()})
+
+
 def test_mixed_array_libraries_are_refused(warp_cpu):
     wp = pytest.importorskip("warp")
     with pytest.raises(TypeError, match="one array library"):

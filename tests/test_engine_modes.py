@@ -39,6 +39,23 @@ def test_precision_modes_match_reference(mid_model, backend, precision, rng):
     np.testing.assert_array_equal(half, out.vertices.astype(np.float16))
 
 
+WARP_BACKENDS = [b for b in BACKENDS if b[0] == "warp"]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+@pytest.mark.parametrize("backend", WARP_BACKENDS, ids=[d for _, d in WARP_BACKENDS])
+def test_small_batches_skin_bit_for_bit_as_in_a_full_tile(mid_model, backend, precision, rng):
+    # batches of up to SMALL_BATCH_ROWS bodies run the GEMM in shorter tiles; a body's
+    # vertices must not depend on that (same K chunks, same order of the sums)
+    from smplgpu.kernels import warp_lbs
+    engine = smplgpu.Engine(mid_model, backend=backend[0], device=backend[1], precision=precision)
+    args = inputs(rng, warp_lbs.SMALL_BATCH_ROWS + 3)
+    full = engine.forward(*args).vertices
+    for b in (1, warp_lbs.SMALL_BATCH_ROWS):
+        small = engine.forward(*(a[:b] for a in args)).vertices
+        np.testing.assert_array_equal(small, full[:b])
+
+
 def test_unknown_precision_is_refused(small_model):
     with pytest.raises(ValueError, match=r"precision must be one of \('fp32', 'tf32', 'fp16', 'bf16'\), got 'fp8'"):
         smplgpu.Engine(small_model, backend="numpy", precision="fp8")

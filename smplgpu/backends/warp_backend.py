@@ -17,6 +17,8 @@ from ..model_stack import body_tiles, tile_capacity
 from ..outputs import ForwardOutput
 from . import Ready, WorkspaceKey, Workspaces
 
+CHECKED_INPUTS = ("pose", "betas", "trans")  # the input check's order of counts
+
 log = logging.getLogger("smplgpu")
 
 # graphs kept per workspace, one per set of caller arrays seen twice in a row
@@ -56,6 +58,7 @@ class WarpBackend:
         self.empty_axis_angles = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self.no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
         self._no_index = wp.empty(0, dtype=int, device=self._device)  # one model: no tables
+        self._no_values = wp.empty(0, dtype=float, device=self._device)  # an input not given, to the check
         # the skinning GEMM's right operand per number of betas callers pass
         self._blends = Workspaces(self._build_blend)
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
@@ -163,6 +166,16 @@ class WarpBackend:
         tile = self.skin_tile[0]
         return max(tile, int(0.5 * self._device.free_memory / per_body) // tile * tile)
 
+    def small_batch_tile(self, batch):
+        """The GEMM's tile for `batch` bodies: rows cut to SMALL_BATCH_ROWS for a small
+        batch of one model (features are padded to whole tiles of the full height, so
+        the shorter tile reads within them); columns and K chunk as always, so the
+        padding and the order of the sums, hence the bits, stay those of a full tile."""
+        rows, cols, k = self.skin_tile
+        if not self.mixed and batch <= warp_lbs.SMALL_BATCH_ROWS < rows:
+            rows = warp_lbs.SMALL_BATCH_ROWS
+        return rows, cols, k
+
     def feature_width(self, n_betas):
         return warp_lbs.blend_rows(self.n_pose, n_betas, self.skin_tile[2])
 
@@ -226,11 +239,11 @@ class WarpBackend:
         wp.launch(warp_lbs.chain, dim=b, **where, inputs=[
             local_R, rest, self.parents, trans, world_R, world_t, transforms, joints])
         if vertices is not None:
-            tile_rows, tile_cols, _ = self.skin_tile
+            tile_rows, tile_cols, tile_k = self.small_batch_tile(b)
             # several models: a tile per row tile of features, those without bodies return at once
             rows = features.shape[0] if self.mixed else -(-b // tile_rows) * tile_rows
             grid = (rows // tile_rows, self.blend_columns() // tile_cols)
-            kernel = warp_lbs.blend_kernel(*self.skin_tile, self.precision)
+            kernel = warp_lbs.blend_kernel(tile_rows, tile_cols, tile_k, self.precision)
             wp.launch_tiled(kernel, dim=grid, block_dim=self.block_dim, **where,
                             inputs=[features[:rows], blend, t["tile_model"], offsets[:rows]])
             wp.launch(warp_lbs.skin, dim=(b, self.models.n_verts), **where, inputs=[
@@ -268,24 +281,25 @@ class WarpBackend:
         return into
 
     def nonfinite(self, named):
-        """Names of the arrays holding NaN or Inf (after a cast to float32): one kernel
-        each, one 4-byte read-back each for all."""
+        """Names of the arrays holding NaN or Inf (after a cast to float32), of pose,
+        betas and trans: one kernel for all, one read-back of three counts."""
         cuda = self._device.is_cuda
-        flags = self._flags if cuda else wp.zeros(len(named), dtype=int, device=self._device)
+        flags = self._flags if cuda else wp.zeros(3, dtype=int, device=self._device)
         if cuda:
             flags.zero_()
-        for slot, (name, array) in enumerate(named.items()):
-            arr = self._on_device(name, array)
-            flat = _view(arr, (arr.size,), float)
-            wp.launch(warp_lbs.count_nonfinite, dim=flat.size, inputs=[flat, flags, slot, VALUE_LIMITS[name]],
-                      device=self._device)
+        flat = {}
+        for name in CHECKED_INPUTS:
+            arr = self._on_device(name, named[name]) if named.get(name) is not None else None
+            flat[name] = self._no_values if arr is None else _view(arr, (arr.size,), float)
+        wp.launch(warp_lbs.count_nonfinite, dim=max(a.shape[0] for a in flat.values()), device=self._device,
+                  inputs=[*flat.values(), wp.vec3(*(VALUE_LIMITS[n] for n in CHECKED_INPUTS)), flags])
         if cuda:
             wp.copy(self._flags_host, flags)
             wp.synchronize_stream(self._device.stream)
             counts = self._flags_host.numpy()
         else:
             counts = flags.numpy()
-        return [name for name, c in zip(named, counts) if c]
+        return [name for name, c in zip(CHECKED_INPUTS, counts) if c]
 
     def wrap_output(self, array, kind):
         """Outputs as scalar Warp arrays (B×N×3 etc.), or torch tensors."""
