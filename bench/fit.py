@@ -180,6 +180,9 @@ def main(argv=None):
     parser.add_argument("--no-smplfitter", action="store_true")
     parser.add_argument("--json", help="write the JSON rows here")
     parser.add_argument("--plot", help="PNG of the worst frame of our largest run")
+    parser.add_argument("--profile", action="store_true",
+                        help="after the runs, one Warp fit per batch and iteration count under Warp's "
+                             "activity timer and cProfile: device time by kernel, host time by function")
     parser.add_argument("--cache", help="Warp kernel cache directory")
     parser.add_argument("--compile-only", action="store_true")
     parser.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
@@ -240,9 +243,45 @@ def main(argv=None):
                 worst = (target[frame], fitted[frame], dist[frame],
                          f"smplgpu.fit, batch {batch}, {n} iterations: worst frame {frame}, "
                          f"mean {dist[frame].mean() * 1e3:.3f} mm")
+            if args.profile and name == "smplgpu" and backend == "warp":
+                row["profile"] = profile_fit(run)
+                if args.json:
+                    benchmark.write_json(rows, args.json)
     if args.plot and worst is not None:
         plot_worst(model, *worst[:3], args.plot, worst[3])
     return rows
+
+
+def profile_fit(run, top=12):
+    """Where one fit's time goes: wall time, device time summed by kernel or copy
+    (Warp's activity timer), and the host functions with the most time of their own
+    (cProfile: waits for the device show up where the host blocks). Printed and returned."""
+    import cProfile
+    import pstats
+
+    import warp as wp
+    wp.synchronize()
+    profiler = cProfile.Profile()
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    start = time.perf_counter()
+    profiler.enable()
+    run()
+    wp.synchronize()
+    profiler.disable()
+    wall = time.perf_counter() - start
+    device = {}
+    for r in wp.timing_end():
+        name = r.name.split(" ")[-1] if r.name.startswith("forward kernel") else r.name
+        device[name] = device.get(name, 0.0) + r.elapsed * 1e-3
+    host = sorted(((stat[2], f"{func[0].split('/')[-1]}:{func[1]}({func[2]})", stat[1])
+                   for func, stat in pstats.Stats(profiler).stats.items()), reverse=True)[:top]
+    kernels = sorted(device.items(), key=lambda kv: -kv[1])[:top]
+    print(f"profile: wall {wall * 1e3:.1f} ms, device activity {sum(device.values()) * 1e3:.1f} ms")
+    for name, t in kernels:
+        print(f"  device {t * 1e3:8.2f} ms  {name[:70]}")
+    for own, where, calls in host:
+        print(f"  host   {own * 1e3:8.2f} ms  {where[:70]} ({calls} calls)")
+    return {"wall_s": wall, "device_s": dict(kernels), "host_own_s": {w: t for t, w, _ in host}}
 
 
 if __name__ == "__main__":

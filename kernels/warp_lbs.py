@@ -104,7 +104,7 @@ def joint_terms(
             features[f, c] = features.dtype(value)
 
 
-@wp.kernel
+@wp.kernel(module="unique")  # its own module: launched with its own block size
 def chain(
     local_R: wp.array2d(dtype=wp.mat33),  # K×B, from joint_terms
     rest: wp.array2d(dtype=wp.vec3),  # K×B, from joint_terms
@@ -136,6 +136,13 @@ def chain(
                                  g_R[1, 0], g_R[1, 1], g_R[1, 2], t[1],
                                  g_R[2, 0], g_R[2, 1], g_R[2, 2], t[2])
         joints[b, k] = g_t + trans[b]
+
+
+# threads per block of the chain: a thread is a body walking its joints one after another,
+# so small blocks spread a batch over more SMs (256 bodies took 135 µs in one block of
+# 256 on an H100, against 15 µs for one body: their scattered stores of body-major
+# transforms shared one SM)
+CHAIN_BLOCK_DIM = 32
 
 
 # one compiled joint_terms per operand type (declared, so ahead-of-time compilation
@@ -235,7 +242,7 @@ for _vec in (wp.vec3, wp.vec3h):
 # fastest of bench/skin_tiles.py's shapes on an H100 at batch 16384 (bench/RESULTS.md)
 SKIN_TILE = (128, 64, 32)
 SKIN_BLOCK_DIM = 128
-# batches of at most this many bodies (one model) run the GEMM in tiles this tall: a
+# batches of at most this many bodies (one model, fp32) run the GEMM in tiles this tall: a
 # 128-row tile at batch 1 multiplies 127 rows of zeros, and the call's latency waits for it
 SMALL_BATCH_ROWS = 16
 

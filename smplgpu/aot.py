@@ -2,9 +2,9 @@
 does not compile the cuBLASDx skinning kernels (about a minute a kernel).
 
 A bundle holds Warp's kernel-cache entries (cubins and their metadata) of every module
-the Warp backend launches with its shipped tile: forward kinematics and skinning, and
-the blend GEMM in each precision mode (its full and its small-batch tile), for one CUDA architecture and one Warp
-version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`). On first use on a device of that
+the Warp backend launches with its shipped tile: forward kinematics and skinning, the
+chain, and the blend GEMM in each precision mode (and fp32's small-batch tile), for one
+CUDA architecture and one Warp version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`). On first use on a device of that
 architecture the entries are copied into Warp's kernel cache, where Warp finds them by
 their content hash; a changed kernel, another Warp version or another architecture finds
 nothing and compiles as usual.
@@ -43,11 +43,13 @@ def shipped_modules():
     from .backends import PRECISIONS
     from .kernels import warp_lbs
     modules = [(wp.get_module(warp_lbs.__name__), 256)]
+    modules.append((warp_lbs.chain.module, warp_lbs.CHAIN_BLOCK_DIM))
     rows, cols, k = warp_lbs.SKIN_TILE
-    for tile_rows in (rows, warp_lbs.SMALL_BATCH_ROWS):  # the small batches' shorter tile too
-        for precision in PRECISIONS:
-            kernel = warp_lbs.blend_kernel(tile_rows, cols, k, precision)
-            modules.append((kernel.module, warp_lbs.SKIN_BLOCK_DIM))
+    for precision in PRECISIONS:
+        kernel = warp_lbs.blend_kernel(rows, cols, k, precision)
+        modules.append((kernel.module, warp_lbs.SKIN_BLOCK_DIM))
+    small = warp_lbs.blend_kernel(warp_lbs.SMALL_BATCH_ROWS, cols, k, "fp32")  # small fp32 batches' tile
+    modules.append((small.module, warp_lbs.SKIN_BLOCK_DIM))
     return modules
 
 

@@ -45,8 +45,9 @@ WARP_BACKENDS = [b for b in BACKENDS if b[0] == "warp"]
 @pytest.mark.parametrize("precision", ["fp32", "fp16"])
 @pytest.mark.parametrize("backend", WARP_BACKENDS, ids=[d for _, d in WARP_BACKENDS])
 def test_small_batches_skin_bit_for_bit_as_in_a_full_tile(mid_model, backend, precision, rng):
-    # batches of up to SMALL_BATCH_ROWS bodies run the GEMM in shorter tiles; a body's
-    # vertices must not depend on that (same K chunks, same order of the sums)
+    # fp32 batches of up to SMALL_BATCH_ROWS bodies run the GEMM in shorter tiles; a
+    # body's vertices must not depend on that (same K chunks, same order of the sums),
+    # nor in the tensor-core modes, which keep the full tile (on CUDA its MMAs differ)
     from smplgpu.kernels import warp_lbs
     engine = smplgpu.Engine(mid_model, backend=backend[0], device=backend[1], precision=precision)
     args = inputs(rng, warp_lbs.SMALL_BATCH_ROWS + 3)

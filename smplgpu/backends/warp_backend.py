@@ -168,11 +168,14 @@ class WarpBackend:
 
     def small_batch_tile(self, batch):
         """The GEMM's tile for `batch` bodies: rows cut to SMALL_BATCH_ROWS for a small
-        batch of one model (features are padded to whole tiles of the full height, so
-        the shorter tile reads within them); columns and K chunk as always, so the
-        padding and the order of the sums, hence the bits, stay those of a full tile."""
+        batch of one model in fp32 (features are padded to whole tiles of the full
+        height, so the shorter tile reads within them); columns and K chunk as always,
+        so the order of the sums, hence the bits, stay those of a full tile. Not in the
+        tensor-core modes: there the shorter tile's MMAs summed in another order (fp16
+        vertices differed in the last bits on an H100), and a body's bits would then
+        depend on the size of the batch it came in."""
         rows, cols, k = self.skin_tile
-        if not self.mixed and batch <= warp_lbs.SMALL_BATCH_ROWS < rows:
+        if not self.mixed and self.precision == "fp32" and batch <= warp_lbs.SMALL_BATCH_ROWS < rows:
             rows = warp_lbs.SMALL_BATCH_ROWS
         return rows, cols, k
 
@@ -236,7 +239,7 @@ class WarpBackend:
         wp.launch(warp_lbs.joint_terms, dim=(self.models.n_joints, b), **where, inputs=[
             rot, aa, int(pose_is_matrix), betas, int(shared_betas), self.J_template,
             self.J_shapedirs, t["model_index"], t["feature_row"], self.n_pose, local_R, rest, features])
-        wp.launch(warp_lbs.chain, dim=b, **where, inputs=[
+        wp.launch(warp_lbs.chain, dim=b, block_dim=warp_lbs.CHAIN_BLOCK_DIM, **where, inputs=[
             local_R, rest, self.parents, trans, world_R, world_t, transforms, joints])
         if vertices is not None:
             tile_rows, tile_cols, tile_k = self.small_batch_tile(b)
