@@ -145,7 +145,8 @@ class JobLock:
         return temporary_path(path, self.id)
 
     def _unit_path(self, unit: str) -> str:
-        return os.path.join(self.lock_dir, "unit-" + hashlib.sha256(unit.encode()).hexdigest()[:24] + ".lock")
+        # fsencode: a unit is named by a path, which may hold bytes that are not UTF-8
+        return os.path.join(self.lock_dir, "unit-" + hashlib.sha256(os.fsencode(unit)).hexdigest()[:24] + ".lock")
 
     def claim(self, unit: str, wait: bool = False) -> bool:
         """Take `unit` for this job; False if another live job holds it (with `wait`,

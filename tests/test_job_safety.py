@@ -132,6 +132,16 @@ def test_a_link_inside_the_output_folder_cannot_take_an_output_outside(tmp_path,
     assert os.listdir(tmp_path / "elsewhere") == [] and summary.sequences == 1
 
 
+def test_names_with_spaces_non_ascii_and_non_utf8_bytes_are_cached_and_resumed(tmp_path, model_path):
+    names = ["sp ace/ünï/wälk 01.npz", os.fsdecode(b"bad\xff.npz")]  # Linux names are bytes
+    for i, name in enumerate(names):
+        motion(os.path.join(tmp_path, "in", name), seed=i)
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert summary.ok and summary.sequences == 2, summary.report()
+    assert os.path.isfile(os.path.join(tmp_path, "out", os.fsdecode(b"bad\xff.pc2")))
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path).skipped == 2
+
+
 # --- start-up cleanup --------------------------------------------------------------------
 
 def test_cleanup_removes_only_dead_jobs_temporaries_after_validation(tmp_path, model_path):
