@@ -55,10 +55,19 @@ class ModelLibrary:
 
     def fingerprint(self) -> str:
         """Changes when any model file that may be used changes (for resume)."""
-        h = hashlib.sha256(self.spec.encode())
-        for path in self.files or ([self.spec] if os.path.isfile(self.spec) else []):
+        # by where the files are, not how the path is spelled (a rerun from another folder,
+        # or 'models/' for 'models', resumes); a file keeps its name as given: it is its key
+        if self.files is not None:
+            where, named = os.path.realpath(self.spec), [(os.path.relpath(p, self.spec), p) for p in self.files]
+        elif os.path.isfile(self.spec):
+            where, named = os.path.realpath(os.path.dirname(os.path.abspath(self.spec))), [
+                (os.path.basename(self.spec), self.spec)]
+        else:
+            where, named = self.spec, []
+        h = hashlib.sha256(os.fsencode(where))
+        for name, path in named:
             st = os.stat(path)
-            h.update(f"{path}:{st.st_size}:{st.st_mtime_ns}".encode())
+            h.update(os.fsencode(f"{name}:{st.st_size}:{st.st_mtime_ns}"))
         return h.hexdigest()[:16]
 
     def _load(self, key):

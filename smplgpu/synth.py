@@ -63,6 +63,8 @@ class SynthSettings:
                 if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices",
                              "writers")}
         keep["model"] = library.fingerprint()
+        if self.motion:  # the folder, however it is spelled; its files are listed below
+            keep["motion"] = os.path.realpath(self.motion)
         keep["version"] = FORMAT_VERSION
         keep["compute"] = identity
         if self.motion:

@@ -225,6 +225,25 @@ def test_resume_redoes_truncated_or_altered_outputs(tmp_path, model_path):
     assert cache([tmp_path / "in"], out, model_path, verify=True).sequences == 1 and tree(out) == clean
 
 
+def test_a_path_spelled_another_way_is_the_same_fingerprint(tmp_path, model_path, monkeypatch):
+    """A rerun from another folder, or with 'in/' for 'in', resumes: settings are what
+    the paths resolve to, not their spelling (a model file keeps its name: its key)."""
+    corpus(tmp_path / "in", n=2)
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path).sequences == 2
+    monkeypatch.chdir(model_path.parent)
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path.name).skipped == 2
+    kw = dict(count=4, shard_size=2, backend="numpy", progress=False)
+    run_synth(SynthSettings(outdir=str(tmp_path / "d"), model=str(model_path), motion=str(tmp_path / "in"), **kw))
+    monkeypatch.chdir(tmp_path)
+    again = run_synth(SynthSettings(outdir="d", model=os.path.relpath(model_path), motion="in/", **kw))
+    assert again.skipped == 2 and again.written == 0
+    odd = tmp_path / os.fsdecode(b"m\xff")  # a model under a name that is not UTF-8
+    odd.mkdir()
+    os.symlink(model_path, odd / "small.npz")
+    assert cache([tmp_path / "in"], tmp_path / "odd", odd / "small.npz").sequences == 2
+    assert cache([tmp_path / "in"], tmp_path / "odd", odd).ok
+
+
 def test_another_backend_is_another_fingerprint(tmp_path, model_path):
     pytest.importorskip("pyopencl")
     corpus(tmp_path / "in", n=2)
