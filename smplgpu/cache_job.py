@@ -44,10 +44,12 @@ from .jobfiles import (
 from .library import ModelLibrary
 from .manifest import Manifest
 from .motion import (
+    FPS_RANGE,
     READERS,
     MotionError,
     NotASequence,
     estimate_frames,
+    fps_in_range,
     is_shape_only_name,
     pose_for_model,
     read_motion,
@@ -171,8 +173,8 @@ def _check_settings(s: CacheSettings):
         raise JobError(f"--workers must be between 1 and 256, got {s.workers}")
     if not 1 <= s.writers <= 64:
         raise JobError(f"--writers must be between 1 and 64, got {s.writers}")
-    if s.fps is not None and not (np.isfinite(s.fps) and 0.001 <= s.fps <= 10000):
-        raise JobError(f"--fps must be a rate between 0.001 and 10000, got {s.fps}")
+    if s.fps is not None and not fps_in_range(s.fps):
+        raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {s.fps}")
     if s.up not in UP_CHOICES:
         raise JobError(f"--up must be one of {UP_CHOICES}, got {s.up!r}")
     if s.devices and s.device:

@@ -21,6 +21,7 @@ from .fitting import BACKENDS as FIT_BACKENDS
 from .fitting import fit, resolve_backend
 from .jobfiles import atomic_write, file_hash, find_files, is_disk_full
 from .library import _gender_from_name
+from .motion import FPS_RANGE, fps_in_range
 from .writers import is_reserved_name
 
 MAX_COORDINATE = 1e5  # metres: caches beyond this are not bodies in metres, and float32 fits overflow
@@ -70,8 +71,8 @@ def _npz_frames(path):
 
 
 def _check(s: FitSettings):
-    if not (np.isfinite(s.fps) and 0 < s.fps <= 10000):
-        raise JobError(f"--fps must be a finite rate in (0, 10000], got {s.fps}")
+    if not fps_in_range(s.fps):
+        raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {s.fps}")
     if isinstance(s.iterations, bool) or not 0 <= s.iterations <= 100:
         raise JobError(f"--iterations must be between 0 and 100, got {s.iterations}")
     if s.up not in ("y", "z"):
@@ -141,6 +142,9 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
 def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
     try:
         cache = read_cache(unit.path, n_verts=model.n_verts)
+        if cache.fps is not None and not fps_in_range(cache.fps):  # written as the fit's mocap_framerate
+            raise ValueError(f"its frame rate {cache.fps:g} is not between {FPS_RANGE[0]:g} and "
+                             f"{FPS_RANGE[1]:g} fps")
         with np.errstate(invalid="ignore"):
             extent = float(np.abs(cache.vertices).max()) if cache.vertices.size else 0.0
         if not extent <= MAX_COORDINATE:

@@ -17,6 +17,9 @@ from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_header, npy_s
 from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
 DEFAULT_FPS = 30.0
+# Frame rates a job takes, from a file or an option: beyond them frame times overflow or
+# vanish in outputs' float32 (an MDD's times of a 1e-300 fps file are Inf)
+FPS_RANGE = (0.001, 10000.0)
 # Files that hold a subject's shape but no motion (AMASS shape.npz, MoSh++ stage I).
 SHAPE_ONLY_NAMES = ("shape.npz",)
 SHAPE_ONLY_SUFFIXES = ("_stagei.npz",)
@@ -74,8 +77,12 @@ def _check(path, pose, trans, betas, fps):
     for name, key, arr in (("poses", "pose", pose), ("trans", "trans", trans), ("betas", "betas", betas)):
         if out_of_range(key, arr):
             _fail(path, f"{name} holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS[key]:g}")
-    if not (np.isfinite(fps) and fps > 0):
-        _fail(path, f"frame rate must be positive and finite, got {fps}")
+    if not fps_in_range(fps):
+        _fail(path, f"frame rate must be between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g} fps, got {fps}")
+
+
+def fps_in_range(fps) -> bool:
+    return bool(np.isfinite(fps) and FPS_RANGE[0] <= fps <= FPS_RANGE[1])
 
 
 def _scalar(data, key):

@@ -74,6 +74,24 @@ def test_bad_caches_fail_alone_and_named(round_trip, tmp_path):
     assert (tmp_path / "o" / "good.npz").exists()
 
 
+def test_a_cache_frame_rate_out_of_range_fails_alone(round_trip, tmp_path):
+    """The cache's own rate becomes the fit's mocap_framerate: held to the --fps range."""
+    from smplgpu.writers import FORMATS
+    root, model = round_trip
+    (tmp_path / "in").mkdir()
+    frames = smplgpu.reference.forward(model, np.zeros((3, 72))).vertices.astype(np.float32)
+    for name, fmt, fps in (("slow.mdd", "mdd", 1e-30), ("fast.usd", "usd", 1e39), ("good.mdd", "mdd", 30.0)):
+        writer = FORMATS[fmt].open(str(tmp_path / "in" / name), 3, model.n_verts, fps, model.faces,
+                                   np.float32, "y")
+        writer.write(frames)
+        writer.finish()
+    summary = run_fit([tmp_path / "in"], FitSettings(outdir=str(tmp_path / "o"), model=str(root / "SMPL_NEUTRAL.npz"),
+                                                     backend="numpy", progress=False))
+    failed = {os.path.basename(p): r for p, r in summary.failures}
+    assert set(failed) == {"slow.mdd", "fast.usd"} and summary.sequences == 1, failed
+    assert all("frame rate" in r for r in failed.values())
+
+
 def test_a_fit_that_overflows_is_a_failure_not_a_result(round_trip, tmp_path):
     import struct
     root, model = round_trip

@@ -287,7 +287,7 @@ def test_changed_kernels_are_another_fingerprint(tmp_path, model_path, monkeypat
 def test_bad_files_fail_alone_and_named(tmp_path, model_path):
     good = corpus(tmp_path / "in", n=3)
     motion(tmp_path / "in" / "huge.npz", poses=np.full((5, 156), 1e300))
-    motion(tmp_path / "in" / "slow.npz", frames=50, mocap_framerate=np.array(1e-4))
+    motion(tmp_path / "in" / "slow.npz", frames=400, mocap_framerate=np.array(1e-3))
     (tmp_path / "in" / "tiny.npz").write_bytes(_lying_npz())
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "s1").write_text("a file where a folder is needed")
@@ -300,6 +300,18 @@ def test_bad_files_fail_alone_and_named(tmp_path, model_path):
     assert summary.sequences == len(good) - 1
     with pytest.raises(JobError, match="huge.npz"):
         cache([tmp_path / "in"], tmp_path / "out2", model_path, fps=30.0, strict=True)
+
+
+@pytest.mark.parametrize("fmt", ["mdd", "usd"])
+def test_frame_rates_beyond_float32_times_fail_alone_and_named(tmp_path, model_path, fmt):
+    """A file's rate is held to the --fps range: an MDD of a 1e-300 fps file had Inf times."""
+    motion(tmp_path / "in" / "good.npz")
+    for name, fps in (("tiny", 1e-300), ("huge", 1e39), ("zero", 0.0)):
+        motion(tmp_path / "in" / f"{name}.npz", mocap_framerate=np.array(fps))
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path, format=fmt)
+    failed = {os.path.basename(p): r for p, r in summary.failures}
+    assert set(failed) == {"tiny.npz", "huge.npz", "zero.npz"} and summary.sequences == 1, failed
+    assert all("frame rate" in r for r in failed.values())
 
 
 def _lying_npz() -> bytes:
