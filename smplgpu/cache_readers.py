@@ -112,7 +112,10 @@ def read_usd(path) -> VertexCache:
         from pxr import Usd, UsdGeom
     except ImportError as e:
         raise ImportError("reading USD needs usd-core: pip install 'smplgpu[io]'") from e
-    stage = Usd.Stage.Open(os.fspath(path))
+    try:
+        stage = Usd.Stage.Open(os.fspath(path))
+    except RuntimeError as e:  # Tf.ErrorException: a malformed file fails alone, not the job
+        _fail(path, "USD could not open the file (" + _pxr_reason(e) + ")")
     if stage is None:
         _fail(path, "USD could not open the file")
     root = stage.GetDefaultPrim() or stage.GetPseudoRoot()
@@ -132,6 +135,12 @@ def read_usd(path) -> VertexCache:
     return VertexCache(data, float(stage.GetTimeCodesPerSecond()), os.fspath(path))
 
 
+def _pxr_reason(e) -> str:
+    """The last line of a Tf error (its others name pxr's own source files)."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    return lines[-1].split(" : ", 1)[-1].strip("'") if lines else type(e).__name__
+
+
 def read_mesh_folder(path) -> VertexCache:
     """A folder of per-frame .obj or .ply files (one kind), in name order; fps None."""
     import trimesh
@@ -146,9 +155,14 @@ def read_mesh_folder(path) -> VertexCache:
     # OBJ loading otherwise drops vertices no face uses and reorders by face use
     options = {"maintain_order": True} if kinds == {".obj"} else {}
     for name in names:
-        mesh = trimesh.load(os.path.join(path, name), process=False, force="mesh", **options)
-        frames.append(np.asarray(mesh.vertices, dtype=np.float32))
-        if len(frames[-1]) != len(frames[0]) or len(frames[-1]) == 0:
+        try:
+            mesh = trimesh.load(os.path.join(path, name), process=False, force="mesh", **options)
+            frames.append(np.asarray(mesh.vertices, dtype=np.float32))
+        except Exception as e:  # noqa: BLE001 - trimesh raises IndexError, KeyError, ... on bad files
+            _fail(path, f"{name} is not a readable mesh ({type(e).__name__}: {e})")
+        if len(frames[-1]) == 0:
+            _fail(path, f"{name} has no vertices")
+        if len(frames[-1]) != len(frames[0]):
             _fail(path, f"{name} has {len(frames[-1])} vertices, {names[0]} has {len(frames[0])}")
     return VertexCache(np.stack(frames), None, os.fspath(path))
 

@@ -63,13 +63,23 @@ def test_bad_caches_fail_alone_and_named(round_trip, tmp_path):
     np.save(tmp_path / "in" / "wrong_count.npy", np.zeros((3, 17, 3), np.float32))
     np.save(tmp_path / "in" / "nan.npy", np.full((3, 400, 3), np.nan, np.float32))
     (tmp_path / "in" / "short.pc2").write_bytes(b"POINTCACHE2\0" + bytes(8))
+    # files that USD and trimesh raise other errors on (Tf.ErrorException, IndexError, KeyError)
+    (tmp_path / "in" / "garbage.usda").write_text("#usda 1.0\n(\n garbage")
+    (tmp_path / "in" / "empty.usd").write_bytes(b"")
+    for name, text in (("badface.obj.d/f0.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99\n"),
+                       ("noz.ply.d/f0.ply", "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+                                             "property float y\nproperty float z\nend_header\n0 0\n"),
+                       ("nothing.obj.d/f0.obj", "")):
+        (tmp_path / "in" / name).parent.mkdir()
+        (tmp_path / "in" / name).write_text(text)
     np.save(tmp_path / "in" / "good.npy", smplgpu.reference.forward(model, np.zeros((2, 72))).vertices
             .astype(np.float32))
     r = subprocess.run([sys.executable, "-m", "smplgpu", "fit", str(tmp_path / "in"), "-o", str(tmp_path / "o"),
                         "--model", str(root / "SMPL_NEUTRAL.npz"), "--backend", "numpy", "-q"],
                        capture_output=True, text=True)
     assert r.returncode == 1, r.stderr
-    for name in ("wrong_count.npy", "nan.npy", "short.pc2"):
+    for name in ("wrong_count.npy", "nan.npy", "short.pc2", "garbage.usda", "empty.usd", "badface.obj.d", "noz.ply.d",
+                 "nothing.obj.d"):
         assert f"FAILED {tmp_path / 'in' / name}" in r.stdout
     assert (tmp_path / "o" / "good.npz").exists()
 
