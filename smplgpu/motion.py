@@ -103,6 +103,12 @@ def _family_name(value) -> str:
     return "".join(ch for ch in text_of(value).lower() if ch.isalnum())
 
 
+def _real(path, name, value):
+    if value.dtype.kind not in "fiu":  # not strings, booleans, complex or records
+        _fail(path, f"{name} must hold real numbers, got {value.dtype}")
+    return value
+
+
 def _one_body(path, betas) -> np.ndarray:
     """A sequence's shape: (n,) or per-frame (T, n) rows that are all equal."""
     betas = np.asarray(betas, dtype=np.float64)
@@ -134,13 +140,11 @@ def read_npz(path) -> MotionSequence:
                 raise NotASequence(f"{path}: holds a shape (betas) but no motion")
             else:
                 _fail(path, f"no 'poses' (or root_orient/pose_body) array; keys are {sorted(keys)}")
-            if pose.dtype.kind not in "fiu":
-                _fail(path, f"poses must hold real numbers, got {pose.dtype}")
-            pose = np.asarray(pose, dtype=np.float64)
+            pose = np.asarray(_real(path, "poses", pose), dtype=np.float64)
             if pose.ndim > 2:  # T×J×3
                 pose = pose.reshape(pose.shape[0], int(np.prod(pose.shape[1:])))
-            trans = data["trans"] if "trans" in keys else np.zeros((len(pose), 3))
-            betas = _one_body(path, data["betas"]) if "betas" in keys else np.zeros(0)
+            trans = _real(path, "trans", data["trans"]) if "trans" in keys else np.zeros((len(pose), 3))
+            betas = _one_body(path, _real(path, "betas", data["betas"])) if "betas" in keys else np.zeros(0)
             fps = next((_scalar(data, k) for k in ("mocap_framerate", "mocap_frame_rate", "fps")
                         if k in keys), DEFAULT_FPS)
             gender = normalize_gender(data["gender"]) if "gender" in keys else "neutral"

@@ -40,6 +40,9 @@ def test_smplx_parts_are_assembled_in_smplx_order(tmp_path):
     (lambda p: np.savez(p, foo=np.zeros(2)), "no 'poses'"),
     (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.zeros((3, 3))), r"trans must be \(2, 3\)"),
     (lambda p: p.write_bytes(b"PK\x03\x04" + bytes(20)), "not a readable motion .npz"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.full((2, 3), "a")), "trans must hold real numbers"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.ones((2, 3), bool)), "trans must hold real numbers"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), betas=np.array(["1", "2"])), "betas must hold real numbers"),
 ])
 def test_bad_motion_files_name_file_and_problem(tmp_path, make, message):
     path = tmp_path / "bad.npz"
