@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .limits import npy_header
+from .writers import pxr_reason
 
 PC2_HEADER = struct.Struct("<12siiffi")
 MDD_HEADER = struct.Struct(">ii")
@@ -115,7 +116,7 @@ def read_usd(path) -> VertexCache:
     try:
         stage = Usd.Stage.Open(os.fspath(path))
     except RuntimeError as e:  # Tf.ErrorException: a malformed file fails alone, not the job
-        _fail(path, "USD could not open the file (" + _pxr_reason(e) + ")")
+        _fail(path, "USD could not open the file (" + pxr_reason(e) + ")")
     if stage is None:
         _fail(path, "USD could not open the file")
     root = stage.GetDefaultPrim() or stage.GetPseudoRoot()
@@ -133,12 +134,6 @@ def read_usd(path) -> VertexCache:
                     f"got counts {sorted(counts)}")
     data = np.stack([np.asarray(f, dtype=np.float32) for f in frames])
     return VertexCache(data, float(stage.GetTimeCodesPerSecond()), os.fspath(path))
-
-
-def _pxr_reason(e) -> str:
-    """The last line of a Tf error (its others name pxr's own source files)."""
-    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
-    return lines[-1].split(" : ", 1)[-1].strip("'") if lines else type(e).__name__
 
 
 def read_mesh_folder(path) -> VertexCache:

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jobfiles import BackgroundHash, file_hash, fsync_dir, remove_path
+from .jobfiles import DISK_FULL, BackgroundHash, file_hash, fsync_dir, remove_path
 from .limits import npy_header
 
 # Up-axis conventions an output can declare or be rotated into (right-handed, metres).
@@ -142,7 +142,11 @@ class USDWriter:
     def finish(self) -> str:
         if self.written != self.n_frames:
             raise ValueError(f"{self.tmp}: {self.written} of {self.n_frames} frames written")
-        if not self.layer.Save():
+        try:
+            saved = self.layer.Save()
+        except RuntimeError as e:  # Tf.ErrorException: a full disk must stop the job as one line
+            raise _save_error(self.tmp, e) from None
+        if not saved:
             raise OSError(f"{self.tmp}: USD could not save the layer")
         del self.stage, self.layer
         with open(self.tmp, "rb") as f:
@@ -152,6 +156,22 @@ class USDWriter:
     def abort(self):
         self.stage = self.layer = None
         remove_path(self.tmp)
+
+
+def pxr_reason(e) -> str:
+    """The last line of a Tf error, without the pxr source file it names."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    return lines[-1].split(" : ", 1)[-1].strip("'") if lines else type(e).__name__
+
+
+def _save_error(tmp, e) -> OSError:
+    """USD's failed save as an OSError: with the errno of a full disk or a file-size
+    limit when its message has that error's text (pxr keeps no errno), so the job
+    stops as for any full disk; else an error of this output alone."""
+    for code in DISK_FULL:
+        if os.strerror(code) in str(e):
+            return OSError(code, os.strerror(code), tmp)
+    return OSError(f"{tmp}: USD could not save the layer ({pxr_reason(e)})")
 
 
 class MeshFramesWriter:

@@ -366,18 +366,19 @@ def test_clean_one_line_errors(tmp_path, model_path, case):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("writers", [1, 3])
-def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path, writers):
-    """Also with several writer lanes, each meeting the limit while the others write."""
+@pytest.mark.parametrize("writers, fmt", [(1, "pc2"), (3, "pc2"), (1, "usd")])
+def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path, writers, fmt):
+    """Also with several writer lanes, each meeting the limit while the others write, and
+    for USD, whose library reports the write error as a Tf error of its own."""
     corpus(tmp_path / "in", n=4)
-    cache([tmp_path / "in"], tmp_path / "clean", model_path)
+    cache([tmp_path / "in"], tmp_path / "clean", model_path, format=fmt)
     out = tmp_path / "out"
 
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (6000, 6000))
 
     args = ["cache", tmp_path / "in", "-o", out, "--model", model_path, "--backend", "numpy", "-q",
-            "--writers", str(writers)]
+            "--writers", str(writers), "--format", fmt]
     r = cli(*args, preexec_fn=limit)
     assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not leftovers(out)
