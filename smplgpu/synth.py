@@ -5,6 +5,7 @@ device (smplgpu.synth_device): a run killed and rerun, split across machines, or
 with another batch size, gives byte-identical shards."""
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import logging
@@ -345,7 +346,8 @@ def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace:
         atomic_write(target, lambda f: np.savez(f, **arrays), job_id)
     except OSError as e:
         if is_disk_full(e):
-            raise ValueError(f"disk full writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
+            what = "file-size limit" if e.errno == errno.EFBIG else "disk full"  # EFBIG: ulimit -f, not space
+            raise ValueError(f"{what} writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
                              "free; a rerun finishes the rest") from None
         return {"error": e.strerror or str(e)}
     return {"state": "done", "samples": int(len(arrays["gender"])), "sha256": file_hash(target),

@@ -386,6 +386,17 @@ def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path
     assert tree(out) == tree(tmp_path / "clean")
 
 
+def test_synth_past_a_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path):
+    args = ["synth", "--count", "30", "--shard-size", "10", "--outputs", "vertices", "--backend", "numpy", "-q"]
+    assert cli(*args, "-o", tmp_path / "clean").returncode == 0
+    r = cli(*args, "-o", tmp_path / "out",
+            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)))
+    assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not leftovers(tmp_path / "out")
+    assert cli(*args, "-o", tmp_path / "out").returncode == 0
+    assert tree(tmp_path / "out") == tree(tmp_path / "clean")
+
+
 def test_disk_full_on_a_small_tmpfs(tmp_path, model_path):
     mnt = tmp_path / "small"
     mnt.mkdir()
