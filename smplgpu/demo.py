@@ -2,14 +2,18 @@
 motions, vertex caches in every format, and pictures of the result."""
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 
 import numpy as np
 
 from .cache_job import CacheSettings, run_cache
+from .jobfiles import atomic_write, file_hash, prepare_output_folder
 from .loaders import load_model
-from .procedural import generate, write_amass_npz, write_sample_motions
-from .render import contact_sheet, render, save_gif, save_png
+from .manifest import Manifest
+from .procedural import MOTIONS, generate, write_amass
+from .render import contact_sheet, render, write_gif, write_png
 
 STREAM_FORMATS = ("pc2", "mdd", "usd", "npy")
 FRAME_FORMATS = ("obj", "ply")  # a file per frame: shown on one short sequence
@@ -17,11 +21,47 @@ FRAME_FORMATS = ("obj", "ply")  # a file per frame: shown on one short sequence
 
 def run_demo(outdir="smplgpu-demo", backend="auto", device=None, sequences=6, seconds=3.0, fps=30.0,
              progress=True, size=192):
-    """Returns {what: path} of everything written."""
+    """Returns {what: path} of everything written. The files beside the caches (motions,
+    pictures) are recorded in OUTDIR/manifest.jsonl as the cache jobs record theirs: a
+    file at one of their paths that no demo wrote is a user's and is never replaced."""
+    prepare_output_folder(outdir)
+    record = Manifest(outdir, "demo")
+    try:
+        return _run_demo(outdir, record, backend, device, sequences, seconds, fps, progress, size)
+    finally:
+        record.close()
+
+
+def _owned_write(outdir, record, rel, write) -> str:
+    """write(fileobj)'s bytes at OUTDIR/rel, unless a file there is not the demo's own
+    (one that holds exactly these bytes is kept and recorded, as the cache job does)."""
+    path = os.path.join(outdir, rel)
+    buf = io.BytesIO()
+    write(buf)
+    data = buf.getvalue()
+    digest = hashlib.sha256(data).hexdigest()
+    if os.path.lexists(path) and record.get(rel) is None:
+        if not (os.path.isfile(path) and not os.path.islink(path) and file_hash(path) == digest):
+            raise ValueError(f"{path} exists and was not written by smplgpu demo: it is not replaced "
+                             "(choose another -o or move it away)")
+    else:
+        record.append(rel, output=rel, state="writing")  # a rerun knows the path is the demo's
+        atomic_write(path, lambda f: f.write(data))
+    record.append(rel, output=rel, state="done", sha256=digest)
+    return path
+
+
+def _run_demo(outdir, record, backend, device, sequences, seconds, fps, progress, size):
     motion = os.path.join(outdir, "motion")
-    paths = write_sample_motions(motion, count=sequences, seconds=seconds, fps=fps)
+    paths = []
+    for i in range(sequences):
+        kind = MOTIONS[i % len(MOTIONS)]
+        seq = generate(kind, seconds, fps, seed=i)
+        paths.append(_owned_write(outdir, record, os.path.join("motion", f"{kind}_{i:03d}.npz"),
+                                  lambda f, s=seq: write_amass(s, f)))
     short = os.path.join(outdir, "motion_short")
-    write_amass_npz(generate("wave", seconds=1.0, fps=10.0, seed=0), os.path.join(short, "wave_short.npz"))
+    wave = generate("wave", seconds=1.0, fps=10.0, seed=0)
+    _owned_write(outdir, record, os.path.join("motion_short", "wave_short.npz"), lambda f: write_amass(wave, f))
     written = {"motion": motion}
     for fmt in STREAM_FORMATS + FRAME_FORMATS:
         out = os.path.join(outdir, "caches", fmt)
@@ -35,13 +75,12 @@ def run_demo(outdir="smplgpu-demo", backend="auto", device=None, sequences=6, se
                       mmap_mode="r") for p in paths]
     picks = np.linspace(0, len(caches[0]) - 1, 5).astype(int)
     sheet = render(np.concatenate([c[picks] for c in caches]), model.faces, size=size)
-    written["contact sheet"] = os.path.join(outdir, "contact_sheet.png")
-    save_png(contact_sheet(sheet, len(picks)), written["contact sheet"])
+    written["contact sheet"] = _owned_write(outdir, record, "contact_sheet.png",
+                                            lambda f: write_png(contact_sheet(sheet, len(picks)), f))
     walk = np.asarray(caches[0])
     # one framing for the whole clip, following the walker
     center = walk.mean(axis=1)
     extent = 1.2 * np.ptp(walk - center[:, None], axis=1).max()
     frames = render(walk, model.faces, size=size, center=center, extent=extent)
-    written["animation"] = os.path.join(outdir, "walk.gif")
-    save_gif(frames, written["animation"], fps=fps)
+    written["animation"] = _owned_write(outdir, record, "walk.gif", lambda f: write_gif(frames, f, fps=fps))
     return written

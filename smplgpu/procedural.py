@@ -135,10 +135,14 @@ def generate(kind: str, seconds: float = 3.0, fps: float = 30.0, seed: int = 0) 
 def write_amass_npz(seq: MotionSequence, path) -> None:
     """Save as an AMASS-style .npz (poses, trans, betas, gender, mocap_framerate), with
     `up_axis` saying which way is up (AMASS files have none: they are Z-up)."""
-    atomic_write(os.fspath(path), lambda f: np.savez(
-        f, poses=seq.pose.astype(np.float32), trans=seq.trans.astype(np.float32),
-        betas=seq.betas.astype(np.float32), gender=np.array(seq.gender),
-        mocap_framerate=np.array(seq.fps), up_axis=np.array(seq.up)))
+    atomic_write(os.fspath(path), lambda f: write_amass(seq, f))
+
+
+def write_amass(seq: MotionSequence, f) -> None:
+    """write_amass_npz's bytes, into an open file."""
+    np.savez(f, poses=seq.pose.astype(np.float32), trans=seq.trans.astype(np.float32),
+             betas=seq.betas.astype(np.float32), gender=np.array(seq.gender),
+             mocap_framerate=np.array(seq.fps), up_axis=np.array(seq.up))
 
 
 def write_sample_motions(folder, count: int = 6, seconds: float = 3.0, fps: float = 30.0, seed: int = 0):

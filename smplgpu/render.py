@@ -65,18 +65,23 @@ def contact_sheet(images, columns):
     return sheet
 
 
-def save_png(image, path):
+def write_png(image, f):
     from PIL import Image
+    Image.fromarray(image).save(f, format="PNG")
 
+
+def write_gif(frames, f, fps=15.0):
+    from PIL import Image
+    images = [Image.fromarray(frame) for frame in frames]
+    images[0].save(f, format="GIF", save_all=True, append_images=images[1:], loop=0,
+                   duration=int(round(1000 / fps)))
+
+
+def save_png(image, path):
     from .jobfiles import atomic_write
-    atomic_write(str(path), lambda f: Image.fromarray(image).save(f, format="PNG"))
+    atomic_write(str(path), lambda f: write_png(image, f))
 
 
 def save_gif(frames, path, fps=15.0):
-    from PIL import Image
-
     from .jobfiles import atomic_write
-    images = [Image.fromarray(f) for f in frames]
-    atomic_write(str(path), lambda f: images[0].save(f, format="GIF", save_all=True,
-                                                     append_images=images[1:], loop=0,
-                                                     duration=int(round(1000 / fps))))
+    atomic_write(str(path), lambda f: write_gif(frames, f, fps))

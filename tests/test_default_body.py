@@ -120,3 +120,19 @@ def test_demo_end_to_end(tmp_path):
     assert len(frames) == 90
     assert all((f < 250).mean() > 0.01 for f in frames)
     assert np.abs(frames[0] - frames[len(frames) // 2]).mean() > 0.5  # frames differ
+
+
+def test_demo_never_replaces_a_file_it_did_not_write(tmp_path):
+    from smplgpu.demo import run_demo
+    kw = dict(backend="numpy", sequences=1, seconds=0.5, progress=False, size=32)
+    run_demo(str(tmp_path / "a"), **kw)
+    first = (tmp_path / "a" / "walk.gif").read_bytes()
+    run_demo(str(tmp_path / "a"), **kw)  # its own files it replaces
+    assert (tmp_path / "a" / "walk.gif").read_bytes() == first
+    (tmp_path / "b" / "motion").mkdir(parents=True)
+    (tmp_path / "b" / "walk.gif").write_bytes(b"the user's own")
+    # a file holding exactly what the demo writes is kept (as the cache job keeps one)
+    (tmp_path / "b" / "motion" / "walk_000.npz").write_bytes((tmp_path / "a" / "motion" / "walk_000.npz").read_bytes())
+    with pytest.raises(ValueError, match="walk.gif exists and was not written by smplgpu demo"):
+        run_demo(str(tmp_path / "b"), **kw)
+    assert (tmp_path / "b" / "walk.gif").read_bytes() == b"the user's own"
