@@ -3,7 +3,8 @@ job that shares the folder. A unit (sequence, shard) is recorded twice: "writing
 its output is renamed into place (so a rerun knows the file at that path is a project
 output it may replace) and "done" with its size, frames and SHA-256 after. A damaged
 line (torn by a kill, garbage, not UTF-8, absurdly nested) is skipped with a warning and
-its unit is redone."""
+its unit is redone; a file of that name with lines but not one record is a user's own,
+and is refused rather than appended to."""
 from __future__ import annotations
 
 import fcntl
@@ -35,6 +36,10 @@ class Manifest:
         except OSError as e:
             raise ValueError(f"{self.path}: cannot open the manifest ({e.strerror})") from None
         self.refresh()
+        if self.damaged and not self.entries and not readonly:  # a user's own file of that name
+            self.close()
+            raise ValueError(f"{self.path} holds no smplgpu record: it is not a job's manifest and is "
+                             "not appended to (choose another -o or move it away)")
 
     def refresh(self) -> None:
         size = os.fstat(self._fd).st_size

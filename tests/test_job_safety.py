@@ -498,6 +498,22 @@ def test_a_damaged_manifest_never_makes_a_users_file_ours(tmp_path, model_path):
     assert [os.path.basename(p) for p, _ in summary.failures] == ["d.npz"]
 
 
+@pytest.mark.parametrize("job", ["cache", "synth"])
+def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, job):
+    corpus(tmp_path / "in", n=1)
+    (tmp_path / "out").mkdir()
+    mine = b'{"name": "my dataset", "rows": 3}\nnotes of mine\n'
+    (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
+    with pytest.raises(ValueError, match="holds no smplgpu record"):
+        if job == "cache":
+            cache([tmp_path / "in"], tmp_path / "out", model_path)
+        else:
+            run_synth(SynthSettings(outdir=str(tmp_path / "out"), count=2, shard_size=2, backend="numpy",
+                                    progress=False))
+    assert (tmp_path / "out" / "manifest.jsonl").read_bytes() == mine
+    assert sorted(os.listdir(tmp_path / "out")) in (["manifest.jsonl"], [".smplgpu-locks", "manifest.jsonl"])
+
+
 def test_a_manifest_that_is_a_link_is_refused(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     victim = tmp_path / "victim.txt"
