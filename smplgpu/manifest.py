@@ -16,6 +16,7 @@ log = logging.getLogger("smplgpu")
 
 LAYOUT = 2  # of outputs and records; folders written by another layout are refused
 NAME = "manifest.jsonl"
+KIND_UNIT = ".smplgpu-job"  # a new manifest's first record, naming the job; no output takes the name
 
 
 class Manifest:
@@ -40,6 +41,23 @@ class Manifest:
             self.close()
             raise ValueError(f"{self.path} holds no smplgpu record: it is not a job's manifest and is "
                              "not appended to (choose another -o or move it away)")
+        if not readonly and not self.entries:
+            self._claim_kind()
+
+    def _claim_kind(self) -> None:
+        """Record which job the folder is for, under the manifest's lock: of two jobs of
+        other kinds started at once on a new folder, the second refuses it here, before
+        it writes anything (each saw an empty manifest)."""
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        try:
+            self.refresh()  # raises if a job of another kind got here first
+            if not self.entries:
+                self._write_locked(KIND_UNIT, {"state": "kind"})
+        except BaseException:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            self.close()
+            raise
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
 
     def refresh(self) -> None:
         size = os.fstat(self._fd).st_size
@@ -83,17 +101,20 @@ class Manifest:
     def append(self, unit: str, **record) -> dict:
         """Append one record, durably; a line torn by a killed job is ended first so
         this one is not glued onto it."""
-        record = {"layout": LAYOUT, "job": self.job, "unit": unit, **record}
-        line = (json.dumps(record, sort_keys=True, default=_plain) + "\n").encode()
         fcntl.flock(self._fd, fcntl.LOCK_EX)  # appends of jobs sharing the folder never interleave
         try:
-            size = os.fstat(self._fd).st_size
-            if size and os.pread(self._fd, 1, size - 1) != b"\n":
-                line = b"\n" + line
-            os.write(self._fd, line)
-            os.fsync(self._fd)
+            return self._write_locked(unit, record)
         finally:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def _write_locked(self, unit: str, record: dict) -> dict:
+        record = {"layout": LAYOUT, "job": self.job, "unit": unit, **record}
+        line = (json.dumps(record, sort_keys=True, default=_plain) + "\n").encode()
+        size = os.fstat(self._fd).st_size
+        if size and os.pread(self._fd, 1, size - 1) != b"\n":
+            line = b"\n" + line
+        os.write(self._fd, line)
+        os.fsync(self._fd)
         self.entries[unit] = record
         return record
 

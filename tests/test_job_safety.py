@@ -442,7 +442,7 @@ def test_synth_appends_one_manifest_line_per_shard(tmp_path):
     run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=30, shard_size=1, backend="numpy",
                             outputs=("joints",), progress=False))
     lines = open(tmp_path / "d" / "manifest.jsonl").read().splitlines()
-    assert len(lines) == 31 and json.loads(lines[0])["state"] == "settings"
+    assert len(lines) == 32 and [json.loads(line)["state"] for line in lines[:2]] == ["kind", "settings"]
 
 
 @pytest.mark.parametrize("fmt", ["usd", "obj", "pc2"])
@@ -539,6 +539,16 @@ def test_jobs_of_other_kinds_do_not_share_a_folder(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     with pytest.raises(ValueError, match="output of `smplgpu synth`"):
         cache([tmp_path / "in"], tmp_path / "d", model_path)
+
+
+def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
+    """Each saw no manifest yet: the first to open it claims the folder before writing."""
+    from smplgpu.manifest import Manifest
+    first = Manifest(str(tmp_path), "cache")
+    with pytest.raises(ValueError, match="output of `smplgpu cache`"):
+        Manifest(str(tmp_path), "fit")
+    first.close()
+    Manifest(str(tmp_path), "cache").close()  # a job of its kind shares it
 
 
 def test_a_job_on_a_parent_folder_keeps_a_live_nested_jobs_temporaries(tmp_path):
