@@ -17,6 +17,9 @@ from .limits import MAX_ARRAY_BYTES, MAX_FRAMES, check_frames, npy_header, npy_s
 from .rotations import axis_angle_from_quat, quat_from_axis_angle, slerp
 
 DEFAULT_FPS = 30.0
+# Frame rates a job takes, from a file or an option: beyond them frame times overflow or
+# vanish in outputs' float32 (an MDD's times of a 1e-300 fps file are Inf)
+FPS_RANGE = (0.001, 10000.0)
 # Files that hold a subject's shape but no motion (AMASS shape.npz, MoSh++ stage I).
 SHAPE_ONLY_NAMES = ("shape.npz",)
 SHAPE_ONLY_SUFFIXES = ("_stagei.npz",)
@@ -74,8 +77,12 @@ def _check(path, pose, trans, betas, fps):
     for name, key, arr in (("poses", "pose", pose), ("trans", "trans", trans), ("betas", "betas", betas)):
         if out_of_range(key, arr):
             _fail(path, f"{name} holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS[key]:g}")
-    if not (np.isfinite(fps) and fps > 0):
-        _fail(path, f"frame rate must be positive and finite, got {fps}")
+    if not fps_in_range(fps):
+        _fail(path, f"frame rate must be between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g} fps, got {fps}")
+
+
+def fps_in_range(fps) -> bool:
+    return bool(np.isfinite(fps) and FPS_RANGE[0] <= fps <= FPS_RANGE[1])
 
 
 def _scalar(data, key):
@@ -94,6 +101,12 @@ def text_of(value) -> str:
 def _family_name(value) -> str:
     """'smplx' from 'smplx', b'SMPL-X', 'smpl_x', ..."""
     return "".join(ch for ch in text_of(value).lower() if ch.isalnum())
+
+
+def _real(path, name, value):
+    if value.dtype.kind not in "fiu":  # not strings, booleans, complex or records
+        _fail(path, f"{name} must hold real numbers, got {value.dtype}")
+    return value
 
 
 def _one_body(path, betas) -> np.ndarray:
@@ -127,13 +140,11 @@ def read_npz(path) -> MotionSequence:
                 raise NotASequence(f"{path}: holds a shape (betas) but no motion")
             else:
                 _fail(path, f"no 'poses' (or root_orient/pose_body) array; keys are {sorted(keys)}")
-            if pose.dtype.kind not in "fiu":
-                _fail(path, f"poses must hold real numbers, got {pose.dtype}")
-            pose = np.asarray(pose, dtype=np.float64)
+            pose = np.asarray(_real(path, "poses", pose), dtype=np.float64)
             if pose.ndim > 2:  # T×J×3
                 pose = pose.reshape(pose.shape[0], int(np.prod(pose.shape[1:])))
-            trans = data["trans"] if "trans" in keys else np.zeros((len(pose), 3))
-            betas = _one_body(path, data["betas"]) if "betas" in keys else np.zeros(0)
+            trans = _real(path, "trans", data["trans"]) if "trans" in keys else np.zeros((len(pose), 3))
+            betas = _one_body(path, _real(path, "betas", data["betas"])) if "betas" in keys else np.zeros(0)
             fps = next((_scalar(data, k) for k in ("mocap_framerate", "mocap_frame_rate", "fps")
                         if k in keys), DEFAULT_FPS)
             gender = normalize_gender(data["gender"]) if "gender" in keys else "neutral"

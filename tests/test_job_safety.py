@@ -132,6 +132,16 @@ def test_a_link_inside_the_output_folder_cannot_take_an_output_outside(tmp_path,
     assert os.listdir(tmp_path / "elsewhere") == [] and summary.sequences == 1
 
 
+def test_names_with_spaces_non_ascii_and_non_utf8_bytes_are_cached_and_resumed(tmp_path, model_path):
+    names = ["sp ace/ünï/wälk 01.npz", os.fsdecode(b"bad\xff.npz")]  # Linux names are bytes
+    for i, name in enumerate(names):
+        motion(os.path.join(tmp_path, "in", name), seed=i)
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path)
+    assert summary.ok and summary.sequences == 2, summary.report()
+    assert os.path.isfile(os.path.join(tmp_path, "out", os.fsdecode(b"bad\xff.pc2")))
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path).skipped == 2
+
+
 # --- start-up cleanup --------------------------------------------------------------------
 
 def test_cleanup_removes_only_dead_jobs_temporaries_after_validation(tmp_path, model_path):
@@ -215,6 +225,25 @@ def test_resume_redoes_truncated_or_altered_outputs(tmp_path, model_path):
     assert cache([tmp_path / "in"], out, model_path, verify=True).sequences == 1 and tree(out) == clean
 
 
+def test_a_path_spelled_another_way_is_the_same_fingerprint(tmp_path, model_path, monkeypatch):
+    """A rerun from another folder, or with 'in/' for 'in', resumes: settings are what
+    the paths resolve to, not their spelling (a model file keeps its name: its key)."""
+    corpus(tmp_path / "in", n=2)
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path).sequences == 2
+    monkeypatch.chdir(model_path.parent)
+    assert cache([tmp_path / "in"], tmp_path / "out", model_path.name).skipped == 2
+    kw = dict(count=4, shard_size=2, backend="numpy", progress=False)
+    run_synth(SynthSettings(outdir=str(tmp_path / "d"), model=str(model_path), motion=str(tmp_path / "in"), **kw))
+    monkeypatch.chdir(tmp_path)
+    again = run_synth(SynthSettings(outdir="d", model=os.path.relpath(model_path), motion="in/", **kw))
+    assert again.skipped == 2 and again.written == 0
+    odd = tmp_path / os.fsdecode(b"m\xff")  # a model under a name that is not UTF-8
+    odd.mkdir()
+    os.symlink(model_path, odd / "small.npz")
+    assert cache([tmp_path / "in"], tmp_path / "odd", odd / "small.npz").sequences == 2
+    assert cache([tmp_path / "in"], tmp_path / "odd", odd).ok
+
+
 def test_another_backend_is_another_fingerprint(tmp_path, model_path):
     pytest.importorskip("pyopencl")
     corpus(tmp_path / "in", n=2)
@@ -258,7 +287,7 @@ def test_changed_kernels_are_another_fingerprint(tmp_path, model_path, monkeypat
 def test_bad_files_fail_alone_and_named(tmp_path, model_path):
     good = corpus(tmp_path / "in", n=3)
     motion(tmp_path / "in" / "huge.npz", poses=np.full((5, 156), 1e300))
-    motion(tmp_path / "in" / "slow.npz", frames=50, mocap_framerate=np.array(1e-4))
+    motion(tmp_path / "in" / "slow.npz", frames=400, mocap_framerate=np.array(1e-3))
     (tmp_path / "in" / "tiny.npz").write_bytes(_lying_npz())
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "s1").write_text("a file where a folder is needed")
@@ -271,6 +300,18 @@ def test_bad_files_fail_alone_and_named(tmp_path, model_path):
     assert summary.sequences == len(good) - 1
     with pytest.raises(JobError, match="huge.npz"):
         cache([tmp_path / "in"], tmp_path / "out2", model_path, fps=30.0, strict=True)
+
+
+@pytest.mark.parametrize("fmt", ["mdd", "usd"])
+def test_frame_rates_beyond_float32_times_fail_alone_and_named(tmp_path, model_path, fmt):
+    """A file's rate is held to the --fps range: an MDD of a 1e-300 fps file had Inf times."""
+    motion(tmp_path / "in" / "good.npz")
+    for name, fps in (("tiny", 1e-300), ("huge", 1e39), ("zero", 0.0)):
+        motion(tmp_path / "in" / f"{name}.npz", mocap_framerate=np.array(fps))
+    summary = cache([tmp_path / "in"], tmp_path / "out", model_path, format=fmt)
+    failed = {os.path.basename(p): r for p, r in summary.failures}
+    assert set(failed) == {"tiny.npz", "huge.npz", "zero.npz"} and summary.sequences == 1, failed
+    assert all("frame rate" in r for r in failed.values())
 
 
 def _lying_npz() -> bytes:
@@ -325,23 +366,35 @@ def test_clean_one_line_errors(tmp_path, model_path, case):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-@pytest.mark.parametrize("writers", [1, 3])
-def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path, writers):
-    """Also with several writer lanes, each meeting the limit while the others write."""
+@pytest.mark.parametrize("writers, fmt", [(1, "pc2"), (3, "pc2"), (1, "usd")])
+def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path, writers, fmt):
+    """Also with several writer lanes, each meeting the limit while the others write, and
+    for USD, whose library reports the write error as a Tf error of its own."""
     corpus(tmp_path / "in", n=4)
-    cache([tmp_path / "in"], tmp_path / "clean", model_path)
+    cache([tmp_path / "in"], tmp_path / "clean", model_path, format=fmt)
     out = tmp_path / "out"
 
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (6000, 6000))
 
     args = ["cache", tmp_path / "in", "-o", out, "--model", model_path, "--backend", "numpy", "-q",
-            "--writers", str(writers)]
+            "--writers", str(writers), "--format", fmt]
     r = cli(*args, preexec_fn=limit)
     assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not leftovers(out)
     assert cli(*args).returncode == 0
     assert tree(out) == tree(tmp_path / "clean")
+
+
+def test_synth_past_a_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path):
+    args = ["synth", "--count", "30", "--shard-size", "10", "--outputs", "vertices", "--backend", "numpy", "-q"]
+    assert cli(*args, "-o", tmp_path / "clean").returncode == 0
+    r = cli(*args, "-o", tmp_path / "out",
+            preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)))
+    assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not leftovers(tmp_path / "out")
+    assert cli(*args, "-o", tmp_path / "out").returncode == 0
+    assert tree(tmp_path / "out") == tree(tmp_path / "clean")
 
 
 def test_disk_full_on_a_small_tmpfs(tmp_path, model_path):
@@ -389,7 +442,7 @@ def test_synth_appends_one_manifest_line_per_shard(tmp_path):
     run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=30, shard_size=1, backend="numpy",
                             outputs=("joints",), progress=False))
     lines = open(tmp_path / "d" / "manifest.jsonl").read().splitlines()
-    assert len(lines) == 31 and json.loads(lines[0])["state"] == "settings"
+    assert len(lines) == 32 and [json.loads(line)["state"] for line in lines[:2]] == ["kind", "settings"]
 
 
 @pytest.mark.parametrize("fmt", ["usd", "obj", "pc2"])
@@ -445,6 +498,22 @@ def test_a_damaged_manifest_never_makes_a_users_file_ours(tmp_path, model_path):
     assert [os.path.basename(p) for p, _ in summary.failures] == ["d.npz"]
 
 
+@pytest.mark.parametrize("job", ["cache", "synth"])
+def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, job):
+    corpus(tmp_path / "in", n=1)
+    (tmp_path / "out").mkdir()
+    mine = b'{"name": "my dataset", "rows": 3}\nnotes of mine\n'
+    (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
+    with pytest.raises(ValueError, match="holds no smplgpu record"):
+        if job == "cache":
+            cache([tmp_path / "in"], tmp_path / "out", model_path)
+        else:
+            run_synth(SynthSettings(outdir=str(tmp_path / "out"), count=2, shard_size=2, backend="numpy",
+                                    progress=False))
+    assert (tmp_path / "out" / "manifest.jsonl").read_bytes() == mine
+    assert sorted(os.listdir(tmp_path / "out")) in (["manifest.jsonl"], [".smplgpu-locks", "manifest.jsonl"])
+
+
 def test_a_manifest_that_is_a_link_is_refused(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     victim = tmp_path / "victim.txt"
@@ -470,6 +539,16 @@ def test_jobs_of_other_kinds_do_not_share_a_folder(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     with pytest.raises(ValueError, match="output of `smplgpu synth`"):
         cache([tmp_path / "in"], tmp_path / "d", model_path)
+
+
+def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
+    """Each saw no manifest yet: the first to open it claims the folder before writing."""
+    from smplgpu.manifest import Manifest
+    first = Manifest(str(tmp_path), "cache")
+    with pytest.raises(ValueError, match="output of `smplgpu cache`"):
+        Manifest(str(tmp_path), "fit")
+    first.close()
+    Manifest(str(tmp_path), "cache").close()  # a job of its kind shares it
 
 
 def test_a_job_on_a_parent_folder_keeps_a_live_nested_jobs_temporaries(tmp_path):
