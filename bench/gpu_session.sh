@@ -43,17 +43,17 @@ timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iter
 timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
 timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-elif [ "$part" = next ]; then  # session 7's second call: what the first left open
+elif [ "$part" = next ]; then  # session 7's second machine: what the first left open, most wanted first
 timeout 60 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
   -k "cuda or warp_solver or warp_blocks" 2>&1 | tail -8 | tee "$OUT/tests.txt"
-timeout 50 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
+timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
+timeout 200 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 \
+  --backend warp --device cuda --json "$OUT/train_h100_it4.json" 2>&1 | quiet | tail -1 | cut -c1-1500
 timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
 timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 \
   --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -4
-timeout 240 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 \
-  --backend warp --device cuda --json "$OUT/train_h100_it4.json" 2>&1 | quiet | tail -1 | cut -c1-1500
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
