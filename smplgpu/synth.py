@@ -11,6 +11,7 @@ import io
 import logging
 import os
 import time
+import zipfile
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 
@@ -329,6 +330,16 @@ def _settings_record(manifest, s, fp, outdir, gender_table):
                          "device, version or build of the kernels); choose a new -o")
 
 
+def save_npz(f, arrays: dict) -> None:
+    """np.savez's bytes (stored members, zip64, each array in .npy format), with the zip
+    closed on the way out of an error: NumPy 1.24 left it open on a failed write, and its
+    __del__ later printed a traceback into the job's one-line disk-full message."""
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+        for name, value in arrays.items():
+            with z.open(name + ".npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
 def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
     """Write shard `index` atomically; returns its manifest record. A file at its path
     that the manifest does not record is kept if it holds exactly this shard, and is
@@ -338,12 +349,12 @@ def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace:
     target = os.path.join(outdir, shard_name(index))
     if os.path.lexists(target) and not may_replace:
         buf = io.BytesIO()
-        np.savez(buf, **arrays)
+        save_npz(buf, arrays)
         if not os.path.isfile(target) or os.path.islink(target) or file_hash(target) != \
                 hashlib.sha256(buf.getvalue()).hexdigest():
             return {"error": f"{target} exists and was not written by smplgpu: it is not replaced"}
     try:
-        atomic_write(target, lambda f: np.savez(f, **arrays), job_id)
+        atomic_write(target, lambda f: save_npz(f, arrays), job_id)
     except OSError as e:
         if is_disk_full(e):
             what = "file-size limit" if e.errno == errno.EFBIG else "disk full"  # EFBIG: ulimit -f, not space

@@ -196,7 +196,9 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
     # float32 GEMMs round by their operands' shapes, so the two agree to the backends' tolerance
     mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
     np.testing.assert_allclose(mesh(chunked), mesh(whole), rtol=0, atol=FIT_TOLERANCE["mesh"])
-    np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["error"])
+    # a mean distance moves at most as far as the mesh does: 1e-6 failed once at 1.5e-6
+    # (these frames are 20-30 mm from converged, where rounding weighs most)
+    np.testing.assert_allclose(chunked.error, whole.error, rtol=0, atol=FIT_TOLERANCE["mesh"])
 
 
 def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rng, monkeypatch):

@@ -185,3 +185,16 @@ def test_gender_mix_beside_a_wider_model_of_the_topology(tmp_path):
                      outputs=("joints", "vertices"), dtype="float32")
     assert not summary.failures
     _each_sample_is_its_own_models(out, own, "numpy")
+
+
+def test_shards_are_np_savez_bytes(rng):
+    # synth writes shards through its own zip (closed on errors), byte for byte np.savez's
+    import io
+
+    from smplgpu.synth import save_npz
+    arrays = {"joints": rng.normal(0, 1, (7, 24, 3)).astype(np.float32), "gender": np.array([0, 1, 2], np.uint8),
+              "cam_focal": np.float64(5.0), "empty": np.zeros((0, 3))}
+    ours, numpys = io.BytesIO(), io.BytesIO()
+    save_npz(ours, arrays)
+    np.savez(numpys, **arrays)
+    assert ours.getvalue() == numpys.getvalue()
