@@ -15,6 +15,7 @@ written) fails that input, named, and the job goes on (`--strict` stops); everyt
 else (settings, a full disk, an unusable output folder) stops the job with one line."""
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import errno
 import hashlib
@@ -67,6 +68,9 @@ UP_CHOICES = ("source",) + UP_AXES
 # (x, y, z) -> (x, z, -y).
 _UP_ROTATION = {("z", "y"): np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
                 ("y", "z"): np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])}
+
+
+LANE_BATCHES = 2  # batches the writer lanes may hold at once, beyond the pipeline's own
 
 
 def default_writers() -> int:
@@ -401,7 +405,9 @@ class _Job:
         self.mutex = threading.Lock()  # the summary is shared by the threads
         self.topology_mutex = threading.Lock()  # two lanes may open outputs in one folder
         self.lanes = 1 if s.format == "usd" else s.writers  # pxr authoring stays on one thread
-        self.lane_pool = None  # the writer threads of the `_stream` call running
+        self.lane_threads = None  # one single-thread executor a lane, of the `_stream` call running
+        self.in_lanes = collections.deque()  # batches the lanes still write: [their futures]
+        self.lane_busy = [0.0] * self.lanes  # seconds each lane spent writing
 
     # --- read ---------------------------------------------------------------------
 
@@ -454,24 +460,45 @@ class _Job:
     # --- write ----------------------------------------------------------------------
 
     def consume(self, batch, vertices):
-        """Writer stage: hand each segment's frames to its sequence's writer. Segments go
-        to lanes by sequence (a sequence's frames stay in order on one lane) and the lanes
-        write at once: one file's writing and hashing alone are slower than a fast disk.
-        Returns when every lane is done, so the batch's vertices may then be reused."""
+        """Writer stage: hand each segment's frames to its sequence's lane (a thread of its
+        own, so a sequence's frames stay in order) and go on to the next batch while the
+        lanes write: one file's writing and hashing alone are slower than a fast disk,
+        and a batch holds only a few sequences, so waiting for each batch's lanes kept
+        most of them idle (73 % of an H100 host's disk). At most LANE_BATCHES batches
+        are in the lanes at once (memory stays bounded); a lane's error comes out here,
+        at most that many batches late, or from finish_lanes."""
         lanes = {}
         for seg in batch.segments:
             lanes.setdefault(seg.seq % self.lanes, []).append(seg)
-        if len(lanes) == 1:
-            written = [self._write_segments(next(iter(lanes.values())), vertices)]
-        else:
-            futures = [self.lane_pool.submit(self._write_segments, segs, vertices) for segs in lanes.values()]
-            concurrent.futures.wait(futures)
-            written = [f.result() for f in futures]  # the first lane's error, if any
-        self.bar.update(sum(written))
+        self.in_lanes.append([self.lane_threads[lane].submit(self._write_segments, lane, segs, vertices)
+                              for lane, segs in lanes.items()])
+        while len(self.in_lanes) > LANE_BATCHES:
+            self._written(self.in_lanes.popleft())
 
-    def _write_segments(self, segments, vertices) -> int:
+    def _written(self, futures):
+        concurrent.futures.wait(futures)
+        self.bar.update(sum(f.result() for f in futures))  # the first lane's error, if any
+
+    def finish_lanes(self, errors=True):
+        """Wait for every batch still in the lanes; with errors=False (a job already
+        failing), only wait, so nothing writes while the job cleans up."""
+        while self.in_lanes:
+            futures = self.in_lanes.popleft()
+            if errors:
+                self._written(futures)
+            else:
+                concurrent.futures.wait(futures)
+
+    def _write_segments(self, lane, segments, vertices) -> int:
         """One lane's segments; returns the frames written. A write error of one output
         fails that input; a full disk stops the job."""
+        start = time.perf_counter()
+        try:
+            return self._write_lane(segments, vertices)
+        finally:
+            self.lane_busy[lane] += time.perf_counter() - start
+
+    def _write_lane(self, segments, vertices) -> int:
         frames = 0
         for seg in segments:
             if seg.seq in self.failed:
@@ -674,9 +701,13 @@ def until_done(units, run, busy, poll=0.2) -> dict:
 
 def _stream(job: _Job, todo) -> dict:
     """Read ahead on a thread pool, pack, compute and write; returns the stage times."""
-    with concurrent.futures.ThreadPoolExecutor(job.lanes, thread_name_prefix="write") as lanes:
-        job.lane_pool = lanes
+    job.lane_threads = [concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"write{i}")
+                        for i in range(job.lanes)]
+    try:
         return _stream_through(job, todo, Pipeline(job.start, job.consume))
+    finally:
+        for lane in job.lane_threads:
+            lane.shutdown(wait=True)
 
 
 def _stream_through(job: _Job, todo, pipeline) -> dict:
@@ -719,17 +750,21 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
             if last is not None:
                 pipeline.submit(last)
         pipeline.close()
+        job.finish_lanes()
     except BaseException as e:
         pipeline.error = pipeline.error or RuntimeError("stopped")
         try:
             pipeline.close()
         except BaseException:
             pass
+        job.finish_lanes(errors=False)  # no lane writes while the outputs are aborted
         job.abort()
         if is_disk_full(e):
             raise JobError(disk_full_message(job.outdir, e, job.bar, job.models.values(), job.s.dtype)) from None
         raise
-    return {"read (summed over readers)": read_time, **pipeline.timings()}
+    # the write stage only hands batches to the lanes: their own work is the writing
+    return {"read (summed over readers)": read_time, "compute": pipeline.timings()["compute"],
+            "write (summed over lanes)": sum(job.lane_busy)}
 
 
 def disk_full_message(outdir, e, bar, models, dtype) -> str:

@@ -311,16 +311,19 @@ def test_models_of_one_topology_share_an_engine_and_keep_their_bytes(
         assert got.tobytes() == want.tobytes(), path
 
 
-def test_writer_lanes_keep_every_byte(tmp_path, model_folder):
+@pytest.mark.parametrize("batch", [50, 16])
+def test_writer_lanes_keep_every_byte(tmp_path, model_folder, batch):
     """Outputs written by several writer threads at once (sequences spread over lanes,
-    small batches so a batch spans several sequences) are the bytes one writer gives."""
+    small batches so a batch spans several sequences; at 16 a sequence spans up to
+    three batches and the lanes hold several batches at once) are the bytes one writer
+    gives."""
     root = tmp_path / "corpus"
     write_corpus(root, 12, seed=5, max_frames=40, broken=False)
     outputs = {}
     for writers in (1, 3):
         out = tmp_path / f"writers{writers}"
         summary = run_cache([root], CacheSettings(outdir=str(out), model=str(model_folder), format="npy",
-                                                  batch=50, writers=writers, backend="numpy", progress=False))
+                                                  batch=batch, writers=writers, backend="numpy", progress=False))
         assert summary.ok and summary.sequences == 12
         outputs[writers] = {os.path.relpath(os.path.join(d, f), out): open(os.path.join(d, f), "rb").read()
                             for d, _, fs in os.walk(out) for f in fs if f != "manifest.jsonl"}
