@@ -121,6 +121,9 @@ class BodyModel:
                 f" n_betas={self.n_betas}, n_influences={self.n_influences})")
 
 
+MAX_MODEL_COORDINATE = 1e5  # metres, for template and blend-shape entries alike
+
+
 def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights, parents,
                     faces) -> None:
     """Raise ValueError naming `name` and the problem unless the arrays form a model."""
@@ -154,7 +157,13 @@ def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights,
     for key, arr in (("v_template", v_template), ("shapedirs", shapedirs),
                      ("posedirs", posedirs), ("J_regressor", J_regressor), ("weights", weights)):
         if not np.all(np.isfinite(arr)):
-            fail(f"{key} holds NaN or Inf")
+            fail(f"{key} holds NaN or Inf (as float32, which the kernels compute in)")
+    for key, arr in (("v_template", v_template), ("shapedirs", shapedirs), ("posedirs", posedirs)):
+        # finite in float32 is not enough: blended, regressed and posed, values near its
+        # limit overflow to Inf in the kernels' sums
+        if arr.size and np.abs(arr).max() > MAX_MODEL_COORDINATE:
+            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g} (a body model is in metres; "
+                 f"the largest is {np.abs(arr).max():g})")
     if weights.min() < -1e-6:
         fail(f"weights must be non-negative, min is {weights.min():g}")
     sums = weights.sum(axis=1)

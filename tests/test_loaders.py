@@ -98,6 +98,11 @@ def test_bad_models_name_the_problem(tmp_path, small_model):
         ("posedirs must be 60×3×36", dict(posedirs=small_model.posedirs[:, :, :9])),
         (r"missing model keys \['f'\]", dict(f=None)),
         ("v_template holds NaN", dict(v_template=np.full_like(small_model.v_template, np.nan))),
+        # finite in float64, not in float32
+        ("v_template holds NaN or Inf \\(as float32", dict(v_template=np.full(small_model.v_template.shape, 1e39))),
+        # finite in float32, but the regressed joints and the skinning would overflow
+        (r"shapedirs holds values beyond ±100000 \(a body model is in metres; the largest is 3e\+38\)",
+         dict(shapedirs=np.full(small_model.shapedirs.shape, 3e38))),
         ("faces index vertices outside", dict(f=small_model.faces + 100)),
         ("parents must form a tree with parent < child; joint 2 has parent 3",
          dict(kintree_table=np.array([[2**32 - 1, 0, 3, 1, 1], [0, 1, 2, 3, 4]]))),
