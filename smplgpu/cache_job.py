@@ -767,11 +767,16 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
             "write (summed over lanes)": sum(job.lane_busy)}
 
 
-def disk_full_message(outdir, e, bar, models, dtype) -> str:
-    remaining = bar.total - bar.n if bar.total else 0
+def disk_full_message(outdir, e, bar, models=(), dtype=None) -> str:
+    """The one line a job stops with on a full disk (or past a file-size limit); with
+    `models` and `dtype`, the progress bar counts frames and the vertex bytes still to
+    write are estimated (a fit's bar counts sequences: no estimate)."""
+    what = "file-size limit" if getattr(e, "errno", None) == errno.EFBIG else "disk full"
     model = next(iter(models), None)
-    per_frame = model.n_verts * 3 * np.dtype(dtype).itemsize if model else 0
-    return (f"{'file-size limit' if getattr(e, 'errno', None) == errno.EFBIG else 'disk full'} while writing "
-            f"under {outdir}: {free_bytes(outdir) / 2**20:.0f} MiB free, the outputs "
-            f"still to write need about {remaining * per_frame / 2**20:.0f} MiB; this job's temporaries "
-            "are removed and a rerun finishes the rest")
+    need = ""
+    if model is not None and dtype is not None:
+        remaining = bar.total - bar.n if bar.total else 0
+        need = (", the outputs still to write need about "
+                f"{remaining * model.n_verts * 3 * np.dtype(dtype).itemsize / 2**20:.0f} MiB")
+    return (f"{what} while writing under {outdir}: {free_bytes(outdir) / 2**20:.0f} MiB free{need}; "
+            "this job's temporaries are removed and a rerun finishes the rest")

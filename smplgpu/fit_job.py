@@ -123,7 +123,7 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
                 except OSError as e:
                     ledger.release(unit)
                     if is_disk_full(e):
-                        raise JobError(disk_full_message(plan.outdir, e, bar, [model], "float64")) from None
+                        raise JobError(disk_full_message(plan.outdir, e, bar)) from None
                     raise
                 bar.update(1)
             return {}

@@ -386,6 +386,18 @@ def test_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path, model_path
     assert tree(out) == tree(tmp_path / "clean")
 
 
+def test_fit_past_a_file_size_limit_says_so_without_a_vertex_estimate(tmp_path, model_path):
+    # a fit's outputs are parameters, and its progress counts sequences: no "need about"
+    corpus(tmp_path / "in", n=2)
+    cache([tmp_path / "in"], tmp_path / "caches", model_path, format="npy")
+    args = ["fit", tmp_path / "caches", "-o", tmp_path / "fits", "--model", model_path, "--backend", "numpy",
+            "--iterations", "0", "-q"]
+    r = cli(*args, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (200, 200)))
+    assert r.returncode == 2 and "file-size limit" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert "need about" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not leftovers(tmp_path / "fits")
+
+
 def test_synth_past_a_file_size_limit_stops_cleanly_and_a_rerun_finishes(tmp_path):
     args = ["synth", "--count", "30", "--shard-size", "10", "--outputs", "vertices", "--backend", "numpy", "-q"]
     assert cli(*args, "-o", tmp_path / "clean").returncode == 0
