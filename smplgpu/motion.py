@@ -112,7 +112,9 @@ def _real(path, name, value):
 def _one_body(path, betas) -> np.ndarray:
     """A sequence's shape: (n,) or per-frame (T, n) rows that are all equal."""
     betas = np.asarray(betas, dtype=np.float64)
-    if betas.ndim == 2 and len(betas) > 0:
+    if betas.ndim > 2 or (betas.ndim == 2 and len(betas) == 0):
+        _fail(path, f"betas must be (n,) or per frame (T, n), got shape {betas.shape}")
+    if betas.ndim == 2:
         if not np.all(betas == betas[:1]):
             _fail(path, f"betas change over the sequence ({betas.shape}); a sequence has one body shape")
         return betas[0]

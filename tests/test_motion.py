@@ -43,6 +43,8 @@ def test_smplx_parts_are_assembled_in_smplx_order(tmp_path):
     (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.full((2, 3), "a")), "trans must hold real numbers"),
     (lambda p: np.savez(p, poses=np.zeros((2, 72)), trans=np.ones((2, 3), bool)), "trans must hold real numbers"),
     (lambda p: np.savez(p, poses=np.zeros((2, 72)), betas=np.array(["1", "2"])), "betas must hold real numbers"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), betas=np.zeros((2, 2, 2))), r"betas must be \(n,\) or per frame"),
+    (lambda p: np.savez(p, poses=np.zeros((2, 72)), betas=np.zeros((0, 10))), r"betas must be \(n,\) or per frame"),
 ])
 def test_bad_motion_files_name_file_and_problem(tmp_path, make, message):
     path = tmp_path / "bad.npz"
