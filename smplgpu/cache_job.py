@@ -481,13 +481,15 @@ class _Job:
 
     def finish_lanes(self, errors=True):
         """Wait for every batch still in the lanes; with errors=False (a job already
-        failing), only wait, so nothing writes while the job cleans up."""
+        failing), only wait, so nothing writes while the job cleans up. A batch leaves
+        `in_lanes` only once its lanes are done: a wait cut short (Ctrl-C) leaves it
+        there for the wait before the outputs are aborted."""
         while self.in_lanes:
-            futures = self.in_lanes.popleft()
+            futures = self.in_lanes[0]
+            concurrent.futures.wait(futures)
+            self.in_lanes.popleft()
             if errors:
                 self._written(futures)
-            else:
-                concurrent.futures.wait(futures)
 
     def _write_segments(self, lane, segments, vertices) -> int:
         """One lane's segments; returns the frames written. A write error of one output

@@ -620,3 +620,49 @@ def test_workers_of_one_job_can_write_one_shared_file_at_once(tmp_path):
         p.join()
     assert [p.exitcode for p in procs] == [0, 0]
     assert os.listdir(tmp_path) == ["topology-x.obj"]
+
+
+# --- writer lanes ---------------------------------------------------------------------
+
+def _same_length_corpus(root, n=6, frames=5):
+    return [motion(os.path.join(root, f"a{i}.npz"), frames=frames, seed=i) for i in range(n)]
+
+
+def test_an_interrupt_while_the_lanes_finish_aborts_only_after_they_stop(tmp_path, model_path, monkeypatch):
+    """Ctrl-C while the job waits for the lanes' last batches: the outputs are aborted
+    once no lane writes, so no input fails for it and no temporary is left."""
+    import concurrent.futures
+    import threading
+    import types
+
+    from smplgpu import cache_job, writers
+    _same_length_corpus(tmp_path / "in", n=4, frames=20)
+    in_write, aborted, log = threading.Event(), threading.Event(), []
+    real_write, real_abort = writers._StreamWriter.write, cache_job._Job.abort
+
+    def write(self, frames):
+        in_write.set()
+        aborted.wait(0.5)  # a lane still writing when the outputs are aborted would go on here
+        log.append("write after abort" if aborted.is_set() else "write")
+        return real_write(self, frames)
+
+    def abort(self):
+        aborted.set()
+        log.append("abort")
+        return real_abort(self)
+
+    def wait(futures, *args, **kw):
+        if threading.current_thread() is threading.main_thread() and not log:
+            in_write.wait(5)
+            log.append("interrupt")
+            raise KeyboardInterrupt
+        return concurrent.futures.wait(futures, *args, **kw)
+
+    monkeypatch.setattr(writers._StreamWriter, "write", write)
+    monkeypatch.setattr(cache_job._Job, "abort", abort)
+    monkeypatch.setattr(cache_job, "concurrent", types.SimpleNamespace(futures=types.SimpleNamespace(
+        wait=wait, ThreadPoolExecutor=concurrent.futures.ThreadPoolExecutor)))
+    with pytest.raises(KeyboardInterrupt):
+        cache([tmp_path / "in"], tmp_path / "out", model_path, batch=1000, writers=2)
+    assert log[0] == "interrupt" and "write after abort" not in log, log
+    assert not leftovers(tmp_path / "out")
