@@ -408,6 +408,7 @@ class _Job:
         self.lane_threads = None  # one single-thread executor a lane, of the `_stream` call running
         self.in_lanes = collections.deque()  # batches the lanes still write: [their futures]
         self.lane_busy = [0.0] * self.lanes  # seconds each lane spent writing
+        self.stopping = threading.Event()  # the job fails: the lanes write nothing more
 
     # --- read ---------------------------------------------------------------------
 
@@ -466,7 +467,8 @@ class _Job:
         and a batch holds only a few sequences, so waiting for each batch's lanes kept
         most of them idle (73 % of an H100 host's disk). At most LANE_BATCHES batches
         are in the lanes at once (memory stays bounded); a lane's error comes out here,
-        at most that many batches late, or from finish_lanes."""
+        at most that many batches late, or from finish_lanes, and from the error on
+        no lane writes more (`stopping`)."""
         lanes = {}
         for seg in batch.segments:
             lanes.setdefault(seg.seq % self.lanes, []).append(seg)
@@ -497,12 +499,17 @@ class _Job:
         start = time.perf_counter()
         try:
             return self._write_lane(segments, vertices)
+        except BaseException:
+            self.stopping.set()  # an error of the job (a full disk, --strict): it stops here
+            raise
         finally:
             self.lane_busy[lane] += time.perf_counter() - start
 
     def _write_lane(self, segments, vertices) -> int:
         frames = 0
         for seg in segments:
+            if self.stopping.is_set():  # batches handed on before the job's error came out
+                break
             if seg.seq in self.failed:
                 continue
             prep = self.meta[seg.seq]
@@ -755,6 +762,7 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
         job.finish_lanes()
     except BaseException as e:
         pipeline.error = pipeline.error or RuntimeError("stopped")
+        job.stopping.set()
         try:
             pipeline.close()
         except BaseException:

@@ -1,6 +1,7 @@
 """Jobs that lose nothing: two jobs on one folder, paths that resolve elsewhere, files the
 project did not write, name collisions, link loops, damaged outputs and manifests, one
 bad input among good ones, and clean one-line errors. A small model keeps these fast."""
+import errno
 import json
 import os
 import resource
@@ -666,3 +667,28 @@ def test_an_interrupt_while_the_lanes_finish_aborts_only_after_they_stop(tmp_pat
         cache([tmp_path / "in"], tmp_path / "out", model_path, batch=1000, writers=2)
     assert log[0] == "interrupt" and "write after abort" not in log, log
     assert not leftovers(tmp_path / "out")
+
+
+@pytest.mark.parametrize("failure", ["strict", "disk full"])
+def test_a_lane_that_fails_the_job_writes_nothing_after(tmp_path, model_path, monkeypatch, failure):
+    """One lane, a batch a sequence: the job stops at the first output's failure, and the
+    batches already handed to the lane are not written (nor their outputs made done)."""
+    from smplgpu import writers
+    _same_length_corpus(tmp_path / "in")
+    out = tmp_path / "out"
+    out.mkdir()
+    if failure == "strict":
+        (out / "a0.pc2").write_bytes(b"the user's own file")  # never replaced: fails a0
+    else:
+        real_write = writers._StreamWriter.write
+
+        def write(self, frames):
+            if os.path.basename(self.tmp).endswith("a0.pc2"):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self.tmp)
+            return real_write(self, frames)
+
+        monkeypatch.setattr(writers._StreamWriter, "write", write)
+    with pytest.raises(JobError, match="a0" if failure == "strict" else "disk full"):
+        cache([tmp_path / "in"], out, model_path, batch=5, writers=1, strict=True)
+    assert sorted(p for p in os.listdir(out) if p.endswith(".pc2")) == (["a0.pc2"] if failure == "strict" else [])
+    assert not leftovers(out)
