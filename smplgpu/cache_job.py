@@ -712,6 +712,7 @@ def _stream(job: _Job, todo) -> dict:
     """Read ahead on a thread pool, pack, compute and write; returns the stage times."""
     job.lane_threads = [concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"write{i}")
                         for i in range(job.lanes)]
+    job.lane_busy = [0.0] * job.lanes  # this call's: until_done adds the rounds up
     try:
         return _stream_through(job, todo, Pipeline(job.start, job.consume))
     finally:

@@ -692,3 +692,33 @@ def test_a_lane_that_fails_the_job_writes_nothing_after(tmp_path, model_path, mo
         cache([tmp_path / "in"], out, model_path, batch=5, writers=1, strict=True)
     assert sorted(p for p in os.listdir(out) if p.endswith(".pc2")) == (["a0.pc2"] if failure == "strict" else [])
     assert not leftovers(out)
+
+
+def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypatch):
+    """A unit held by another job is done in a second round; the lanes' time of the first
+    round is not counted again in the second."""
+    import threading
+    import time
+
+    from smplgpu import cache_job
+    _same_length_corpus(tmp_path / "in", n=2)
+    out = tmp_path / "out"
+    out.mkdir()
+    other = JobLock(str(out))
+    assert other.claim("a0.pc2")
+    threading.Timer(0.5, other.close).start()
+    real, took = cache_job._Job._write_lane, []
+
+    def slow(self, segments, vertices):
+        t0 = time.perf_counter()
+        time.sleep(0.3)  # more than the timing's noise
+        try:
+            return real(self, segments, vertices)
+        finally:
+            took.append(time.perf_counter() - t0)
+
+    monkeypatch.setattr(cache_job._Job, "_write_lane", slow)
+    summary = cache([tmp_path / "in"], out, model_path, batch=1000, writers=1)
+    assert summary.ok and summary.sequences == 2
+    assert len(took) == 2 and abs(summary.stages["write (summed over lanes)"] - sum(took)) < 0.1, \
+        (summary.stages, took)
