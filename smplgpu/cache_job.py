@@ -187,10 +187,11 @@ def _check_settings(s: CacheSettings):
 
 def _check_memory(s: CacheSettings, model):
     """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
-    need = (2 + 5) * s.batch * model.n_verts * 3 * 4
+    batches = 2 + 5 + LANE_BATCHES  # queue_depth 2, and LANE_BATCHES more in the writer lanes
+    need = batches * s.batch * model.n_verts * 3 * 4
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > total // 2:
-        fits = max(1, (total // 2) // (7 * model.n_verts * 3 * 4))
+        fits = max(1, (total // 2) // (batches * model.n_verts * 3 * 4))
         raise JobError(f"--batch {s.batch} needs about {need / 2**30:.1f} GiB of vertex buffers for a "
                        f"{model.n_verts}-vertex model; at most --batch {fits} fits in half of this "
                        f"machine's {total / 2**30:.0f} GiB")

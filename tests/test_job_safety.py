@@ -722,3 +722,15 @@ def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypat
     assert summary.ok and summary.sequences == 2
     assert len(took) == 2 and abs(summary.stages["write (summed over lanes)"] - sum(took)) < 0.1, \
         (summary.stages, took)
+
+
+def test_the_memory_check_counts_the_batches_in_the_lanes(monkeypatch):
+    """scheduler.py's bound: (queue_depth 2 + 7) batches of vertices."""
+    from smplgpu import cache_job
+    model = smplgpu.synthetic_model(n_verts=200, n_joints=52, n_betas=16, seed=4)
+    s = CacheSettings(outdir="unused", batch=1000)
+    per_batch = 1000 * model.n_verts * 3 * 4
+    pages = 2 * 8 * per_batch // 4096  # half of memory holds 8 batches, not the 9 the job may hold
+    monkeypatch.setattr(os, "sysconf", lambda name: 4096 if name == "SC_PAGE_SIZE" else pages)
+    with pytest.raises(JobError, match="at most --batch 888"):
+        cache_job._check_memory(s, model)
