@@ -187,10 +187,11 @@ def _check_settings(s: CacheSettings):
 
 def _check_memory(s: CacheSettings, model):
     """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
-    need = (2 + 5) * s.batch * model.n_verts * 3 * 4
+    batches = 2 + 5 + LANE_BATCHES  # queue_depth 2, and LANE_BATCHES more in the writer lanes
+    need = batches * s.batch * model.n_verts * 3 * 4
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > total // 2:
-        fits = max(1, (total // 2) // (7 * model.n_verts * 3 * 4))
+        fits = max(1, (total // 2) // (batches * model.n_verts * 3 * 4))
         raise JobError(f"--batch {s.batch} needs about {need / 2**30:.1f} GiB of vertex buffers for a "
                        f"{model.n_verts}-vertex model; at most --batch {fits} fits in half of this "
                        f"machine's {total / 2**30:.0f} GiB")
@@ -408,6 +409,7 @@ class _Job:
         self.lane_threads = None  # one single-thread executor a lane, of the `_stream` call running
         self.in_lanes = collections.deque()  # batches the lanes still write: [their futures]
         self.lane_busy = [0.0] * self.lanes  # seconds each lane spent writing
+        self.stopping = threading.Event()  # the job fails: the lanes write nothing more
 
     # --- read ---------------------------------------------------------------------
 
@@ -466,7 +468,8 @@ class _Job:
         and a batch holds only a few sequences, so waiting for each batch's lanes kept
         most of them idle (73 % of an H100 host's disk). At most LANE_BATCHES batches
         are in the lanes at once (memory stays bounded); a lane's error comes out here,
-        at most that many batches late, or from finish_lanes."""
+        at most that many batches late, or from finish_lanes, and from the error on
+        no lane writes more (`stopping`)."""
         lanes = {}
         for seg in batch.segments:
             lanes.setdefault(seg.seq % self.lanes, []).append(seg)
@@ -481,13 +484,15 @@ class _Job:
 
     def finish_lanes(self, errors=True):
         """Wait for every batch still in the lanes; with errors=False (a job already
-        failing), only wait, so nothing writes while the job cleans up."""
+        failing), only wait, so nothing writes while the job cleans up. A batch leaves
+        `in_lanes` only once its lanes are done: a wait cut short (Ctrl-C) leaves it
+        there for the wait before the outputs are aborted."""
         while self.in_lanes:
-            futures = self.in_lanes.popleft()
+            futures = self.in_lanes[0]
+            concurrent.futures.wait(futures)
+            self.in_lanes.popleft()
             if errors:
                 self._written(futures)
-            else:
-                concurrent.futures.wait(futures)
 
     def _write_segments(self, lane, segments, vertices) -> int:
         """One lane's segments; returns the frames written. A write error of one output
@@ -495,12 +500,17 @@ class _Job:
         start = time.perf_counter()
         try:
             return self._write_lane(segments, vertices)
+        except BaseException:
+            self.stopping.set()  # an error of the job (a full disk, --strict): it stops here
+            raise
         finally:
             self.lane_busy[lane] += time.perf_counter() - start
 
     def _write_lane(self, segments, vertices) -> int:
         frames = 0
         for seg in segments:
+            if self.stopping.is_set():  # batches handed on before the job's error came out
+                break
             if seg.seq in self.failed:
                 continue
             prep = self.meta[seg.seq]
@@ -703,6 +713,7 @@ def _stream(job: _Job, todo) -> dict:
     """Read ahead on a thread pool, pack, compute and write; returns the stage times."""
     job.lane_threads = [concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"write{i}")
                         for i in range(job.lanes)]
+    job.lane_busy = [0.0] * job.lanes  # this call's: until_done adds the rounds up
     try:
         return _stream_through(job, todo, Pipeline(job.start, job.consume))
     finally:
@@ -753,6 +764,7 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
         job.finish_lanes()
     except BaseException as e:
         pipeline.error = pipeline.error or RuntimeError("stopped")
+        job.stopping.set()
         try:
             pipeline.close()
         except BaseException:

@@ -1,6 +1,7 @@
 """Jobs that lose nothing: two jobs on one folder, paths that resolve elsewhere, files the
 project did not write, name collisions, link loops, damaged outputs and manifests, one
 bad input among good ones, and clean one-line errors. A small model keeps these fast."""
+import errno
 import json
 import os
 import resource
@@ -632,3 +633,116 @@ def test_workers_of_one_job_can_write_one_shared_file_at_once(tmp_path):
         p.join()
     assert [p.exitcode for p in procs] == [0, 0]
     assert os.listdir(tmp_path) == ["topology-x.obj"]
+
+
+# --- writer lanes ---------------------------------------------------------------------
+
+def _same_length_corpus(root, n=6, frames=5):
+    return [motion(os.path.join(root, f"a{i}.npz"), frames=frames, seed=i) for i in range(n)]
+
+
+def test_an_interrupt_while_the_lanes_finish_aborts_only_after_they_stop(tmp_path, model_path, monkeypatch):
+    """Ctrl-C while the job waits for the lanes' last batches: the outputs are aborted
+    once no lane writes, so no input fails for it and no temporary is left."""
+    import concurrent.futures
+    import threading
+    import types
+
+    from smplgpu import cache_job, writers
+    _same_length_corpus(tmp_path / "in", n=4, frames=20)
+    in_write, aborted, log = threading.Event(), threading.Event(), []
+    real_write, real_abort = writers._StreamWriter.write, cache_job._Job.abort
+
+    def write(self, frames):
+        in_write.set()
+        aborted.wait(0.5)  # a lane still writing when the outputs are aborted would go on here
+        log.append("write after abort" if aborted.is_set() else "write")
+        return real_write(self, frames)
+
+    def abort(self):
+        aborted.set()
+        log.append("abort")
+        return real_abort(self)
+
+    def wait(futures, *args, **kw):
+        if threading.current_thread() is threading.main_thread() and not log:
+            in_write.wait(5)
+            log.append("interrupt")
+            raise KeyboardInterrupt
+        return concurrent.futures.wait(futures, *args, **kw)
+
+    monkeypatch.setattr(writers._StreamWriter, "write", write)
+    monkeypatch.setattr(cache_job._Job, "abort", abort)
+    monkeypatch.setattr(cache_job, "concurrent", types.SimpleNamespace(futures=types.SimpleNamespace(
+        wait=wait, ThreadPoolExecutor=concurrent.futures.ThreadPoolExecutor)))
+    with pytest.raises(KeyboardInterrupt):
+        cache([tmp_path / "in"], tmp_path / "out", model_path, batch=1000, writers=2)
+    assert log[0] == "interrupt" and "write after abort" not in log, log
+    assert not leftovers(tmp_path / "out")
+
+
+@pytest.mark.parametrize("failure", ["strict", "disk full"])
+def test_a_lane_that_fails_the_job_writes_nothing_after(tmp_path, model_path, monkeypatch, failure):
+    """One lane, a batch a sequence: the job stops at the first output's failure, and the
+    batches already handed to the lane are not written (nor their outputs made done)."""
+    from smplgpu import writers
+    _same_length_corpus(tmp_path / "in")
+    out = tmp_path / "out"
+    out.mkdir()
+    if failure == "strict":
+        (out / "a0.pc2").write_bytes(b"the user's own file")  # never replaced: fails a0
+    else:
+        real_write = writers._StreamWriter.write
+
+        def write(self, frames):
+            if os.path.basename(self.tmp).endswith("a0.pc2"):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), self.tmp)
+            return real_write(self, frames)
+
+        monkeypatch.setattr(writers._StreamWriter, "write", write)
+    with pytest.raises(JobError, match="a0" if failure == "strict" else "disk full"):
+        cache([tmp_path / "in"], out, model_path, batch=5, writers=1, strict=True)
+    assert sorted(p for p in os.listdir(out) if p.endswith(".pc2")) == (["a0.pc2"] if failure == "strict" else [])
+    assert not leftovers(out)
+
+
+def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypatch):
+    """A unit held by another job is done in a second round; the lanes' time of the first
+    round is not counted again in the second."""
+    import threading
+    import time
+
+    from smplgpu import cache_job
+    _same_length_corpus(tmp_path / "in", n=2)
+    out = tmp_path / "out"
+    out.mkdir()
+    other = JobLock(str(out))
+    assert other.claim("a0.pc2")
+    threading.Timer(0.5, other.close).start()
+    real, took = cache_job._Job._write_lane, []
+
+    def slow(self, segments, vertices):
+        t0 = time.perf_counter()
+        time.sleep(0.3)  # more than the timing's noise
+        try:
+            return real(self, segments, vertices)
+        finally:
+            took.append(time.perf_counter() - t0)
+
+    monkeypatch.setattr(cache_job._Job, "_write_lane", slow)
+    summary = cache([tmp_path / "in"], out, model_path, batch=1000, writers=1)
+    assert summary.ok and summary.sequences == 2
+    assert len(took) == 2 and abs(summary.stages["write (summed over lanes)"] - sum(took)) < 0.1, \
+        (summary.stages, took)
+
+
+def test_the_memory_check_counts_the_batches_in_the_lanes(monkeypatch):
+    """scheduler.py's bound: (queue_depth 2 + 7) batches of vertices."""
+    from smplgpu import cache_job
+    model = smplgpu.synthetic_model(n_verts=200, n_joints=52, n_betas=16, seed=4)
+    s = CacheSettings(outdir="unused", batch=1000)
+    per_batch = 1000 * model.n_verts * 3 * 4
+    pages = 2 * 8 * per_batch // 4096  # half of memory holds 8 batches, not the 9 the job may hold
+    monkeypatch.setattr(os, "sysconf", lambda name: 4096 if name == "SC_PAGE_SIZE" else pages)
+    with pytest.raises(JobError, match="at most --batch 888"):
+        cache_job._check_memory(s, model)
