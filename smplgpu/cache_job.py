@@ -187,7 +187,10 @@ def _check_settings(s: CacheSettings):
 
 def _check_memory(s: CacheSettings, model):
     """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
-    batches = 2 + 5 + LANE_BATCHES  # queue_depth 2, and LANE_BATCHES more in the writer lanes
+    lanes = 1 if s.format == "usd" else s.writers
+    # queue_depth 2, one handed to the lanes and LANE_BATCHES more in them, two a lane
+    # held by its writer's hash thread, one finished and one in flight on the device
+    batches = 2 + 1 + LANE_BATCHES + 2 * lanes + 2
     need = batches * s.batch * model.n_verts * 3 * 4
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if need > total // 2:

@@ -3,11 +3,11 @@ batches (a start/count table per batch), and overlap reading, computing and writ
 with threads joined by bounded queues (backpressure keeps memory flat).
 
 Peak memory, beside the sequences read ahead and the model, is about
-    (queue_depth + 7) * batch * n_verts * 3 * itemsize bytes
+    (queue_depth + 5 + 2 * lanes) * batch * n_verts * 3 * itemsize bytes
 (batches of vertices waiting for the writer, one being handed to the writer lanes and
-up to cache_job.LANE_BATCHES = 2 more that the lanes still write, up to two more held
-by the writers' hash threads, one finished and one in flight on the device; on CUDA
-add the two pinned staging slots of the same size)."""
+up to cache_job.LANE_BATCHES = 2 more that the lanes still write, up to two a lane held
+by its writer's hash thread, one finished and one in flight on the device; on CUDA add
+the two pinned staging slots of the same size)."""
 from __future__ import annotations
 
 import queue

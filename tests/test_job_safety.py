@@ -736,13 +736,17 @@ def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypat
         (summary.stages, took)
 
 
-def test_the_memory_check_counts_the_batches_in_the_lanes(monkeypatch):
-    """scheduler.py's bound: (queue_depth 2 + 7) batches of vertices."""
+@pytest.mark.parametrize("writers, held", [(1, 9), (4, 15)])
+def test_the_memory_check_counts_the_batches_in_the_lanes(monkeypatch, writers, held):
+    """scheduler.py's bound: (queue_depth 2 + 5 + 2 a writer lane) batches of vertices."""
     from smplgpu import cache_job
     model = smplgpu.synthetic_model(n_verts=200, n_joints=52, n_betas=16, seed=4)
-    s = CacheSettings(outdir="unused", batch=1000)
+    s = CacheSettings(outdir="unused", batch=1000, writers=writers)
     per_batch = 1000 * model.n_verts * 3 * 4
-    pages = 2 * 8 * per_batch // 4096  # half of memory holds 8 batches, not the 9 the job may hold
+    # half of memory holds one batch fewer than the job may hold
+    pages = 2 * (held - 1) * per_batch // 4096
     monkeypatch.setattr(os, "sysconf", lambda name: 4096 if name == "SC_PAGE_SIZE" else pages)
-    with pytest.raises(JobError, match="at most --batch 888"):
+    with pytest.raises(JobError, match=f"at most --batch {1000 * (held - 1) // held}"):
         cache_job._check_memory(s, model)
+    monkeypatch.setattr(os, "sysconf", lambda name: 4096 if name == "SC_PAGE_SIZE" else pages + 2 * per_batch)
+    cache_job._check_memory(s, model)
