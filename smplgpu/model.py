@@ -121,7 +121,10 @@ class BodyModel:
                 f" n_betas={self.n_betas}, n_influences={self.n_influences})")
 
 
-MAX_MODEL_COORDINATE = 1e5  # metres, for template and blend-shape entries alike
+# template and blend-shape entries, metres: far beyond any body (tests place one 300 km
+# away), and far enough below float32's 3.4e38 that blended (betas up to 1e4), regressed
+# and posed sums of them cannot overflow
+MAX_MODEL_COORDINATE = 1e9
 
 
 def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights, parents,
@@ -162,8 +165,8 @@ def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights,
         # finite in float32 is not enough: blended, regressed and posed, values near its
         # limit overflow to Inf in the kernels' sums
         if arr.size and np.abs(arr).max() > MAX_MODEL_COORDINATE:
-            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g} (a body model is in metres; "
-                 f"the largest is {np.abs(arr).max():g})")
+            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g} m (the largest is "
+                 f"{np.abs(arr).max():g}): the kernels' float32 sums of them would overflow")
     if weights.min() < -1e-6:
         fail(f"weights must be non-negative, min is {weights.min():g}")
     sums = weights.sum(axis=1)

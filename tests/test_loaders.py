@@ -101,7 +101,7 @@ def test_bad_models_name_the_problem(tmp_path, small_model):
         # finite in float64, not in float32
         ("v_template holds NaN or Inf \\(as float32", dict(v_template=np.full(small_model.v_template.shape, 1e39))),
         # finite in float32, but the regressed joints and the skinning would overflow
-        (r"shapedirs holds values beyond ±100000 \(a body model is in metres; the largest is 3e\+38\)",
+        (r"shapedirs holds values beyond ±1e\+09 m \(the largest is 3e\+38\): the kernels' float32 sums",
          dict(shapedirs=np.full(small_model.shapedirs.shape, 3e38))),
         ("faces index vertices outside", dict(f=small_model.faces + 100)),
         ("parents must form a tree with parent < child; joint 2 has parent 3",
