@@ -255,26 +255,16 @@ def main(argv=None):
 def profile_fit(run, top=12):
     """Where one fit's time goes: wall time, device time summed by kernel or copy
     (Warp's activity timer), and the host functions with the most time of their own
-    (cProfile: waits for the device show up where the host blocks). Printed and returned."""
-    import cProfile
-    import pstats
-
+    (benchmark.host_profile: waits for the device show up where the host blocks).
+    Printed and returned."""
     import warp as wp
     wp.synchronize()
-    profiler = cProfile.Profile()
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-    start = time.perf_counter()
-    profiler.enable()
-    run()
-    wp.synchronize()
-    profiler.disable()
-    wall = time.perf_counter() - start
+    _, wall, host = benchmark.host_profile(lambda: (run(), wp.synchronize()), top)
     device = {}
     for r in wp.timing_end():
         name = r.name.split(" ")[-1] if r.name.startswith("forward kernel") else r.name
         device[name] = device.get(name, 0.0) + r.elapsed * 1e-3
-    host = sorted(((stat[2], f"{func[0].split('/')[-1]}:{func[1]}({func[2]})", stat[1])
-                   for func, stat in pstats.Stats(profiler).stats.items()), reverse=True)[:top]
     kernels = sorted(device.items(), key=lambda kv: -kv[1])[:top]
     print(f"profile: wall {wall * 1e3:.1f} ms, device activity {sum(device.values()) * 1e3:.1f} ms")
     for name, t in kernels:

@@ -52,8 +52,8 @@ timeout 200 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes
   --backend warp --device cuda --json "$OUT/train_h100_it4.json" 2>&1 | quiet | tail -1 | cut -c1-1500
 timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
-timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 \
-  --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -4
+timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
+  --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"

@@ -13,7 +13,7 @@ import sys
 import tempfile
 import time
 
-from smplgpu.benchmark import disk_write_rate, provenance, write_json
+from smplgpu.benchmark import disk_write_rate, host_profile, provenance, write_json
 from smplgpu.synth import SynthSettings, run_synth
 
 
@@ -26,15 +26,22 @@ def main():
     p.add_argument("--writers", type=int, default=SynthSettings.writers, help="shard writer threads")
     p.add_argument("--dir", help="where the datasets are written (default: the temporary folder)")
     p.add_argument("--json")
+    p.add_argument("--profile", action="store_true",
+                   help="the joints-only run under cProfile: the main thread's functions by time of their own")
     args = p.parse_args()
     disk = disk_write_rate(args.dir or tempfile.gettempdir())
     print(f"disk: {disk / 1e6:.0f} MB/s sequential write (fsync)")
     rows = []
     for outputs, count in ((("joints", "joints2d"), args.count), (("joints", "joints2d", "bbox"), args.bbox_count)):
         out = tempfile.mkdtemp(prefix="smplgpu-synth-", dir=args.dir)
+        settings = SynthSettings(outdir=out, count=count, outputs=outputs, backend=args.backend,
+                                 device=args.device, writers=args.writers, progress=sys.stderr.isatty())
         t0 = time.perf_counter()
-        run_synth(SynthSettings(outdir=out, count=count, outputs=outputs, backend=args.backend,
-                                device=args.device, writers=args.writers, progress=sys.stderr.isatty()))
+        host = None
+        if args.profile and not rows:
+            _, _, host = host_profile(lambda: run_synth(settings), top=15)
+        else:
+            run_synth(settings)
         wall = time.perf_counter() - t0
         size = sum(os.path.getsize(os.path.join(out, f)) for f in os.listdir(out) if f.startswith("shard_"))
         shutil.rmtree(out)
@@ -42,6 +49,10 @@ def main():
                      "samples_per_s": count / wall, "bytes": size, "bytes_per_sample": size / count,
                      "bytes_per_s": size / wall, "disk_write_bytes_per_s": disk, "backend": args.backend,
                      "writers": args.writers, **provenance()})
+        if host:
+            rows[-1]["host_own_s"] = {where: own for own, where, _ in host}
+            for own, where, calls in host:
+                print(f"  host {own:8.3f} s  {where[:70]} ({calls} calls)")
         print(f"{count} samples ({', '.join(outputs)}): {wall:.1f} s, {count / wall:.0f} samples/s, "
               f"{size / 1e6:.0f} MB ({size / count:.0f} B a sample), {size / wall / 1e6:.1f} MB/s "
               f"({100 * size / wall / disk:.1f}% of the disk's)")

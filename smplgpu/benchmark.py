@@ -138,6 +138,25 @@ def hash_rate(nbytes: int = 1 << 28) -> float:
     return nbytes / (time.perf_counter() - t0)
 
 
+def host_profile(run, top=12):
+    """run() under cProfile (this thread): (its result, wall seconds, the `top` functions
+    by time of their own as [(seconds, "file:line(function)", calls)]); time the thread
+    spends waiting (for a device, a queue, a lock) shows where it waits."""
+    import cProfile
+    import pstats
+    profiler = cProfile.Profile()
+    start = time.perf_counter()
+    profiler.enable()
+    try:
+        result = run()
+    finally:
+        profiler.disable()
+    wall = time.perf_counter() - start
+    own = sorted(((stat[2], f"{func[0].split('/')[-1]}:{func[1]}({func[2]})", stat[1])
+                  for func, stat in pstats.Stats(profiler).stats.items()), reverse=True)
+    return result, wall, own[:top]
+
+
 def time_call(run, sync, min_time=0.3, max_reps=50, warmup=2):
     """Median seconds of one call (synchronised), over repeats filling `min_time`."""
     for _ in range(warmup):
