@@ -4,8 +4,8 @@ does not compile the cuBLASDx skinning kernels (about a minute a kernel).
 A bundle holds Warp's kernel-cache entries (cubins and their metadata) of every module
 the Warp backend launches with its shipped tile: forward kinematics and skinning, the
 chain, and the blend GEMM in each precision mode (and fp32's small-batch tile), for one
-CUDA architecture and one Warp version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`). On first use on a device of that
-architecture the entries are copied into Warp's kernel cache, where Warp finds them by
+CUDA architecture and one Warp version (`kernels/aot/warp-<version>-sm<arch>.tar.xz`).
+On first use on a device of that architecture the entries are copied into Warp's kernel cache, where Warp finds them by
 their content hash; a changed kernel, another Warp version or another architecture finds
 nothing and compiles as usual.
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import errno
 import hashlib
 import os
 import threading
@@ -31,10 +30,11 @@ from .fingerprint import compute_identity, digest
 from .jobfiles import (
     JobLock,
     atomic_write,
-    file_hash,
+    disk_full_kind,
     find_files,
     free_bytes,
     fsync_dir,
+    holds_bytes,
     is_disk_full,
     is_inside,
     prepare_output_folder,
@@ -71,6 +71,11 @@ _UP_ROTATION = {("z", "y"): np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
 
 
 LANE_BATCHES = 2  # batches the writer lanes may hold at once, beyond the pipeline's own
+
+
+def writer_lanes(s) -> int:
+    """Threads writing outputs: --writers, or one for USD (pxr authoring stays on one thread)."""
+    return 1 if s.format == "usd" else s.writers
 
 
 def default_writers() -> int:
@@ -187,7 +192,7 @@ def _check_settings(s: CacheSettings):
 
 def _check_memory(s: CacheSettings, model):
     """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
-    lanes = 1 if s.format == "usd" else s.writers
+    lanes = writer_lanes(s)
     # queue_depth 2, one handed to the lanes and LANE_BATCHES more in them, two a lane
     # held by its writer's hash thread, one finished and one in flight on the device
     batches = 2 + 1 + LANE_BATCHES + 2 * lanes + 2
@@ -408,7 +413,7 @@ class _Job:
         self.busy = []  # units another live job held when this one came to them
         self.mutex = threading.Lock()  # the summary is shared by the threads
         self.topology_mutex = threading.Lock()  # two lanes may open outputs in one folder
-        self.lanes = 1 if s.format == "usd" else s.writers  # pxr authoring stays on one thread
+        self.lanes = writer_lanes(s)
         self.lane_threads = None  # one single-thread executor a lane, of the `_stream` call running
         self.in_lanes = collections.deque()  # batches the lanes still write: [their futures]
         self.lane_busy = [0.0] * self.lanes  # seconds each lane spent writing
@@ -566,8 +571,7 @@ class _Job:
             digest = hashlib.sha256(data).hexdigest()
             entry = self.ledger.recorded(rel)
             if os.path.lexists(path):
-                if os.path.isfile(path) and os.path.getsize(path) == len(data) \
-                        and (entry or {}).get("sha256", digest) == digest and file_hash(path) == digest:
+                if (entry or {}).get("sha256", digest) == digest and holds_bytes(path, data):
                     continue
                 if not self.ledger.may_replace(rel):
                     raise ValueError(f"{path} exists and was not written by smplgpu: it is not replaced")
@@ -786,7 +790,7 @@ def disk_full_message(outdir, e, bar, models=(), dtype=None) -> str:
     """The one line a job stops with on a full disk (or past a file-size limit); with
     `models` and `dtype`, the progress bar counts frames and the vertex bytes still to
     write are estimated (a fit's bar counts sequences: no estimate)."""
-    what = "file-size limit" if getattr(e, "errno", None) == errno.EFBIG else "disk full"
+    what = disk_full_kind(e)
     model = next(iter(models), None)
     need = ""
     if model is not None and dtype is not None:

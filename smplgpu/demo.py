@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from .cache_job import CacheSettings, run_cache
-from .jobfiles import atomic_write, file_hash, prepare_output_folder
+from .jobfiles import atomic_write, holds_bytes, prepare_output_folder
 from .loaders import load_model
 from .manifest import Manifest
 from .procedural import MOTIONS, generate, write_amass
@@ -41,7 +41,7 @@ def _owned_write(outdir, record, rel, write) -> str:
     data = buf.getvalue()
     digest = hashlib.sha256(data).hexdigest()
     if os.path.lexists(path) and record.get(rel) is None:
-        if not (os.path.isfile(path) and not os.path.islink(path) and file_hash(path) == digest):
+        if not holds_bytes(path, data):
             raise ValueError(f"{path} exists and was not written by smplgpu demo: it is not replaced "
                              "(choose another -o or move it away)")
     else:

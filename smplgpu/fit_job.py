@@ -19,7 +19,7 @@ from .families import type_of
 from .fingerprint import digest
 from .fitting import BACKENDS as FIT_BACKENDS
 from .fitting import fit, resolve_backend
-from .jobfiles import atomic_write, file_hash, find_files, is_disk_full
+from .jobfiles import atomic_write, find_files, holds_bytes, is_disk_full
 from .library import _gender_from_name
 from .motion import FPS_RANGE, fps_in_range
 from .writers import is_reserved_name
@@ -168,8 +168,7 @@ def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
     data = buf.getvalue()
     os.makedirs(os.path.dirname(unit.out), exist_ok=True)
     if os.path.lexists(unit.out) and not ledger.may_replace(unit.rel):
-        if not (os.path.isfile(unit.out) and not os.path.islink(unit.out)
-                and file_hash(unit.out) == hashlib.sha256(data).hexdigest()):  # else a record lost to damage
+        if not holds_bytes(unit.out, data):  # else a record lost to damage
             raise InputFailed(unit.path, f"{unit.out} exists and was not written by smplgpu: it is not replaced")
     else:
         ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)

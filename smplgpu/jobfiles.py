@@ -342,6 +342,14 @@ def find_files(specs, accept):
 
 # --- hashing ------------------------------------------------------------------------
 
+def holds_bytes(path: str, data: bytes) -> bool:
+    """Whether `path` is a regular file (not a link) holding exactly `data`: a file a job
+    would write that is already there, kept rather than replaced (a record of it lost,
+    or a user's copy of the very bytes)."""
+    return (os.path.isfile(path) and not os.path.islink(path) and os.path.getsize(path) == len(data)
+            and file_hash(path) == hashlib.sha256(data).hexdigest())
+
+
 def file_hash(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -381,6 +389,11 @@ DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 def is_disk_full(error: BaseException) -> bool:
     return isinstance(error, OSError) and error.errno in DISK_FULL
+
+
+def disk_full_kind(error: BaseException) -> str:
+    """How a job names a disk-full error: EFBIG is a file-size limit (ulimit -f), not space."""
+    return "file-size limit" if getattr(error, "errno", None) == errno.EFBIG else "disk full"
 
 
 def free_bytes(path: str) -> int:

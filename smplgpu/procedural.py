@@ -143,14 +143,3 @@ def write_amass(seq: MotionSequence, f) -> None:
     np.savez(f, poses=seq.pose.astype(np.float32), trans=seq.trans.astype(np.float32),
              betas=seq.betas.astype(np.float32), gender=np.array(seq.gender),
              mocap_framerate=np.array(seq.fps), up_axis=np.array(seq.up))
-
-
-def write_sample_motions(folder, count: int = 6, seconds: float = 3.0, fps: float = 30.0, seed: int = 0):
-    """`count` sequences cycling through MOTIONS into folder/<kind>_<k>.npz; returns paths."""
-    paths = []
-    for i in range(count):
-        kind = MOTIONS[i % len(MOTIONS)]
-        path = os.path.join(folder, f"{kind}_{i:03d}.npz")
-        write_amass_npz(generate(kind, seconds, fps, seed=seed + i), path)
-        paths.append(path)
-    return paths

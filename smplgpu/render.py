@@ -75,13 +75,3 @@ def write_gif(frames, f, fps=15.0):
     images = [Image.fromarray(frame) for frame in frames]
     images[0].save(f, format="GIF", save_all=True, append_images=images[1:], loop=0,
                    duration=int(round(1000 / fps)))
-
-
-def save_png(image, path):
-    from .jobfiles import atomic_write
-    atomic_write(str(path), lambda f: write_png(image, f))
-
-
-def save_gif(frames, path, fps=15.0):
-    from .jobfiles import atomic_write
-    atomic_write(str(path), lambda f: write_gif(frames, f, fps))

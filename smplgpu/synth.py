@@ -5,8 +5,6 @@ device (smplgpu.synth_device): a run killed and rerun, split across machines, or
 with another batch size, gives byte-identical shards."""
 from __future__ import annotations
 
-import errno
-import hashlib
 import io
 import logging
 import os
@@ -19,7 +17,16 @@ import numpy as np
 
 from .cache_job import find_motion_files, topology_engine, until_done
 from .fingerprint import compute_identity, digest
-from .jobfiles import JobLock, atomic_write, file_hash, free_bytes, is_disk_full, prepare_output_folder
+from .jobfiles import (
+    JobLock,
+    atomic_write,
+    disk_full_kind,
+    file_hash,
+    free_bytes,
+    holds_bytes,
+    is_disk_full,
+    prepare_output_folder,
+)
 from .library import ModelLibrary
 from .manifest import Manifest
 from .motion import MotionError, is_shape_only_name, pose_for_model, read_motion
@@ -65,11 +72,10 @@ class SynthSettings:
                 if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices",
                              "writers")}
         keep["model"] = library.fingerprint()
-        if self.motion:  # the folder, however it is spelled; its files are listed below
-            keep["motion"] = os.path.realpath(self.motion)
         keep["version"] = FORMAT_VERSION
         keep["compute"] = identity
-        if self.motion:
+        if self.motion:  # the folder, however it is spelled, and its files
+            keep["motion"] = os.path.realpath(self.motion)
             keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
         return digest(keep)
 
@@ -350,15 +356,13 @@ def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace:
     if os.path.lexists(target) and not may_replace:
         buf = io.BytesIO()
         save_npz(buf, arrays)
-        if not os.path.isfile(target) or os.path.islink(target) or file_hash(target) != \
-                hashlib.sha256(buf.getvalue()).hexdigest():
+        if not holds_bytes(target, buf.getvalue()):
             return {"error": f"{target} exists and was not written by smplgpu: it is not replaced"}
     try:
         atomic_write(target, lambda f: save_npz(f, arrays), job_id)
     except OSError as e:
         if is_disk_full(e):
-            what = "file-size limit" if e.errno == errno.EFBIG else "disk full"  # EFBIG: ulimit -f, not space
-            raise ValueError(f"{what} writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
+            raise ValueError(f"{disk_full_kind(e)} writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
                              "free; a rerun finishes the rest") from None
         return {"error": e.strerror or str(e)}
     return {"state": "done", "samples": int(len(arrays["gender"])), "sha256": file_hash(target),
