@@ -204,6 +204,13 @@ class JobLock:
             m = re.fullmatch(rf"job-({_JOB_ID})\.lock", name)
             if m:
                 is_alive(m.group(1), self.lock_dir)
+            elif re.fullmatch(r"unit-[0-9a-f]{24}\.lock", name):
+                # a killed job's unit, if nobody holds it (a live claimer that loses the
+                # race to this unlink retries, see _try_lock; this job's own claims hold)
+                path = os.path.join(self.lock_dir, name)
+                fd = _try_lock(path)
+                if fd is not None:
+                    _unlock(path, fd)
         return removed
 
     def close(self) -> None:

@@ -66,6 +66,24 @@ def test_unit_locks_exclude_and_live_jobs_temporaries_survive(tmp_path):
     b.close()
 
 
+def test_a_killed_jobs_unit_locks_go_and_held_ones_stay(tmp_path):
+    a, b = JobLock(str(tmp_path)), JobLock(str(tmp_path))
+    assert a.claim("held.pc2") and b.claim("mine.pc2")
+    # a job killed after its manifest record and before its release leaves its unit's lock
+    # file with no holder; a resumed job that finds the unit done never claims it again
+    killed = os.path.join(b.lock_dir, "unit-" + "0" * 24 + ".lock")
+    open(killed, "wb").close()
+    b.remove_dead_temporaries()
+    assert not os.path.exists(killed)
+    assert sorted(os.listdir(b.lock_dir)) == sorted(
+        [os.path.basename(a._unit_path("held.pc2")), os.path.basename(b._unit_path("mine.pc2")),
+         f"job-{a.id}.lock", f"job-{b.id}.lock"])
+    assert not a.claim("mine.pc2") and not b.claim("held.pc2")  # both claims still hold
+    a.close()
+    b.close()
+    assert os.listdir(b.lock_dir) == []
+
+
 def test_two_cache_jobs_on_one_folder_share_the_work(tmp_path, model_path):
     inputs = corpus(tmp_path / "in", n=24)
     cache([tmp_path / "in"], tmp_path / "clean", model_path)
