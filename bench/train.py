@@ -3,7 +3,9 @@
 multi-shape set posed by the float64 reference (plus --noise metres per axis),
 training from the degraded start (diffused weights, ring regressor, no 𝒫). Held out:
 new poses of the training subjects, and new subjects; vertex errors against the clean
-registrations. JSON rows, one per run; --pictures writes the weights and correctives.
+registrations; a third set of new poses ("validation") is for choosing the --lambda-*
+values, so the two reported sets never are. JSON rows, one per run; --pictures writes
+the weights and correctives.
 
     .venv/bin/python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 \\
         --iterations 4 --json bench/results/train_cpu.json
@@ -49,6 +51,10 @@ def main():
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--fit-iterations", type=int, default=5)
     p.add_argument("--max-cg", type=int, default=40)
+    paper = training.Lambdas()
+    for key in ("Y", "U", "J", "P", "W"):
+        p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(paper, key),
+                       help=f"λ_{key} before the data-volume scaling (default: the paper's)")
     p.add_argument("--backend", default="numpy", choices=tuple(training.DATA_TERMS),
                    help="where the model step runs")
     p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu")
@@ -75,13 +81,18 @@ def main():
     _, seen_subjects, seen_clean, seen_pose, *_ = training_data.pose_set(
         truth, args.subjects, args.held_out, seed=3, betas=betas)
     _, new_subjects, new_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=6)
+    # a third set, for choosing λs: scored like the others, never used to report
+    _, val_subjects, val_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=7,
+                                                            betas=betas)
     shapes = training_data.shape_set(truth, args.shapes, seed=4, noise=args.noise)[0] if args.shapes else None
     seg = np.argmax(truth.weights, axis=1)
     init = training.initial_model(truth, seg, steps=2)
     check = np.random.default_rng(5).normal(0, 1, (50, truth.n_betas))
 
+    lambdas = training.Lambdas(Y=args.lambda_y, U=args.lambda_u, J=args.lambda_j, P=args.lambda_p,
+                               W=args.lambda_w)
     start = time.perf_counter()
-    result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes,
+    result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes, lambdas=lambdas,
                             iterations=args.iterations, fit_iterations=args.fit_iterations,
                             diffusion_steps=2, max_cg=args.max_cg, backend=args.backend,
                             device=args.device, progress=True)
@@ -90,7 +101,8 @@ def main():
     held = {name: {"initial": training.evaluate(init, v, s), "trained": training.evaluate(m, v, s),
                    "truth": training.evaluate(truth, v, s)}
             for name, (v, s) in (("seen_subjects", (seen_clean, seen_subjects)),
-                                 ("new_subjects", (new_clean, new_subjects)))}
+                                 ("new_subjects", (new_clean, new_subjects)),
+                                 ("validation", (val_clean, val_subjects)))}
     row = {
         "machine": platform.node(), "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"),
