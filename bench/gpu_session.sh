@@ -48,7 +48,7 @@ timeout 60 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_m
   -k "cuda or warp_solver or warp_blocks" 2>&1 | tail -8 | tee "$OUT/tests.txt"
 timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-timeout 200 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 \
+timeout 200 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
   --backend warp --device cuda --json "$OUT/train_h100_it4.json" 2>&1 | quiet | tail -1 | cut -c1-1500
 timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
@@ -67,7 +67,7 @@ timeout 80 python bench/stream.py --frames 300000 --backend warp --batch 4096 --
 timeout 120 python bench/synth.py --backend warp --count 1000000 --bbox-count 200000 --writers 4 \
   --json "$OUT/synth_h100.json" 2>&1 | quiet | tail -6
 elif [ "$part" = train ]; then  # issue #15 at the paper's sizes, the model step's data term on the GPU
-timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 2 \
+timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
   --backend warp --device cuda --json "$OUT/train_h100.json" --pictures "$OUT/train_h100_pictures" 2>&1 \
   | quiet | tail -20
 else

@@ -91,7 +91,11 @@ SUM_ROW_WEIGHT = 1.0
 
 @dataclass(frozen=True)
 class Lambdas:
-    """Weights of the energy terms (the SMPL paper's values; units: metres)."""
+    """Weights of the energy terms (the SMPL paper's values; units: metres). E_P shrinks
+    each corrective by about σ²/(σ² + λ_P), σ² its pose feature's energy over the
+    registrations: set for captures whose poses range widely. On narrower poses choose
+    λ_P and λ_W on held-out registrations (bench/train_lambdas.py; the recovery
+    benchmark, 0.1 rad a joint, takes P=2.5, W=0.1: 0.76 mm held out against 1.50)."""
 
     Y: float = 100.0   # symmetry
     U: float = 100.0   # joints' share of the symmetry term
