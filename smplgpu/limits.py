@@ -6,6 +6,7 @@ after resampling."""
 from __future__ import annotations
 
 import os
+import tokenize
 import zipfile
 
 import numpy as np
@@ -23,7 +24,12 @@ def npy_header(f):
     read = {1: np.lib.format.read_array_header_1_0, 2: np.lib.format.read_array_header_2_0}.get(major)
     if read is None:
         raise ValueError(f"unsupported .npy format version {major}")
-    shape, fortran, dtype = read(f)
+    try:
+        shape, fortran, dtype = read(f)
+    except (SyntaxError, tokenize.TokenError, TypeError, RecursionError) as e:
+        # a damaged header dict: NumPy 1.24 tokenizes version-1 headers, and an
+        # unclosed bracket there raises TokenError, not ValueError
+        raise ValueError(f"damaged .npy header ({type(e).__name__})") from None
     return shape, fortran, dtype, f.tell()
 
 

@@ -149,6 +149,24 @@ def test_fuzzed_files_load_or_raise_value_error(small_files, tmp_path, data):
     _load_bytes(tmp_path, name, bytes(raw))
 
 
+def test_a_damaged_npy_header_dict_raises_value_error(small_files, tmp_path):
+    # an unclosed header dict: NumPy tokenizes it and raised tokenize.TokenError (found
+    # by the fuzz test above under NumPy 1.24). A small member is read whole, so its CRC
+    # fails first; a large one's header is parsed before its end is read.
+    raw = small_files[1]
+    headers = [i for i in range(len(raw)) if raw.startswith(b"{'descr'", i)]
+    assert len(headers) >= 5
+    for start in headers:
+        for old, new in ((b"}", b" "), (b"(", b"["), (b"'", b'"')):
+            at = raw.index(old, start)
+            path = tmp_path / "damaged.npz"
+            path.write_bytes(raw[:at] + new + raw[at + 1:])
+            try:
+                smplgpu.load_model(path)
+            except ValueError as e:
+                assert "damaged.npz" in str(e)
+
+
 def test_truncated_files_raise_value_error(small_files, tmp_path):
     for kind, name in ((0, "t.pkl"), (1, "t.npz")):
         raw = small_files[kind]
