@@ -39,8 +39,7 @@ class Manifest:
         self.refresh()
         if self.damaged and not self.entries and not readonly:  # a user's own file of that name
             self.close()
-            raise ValueError(f"{self.path} holds no smplgpu record: it is not a job's manifest and is "
-                             "not appended to (choose another -o or move it away)")
+            raise self._not_a_manifest()
         if not readonly and not self.entries:
             self._claim_kind()
 
@@ -52,12 +51,30 @@ class Manifest:
         try:
             self.refresh()  # raises if a job of another kind got here first
             if not self.entries:
+                # under the lock no job is midway through a line: text after the last
+                # newline is a user's (a one-line file, as json.dump writes it)
+                if self.damaged or self._unended_text():
+                    raise self._not_a_manifest()
                 self._write_locked(KIND_UNIT, {"state": "kind"})
         except BaseException:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             self.close()
             raise
         fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def _not_a_manifest(self) -> ValueError:
+        return ValueError(f"{self.path} holds no smplgpu record: it is not a job's manifest and is "
+                          "not appended to (choose another -o or move it away)")
+
+    def _unended_text(self) -> bool:
+        """Whether bytes other than whitespace follow the last line `refresh` read."""
+        offset, size = self._offset, os.fstat(self._fd).st_size
+        while offset < size:
+            chunk = os.pread(self._fd, min(size - offset, 1 << 20), offset)
+            if not chunk or chunk.strip():
+                return bool(chunk)
+            offset += len(chunk)
+        return False
 
     def refresh(self) -> None:
         size = os.fstat(self._fd).st_size

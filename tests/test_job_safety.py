@@ -545,6 +545,25 @@ def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, j
     assert sorted(os.listdir(tmp_path / "out")) in (["manifest.jsonl"], [".smplgpu-locks", "manifest.jsonl"])
 
 
+@pytest.mark.parametrize("job", ["cache", "synth"])
+def test_a_users_one_line_manifest_jsonl_without_a_newline_is_never_appended_to(tmp_path, model_path, job):
+    """json.dump writes no newline: the line is not read as a record (nor as damage)."""
+    corpus(tmp_path / "in", n=1)
+    (tmp_path / "out").mkdir()
+    mine = json.dumps({"name": "my dataset", "rows": 3}).encode()
+    (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
+    with pytest.raises(ValueError, match="holds no smplgpu record"):
+        if job == "cache":
+            cache([tmp_path / "in"], tmp_path / "out", model_path)
+        else:
+            run_synth(SynthSettings(outdir=str(tmp_path / "out"), count=2, shard_size=2, backend="numpy",
+                                    progress=False))
+    assert (tmp_path / "out" / "manifest.jsonl").read_bytes() == mine
+    (tmp_path / "blank").mkdir()
+    (tmp_path / "blank" / "manifest.jsonl").write_bytes(b"\n  \n")  # nothing in it: taken
+    cache([tmp_path / "in"], tmp_path / "blank", model_path)
+
+
 def test_a_manifest_that_is_a_link_is_refused(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     victim = tmp_path / "victim.txt"
