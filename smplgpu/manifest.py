@@ -124,6 +124,17 @@ class Manifest:
         finally:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
 
+    def append_once(self, unit: str, **record) -> dict:
+        """The record of `unit`: the one a job sharing the folder appended first, or this
+        one, appended now (the look and the append under one lock, so two jobs started
+        at once cannot both append theirs)."""
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        try:
+            self.refresh()
+            return self.entries.get(unit) or self._write_locked(unit, record)
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+
     def _write_locked(self, unit: str, record: dict) -> dict:
         record = {"layout": LAYOUT, "job": self.job, "unit": unit, **record}
         line = (json.dumps(record, sort_keys=True, default=_plain) + "\n").encode()

@@ -322,12 +322,11 @@ def _settings_record(manifest, s, fp, outdir, gender_table):
     if os.path.exists(os.path.join(outdir, "manifest.json")):
         raise ValueError(f"{outdir} holds a dataset of synth format version 1 (manifest.json); this "
                          f"version writes format {FORMAT_VERSION} with other sampling: choose a new -o")
-    have = manifest.get("settings")
-    if have is None:
-        manifest.append("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
-                        shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
-                        settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
-    elif have.get("version") != FORMAT_VERSION:
+    # of two jobs started at once on a new folder, the second sees the first's settings
+    have = manifest.append_once("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
+                                shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
+                                settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
+    if have.get("version") != FORMAT_VERSION:
         raise ValueError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
                          f"version writes format {FORMAT_VERSION} with other sampling and shard layout: "
                          "it cannot be resumed, choose a new -o")

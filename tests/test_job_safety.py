@@ -601,6 +601,22 @@ def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp
     Manifest(str(tmp_path), "cache").close()  # a job of its kind shares it
 
 
+def test_synth_jobs_of_other_settings_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
+    """Each saw no settings record yet: the second to record its settings sees the first's."""
+    from smplgpu.manifest import Manifest
+    from smplgpu.synth import _settings_record
+    d = str(tmp_path)
+    first, second = Manifest(d, "synth"), Manifest(d, "synth")
+    _settings_record(first, SynthSettings(outdir=d, count=10), "fp-a", d, ["neutral"])
+    with pytest.raises(ValueError, match="made with other settings"):
+        _settings_record(second, SynthSettings(outdir=d, count=20), "fp-b", d, ["neutral"])
+    _settings_record(second, SynthSettings(outdir=d, count=10), "fp-a", d, ["neutral"])  # the same: shared
+    first.close()
+    second.close()
+    assert [json.loads(line)["unit"] for line in open(os.path.join(d, "manifest.jsonl"))] == [
+        ".smplgpu-job", "settings"]
+
+
 def test_a_job_on_a_parent_folder_keeps_a_live_nested_jobs_temporaries(tmp_path):
     (tmp_path / "sub").mkdir()
     inner, outer = JobLock(str(tmp_path / "sub")), JobLock(str(tmp_path))
