@@ -161,11 +161,13 @@ def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights,
                      ("posedirs", posedirs), ("J_regressor", J_regressor), ("weights", weights)):
         if not np.all(np.isfinite(arr)):
             fail(f"{key} holds NaN or Inf (as float32, which the kernels compute in)")
-    for key, arr in (("v_template", v_template), ("shapedirs", shapedirs), ("posedirs", posedirs)):
+    for key, arr, unit in (("v_template", v_template, " m"), ("shapedirs", shapedirs, " m"),
+                           ("posedirs", posedirs, " m"), ("J_regressor", J_regressor, "")):
         # finite in float32 is not enough: blended, regressed and posed, values near its
-        # limit overflow to Inf in the kernels' sums
+        # limit overflow to Inf in the kernels' sums (the regressor's weights multiply
+        # the template's metres)
         if arr.size and np.abs(arr).max() > MAX_MODEL_COORDINATE:
-            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g} m (the largest is "
+            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g}{unit} (the largest is "
                  f"{np.abs(arr).max():g}): the kernels' float32 sums of them would overflow")
     if weights.min() < -1e-6:
         fail(f"weights must be non-negative, min is {weights.min():g}")

@@ -103,6 +103,9 @@ def test_bad_models_name_the_problem(tmp_path, small_model):
         # finite in float32, but the regressed joints and the skinning would overflow
         (r"shapedirs holds values beyond ±1e\+09 m \(the largest is 3e\+38\): the kernels' float32 sums",
          dict(shapedirs=np.full(small_model.shapedirs.shape, 3e38))),
+        # the regressor too: its joints of a 3e38 weight are Inf, and the posed vertices NaN
+        (r"J_regressor holds values beyond ±1e\+09 \(the largest is 3e\+38\): the kernels' float32 sums",
+         dict(J_regressor=np.full(small_model.J_regressor.shape, 3e38))),
         ("faces index vertices outside", dict(f=small_model.faces + 100)),
         ("parents must form a tree with parent < child; joint 2 has parent 3",
          dict(kintree_table=np.array([[2**32 - 1, 0, 3, 1, 1], [0, 1, 2, 3, 4]]))),
