@@ -545,6 +545,25 @@ def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, j
     assert sorted(os.listdir(tmp_path / "out")) in (["manifest.jsonl"], [".smplgpu-locks", "manifest.jsonl"])
 
 
+@pytest.mark.parametrize("job", ["cache", "synth"])
+def test_a_users_one_line_manifest_jsonl_without_a_newline_is_never_appended_to(tmp_path, model_path, job):
+    """json.dump writes no newline: the line is not read as a record (nor as damage)."""
+    corpus(tmp_path / "in", n=1)
+    (tmp_path / "out").mkdir()
+    mine = json.dumps({"name": "my dataset", "rows": 3}).encode()
+    (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
+    with pytest.raises(ValueError, match="holds no smplgpu record"):
+        if job == "cache":
+            cache([tmp_path / "in"], tmp_path / "out", model_path)
+        else:
+            run_synth(SynthSettings(outdir=str(tmp_path / "out"), count=2, shard_size=2, backend="numpy",
+                                    progress=False))
+    assert (tmp_path / "out" / "manifest.jsonl").read_bytes() == mine
+    (tmp_path / "blank").mkdir()
+    (tmp_path / "blank" / "manifest.jsonl").write_bytes(b"\n  \n")  # nothing in it: taken
+    cache([tmp_path / "in"], tmp_path / "blank", model_path)
+
+
 def test_a_manifest_that_is_a_link_is_refused(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
     victim = tmp_path / "victim.txt"
@@ -580,6 +599,22 @@ def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp
         Manifest(str(tmp_path), "fit")
     first.close()
     Manifest(str(tmp_path), "cache").close()  # a job of its kind shares it
+
+
+def test_synth_jobs_of_other_settings_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
+    """Each saw no settings record yet: the second to record its settings sees the first's."""
+    from smplgpu.manifest import Manifest
+    from smplgpu.synth import _settings_record
+    d = str(tmp_path)
+    first, second = Manifest(d, "synth"), Manifest(d, "synth")
+    _settings_record(first, SynthSettings(outdir=d, count=10), "fp-a", d, ["neutral"])
+    with pytest.raises(ValueError, match="made with other settings"):
+        _settings_record(second, SynthSettings(outdir=d, count=20), "fp-b", d, ["neutral"])
+    _settings_record(second, SynthSettings(outdir=d, count=10), "fp-a", d, ["neutral"])  # the same: shared
+    first.close()
+    second.close()
+    assert [json.loads(line)["unit"] for line in open(os.path.join(d, "manifest.jsonl"))] == [
+        ".smplgpu-job", "settings"]
 
 
 def test_a_job_on_a_parent_folder_keeps_a_live_nested_jobs_temporaries(tmp_path):
