@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from .cache_job import CacheSettings, run_cache
-from .jobfiles import atomic_write, holds_bytes, prepare_output_folder
+from .jobfiles import JobLock, atomic_write, holds_bytes, prepare_output_folder
 from .loaders import load_model
 from .manifest import Manifest
 from .procedural import MOTIONS, generate, write_amass
@@ -25,14 +25,18 @@ def run_demo(outdir="smplgpu-demo", backend="auto", device=None, sequences=6, se
     pictures) are recorded in OUTDIR/manifest.jsonl as the cache jobs record theirs: a
     file at one of their paths that no demo wrote is a user's and is never replaced."""
     prepare_output_folder(outdir)
-    record = Manifest(outdir, "demo")
-    try:
-        return _run_demo(outdir, record, backend, device, sequences, seconds, fps, progress, size)
-    finally:
-        record.close()
+    # the demo's lock, as a job's: a killed demo's temporaries are told from a live one's
+    # and removed by the next run
+    with JobLock(outdir) as lock:
+        record = Manifest(outdir, "demo")
+        try:
+            lock.remove_dead_temporaries()
+            return _run_demo(outdir, record, lock, backend, device, sequences, seconds, fps, progress, size)
+        finally:
+            record.close()
 
 
-def _owned_write(outdir, record, rel, write) -> str:
+def _owned_write(outdir, record, lock, rel, write) -> str:
     """write(fileobj)'s bytes at OUTDIR/rel, unless a file there is not the demo's own
     (one that holds exactly these bytes is kept and recorded, as the cache job does)."""
     path = os.path.join(outdir, rel)
@@ -46,22 +50,22 @@ def _owned_write(outdir, record, rel, write) -> str:
                              "(choose another -o or move it away)")
     else:
         record.append(rel, output=rel, state="writing")  # a rerun knows the path is the demo's
-        atomic_write(path, lambda f: f.write(data))
+        atomic_write(path, lambda f: f.write(data), lock.id)
     record.append(rel, output=rel, state="done", sha256=digest)
     return path
 
 
-def _run_demo(outdir, record, backend, device, sequences, seconds, fps, progress, size):
+def _run_demo(outdir, record, lock, backend, device, sequences, seconds, fps, progress, size):
     motion = os.path.join(outdir, "motion")
     paths = []
     for i in range(sequences):
         kind = MOTIONS[i % len(MOTIONS)]
         seq = generate(kind, seconds, fps, seed=i)
-        paths.append(_owned_write(outdir, record, os.path.join("motion", f"{kind}_{i:03d}.npz"),
+        paths.append(_owned_write(outdir, record, lock, os.path.join("motion", f"{kind}_{i:03d}.npz"),
                                   lambda f, s=seq: write_amass(s, f)))
     short = os.path.join(outdir, "motion_short")
     wave = generate("wave", seconds=1.0, fps=10.0, seed=0)
-    _owned_write(outdir, record, os.path.join("motion_short", "wave_short.npz"), lambda f: write_amass(wave, f))
+    _owned_write(outdir, record, lock, os.path.join("motion_short", "wave_short.npz"), lambda f: write_amass(wave, f))
     written = {"motion": motion}
     for fmt in STREAM_FORMATS + FRAME_FORMATS:
         out = os.path.join(outdir, "caches", fmt)
@@ -75,12 +79,12 @@ def _run_demo(outdir, record, backend, device, sequences, seconds, fps, progress
                       mmap_mode="r") for p in paths]
     picks = np.linspace(0, len(caches[0]) - 1, 5).astype(int)
     sheet = render(np.concatenate([c[picks] for c in caches]), model.faces, size=size)
-    written["contact sheet"] = _owned_write(outdir, record, "contact_sheet.png",
+    written["contact sheet"] = _owned_write(outdir, record, lock, "contact_sheet.png",
                                             lambda f: write_png(contact_sheet(sheet, len(picks)), f))
     walk = np.asarray(caches[0])
     # one framing for the whole clip, following the walker
     center = walk.mean(axis=1)
     extent = 1.2 * np.ptp(walk - center[:, None], axis=1).max()
     frames = render(walk, model.faces, size=size, center=center, extent=extent)
-    written["animation"] = _owned_write(outdir, record, "walk.gif", lambda f: write_gif(frames, f, fps=fps))
+    written["animation"] = _owned_write(outdir, record, lock, "walk.gif", lambda f: write_gif(frames, f, fps=fps))
     return written

@@ -1,4 +1,5 @@
 """The free body shipped with the package, procedural motion, and `smplgpu demo`."""
+import os
 import subprocess
 import sys
 
@@ -136,3 +137,18 @@ def test_demo_never_replaces_a_file_it_did_not_write(tmp_path):
     with pytest.raises(ValueError, match="walk.gif exists and was not written by smplgpu demo"):
         run_demo(str(tmp_path / "b"), **kw)
     assert (tmp_path / "b" / "walk.gif").read_bytes() == b"the user's own"
+
+
+def test_a_killed_demos_temporaries_are_removed_by_the_next_run(tmp_path):
+    from smplgpu.demo import run_demo
+    from smplgpu.jobfiles import temporary_path
+    out = tmp_path / "demo"
+    (out / "motion").mkdir(parents=True)
+    # what a demo killed mid-write leaves: a temporary named by a job that holds no lock
+    dead = temporary_path(str(out / "motion" / "walk_000.npz"), "j1-0badc0de")
+    open(dead, "wb").close()
+    users = out / "motion" / ".smplgpu-tmp-mine.txt"  # not a job id: the user's
+    users.write_bytes(b"keep")
+    run_demo(str(out), backend="numpy", sequences=1, seconds=0.5, progress=False, size=32)
+    assert not os.path.exists(dead)
+    assert users.read_bytes() == b"keep"
