@@ -8,7 +8,10 @@ read.
 """
 from __future__ import annotations
 
+import errno
+import math
 import os
+import stat
 import struct
 from dataclasses import dataclass
 
@@ -60,7 +63,8 @@ def read_npy(path) -> VertexCache:
         _fail(path, f"expected a C-ordered T×N×3 array, the header says shape {shape}"
                     f"{' (Fortran order)' if fortran else ''}")
     _check_counts(path, shape[0], shape[1])
-    _check_size(path, offset + int(np.prod(shape)) * dtype.itemsize, f"a {shape} {dtype} array")
+    _check_size(path, offset + math.prod(shape) * dtype.itemsize,  # np.prod wraps past 2^63
+                f"a {shape} {dtype} array")
     data = np.fromfile(path, dtype=dtype, offset=offset).reshape(shape)
     return VertexCache(data.astype(np.float32), None, os.fspath(path))
 
@@ -177,8 +181,12 @@ def read_cache(path, n_verts: int | None = None) -> VertexCache:
         if ext not in READERS:
             raise ValueError(f"{path}: unknown vertex-cache extension {ext!r}; expected one of "
                              f"{sorted(READERS)} or a folder of {'/'.join(MESH_EXTENSIONS)} frames")
-        if not os.path.isfile(path):
-            raise FileNotFoundError(path)
+        try:
+            mode = os.stat(path).st_mode
+        except FileNotFoundError:
+            raise FileNotFoundError(errno.ENOENT, "no such vertex-cache file", path) from None
+        if not stat.S_ISREG(mode):
+            _fail(path, "not a regular file")
         cache = READERS[ext](path)
     if n_verts is not None and cache.vertices.shape[1] != n_verts:
         _fail(path, f"{cache.vertices.shape[1]} vertices per frame, the model has {n_verts}")

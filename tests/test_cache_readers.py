@@ -115,3 +115,25 @@ def test_wrong_contents_refused(tmp_path):
     empty.mkdir()
     with pytest.raises(ValueError, match="no .obj or .ply frames"):
         read_cache(empty)
+
+
+def test_npy_shape_whose_product_wraps_int64_named(tmp_path):
+    """274177 × 67280421310721 × 3 is 3 mod 2^64: np.prod wrapped it to a 12-byte array."""
+    path = os.path.join(tmp_path, "wrap.npy")
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(
+            f, {"descr": "<f4", "fortran_order": False, "shape": (274177, 67280421310721, 3)})
+        f.write(b"\0" * 12)
+    with pytest.raises(ValueError, match="wrap.npy: a .* array needs"):
+        read_cache(path)
+
+
+def test_missing_or_irregular_cache_file_named(tmp_path):
+    missing = os.path.join(tmp_path, "missing.pc2")
+    with pytest.raises(FileNotFoundError, match="no such vertex-cache file") as e:
+        read_cache(missing)
+    assert e.value.filename == missing  # the CLI prints "PATH: reason", not the bare path
+    fifo = os.path.join(tmp_path, "fifo.pc2")
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="fifo.pc2: not a regular file"):
+        read_cache(fifo)
