@@ -923,6 +923,17 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     subjects = _check_subjects("subjects", subjects, len(verts))
     if shapes is not None:
         shapes = _check_registrations("shapes", shapes, n)
+    # what the end of training needs, checked before its hours of work
+    if shapes is None and len(np.unique(subjects)) < 2:
+        raise ValueError("shape training from the pose subjects needs at least 2 subjects, got 1; "
+                         "pass shapes (--shapes), a multi-shape set of >= 2 meshes")
+    if shapes is not None and len(shapes) < 2:
+        raise ValueError(f"shapes must hold at least 2 meshes (one body each), got {len(shapes)}")
+    if held_out is not None:
+        if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
+            raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
+        held_verts = _check_registrations("held_out vertices", held_out[0], n)
+        held_out = (held_verts, _check_subjects("held_out subjects", held_out[1], len(held_verts)))
     if symmetry is None:
         sym, plane, sym_error = symmetry_map(init.v_template)
         if sym_error > SYMMETRY_TOLERANCE:
@@ -1054,8 +1065,6 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                        "device_bytes": int(data.device_bytes)},
     }
     if held_out is not None:
-        if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
-            raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
         report["held_out"] = {"initial": evaluate(init, *held_out), "trained": evaluate(model, *held_out)}
     report["seconds"] = time.perf_counter() - started
     return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)

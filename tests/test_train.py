@@ -102,6 +102,29 @@ def test_bad_inputs_named(truth):
         training.train(verts, subjects, truth, lambdas={"P": 1})
 
 
+
+def test_inputs_the_end_of_training_needs_checked_before_any_fit(truth, monkeypatch):
+    """One pose subject without shapes, one shape mesh, NaN held-out registrations: each
+    failed only after every iteration had run (held-out is fitted, 𝒮 learned, last)."""
+    verts, subjects, *_ = training_data.pose_set(truth, 2, 2, seed=8)
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted before the inputs were checked")
+    monkeypatch.setattr(training, "fit", no_fit)
+    one = subjects == subjects[0]
+    with pytest.raises(ValueError, match="needs at least 2 subjects, got 1; pass shapes"):
+        training.train(verts[one], subjects[one], truth)
+    with pytest.raises(ValueError, match="shapes must hold at least 2 meshes"):
+        training.train(verts, subjects, truth, shapes=verts[:1])
+    bad = verts.copy()
+    bad[0, 0, 0] = np.inf
+    with pytest.raises(ValueError, match="held_out vertices holds NaN or Inf"):
+        training.train(verts, subjects, truth, held_out=(bad, subjects))
+    with pytest.raises(ValueError, match="held_out subjects must give one id per registration"):
+        training.train(verts, subjects, truth, held_out=(verts, subjects[:1]))
+    with pytest.raises(ValueError, match="held_out vertices must be R×477×3"):
+        training.train(verts, subjects, truth, held_out=(verts[:, :10], subjects))
+
 def test_cli_degraded_start_writes_model_report_and_pictures(truth, tmp_path):
     pytest.importorskip("matplotlib")
     from smplgpu import cli
