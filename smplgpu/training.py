@@ -59,6 +59,7 @@ randomised PCA O(R_shape·N·k·q).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -67,6 +68,7 @@ import numpy as np
 
 from .fitting import fit
 from .jobfiles import atomic_write
+from .limits import npy_header
 from .loaders import load_model
 from .model import BodyModel
 from .rotations import rodrigues
@@ -1121,10 +1123,40 @@ def _read_caches(paths, n_verts):
     return [read_cache(path, n_verts).vertices for path in paths]
 
 
+def _load_indices(option, path):
+    """--segmentation / --symmetry: a .npy of indices, its header checked against the
+    file's size first (np.load allocates what a header declares, from a 4 kB file too)."""
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as f:
+            shape, _, dtype, head = npy_header(f)
+        if dtype.hasobject:
+            raise ValueError(f"it holds Python objects ({dtype}), which are never loaded")
+        data_bytes = os.path.getsize(path) - head
+        if math.prod(shape) * dtype.itemsize != data_bytes:
+            raise ValueError(f"its header declares {shape} {dtype}, the file holds {data_bytes} bytes of data")
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise ValueError(f"{option} {path}: not a .npy of vertex indices ({e})") from None
+
+
+def _check_outputs(args, report_path):
+    """The files cmd_train writes, checked before training: never one over the other."""
+    for option, path in (("--output", args.output), ("--report", report_path)):
+        if os.path.isdir(path):
+            raise ValueError(f"{option} {path} is a folder; give a file path")
+    if os.path.realpath(args.output) == os.path.realpath(report_path):
+        raise ValueError(f"--report {report_path} is the model file --output {args.output}; "
+                         "the report would replace the model")
+
+
 def cmd_train(args) -> int:
+    report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
+    _check_outputs(args, report_path)
     init = load_model(args.init)
-    load = lambda path: None if path is None else np.load(path)  # noqa: E731
-    segmentation = load(args.segmentation)
+    segmentation = _load_indices("--segmentation", args.segmentation)
+    symmetry = _load_indices("--symmetry", args.symmetry)
     if args.degrade:
         # the parts come from the template as given: the diffused weights' dominant
         # joints lose small parts (toes), whose joints then have no ring
@@ -1140,13 +1172,12 @@ def cmd_train(args) -> int:
     shapes = np.concatenate(_read_caches(args.shapes, init.n_verts)) if args.shapes else None
     lambdas = Lambdas(Y=args.lambda_y, U=args.lambda_u, J=args.lambda_j, P=args.lambda_p, W=args.lambda_w)
     result = train(verts, subjects, init, shapes=shapes, held_out=held_out,
-                   segmentation=segmentation, symmetry=load(args.symmetry),
+                   segmentation=segmentation, symmetry=symmetry,
                    n_betas=args.betas, iterations=args.iterations, influences=args.influences,
                    lambdas=lambdas, fit_iterations=args.fit_iterations, fit_vertices=args.fit_vertices,
                    backend=args.backend, device=args.device, progress=not args.quiet,
                    name=os.path.splitext(os.path.basename(args.output))[0])
     result.model.save_npz(args.output)
-    report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
     write_report(result.report, report_path)
     if args.pictures:
         from .training_pictures import save_corrective_picture, save_weights_picture

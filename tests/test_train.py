@@ -1,6 +1,8 @@
 """smplgpu.training against a known model: registrations posed from a ground truth
 (the free body's geometry, exactly symmetric, with smooth pose blend shapes), training
 started from the paper's degraded parameters (diffused weights, ring regressor, no 𝒫)."""
+import re
+
 import numpy as np
 import pytest
 from conftest import TRAIN_TOLERANCE
@@ -144,6 +146,52 @@ def test_cli_degraded_start_writes_model_report_and_pictures(truth, tmp_path):
     assert (tmp_path / "pics" / "weights.png").stat().st_size > 0
     assert (tmp_path / "pics" / "correctives.png").stat().st_size > 0
 
+
+
+def test_cli_refuses_bad_outputs_and_index_files_before_training(truth, tmp_path, monkeypatch, capsys):
+    """--report naming the model file replaced the trained model by its JSON report (exit
+    0); a folder as -o failed after training; an index .npy whose header lies made
+    np.load allocate what it declares (30 GiB from 4 kB), an empty one was an EOFError
+    traceback, a text file advice to load it with allow_pickle."""
+    from smplgpu import cli
+
+    def no_train(*args, **kwargs):
+        raise AssertionError("trained before the arguments were checked")
+    monkeypatch.setattr(training, "train", no_train)
+    truth.save_npz(tmp_path / "truth.npz")
+    verts, subjects, *_ = training_data.pose_set(truth, 2, 2, seed=9)
+    regs = []
+    for s in range(2):
+        regs.append(str(tmp_path / f"s{s}.npy"))
+        np.save(regs[-1], verts[subjects == s].astype(np.float32))
+    lying = tmp_path / "lying.npy"
+    with open(lying, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<i8", "fortran_order": False, "shape": (4 << 30,)})
+        f.write(b"\0" * 8 * truth.n_verts)
+    (tmp_path / "empty.npy").write_bytes(b"")
+    (tmp_path / "text.npy").write_text("0 1 2\n")
+    np.save(tmp_path / "objects.npy", np.array([None, 1], dtype=object), allow_pickle=True)
+    (tmp_path / "folder.npz").mkdir()
+    base = [*regs, "--init", str(tmp_path / "truth.npz"), "-q"]
+    out = str(tmp_path / "m.npz")
+    cases = [
+        (["-o", out, "--report", out], "is the model file --output"),
+        (["-o", out, "--report", str(tmp_path / "." / "m.npz")], "is the model file --output"),
+        (["-o", str(tmp_path / "folder.npz")], "--output .*folder.npz is a folder"),
+        (["-o", out, "--report", str(tmp_path)], "--report .* is a folder"),
+        (["-o", out, "--segmentation", str(lying)], "--segmentation .*lying.npy: not a .npy of vertex indices "
+                                                     r"\(its header declares"),
+        (["-o", out, "--symmetry", str(lying)], "--symmetry .*lying.npy: not a .npy"),
+        (["-o", out, "--segmentation", str(tmp_path / "empty.npy")], "empty.npy: not a .npy"),
+        (["-o", out, "--segmentation", str(tmp_path / "text.npy")], "text.npy: not a .npy"),
+        (["-o", out, "--segmentation", str(tmp_path / "objects.npy")], "objects.npy: not a .npy .*Python objects"),
+    ]
+    for extra, message in cases:
+        assert cli.main(["train", *base, *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert re.search(message, err) and "allow_pickle" not in err, (extra, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["truth.npz", "s0.npy", "s1.npy", "lying.npy", "empty.npy", "text.npy", "objects.npy", "folder.npz"])
 
 # --- the Warp data term (model step) against the NumPy one ------------------------------
 
