@@ -87,6 +87,9 @@ PAPER_RESIDUALS = 1786 * 6890
 # Gauss-Newton iterations of the fits that score held-out registrations: the true model
 # itself scores 1.03 mm mean after 3, 0.54 after 5, 0.18 after 10 (477 vertices).
 HELD_OUT_FIT_ITERATIONS = 10
+# Registrations are bodies in metres (smplgpu fit's MAX_COORDINATE): at 1e30 the first
+# fits' squares overflow and training ended in "SVD did not converge".
+MAX_COORDINATE = 1e5
 # The regressor's sum-to-one row, weighted against the joint rows (metres).
 SUM_ROW_WEIGHT = 1.0
 
@@ -860,6 +863,10 @@ def _check_registrations(name, vertices, n_verts):
                          f"got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} holds NaN or Inf")
+    extent = float(np.abs(arr).max())
+    if extent > MAX_COORDINATE:
+        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m; registrations are "
+                         "bodies in metres")
     return arr
 
 
@@ -1119,8 +1126,18 @@ def add_train_command(subparsers) -> None:
 
 
 def _read_caches(paths, n_verts):
+    """Each cache's vertices, NaN, Inf and coordinates beyond MAX_COORDINATE refused by file."""
     from .cache_readers import read_cache
-    return [read_cache(path, n_verts).vertices for path in paths]
+    caches = []
+    for path in paths:
+        vertices = read_cache(path, n_verts).vertices
+        with np.errstate(invalid="ignore"):
+            extent = float(np.abs(vertices).max())
+        if not extent <= MAX_COORDINATE:
+            raise ValueError(f"{path}: vertices reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not "
+                             "finite); registrations are bodies in metres")
+        caches.append(vertices)
+    return caches
 
 
 def _load_indices(option, path):

@@ -193,6 +193,30 @@ def test_cli_refuses_bad_outputs_and_index_files_before_training(truth, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         ["truth.npz", "s0.npy", "s1.npy", "lying.npy", "empty.npy", "text.npy", "objects.npy", "folder.npz"])
 
+
+def test_far_or_non_finite_registrations_named_by_file(truth, tmp_path, monkeypatch, capsys):
+    """1e30 m registrations (finite in float32) ended training in "SVD did not converge";
+    NaN in one of several caches was "registrations holds NaN or Inf", naming no file."""
+    from smplgpu import cli
+    verts, subjects, *_ = training_data.pose_set(truth, 2, 2, seed=9)
+    with pytest.raises(ValueError, match=r"registrations reach .*e\+30: beyond 100000 m"):
+        training.train(verts * 1e30, subjects, truth)
+    monkeypatch.setattr(training, "train", lambda *a, **k: pytest.fail("trained"))
+    truth.save_npz(tmp_path / "truth.npz")
+    regs = [str(tmp_path / f"s{s}.npy") for s in range(2)]
+    for s, path in enumerate(regs):
+        np.save(path, verts[subjects == s].astype(np.float32))
+    bad = verts[subjects == 1].astype(np.float32)
+    bad[0, 0, 0] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    np.save(tmp_path / "far.npy", bad * 0 + 3e30)
+    for extra in (["nan.npy"], ["--held-out", "nan.npy"], ["--shapes", regs[0], "far.npy"]):
+        extra = [str(tmp_path / e) if e.endswith("y") and "/" not in e else e for e in extra]
+        assert cli.main(["train", *regs, *extra, "-o", str(tmp_path / "m.npz"),
+                         "--init", str(tmp_path / "truth.npz"), "-q"]) == 2
+        err = capsys.readouterr().err
+        assert re.search(r"(nan|far)\.npy: vertices reach .* beyond 100000 m", err), (extra, err)
+
 # --- the Warp data term (model step) against the NumPy one ------------------------------
 
 def _random_data_inputs(rng, n_regs=7, n_verts=40, n_subjects=3, n_cand=3):
