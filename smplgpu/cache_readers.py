@@ -9,6 +9,7 @@ read.
 from __future__ import annotations
 
 import errno
+import io
 import math
 import os
 import stat
@@ -155,7 +156,12 @@ def read_mesh_folder(path) -> VertexCache:
     options = {"maintain_order": True} if kinds == {".obj"} else {}
     for name in names:
         try:
-            mesh = trimesh.load(os.path.join(path, name), process=False, force="mesh", **options)
+            # from the bytes, nameless: trimesh encodes a file's name as UTF-8 (in its
+            # scene graph's hash), so a non-UTF-8 name failed a good frame
+            with open(os.path.join(path, name), "rb") as f:
+                data = io.BytesIO(f.read())
+            mesh = trimesh.load(data, file_type=os.path.splitext(name)[1][1:].lower(), process=False,
+                                force="mesh", **options)
             frames.append(np.asarray(mesh.vertices, dtype=np.float32))
         except Exception as e:  # noqa: BLE001 - trimesh raises IndexError, KeyError, ... on bad files
             _fail(path, f"{name} is not a readable mesh ({type(e).__name__}: {e})")

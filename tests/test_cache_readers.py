@@ -137,3 +137,15 @@ def test_missing_or_irregular_cache_file_named(tmp_path):
     os.mkfifo(fifo)
     with pytest.raises(ValueError, match="fifo.pc2: not a regular file"):
         read_cache(fifo)
+
+
+@pytest.mark.parametrize("fmt", ["obj", "ply"])
+def test_frames_with_non_utf8_names_read(tmp_path, rng, fmt):
+    """trimesh hashed the file's name as UTF-8: a good frame named b'\\xff...' was 'not a
+    readable mesh (UnicodeEncodeError ...)'."""
+    frames = _frames(rng)
+    folder = _write(tmp_path, fmt, frames)
+    first = sorted(os.listdir(folder))[0]
+    os.rename(os.path.join(folder, first), os.path.join(folder, os.fsdecode(b"\xff" + os.fsencode(first))))
+    cache = read_cache(folder, n_verts=N_VERTS)
+    np.testing.assert_allclose(cache.vertices, np.roll(frames, -1, axis=0), rtol=0, atol=1e-7)
