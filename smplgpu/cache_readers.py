@@ -8,7 +8,11 @@ read.
 """
 from __future__ import annotations
 
+import errno
+import io
+import math
 import os
+import stat
 import struct
 from dataclasses import dataclass
 
@@ -60,7 +64,8 @@ def read_npy(path) -> VertexCache:
         _fail(path, f"expected a C-ordered T×N×3 array, the header says shape {shape}"
                     f"{' (Fortran order)' if fortran else ''}")
     _check_counts(path, shape[0], shape[1])
-    _check_size(path, offset + int(np.prod(shape)) * dtype.itemsize, f"a {shape} {dtype} array")
+    _check_size(path, offset + math.prod(shape) * dtype.itemsize,  # np.prod wraps past 2^63
+                f"a {shape} {dtype} array")
     data = np.fromfile(path, dtype=dtype, offset=offset).reshape(shape)
     return VertexCache(data.astype(np.float32), None, os.fspath(path))
 
@@ -151,7 +156,12 @@ def read_mesh_folder(path) -> VertexCache:
     options = {"maintain_order": True} if kinds == {".obj"} else {}
     for name in names:
         try:
-            mesh = trimesh.load(os.path.join(path, name), process=False, force="mesh", **options)
+            # from the bytes, nameless: trimesh encodes a file's name as UTF-8 (in its
+            # scene graph's hash), so a non-UTF-8 name failed a good frame
+            with open(os.path.join(path, name), "rb") as f:
+                data = io.BytesIO(f.read())
+            mesh = trimesh.load(data, file_type=os.path.splitext(name)[1][1:].lower(), process=False,
+                                force="mesh", **options)
             frames.append(np.asarray(mesh.vertices, dtype=np.float32))
         except Exception as e:  # noqa: BLE001 - trimesh raises IndexError, KeyError, ... on bad files
             _fail(path, f"{name} is not a readable mesh ({type(e).__name__}: {e})")
@@ -177,8 +187,12 @@ def read_cache(path, n_verts: int | None = None) -> VertexCache:
         if ext not in READERS:
             raise ValueError(f"{path}: unknown vertex-cache extension {ext!r}; expected one of "
                              f"{sorted(READERS)} or a folder of {'/'.join(MESH_EXTENSIONS)} frames")
-        if not os.path.isfile(path):
-            raise FileNotFoundError(path)
+        try:
+            mode = os.stat(path).st_mode
+        except FileNotFoundError:
+            raise FileNotFoundError(errno.ENOENT, "no such vertex-cache file", path) from None
+        if not stat.S_ISREG(mode):
+            _fail(path, "not a regular file")
         cache = READERS[ext](path)
     if n_verts is not None and cache.vertices.shape[1] != n_verts:
         _fail(path, f"{cache.vertices.shape[1]} vertices per frame, the model has {n_verts}")

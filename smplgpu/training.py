@@ -59,6 +59,7 @@ randomised PCA O(R_shape·N·k·q).
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -67,6 +68,7 @@ import numpy as np
 
 from .fitting import fit
 from .jobfiles import atomic_write
+from .limits import npy_header
 from .loaders import load_model
 from .model import BodyModel
 from .rotations import rodrigues
@@ -85,6 +87,9 @@ PAPER_RESIDUALS = 1786 * 6890
 # Gauss-Newton iterations of the fits that score held-out registrations: the true model
 # itself scores 1.03 mm mean after 3, 0.54 after 5, 0.18 after 10 (477 vertices).
 HELD_OUT_FIT_ITERATIONS = 10
+# Registrations are bodies in metres (smplgpu fit's MAX_COORDINATE): at 1e30 the first
+# fits' squares overflow and training ended in "SVD did not converge".
+MAX_COORDINATE = 1e5
 # The regressor's sum-to-one row, weighted against the joint rows (metres).
 SUM_ROW_WEIGHT = 1.0
 
@@ -858,6 +863,10 @@ def _check_registrations(name, vertices, n_verts):
                          f"got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} holds NaN or Inf")
+    extent = float(np.abs(arr).max())
+    if extent > MAX_COORDINATE:
+        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m; registrations are "
+                         "bodies in metres")
     return arr
 
 
@@ -923,6 +932,17 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     subjects = _check_subjects("subjects", subjects, len(verts))
     if shapes is not None:
         shapes = _check_registrations("shapes", shapes, n)
+    # what the end of training needs, checked before its hours of work
+    if shapes is None and len(np.unique(subjects)) < 2:
+        raise ValueError("shape training from the pose subjects needs at least 2 subjects, got 1; "
+                         "pass shapes (--shapes), a multi-shape set of >= 2 meshes")
+    if shapes is not None and len(shapes) < 2:
+        raise ValueError(f"shapes must hold at least 2 meshes (one body each), got {len(shapes)}")
+    if held_out is not None:
+        if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
+            raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
+        held_verts = _check_registrations("held_out vertices", held_out[0], n)
+        held_out = (held_verts, _check_subjects("held_out subjects", held_out[1], len(held_verts)))
     if symmetry is None:
         sym, plane, sym_error = symmetry_map(init.v_template)
         if sym_error > SYMMETRY_TOLERANCE:
@@ -1054,8 +1074,6 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                        "device_bytes": int(data.device_bytes)},
     }
     if held_out is not None:
-        if not (isinstance(held_out, (tuple, list)) and len(held_out) == 2):
-            raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
         report["held_out"] = {"initial": evaluate(init, *held_out), "trained": evaluate(model, *held_out)}
     report["seconds"] = time.perf_counter() - started
     return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)
@@ -1108,14 +1126,54 @@ def add_train_command(subparsers) -> None:
 
 
 def _read_caches(paths, n_verts):
+    """Each cache's vertices, NaN, Inf and coordinates beyond MAX_COORDINATE refused by file."""
     from .cache_readers import read_cache
-    return [read_cache(path, n_verts).vertices for path in paths]
+    caches = []
+    for path in paths:
+        vertices = read_cache(path, n_verts).vertices
+        with np.errstate(invalid="ignore"):
+            extent = float(np.abs(vertices).max())
+        if not extent <= MAX_COORDINATE:
+            raise ValueError(f"{path}: vertices reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not "
+                             "finite); registrations are bodies in metres")
+        caches.append(vertices)
+    return caches
+
+
+def _load_indices(option, path):
+    """--segmentation / --symmetry: a .npy of indices, its header checked against the
+    file's size first (np.load allocates what a header declares, from a 4 kB file too)."""
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as f:
+            shape, _, dtype, head = npy_header(f)
+        if dtype.hasobject:
+            raise ValueError(f"it holds Python objects ({dtype}), which are never loaded")
+        data_bytes = os.path.getsize(path) - head
+        if math.prod(shape) * dtype.itemsize != data_bytes:
+            raise ValueError(f"its header declares {shape} {dtype}, the file holds {data_bytes} bytes of data")
+        return np.load(path, allow_pickle=False)
+    except ValueError as e:
+        raise ValueError(f"{option} {path}: not a .npy of vertex indices ({e})") from None
+
+
+def _check_outputs(args, report_path):
+    """The files cmd_train writes, checked before training: never one over the other."""
+    for option, path in (("--output", args.output), ("--report", report_path)):
+        if os.path.isdir(path):
+            raise ValueError(f"{option} {path} is a folder; give a file path")
+    if os.path.realpath(args.output) == os.path.realpath(report_path):
+        raise ValueError(f"--report {report_path} is the model file --output {args.output}; "
+                         "the report would replace the model")
 
 
 def cmd_train(args) -> int:
+    report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
+    _check_outputs(args, report_path)
     init = load_model(args.init)
-    load = lambda path: None if path is None else np.load(path)  # noqa: E731
-    segmentation = load(args.segmentation)
+    segmentation = _load_indices("--segmentation", args.segmentation)
+    symmetry = _load_indices("--symmetry", args.symmetry)
     if args.degrade:
         # the parts come from the template as given: the diffused weights' dominant
         # joints lose small parts (toes), whose joints then have no ring
@@ -1131,13 +1189,12 @@ def cmd_train(args) -> int:
     shapes = np.concatenate(_read_caches(args.shapes, init.n_verts)) if args.shapes else None
     lambdas = Lambdas(Y=args.lambda_y, U=args.lambda_u, J=args.lambda_j, P=args.lambda_p, W=args.lambda_w)
     result = train(verts, subjects, init, shapes=shapes, held_out=held_out,
-                   segmentation=segmentation, symmetry=load(args.symmetry),
+                   segmentation=segmentation, symmetry=symmetry,
                    n_betas=args.betas, iterations=args.iterations, influences=args.influences,
                    lambdas=lambdas, fit_iterations=args.fit_iterations, fit_vertices=args.fit_vertices,
                    backend=args.backend, device=args.device, progress=not args.quiet,
                    name=os.path.splitext(os.path.basename(args.output))[0])
     result.model.save_npz(args.output)
-    report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
     write_report(result.report, report_path)
     if args.pictures:
         from .training_pictures import save_corrective_picture, save_weights_picture
