@@ -25,6 +25,7 @@ TMP_PREFIX = ".smplgpu-tmp-"
 LOCK_DIR = ".smplgpu-locks"
 _JOB_ID = r"j[0-9]+-[0-9a-f]{8}"
 _TMP_NAME = re.compile(rf"^{re.escape(TMP_PREFIX)}({_JOB_ID})\.")
+_UNIT_HASH = 24  # hex digits of a unit lock's name: unit-<hash>.lock
 _UMASK = os.umask(0)
 os.umask(_UMASK)
 
@@ -146,7 +147,8 @@ class JobLock:
 
     def _unit_path(self, unit: str) -> str:
         # fsencode: a unit is named by a path, which may hold bytes that are not UTF-8
-        return os.path.join(self.lock_dir, "unit-" + hashlib.sha256(os.fsencode(unit)).hexdigest()[:24] + ".lock")
+        digest = hashlib.sha256(os.fsencode(unit)).hexdigest()[:_UNIT_HASH]
+        return os.path.join(self.lock_dir, f"unit-{digest}.lock")
 
     def claim(self, unit: str, wait: bool = False) -> bool:
         """Take `unit` for this job; False if another live job holds it (with `wait`,
@@ -204,7 +206,7 @@ class JobLock:
             m = re.fullmatch(rf"job-({_JOB_ID})\.lock", name)
             if m:
                 is_alive(m.group(1), self.lock_dir)
-            elif re.fullmatch(r"unit-[0-9a-f]{24}\.lock", name):
+            elif re.fullmatch(rf"unit-[0-9a-f]{{{_UNIT_HASH}}}\.lock", name):
                 # a killed job's unit, if nobody holds it (a live claimer that loses the
                 # race to this unlink retries, see _try_lock; this job's own claims hold)
                 path = os.path.join(self.lock_dir, name)

@@ -5,6 +5,7 @@ arrays of zeros stay fine); a motion sequence holds at most MAX_FRAMES frames, a
 after resampling."""
 from __future__ import annotations
 
+import math
 import os
 import tokenize
 import zipfile
@@ -34,11 +35,27 @@ def npy_header(f):
 
 
 def _declared_bytes(what, shape, dtype):
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize if dtype.itemsize else 0
+    nbytes = math.prod(shape) * dtype.itemsize  # exact: np.prod wraps past 2^63
     if nbytes > MAX_ARRAY_BYTES:
         raise ValueError(f"{what} declares {shape} {dtype} ({nbytes / 2**30:.1f} GiB), over the "
                          f"limit of {MAX_ARRAY_BYTES / 2**30:.0f} GiB per array")
     return nbytes
+
+
+def npy_file_shape(path) -> tuple:
+    """The shape of the .npy file at `path`, from its header; ValueError if the declared
+    size breaks the limits, differs from the data the file holds (a file that lies about
+    its size) or the array holds Python objects."""
+    with open(path, "rb") as f:
+        shape, _, dtype, head = npy_header(f)
+    if dtype.hasobject:
+        raise ValueError("holds Python objects, which are never loaded")
+    nbytes, held = math.prod(shape) * dtype.itemsize, os.path.getsize(path) - head
+    if nbytes != held:  # a lie is told as one before any limit
+        raise ValueError(f"its header declares {shape} {dtype} ({nbytes} bytes) but the file holds "
+                         f"{held} bytes of data")
+    _declared_bytes("the array", shape, dtype)
+    return shape
 
 
 def npy_shapes(path) -> dict:
@@ -48,15 +65,7 @@ def npy_shapes(path) -> dict:
     path = os.fspath(path)
     shapes = {}
     if path.lower().endswith(".npy"):
-        with open(path, "rb") as f:
-            shape, _, dtype, head = npy_header(f)
-        nbytes = _declared_bytes("the array", shape, dtype)
-        if dtype.hasobject:
-            raise ValueError("holds Python objects, which are never loaded")
-        if nbytes != os.path.getsize(path) - head:
-            raise ValueError(f"its header declares {shape} {dtype} ({nbytes} bytes) but the file holds "
-                             f"{os.path.getsize(path) - head} bytes of data")
-        return {"": shape}
+        return {"": npy_file_shape(path)}
     with zipfile.ZipFile(path) as z:
         for info in z.infolist():
             if not info.filename.endswith(".npy"):

@@ -59,7 +59,6 @@ randomised PCA O(R_shape·N·k·q).
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -68,7 +67,7 @@ import numpy as np
 
 from .fitting import fit
 from .jobfiles import atomic_write
-from .limits import npy_header
+from .limits import npy_file_shape
 from .loaders import load_model
 from .model import BodyModel
 from .rotations import rodrigues
@@ -863,11 +862,17 @@ def _check_registrations(name, vertices, n_verts):
                          f"got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} holds NaN or Inf")
-    extent = float(np.abs(arr).max())
-    if extent > MAX_COORDINATE:
-        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m; registrations are "
-                         "bodies in metres")
+    _check_extent(name, arr)
     return arr
+
+
+def _check_extent(name, vertices):
+    """ValueError unless every coordinate is finite and within MAX_COORDINATE."""
+    with np.errstate(invalid="ignore"):
+        extent = float(np.abs(vertices).max())
+    if not extent <= MAX_COORDINATE:
+        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not finite); "
+                         "registrations are bodies in metres")
 
 
 def _check_subjects(name, subjects, n):
@@ -1130,13 +1135,8 @@ def _read_caches(paths, n_verts):
     from .cache_readers import read_cache
     caches = []
     for path in paths:
-        vertices = read_cache(path, n_verts).vertices
-        with np.errstate(invalid="ignore"):
-            extent = float(np.abs(vertices).max())
-        if not extent <= MAX_COORDINATE:
-            raise ValueError(f"{path}: vertices reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not "
-                             "finite); registrations are bodies in metres")
-        caches.append(vertices)
+        caches.append(read_cache(path, n_verts).vertices)
+        _check_extent(f"{path}: vertices", caches[-1])
     return caches
 
 
@@ -1146,13 +1146,7 @@ def _load_indices(option, path):
     if path is None:
         return None
     try:
-        with open(path, "rb") as f:
-            shape, _, dtype, head = npy_header(f)
-        if dtype.hasobject:
-            raise ValueError(f"it holds Python objects ({dtype}), which are never loaded")
-        data_bytes = os.path.getsize(path) - head
-        if math.prod(shape) * dtype.itemsize != data_bytes:
-            raise ValueError(f"its header declares {shape} {dtype}, the file holds {data_bytes} bytes of data")
+        npy_file_shape(path)
         return np.load(path, allow_pickle=False)
     except ValueError as e:
         raise ValueError(f"{option} {path}: not a .npy of vertex indices ({e})") from None
