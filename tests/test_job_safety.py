@@ -530,10 +530,13 @@ def test_a_damaged_manifest_never_makes_a_users_file_ours(tmp_path, model_path):
 
 
 @pytest.mark.parametrize("job", ["cache", "synth"])
-def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, job):
+@pytest.mark.parametrize("mine", [b'{"name": "my dataset", "rows": 3}\nnotes of mine\n',
+                                  # json.dump writes no newline: the line is read neither as a
+                                  # record nor as damage
+                                  json.dumps({"name": "my dataset", "rows": 3}).encode()])
+def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, job, mine):
     corpus(tmp_path / "in", n=1)
     (tmp_path / "out").mkdir()
-    mine = b'{"name": "my dataset", "rows": 3}\nnotes of mine\n'
     (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
     with pytest.raises(ValueError, match="holds no smplgpu record"):
         if job == "cache":
@@ -545,20 +548,8 @@ def test_a_users_own_manifest_jsonl_is_never_appended_to(tmp_path, model_path, j
     assert sorted(os.listdir(tmp_path / "out")) in (["manifest.jsonl"], [".smplgpu-locks", "manifest.jsonl"])
 
 
-@pytest.mark.parametrize("job", ["cache", "synth"])
-def test_a_users_one_line_manifest_jsonl_without_a_newline_is_never_appended_to(tmp_path, model_path, job):
-    """json.dump writes no newline: the line is not read as a record (nor as damage)."""
+def test_a_blank_manifest_jsonl_is_taken(tmp_path, model_path):
     corpus(tmp_path / "in", n=1)
-    (tmp_path / "out").mkdir()
-    mine = json.dumps({"name": "my dataset", "rows": 3}).encode()
-    (tmp_path / "out" / "manifest.jsonl").write_bytes(mine)
-    with pytest.raises(ValueError, match="holds no smplgpu record"):
-        if job == "cache":
-            cache([tmp_path / "in"], tmp_path / "out", model_path)
-        else:
-            run_synth(SynthSettings(outdir=str(tmp_path / "out"), count=2, shard_size=2, backend="numpy",
-                                    progress=False))
-    assert (tmp_path / "out" / "manifest.jsonl").read_bytes() == mine
     (tmp_path / "blank").mkdir()
     (tmp_path / "blank" / "manifest.jsonl").write_bytes(b"\n  \n")  # nothing in it: taken
     cache([tmp_path / "in"], tmp_path / "blank", model_path)

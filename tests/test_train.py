@@ -127,15 +127,21 @@ def test_inputs_the_end_of_training_needs_checked_before_any_fit(truth, monkeypa
     with pytest.raises(ValueError, match="held_out vertices must be R×477×3"):
         training.train(verts, subjects, truth, held_out=(verts[:, :10], subjects))
 
+def _subject_caches(truth, folder, verts, subjects):
+    """One float32 .npy cache per subject (s0.npy, s1.npy, ...) and the truth as
+    folder/truth.npz, the CLI's inputs; returns the caches' paths."""
+    truth.save_npz(folder / "truth.npz")
+    paths = [str(folder / f"s{s}.npy") for s in np.unique(subjects)]
+    for s, path in enumerate(paths):
+        np.save(path, verts[subjects == s].astype(np.float32))
+    return paths
+
+
 def test_cli_degraded_start_writes_model_report_and_pictures(truth, tmp_path):
     pytest.importorskip("matplotlib")
     from smplgpu import cli
-    truth.save_npz(tmp_path / "truth.npz")
     verts, subjects, *_ = training_data.pose_set(truth, 2, 6, seed=9)
-    paths = []
-    for s in range(2):
-        paths.append(str(tmp_path / f"s{s}.npy"))
-        np.save(paths[-1], verts[subjects == s].astype(np.float32))
+    paths = _subject_caches(truth, tmp_path, verts, subjects)
     # --degrade takes the parts from the template given, not from its diffused weights
     # (those lose the toes, whose joints then have no ring of vertices)
     out = tmp_path / "out.npz"
@@ -158,12 +164,8 @@ def test_cli_refuses_bad_outputs_and_index_files_before_training(truth, tmp_path
     def no_train(*args, **kwargs):
         raise AssertionError("trained before the arguments were checked")
     monkeypatch.setattr(training, "train", no_train)
-    truth.save_npz(tmp_path / "truth.npz")
     verts, subjects, *_ = training_data.pose_set(truth, 2, 2, seed=9)
-    regs = []
-    for s in range(2):
-        regs.append(str(tmp_path / f"s{s}.npy"))
-        np.save(regs[-1], verts[subjects == s].astype(np.float32))
+    regs = _subject_caches(truth, tmp_path, verts, subjects)
     lying = tmp_path / "lying.npy"
     with open(lying, "wb") as f:
         np.lib.format.write_array_header_1_0(f, {"descr": "<i8", "fortran_order": False, "shape": (4 << 30,)})
@@ -202,10 +204,7 @@ def test_far_or_non_finite_registrations_named_by_file(truth, tmp_path, monkeypa
     with pytest.raises(ValueError, match=r"registrations reach .*e\+30: beyond 100000 m"):
         training.train(verts * 1e30, subjects, truth)
     monkeypatch.setattr(training, "train", lambda *a, **k: pytest.fail("trained"))
-    truth.save_npz(tmp_path / "truth.npz")
-    regs = [str(tmp_path / f"s{s}.npy") for s in range(2)]
-    for s, path in enumerate(regs):
-        np.save(path, verts[subjects == s].astype(np.float32))
+    regs = _subject_caches(truth, tmp_path, verts, subjects)
     bad = verts[subjects == 1].astype(np.float32)
     bad[0, 0, 0] = np.nan
     np.save(tmp_path / "nan.npy", bad)
