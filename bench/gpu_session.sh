@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | next | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | next | close12 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -43,17 +43,25 @@ timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iter
 timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
 timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-elif [ "$part" = next ]; then  # session 7's second machine: what the first left open, most wanted first
+elif [ "$part" = next ]; then  # what session 7 left open, most wanted first (#15's training is done)
 timeout 60 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
   -k "cuda or warp_solver or warp_blocks" 2>&1 | tail -8 | tee "$OUT/tests.txt"
 timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-timeout 200 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
-  --backend warp --device cuda --json "$OUT/train_h100_it4.json" 2>&1 | quiet | tail -1 | cut -c1-1500
 timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
 timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
   --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
+elif [ "$part" = close12 ]; then  # issue #12's remaining rows: every mode on CUDA, SMPL-X sizes, the peers
+timeout 100 python -m pytest -q -p no:cacheprovider --tb=line tests/test_backends.py tests/test_engine_api.py \
+  tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py tests/test_mixed_models.py tests/test_aot.py \
+  -k "cuda and not tile_setting" 2>&1 | tail -6 | tee "$OUT/tests.txt"
+timeout 70 python bench/skin_tiles.py --only 128,64,32,128 --batch 4096,16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -18
+timeout 70 python bench/skin_tiles.py --only 128,64,32,128 --batch 8192 --model-size smplx \
+  --json "$OUT/skin_tiles_smplx.json" 2>&1 | quiet | tail -10
+timeout 250 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
+  --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
+  | grep -v '^bench' | tail -24
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
