@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | next | close12 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | next | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -62,6 +62,21 @@ timeout 70 python bench/skin_tiles.py --only 128,64,32,128 --batch 8192 --model-
 timeout 250 python bench/forward.py --backend warp --batch 1,256,4096,16384 --precision fp32,tf32,fp16,bf16 \
   --vertex-dtype float32,float16 --min-time 0.2 --json "$OUT/forward.json" --plot "$OUT/forward.png" 2>&1 \
   | grep -v '^bench' | tail -24
+elif [ "$part" = scale1 ]; then  # issue #17's one-GPU baseline: local against --devices all, in RAM and on disk
+df -h /dev/shm . | tail -2
+synth() {  # synth DIR [extra args]: 10M samples, joints + joints2d + bbox, wall time
+  local dir=$1; shift
+  local t0; t0=$(date +%s.%N)
+  timeout 150 python -m smplgpu synth -o "$dir" --count 10000000 --backend warp \
+    --outputs joints joints2d bbox --writers 4 -q "$@" 2>&1 | quiet | tail -3
+  echo "synth $dir $*: $(python -c "import time; print(round(time.time() - $t0, 1))") s wall"
+}
+synth /dev/shm/s-local && synth /dev/shm/s-devices --devices all
+diff -r -q -x manifest.jsonl -x .smplgpu-locks /dev/shm/s-local /dev/shm/s-devices && echo "synth: --devices all byte-identical"
+rm -rf /dev/shm/s-devices && synth "$PWD/s-disk" --devices all && rm -rf /dev/shm/s-local "$PWD/s-disk"
+timeout 200 python bench/scale_out.py --frames 300000 --backend warp --batch 4096 --devices all --runs local,devices \
+  --workdir /dev/shm/scale --json "$OUT/scale_out_h100_shm.json" 2>&1 | quiet | tail -4
+rm -rf /dev/shm/scale
 elif [ "$part" = fit ]; then
 timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"

@@ -3,7 +3,8 @@ process per device (`--devices`) and on a local Ray cluster (`--ray local`), sam
 corpus, same machine, same process; outputs checked byte-identical. Writes JSON.
 
     python bench/scale_out.py --frames 100000 --backend opencl --json bench/results/scale_out_cpu.json
-    python bench/scale_out.py --frames 300000 --backend warp --devices cuda:0 --json ...   # on a GPU
+    python bench/scale_out.py --frames 300000 --backend warp --devices all --runs local,devices \
+        --workdir /dev/shm/scale --json ...   # on a GPU host without Ray, outputs in RAM
 """
 import argparse
 import os
@@ -37,6 +38,8 @@ def main():
     p.add_argument("--backend", default="opencl")
     p.add_argument("--devices", default=None, help="for the --devices run, e.g. cuda:0 or opencl:0:0,opencl:0:0")
     p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--runs", default="local,ray-local,devices",
+                   help="which of local, ray-local, devices (with --devices) to run; local always runs")
     p.add_argument("--workdir", default=None)
     p.add_argument("--json")
     args = p.parse_args()
@@ -47,8 +50,11 @@ def main():
     root, frames = corpus(work, args.frames, model)
     base = dict(model=model_path, backend=args.backend, batch=args.batch, format="npy", dtype="float16",
                 progress=False)
-    runs = {"local": {}, "ray-local": {"ray": "local"}}
-    if args.devices:
+    wanted = set(args.runs.split(","))
+    runs = {"local": {}}
+    if "ray-local" in wanted:
+        runs["ray-local"] = {"ray": "local"}
+    if args.devices and "devices" in wanted:
         runs["devices"] = {"devices": tuple(args.devices.split(","))}
     rows = []
     for name, extra in runs.items():
