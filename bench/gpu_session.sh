@@ -48,6 +48,7 @@ timeout 60 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_m
   -k "cuda or warp_solver or warp_blocks" 2>&1 | tail -8 | tee "$OUT/tests.txt"
 timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
+python -c "import warp as wp; wp.config.quiet = True; wp.init(); print('mempool release threshold', wp.get_mempool_release_threshold('cuda:0'))"
 timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
 timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
