@@ -88,8 +88,8 @@ timeout 160 python bench/stream.py --frames 1000000 --backend warp --batch 4096 
   --json "$OUT/stream_h100_f16.json" 2>&1 | quiet | tail -4
 timeout 80 python bench/stream.py --frames 300000 --backend warp --batch 4096 --format pc2 --dtype float32 \
   --writers 4 --json "$OUT/stream_h100_pc2.json" 2>&1 | quiet | tail -4
-timeout 120 python bench/synth.py --backend warp --count 1000000 --bbox-count 200000 --writers 4 \
-  --json "$OUT/synth_h100.json" 2>&1 | quiet | tail -6
+timeout 100 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
+  --json "$OUT/synth_h100.json" 2>&1 | quiet | tail -20
 elif [ "$part" = train ]; then  # issue #15 at the paper's sizes, the model step's data term on the GPU
 timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
   --backend warp --device cuda --json "$OUT/train_h100.json" --pictures "$OUT/train_h100_pictures" 2>&1 \
