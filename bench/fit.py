@@ -183,6 +183,9 @@ def main(argv=None):
     parser.add_argument("--profile", action="store_true",
                         help="after the runs, one Warp fit per batch and iteration count under Warp's "
                              "activity timer and cProfile: device time by kernel, host time by function")
+    parser.add_argument("--pool-release-threshold", type=float, default=None,
+                        help="the CUDA memory pool's release threshold for our Warp fits, replacing "
+                             "the library's (0: CUDA's default, freed memory handed back at each sync)")
     parser.add_argument("--cache", help="Warp kernel cache directory")
     parser.add_argument("--compile-only", action="store_true")
     parser.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
@@ -203,6 +206,7 @@ def main(argv=None):
         except ImportError as e:
             print(f"smplfitter not run: {e}")
     common = dict(model=model.name, n_verts=model.n_verts, noise_m=args.noise, device_name=device_name(args.device),
+                  pool_release_threshold=args.pool_release_threshold,
                   host=platform.node(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
     rows, worst = [], None
     for batch in args.batch:
@@ -211,6 +215,11 @@ def main(argv=None):
         target = (clean + rng.normal(0, args.noise, clean.shape)) if args.noise else clean
         target = target.astype(np.float32)  # what a vertex cache holds
         def ours(frames, sequences, n, backend):
+            if backend == "warp" and args.pool_release_threshold is not None:
+                from smplgpu.backends.warp_backend import warp_device
+                device = warp_device(args.device)  # the library's setting first, then this one
+                if device.is_cuda:
+                    wp.set_mempool_release_threshold(device, args.pool_release_threshold)
             return fit(model, frames, sequences=sequences, iterations=n, backend=backend, device=args.device)
 
         first = target[:SEQUENCE_FRAMES]

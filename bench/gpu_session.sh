@@ -44,13 +44,15 @@ timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.j
 timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
 elif [ "$part" = next ]; then  # what session 7 left open, most wanted first (#15's training is done)
-timeout 60 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
-  -k "cuda or warp_solver or warp_blocks" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
+  tests/test_engine_api.py -k "cuda or warp_solver or warp_blocks or pool" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+# the fit with CUDA's default pool threshold (freed memory handed back at each sync), then the library's
+timeout 70 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
+  --repeat 2 --pool-release-threshold 0 --json "$OUT/fit_pool0.json" 2>&1 | quiet | tail -2
+timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
+  --repeat 2 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
 timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-python -c "import warp as wp; wp.config.quiet = True; wp.init(); print('mempool release threshold', wp.get_mempool_release_threshold('cuda:0'))"
-timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
-  --repeat 1 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
 timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
   --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
 elif [ "$part" = close12 ]; then  # issue #12's remaining rows: every mode on CUDA, SMPL-X sizes, the peers

@@ -1,4 +1,5 @@
 """The Engine's contract: input checking, device arrays in and out, backend choice."""
+import importlib.util
 import os
 import subprocess
 import sys
@@ -363,3 +364,32 @@ def test_opencl_batch_beyond_the_largest_buffer_runs_in_parts(opencl_engine):
     assert run.returncode == 0, run.stderr[-2000:]
     b, got, err = run.stdout.split()
     assert int(got) == int(b) and float(err) <= TOLERANCE["vertices"]
+
+
+def _cuda_devices():
+    if not importlib.util.find_spec("warp"):
+        return []
+    import warp as wp
+    wp.init()
+    return [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]
+
+
+@pytest.mark.parametrize("device", _cuda_devices() or [
+    pytest.param("cuda:0", marks=pytest.mark.skip("no CUDA device"))])
+def test_the_cuda_pool_keeps_freed_memory_unless_the_caller_set_it(device):
+    import warp as wp
+
+    from smplgpu.backends import warp_backend
+    before = wp.get_mempool_release_threshold(device)
+    try:
+        for user_value, expected in ((0, None), (12345, 12345)):
+            wp.set_mempool_release_threshold(device, user_value)
+            warp_backend._pools_set.discard(device)
+            warp_backend.warp_device(device)
+            kept = wp.get_mempool_release_threshold(device)
+            if expected is None:  # CUDA's default: the library's share of the memory
+                assert kept > 0
+            else:
+                assert kept == expected
+    finally:
+        wp.set_mempool_release_threshold(device, before)
