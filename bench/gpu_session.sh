@@ -16,7 +16,7 @@ fi
 quiet() { grep -v '^ \|^Warp\|^Module'; }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | next | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | next | one | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -55,6 +55,22 @@ timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 |
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
 timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
   --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
+elif [ "$part" = one ]; then  # when one call is all the budget allows: the most wanted of next, close12 and jobs
+timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_engine_api.py \
+  tests/test_fit.py tests/test_backends.py -k "cuda or warp_solver or warp_blocks or pool" 2>&1 | tail -6 | tee "$OUT/tests.txt"
+timeout 50 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
+  --repeat 2 --pool-release-threshold 0 --json "$OUT/fit_pool0.json" 2>&1 | quiet | tail -2
+timeout 70 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
+  --repeat 2 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
+timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -10
+timeout 50 python bench/skin_tiles.py --only 128,64,32,128 --batch 8192 --model-size smplx \
+  --json "$OUT/skin_tiles_smplx.json" 2>&1 | quiet | tail -10
+timeout 50 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
+  --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
+timeout 100 python bench/stream.py --frames 500000 --backend warp --batch 4096 --writers 4 \
+  --json "$OUT/stream_h100_f16.json" 2>&1 | quiet | tail -4
+timeout 100 python bench/forward.py --backend warp --batch 1,16384 --precision fp32,bf16 \
+  --vertex-dtype float32,float16 --min-time 0.1 --json "$OUT/forward.json" 2>&1 | grep -v '^bench' | tail -14
 elif [ "$part" = close12 ]; then  # issue #12's remaining rows: every mode on CUDA, SMPL-X sizes, the peers
 timeout 100 python -m pytest -q -p no:cacheprovider --tb=line tests/test_backends.py tests/test_engine_api.py \
   tests/test_engine_exact.py tests/test_engine_modes.py tests/test_smplx_peer.py tests/test_mixed_models.py tests/test_aot.py \
