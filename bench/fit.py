@@ -213,13 +213,16 @@ def main(argv=None):
         clean, table, *_ = inputs(model, batch, args.seed)
         rng = np.random.default_rng(args.seed + 1)
         target = (clean + rng.normal(0, args.noise, clean.shape)) if args.noise else clean
-        target = target.astype(np.float32)  # what a vertex cache holds
+        # what a vertex cache holds: float32, frame-major (the reference returns its
+        # vertices transposed; copying that layout cost the H100 fit 160-185 ms a batch)
+        target = np.ascontiguousarray(target, dtype=np.float32)
         def ours(frames, sequences, n, backend):
             if backend == "warp" and args.pool_release_threshold is not None:
                 from smplgpu.backends.warp_backend import warp_device
                 device = warp_device(args.device)  # the library's setting first, then this one
                 if device.is_cuda:
-                    wp.set_mempool_release_threshold(device, args.pool_release_threshold)
+                    value = args.pool_release_threshold
+                    wp.set_mempool_release_threshold(device, int(value) if value == 0 or value > 1 else value)
             return fit(model, frames, sequences=sequences, iterations=n, backend=backend, device=args.device)
 
         first = target[:SEQUENCE_FRAMES]
