@@ -1,12 +1,11 @@
 """The Engine's contract: input checking, device arrays in and out, backend choice."""
-import importlib.util
 import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-from conftest import TOLERANCE, assert_matches_reference
+from conftest import BACKENDS, TOLERANCE, assert_matches_reference
 
 import smplgpu
 
@@ -366,15 +365,10 @@ def test_opencl_batch_beyond_the_largest_buffer_runs_in_parts(opencl_engine):
     assert int(got) == int(b) and float(err) <= TOLERANCE["vertices"]
 
 
-def _cuda_devices():
-    if not importlib.util.find_spec("warp"):
-        return []
-    import warp as wp
-    wp.init()
-    return [f"cuda:{i}" for i in range(wp.get_cuda_device_count())]
+CUDA_DEVICES = [d for b, d in BACKENDS if b == "warp" and d.startswith("cuda")]
 
 
-@pytest.mark.parametrize("device", _cuda_devices() or [
+@pytest.mark.parametrize("device", CUDA_DEVICES or [
     pytest.param("cuda:0", marks=pytest.mark.skip("no CUDA device"))])
 def test_the_cuda_pool_keeps_freed_memory_unless_the_caller_set_it(device):
     import warp as wp
