@@ -4,7 +4,8 @@
 # the tests on CUDA, then the forward benchmark against the PyTorch peers. Writes JSON
 # and logs under $OUT. Expects Warp under /tmp/site and the helpers of bench/gpu_prep.sh
 # in .device/py (smplx, tqdm, trimesh, pytest) and .device/kc (Warp kernel cache, sm_90).
-# Each step has its own time limit, so one failing step leaves the others' results.
+# Each step has its own time limit, so one failing step leaves the others' results. Only
+# CUDA tests run there: the staged Warp has no CPU compiler (its Warp-CPU tests cannot build).
 set -u
 export PYTHONPATH=/tmp/site:$PWD:$PWD/.device/py PYTHONUNBUFFERED=1
 export WARP_CACHE_PATH=/tmp/kcache
@@ -13,7 +14,7 @@ ln -sfn ../kernels smplgpu/kernels  # the installed layout, without pip on the d
 if [ -f .device/kc/kcache.tar.xz ]; then  # again on a warm machine: the kernels may be newer
   mkdir -p /tmp/kcache && tar -C /tmp/kcache -xJf .device/kc/kcache.tar.xz
 fi
-quiet() { grep -v '^ \|^Warp\|^Module'; }
+quiet() { grep -v '^   \|^Warp\|^Module'; }  # Warp's banner, not the profiles' two-space rows
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
 part=${1:-kernels}  # kernels | short | min | next | one | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
@@ -45,7 +46,7 @@ timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 |
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
 elif [ "$part" = next ]; then  # what session 7 left open, most wanted first (#15's training is done)
 timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
-  tests/test_engine_api.py -k "cuda or warp_solver or warp_blocks or pool" 2>&1 | tail -8 | tee "$OUT/tests.txt"
+  tests/test_engine_api.py -k "cuda or pool" 2>&1 | tail -8 | tee "$OUT/tests.txt"
 # the fit with CUDA's default pool threshold (freed memory handed back at each sync), then the library's
 timeout 70 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 2 --pool-release-threshold 0 --json "$OUT/fit_pool0.json" 2>&1 | quiet | tail -2
@@ -57,7 +58,7 @@ timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 100
   --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
 elif [ "$part" = one ]; then  # when one call is all the budget allows: the most wanted of next, close12 and jobs
 timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_engine_api.py \
-  tests/test_fit.py tests/test_backends.py -k "cuda or warp_solver or warp_blocks or pool" 2>&1 | tail -6 | tee "$OUT/tests.txt"
+  tests/test_fit.py tests/test_backends.py -k "cuda or pool" 2>&1 | tail -6 | tee "$OUT/tests.txt"
 timeout 50 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
   --repeat 2 --pool-release-threshold 0 --json "$OUT/fit_pool0.json" 2>&1 | quiet | tail -2
 timeout 70 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
@@ -97,7 +98,7 @@ timeout 200 python bench/scale_out.py --frames 300000 --backend warp --batch 409
   --workdir /dev/shm/scale --json "$OUT/scale_out_h100_shm.json" 2>&1 | quiet | tail -4
 rm -rf /dev/shm/scale
 elif [ "$part" = fit ]; then
-timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda or warp_solver or warp_blocks" 2>&1 \
+timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
 timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
   --smplfitter-iterations 1 3 --repeat 2 --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 | quiet | tail -16
