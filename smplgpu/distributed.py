@@ -22,6 +22,10 @@ from .motion import estimate_frames
 # Work handed to a worker at once: enough frames for a few kernel batches, so batches
 # stay full and the driver hears back often.
 CHUNK_BATCHES = 4
+# Synth shards handed to a worker at once: several, so that the worker writes one while
+# it makes the next (one shard a call left its device idle while it wrote: half the
+# local rate on an H100).
+SHARDS_PER_CALL = 8
 
 
 class _WorkerLedger:
@@ -103,13 +107,22 @@ class UnitWorker:
         return {"summary": job.summary, "records": ledger.records, "stages": stages,
                 "busy": time.perf_counter() - t0, "worker": f"{os.uname().nodename}:{os.getpid()}"}
 
-    def synth(self, s, outdir, job_id, index, may_replace):
-        from .synth import _Shards, write_shard
+    def synth(self, s, outdir, job_id, shards) -> dict:
+        """Make and write `shards` ((index, may_replace) each) as a local run does, the
+        next made while the last is written; returns {index: its manifest record}."""
+        from .synth import WriterPool, _Shards, make_shards
         s = self._settings(s)
         key = dataclasses.astuple(dataclasses.replace(s, outdir="", count=0))
         if key not in self._makers:
             self._makers[key] = _Shards(s, self._library(s.model))
-        return write_shard(self._makers[key], outdir, index, job_id, may_replace)
+        records = {}
+        writers = WriterPool(s.writers, records.__setitem__)
+        try:
+            make_shards(self._makers[key], writers, outdir, job_id, shards)
+            writers.drain()
+        finally:
+            writers.close()
+        return records
 
 
 # --- pools ----------------------------------------------------------------------------
@@ -182,7 +195,18 @@ class _Pool:
         return {f"{k.split(' (')[0]} (summed over workers)": v for k, v in stages.items()}
 
     def run_synth(self, s, outdir, job_id, todo, claim, may_replace, finished) -> None:
-        self._feed(todo, lambda i: ("synth", (s, outdir, job_id, i, may_replace(i))) if claim(i) else None, finished)
+        """Shards in calls of SHARDS_PER_CALL, each claimed as its call goes out."""
+        def call(chunk):
+            shards = [(i, may_replace(i)) for i in chunk if claim(i)]
+            return ("synth", (s, outdir, job_id, shards)) if shards else None
+
+        def done(chunk, records):
+            for i, record in records.items():
+                finished(i, record)
+
+        todo = list(todo)
+        calls = [todo[k:k + SHARDS_PER_CALL] for k in range(0, len(todo), SHARDS_PER_CALL)]
+        self._feed(calls, call, done)
 
     def _feed(self, items, call, done):
         """call(item) -> (method, args) or None (nothing to do); done(item, result) on

@@ -368,9 +368,12 @@ def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace:
             "size": os.path.getsize(target)}
 
 
-def write_shard(maker: "_Shards", outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
-    """Compute shard `index` and write it (store_shard)."""
-    return store_shard(maker.make(index), outdir, index, job_id, may_replace)
+def make_shards(maker: "_Shards", writers: "WriterPool", outdir: str, job_id: str, shards) -> None:
+    """Each (index, may_replace) of `shards` made on this thread and handed to `writers`,
+    which store it (store_shard) while the next is made."""
+    for i, replace in shards:
+        arrays = maker.make(i)
+        writers.submit(i, lambda i=i, a=arrays, r=replace: store_shard(a, outdir, i, job_id, r))
 
 
 class WriterPool:
@@ -477,10 +480,7 @@ def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSumma
                     if pool is not None:
                         pool.run_synth(s, outdir, lock.id, indices, claim, may_replace, finished)
                         return {}
-                    for i in indices:
-                        if claim(i):
-                            arrays, replace = maker.make(i), may_replace(i)
-                            writers.submit(i, lambda i=i, a=arrays, r=replace: store_shard(a, outdir, i, lock.id, r))
+                    make_shards(maker, writers, outdir, lock.id, ((i, may_replace(i)) for i in indices if claim(i)))
                     writers.drain()
                     return {}
 

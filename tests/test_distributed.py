@@ -63,6 +63,16 @@ def test_a_worker_process_per_device_equals_a_local_run(data, tmp_path):
     assert len(summary.workers) == 2 and tree(tmp_path / "dev") == tree(root / "clean")
 
 
+def test_synth_on_a_worker_process_per_device_equals_a_local_run(tmp_path):
+    # 10 shards: calls of several shards each, one call short, on two workers
+    kw = dict(count=95, shard_size=10, backend="numpy", progress=False)
+    run_synth(SynthSettings(outdir=str(tmp_path / "local"), **kw))
+    summary = run_synth(SynthSettings(outdir=str(tmp_path / "dev"), devices=("cpu", "cpu"), **kw))
+    assert summary.written == 10 and summary.samples == 95 and not summary.failures
+    assert tree(tmp_path / "dev") == tree(tmp_path / "local")
+    assert not leftovers(tmp_path / "dev")
+
+
 def _workers():
     return [p for p in psutil.process_iter(["cmdline"]) if "ray::UnitWorker" in " ".join(p.info["cmdline"] or [])]
 
