@@ -169,9 +169,11 @@ def test_backend_markers_match_numpy(smpl_model, rng, backend, device):
     few vertices each) fits on each float32 backend as on the NumPy path."""
     pose, betas, trans, table, verts = motion(smpl_model, rng, frames_each=2, kinds=("walk", "squat"))
     markers = np.sort(rng.choice(smpl_model.n_verts, 300, replace=False))
-    # converged fits compared (10 iterations): at 6 a hard frame was still at 5 mm and the
-    # two trajectories 7e-5 m apart on some seeds; at 10 they agree to 2e-6 m (14 seeds)
-    args = dict(sequences=table, vertex_indices=markers, iterations=10)
+    # converged fits compared (20 iterations): trajectories still moving differ by the
+    # float32 rounding they carry. At 6 a hard frame was still at 5 mm; at 10, seed
+    # 1351989034 was still at 2.6 mm, its two fits 7.3e-5 m apart; at 14 they were
+    # 9e-7 m apart, at 20 1.8e-7 m
+    args = dict(sequences=table, vertex_indices=markers, iterations=20)
     ours = fit(smpl_model, verts[:, markers], backend=backend, device=device, **args)
     ref = fit(smpl_model, verts[:, markers], backend="numpy", **args)
     mesh = lambda r: reference.forward(smpl_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
