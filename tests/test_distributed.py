@@ -118,6 +118,27 @@ def test_a_driver_killed_mid_run_resumes_to_identical_outputs(data, tmp_path):
     assert tree(out) == tree(root / "clean") and not leftovers(out)
 
 
+def test_synth_on_workers_killed_mid_run_resumes_to_identical_outputs(tmp_path):
+    # shards in flight on two worker processes, several a call, when the driver dies
+    kw = dict(count=400, shard_size=10, backend="numpy", outputs=("joints", "vertices"), progress=False)
+    run_synth(SynthSettings(outdir=str(tmp_path / "clean"), **kw))
+    out = tmp_path / "killed"
+    args = [sys.executable, "-m", "smplgpu", "synth", "-o", str(out), "--count", "400", "--shard-size", "10",
+            "--outputs", "joints", "vertices", "--backend", "numpy", "-q", "--devices", "cpu,cpu"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "manifest.jsonl").exists() and (out / "manifest.jsonl").read_bytes().count(b'"done"') >= 3:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the driver finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers
+    proc.wait()
+    r = subprocess.run(args, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert tree(out) == tree(tmp_path / "clean") and not leftovers(out)
+
+
 def test_a_workers_strict_failure_is_the_jobs_one_line_error(cluster, data, tmp_path):
     from smplgpu.cache_job import JobError
     root, settings = data
