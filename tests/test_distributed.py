@@ -99,11 +99,10 @@ def test_a_worker_killed_mid_task_is_redone_elsewhere(cluster, data, tmp_path):
     assert summary.ok and tree(out) == tree(root / "clean") and not leftovers(out)
 
 
-def test_a_driver_killed_mid_run_resumes_to_identical_outputs(data, tmp_path):
-    root, settings = data
-    out = tmp_path / "killed_driver"
-    args = [sys.executable, "-m", "smplgpu", "cache", str(root / "in"), "-o", str(out), "--model",
-            settings["model"], "--backend", "numpy", "--batch", "16", "-q", "--ray", "local"]
+def _kill_mid_run_and_rerun(cli_args, out):
+    """`smplgpu CLI_ARGS` SIGKILLed with its process group (workers, a cluster it started)
+    once its manifest in `out` records 3 finished units, then run again to the end."""
+    args = [sys.executable, "-m", "smplgpu", *cli_args]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -111,10 +110,17 @@ def test_a_driver_killed_mid_run_resumes_to_identical_outputs(data, tmp_path):
             break
         time.sleep(0.01)
     assert proc.poll() is None, "the driver finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver and the cluster it started
+    os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     r = subprocess.run(args, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_a_driver_killed_mid_run_resumes_to_identical_outputs(data, tmp_path):
+    root, settings = data
+    out = tmp_path / "killed_driver"
+    _kill_mid_run_and_rerun(["cache", str(root / "in"), "-o", str(out), "--model", settings["model"],
+                             "--backend", "numpy", "--batch", "16", "-q", "--ray", "local"], out)
     assert tree(out) == tree(root / "clean") and not leftovers(out)
 
 
@@ -123,19 +129,8 @@ def test_synth_on_workers_killed_mid_run_resumes_to_identical_outputs(tmp_path):
     kw = dict(count=400, shard_size=10, backend="numpy", outputs=("joints", "vertices"), progress=False)
     run_synth(SynthSettings(outdir=str(tmp_path / "clean"), **kw))
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "smplgpu", "synth", "-o", str(out), "--count", "400", "--shard-size", "10",
-            "--outputs", "joints", "vertices", "--backend", "numpy", "-q", "--devices", "cpu,cpu"]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        if (out / "manifest.jsonl").exists() and (out / "manifest.jsonl").read_bytes().count(b'"done"') >= 3:
-            break
-        time.sleep(0.01)
-    assert proc.poll() is None, "the driver finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its workers
-    proc.wait()
-    r = subprocess.run(args, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    _kill_mid_run_and_rerun(["synth", "-o", str(out), "--count", "400", "--shard-size", "10", "--outputs",
+                             "joints", "vertices", "--backend", "numpy", "-q", "--devices", "cpu,cpu"], out)
     assert tree(out) == tree(tmp_path / "clean") and not leftovers(out)
 
 
