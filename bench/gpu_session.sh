@@ -17,7 +17,7 @@ fi
 quiet() { grep -v '^   \|^Warp\|^Module'; }  # Warp's banner, not the profiles' two-space rows
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | next | one | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | one | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -44,19 +44,7 @@ timeout 100 python bench/fit.py --backend warp --device cuda --batch 4096 --iter
 timeout 25 python bench/first_batch.py --shipped-only --json "$OUT/first_batch.json" 2>&1 | tail -1
 timeout 60 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
   | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-elif [ "$part" = next ]; then  # what session 7 left open, most wanted first (#15's training is done)
-timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_fit.py \
-  tests/test_engine_api.py -k "cuda or pool" 2>&1 | tail -8 | tee "$OUT/tests.txt"
-# the fit with CUDA's default pool threshold (freed memory handed back at each sync), then the library's
-timeout 70 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
-  --repeat 2 --pool-release-threshold 0 --json "$OUT/fit_pool0.json" 2>&1 | quiet | tail -2
-timeout 90 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
-  --repeat 2 --profile --json "$OUT/fit_profile.json" 2>&1 | quiet | tail -32
-timeout 45 python bench/latency.py --calls 300 --json "$OUT/latency.json" 2>&1 | quiet \
-  | grep -v "^kernel memcpy\|^kernel memset" | tail -30
-timeout 60 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
-  --json "$OUT/synth_h100_5m.json" 2>&1 | quiet | tail -20
-elif [ "$part" = one ]; then  # when one call is all the budget allows: the most wanted of next, close12 and jobs
+elif [ "$part" = one ]; then  # when one call is all the budget allows: the most wanted of the fit A/B, close12 and jobs
 timeout 70 python -m pytest -q -p no:cacheprovider --tb=line tests/test_engine_modes.py tests/test_engine_api.py \
   tests/test_fit.py tests/test_backends.py -k "cuda or pool" 2>&1 | tail -6 | tee "$OUT/tests.txt"
 timeout 50 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 4 --no-smplfitter \
