@@ -771,16 +771,16 @@ def _cached_moments(model, prep, indices, weights) -> _Moments:
 
 def resolve_backend(backend: str) -> str:
     """The backend `fit` runs for `backend` ("auto": Warp where a CUDA device is, else
-    OpenCL where a platform is, else NumPy)."""
+    OpenCL where a device compiles kernels, else NumPy)."""
     if backend != "auto":
         return backend
     from .backends import auto_choice
     if auto_choice()[0][0] == "warp":  # the engine's test for a CUDA device
         return "warp"
     try:
-        import pyopencl as cl
-        if cl.get_platforms():
-            return "opencl"
-    except Exception:  # no pyopencl, no ICD loader or no platform
+        from .backends.opencl_backend import find_device
+        find_device(None)
+        return "opencl"
+    except Exception:  # no pyopencl, no ICD loader, no platform, or none that compiles
         pass
     return "numpy"

@@ -42,6 +42,27 @@ FIT_TOLERANCE = {"mesh": 5e-5, "error": 1e-6}
 TRAIN_TOLERANCE = {"map": 1e-12, "adjoint": 1e-12, "held_out_mm": 1e-3}
 
 
+def opencl_unavailable():
+    """Why the OpenCL backend cannot run here (None when its default device compiles
+    kernels): no pyopencl, no platform, or none that builds (PoCL on a CPU its LLVM does
+    not know)."""
+    if not importlib.util.find_spec("pyopencl"):
+        return "pyopencl is not installed"
+    try:
+        from smplgpu.backends.opencl_backend import find_device
+        find_device(None)
+    except Exception as e:  # no ICD loader, no platform, or no device that builds
+        return str(e)
+    return None
+
+
+def requires_opencl():
+    """Skip the calling test, with the reason, unless the OpenCL backend runs here."""
+    why = opencl_unavailable()
+    if why is not None:
+        pytest.skip(f"OpenCL backend unavailable: {why}")
+
+
 def available_backends():
     """(backend, device) pairs that can run on this machine."""
     pairs = [("numpy", None)]
@@ -50,13 +71,8 @@ def available_backends():
         wp.init()
         pairs.append(("warp", "cpu"))
         pairs += [("warp", f"cuda:{i}") for i in range(wp.get_cuda_device_count())]
-    if importlib.util.find_spec("pyopencl"):
-        try:
-            import pyopencl as cl
-            if cl.get_platforms():
-                pairs.append(("opencl", None))
-        except Exception:  # no ICD loader or no platform: the backend is skipped
-            pass
+    if opencl_unavailable() is None:
+        pairs.append(("opencl", None))
     return pairs
 
 

@@ -5,7 +5,7 @@ import gc
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, TOLERANCE, assert_matches_reference
+from conftest import BACKENDS, TOLERANCE, assert_matches_reference, requires_opencl
 
 import smplgpu
 from smplgpu.backends import WORKSPACE_LIMIT
@@ -121,9 +121,8 @@ def test_workspaces_are_bounded(engine):
 
 
 def test_an_opencl_engine_releases_its_context(small_model):
-    cl = pytest.importorskip("pyopencl")
-    if ("opencl", None) not in BACKENDS:
-        pytest.skip("no OpenCL platform")
+    requires_opencl()
+    import pyopencl as cl
     engine = smplgpu.Engine(small_model, backend="opencl")
     engine.forward(np.zeros((2, 3 * small_model.n_joints), np.float32))
     context = engine.native_device.context  # a reference of our own to the context

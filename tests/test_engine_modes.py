@@ -4,7 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, MODE_VERTEX_TOLERANCE, TOLERANCE, assert_matches_reference
+from conftest import BACKENDS, MODE_VERTEX_TOLERANCE, TOLERANCE, assert_matches_reference, requires_opencl
 
 import smplgpu
 
@@ -123,9 +123,7 @@ def test_repeated_device_calls_follow_their_inputs(smpl_model, rng):
 
 
 def test_opencl_out_arrays(smpl_model, rng):
-    pytest.importorskip("pyopencl")
-    if ("opencl", None) not in BACKENDS:
-        pytest.skip("no OpenCL platform")
+    requires_opencl()
     import pyopencl.array as cla
     engine = smplgpu.Engine(smpl_model, backend="opencl")
     q = engine.native_device

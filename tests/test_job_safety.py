@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import BACKENDS
 from outputs import leftovers, tree
 
 import smplgpu
@@ -264,17 +265,17 @@ def test_a_path_spelled_another_way_is_the_same_fingerprint(tmp_path, model_path
 
 
 def test_another_backend_is_another_fingerprint(tmp_path, model_path):
-    pytest.importorskip("pyopencl")
+    # any backend here besides NumPy (OpenCL where it builds, else Warp's CPU device)
+    other = next((b for b, _ in BACKENDS if b != "numpy"), None)
+    if other is None:
+        pytest.skip("only the NumPy backend runs here")
     corpus(tmp_path / "in", n=2)
     cache([tmp_path / "in"], tmp_path / "out", model_path)
-    try:
-        again = cache([tmp_path / "in"], tmp_path / "out", model_path, backend="opencl")
-    except RuntimeError:
-        pytest.skip("no OpenCL platform")
+    again = cache([tmp_path / "in"], tmp_path / "out", model_path, backend=other)
     assert again.sequences == 2 and again.skipped == 0
     run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=4, shard_size=2, backend="numpy", progress=False))
     with pytest.raises(ValueError, match="other settings"):
-        run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=4, shard_size=2, backend="opencl",
+        run_synth(SynthSettings(outdir=str(tmp_path / "d"), count=4, shard_size=2, backend=other,
                                 progress=False))
 
 

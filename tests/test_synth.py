@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import BACKENDS, SYNTH_TOLERANCE, TOLERANCE
+from conftest import BACKENDS, SYNTH_TOLERANCE, TOLERANCE, requires_opencl
 from corpus import write_corpus
 
 import smplgpu
@@ -143,6 +143,8 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
     """Female and male of one topology pose in one engine (each body indexing its model):
     every sample's mesh and joints are what its own model's engine gives, bit for bit,
     and a model with fewer shape components stores zeros beyond them."""
+    if backend == "opencl":
+        requires_opencl()
     models = tmp_path / "models"
     models.mkdir()
     own = {"male": smplgpu.synthetic_model(n_betas=10, seed=1),

@@ -2,7 +2,7 @@
 words bit for bit, then bodies, cameras, 2D joints, projected meshes and their boxes."""
 import numpy as np
 import pytest
-from conftest import BACKENDS, SYNTH_TOLERANCE
+from conftest import BACKENDS, SYNTH_TOLERANCE, requires_opencl
 
 import smplgpu
 from smplgpu import counter_rng
@@ -150,6 +150,7 @@ def test_mesh_boxes_skip_only_what_skinning_every_block_agrees_with(shift):
     grew with the representative's distance from the origin)."""
     import dataclasses
 
+    requires_opencl()
     import pyopencl.array as cla
     base = smplgpu.load_model("default")
     model = dataclasses.replace(base, v_template=base.v_template + shift)

@@ -40,8 +40,35 @@ def build_kernels(ctx, options):
     return cl.Kernel(prg, "forward_kinematics"), cl.Kernel(prg, "skin_vertices")
 
 
+# A one-line kernel that every device able to compile OpenCL C builds.
+_PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+_cannot_build: dict = {}  # device handle: None, or why it cannot compile OpenCL C
+
+
+def cannot_build(dev) -> str | None:
+    """Why OpenCL device `dev` cannot compile OpenCL C, or None if it can (a probe build,
+    once per device and process). PoCL built on an LLVM that does not know the host CPU
+    (PoCL 3.0 on AMD Zen 5, for one) fails every build with "unknown target CPU"."""
+    key = dev.int_ptr
+    if key not in _cannot_build:
+        try:
+            cl.Program(cl.Context([dev]), _PROBE_SOURCE).build()
+            _cannot_build[key] = None
+        except cl.Error as e:
+            lines = [ln.strip() for ln in str(e).splitlines() if ln.strip().startswith("error")]
+            _cannot_build[key] = lines[0] if lines else str(e).splitlines()[0]
+    return _cannot_build[key]
+
+
+def _unbuildable(dev, why) -> str:
+    hint = (" (PoCL's LLVM does not know this CPU; a newer PoCL, another OpenCL platform, "
+            "or backend 'warp' or 'numpy' runs here)" if "target CPU" in why else "")
+    return f"OpenCL device {dev.name.strip()!r} cannot compile kernels: {why}{hint}"
+
+
 def find_device(device):
-    """'opencl:P:D' (platform, device index) or None (the first GPU, else the first device)."""
+    """'opencl:P:D' (platform, device index) or None (the first GPU, else the first
+    device, that compiles OpenCL C)."""
     try:
         platforms = cl.get_platforms()
     except cl.LogicError:
@@ -50,9 +77,15 @@ def find_device(device):
         raise RuntimeError("no OpenCL platform found; for the CPU install PoCL with "
                            "`pip install 'pyopencl[pocl]'` (or the smplgpu[opencl] extra)")
     if device is None:
-        devices = [(p, d) for p in platforms for d in p.get_devices()]
-        gpus = [pd for pd in devices if pd[1].type & cl.device_type.GPU]
-        return (gpus or devices)[0][1]
+        devices = [d for p in platforms for d in p.get_devices()]
+        gpus = [d for d in devices if d.type & cl.device_type.GPU]
+        reasons = []
+        for dev in gpus + [d for d in devices if d not in gpus]:
+            why = cannot_build(dev)
+            if why is None:
+                return dev
+            reasons.append(_unbuildable(dev, why))
+        raise RuntimeError("no OpenCL device here can compile kernels: " + "; ".join(reasons))
     parts = str(device).split(":")
     if len(parts) != 3 or parts[0] != "opencl" or not all(x.isdigit() for x in parts[1:]):
         raise ValueError(f"device for the opencl backend must be 'opencl:P:D' or None, got {device!r}")
@@ -61,7 +94,11 @@ def find_device(device):
         listing = [f"opencl:{i}:{j} {dev.name}" for i, pl in enumerate(platforms)
                    for j, dev in enumerate(pl.get_devices())]
         raise ValueError(f"device {device!r} is not available; available: {listing}")
-    return platforms[p].get_devices()[d]
+    dev = platforms[p].get_devices()[d]
+    why = cannot_build(dev)
+    if why is not None:
+        raise RuntimeError(f"device {device!r}: {_unbuildable(dev, why)}")
+    return dev
 
 
 def _device_type(dev) -> str:
