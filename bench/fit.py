@@ -149,11 +149,12 @@ def compile_warp_kernels(arch):
 
     from smplgpu.fit_passes import WarpPass
     from smplgpu.fit_solve import WarpSolver
-    rest_tile, turned_tile, _, block_dim = WarpPass.TILES["cuda"]
+    rest_tile, turned_tile, _, block_dim, moment_threads = WarpPass.TILES["cuda"]
     model = smplgpu.synthetic_model(seed=0)
     modules = [(wp.get_module(warp_fit.__name__), 256), (wp.get_module(warp_fit_params.__name__), 256),
                (warp_fit.blend_rest_kernel(*rest_tile).module, block_dim),
                (warp_fit.blend_transposed_kernel(*turned_tile).module, block_dim),
+               (warp_fit.fit_moments_kernel(moment_threads).module, moment_threads),
                (wp.get_module(warp_solve.__name__), 256)]
     modules += [(warp_solve.eliminate_kernel(*shape).module, WarpSolver.BLOCK_DIM)
                 for shape in WarpSolver.system_shapes(model.n_joints, model.n_betas)]
@@ -231,6 +232,11 @@ def main(argv=None):
         runs = [] if peer is None else [
             (("smplfitter", "torch"), n, partial(peer.fit, target, n), partial(peer.fit, first, n))
             for n in [None, *args.smplfitter_iterations]]
+        if peer is not None and peer.device.type == "cuda":
+            # its time without the upload: the same inputs already on the card
+            on_card = peer.torch.as_tensor(target, device=peer.device)
+            runs += [(("smplfitter", "torch, inputs on the card"), n, partial(peer.fit, on_card, n),
+                      partial(peer.fit, on_card[:SEQUENCE_FRAMES], n)) for n in [None, *args.smplfitter_iterations]]
         runs += [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
                   partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
         for (name, backend), n, run, warm_up in runs:
@@ -271,6 +277,7 @@ def profile_fit(run, top=12):
     Printed and returned."""
     import warp as wp
     wp.synchronize()
+    phases = phase_times(run)
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     _, wall, host = benchmark.host_profile(lambda: (run(), wp.synchronize()), top)
     device = {}
@@ -283,7 +290,56 @@ def profile_fit(run, top=12):
         print(f"  device {t * 1e3:8.2f} ms  {name[:70]}")
     for own, where, calls in host:
         print(f"  host   {own * 1e3:8.2f} ms  {where[:70]} ({calls} calls)")
-    return {"wall_s": wall, "device_s": dict(kernels), "host_own_s": {w: t for t, w, _ in host}}
+    for name, t in phases.items():
+        print(f"  phase  {t * 1e3:8.2f} ms  {name}")
+    return {"wall_s": wall, "device_s": dict(kernels), "host_own_s": {w: t for t, w, _ in host},
+            "phases_s": phases}
+
+
+def phase_times(run):
+    """One more fit with the device synchronised around each phase of the device loop
+    (the upload, the workspace, the scan, the Kabsch starts, the steps, the errors, the
+    read-back) and around the whole call: seconds by phase, "other" the call's rest
+    (input checks and host-side preparation)."""
+    import warp as wp
+
+    from smplgpu import fit_device, fit_passes
+    from smplgpu.backends import warp_upload
+    times = {}
+
+    def timed_phase(owner, attr, name):
+        inner = getattr(owner, attr)
+
+        def wrapper(*a, **kw):
+            wp.synchronize()
+            t0 = time.perf_counter()
+            out = inner(*a, **kw)
+            wp.synchronize()
+            times[name] = times.get(name, 0.0) + time.perf_counter() - t0
+            return out
+        return inner, wrapper
+
+    patches = [(warp_upload, "upload", "upload (every array)"),
+               (fit_device.DeviceFit, "__init__", "DeviceFit setup (uploads included)"),
+               (fit_passes.WarpPass, "targets_finite", "NaN/Inf scan"),
+               (fit_device.DeviceFit, "kabsch", "kabsch"), (fit_device.DeviceFit, "step", "steps"),
+               (fit_device.DeviceFit, "errors", "errors"), (fit_device.DeviceFit, "results", "read-back")]
+    saved = []
+    for owner, attr, name in patches:
+        inner, wrapper = timed_phase(owner, attr, name)
+        saved.append((owner, attr, inner))
+        setattr(owner, attr, wrapper)
+    try:
+        wp.synchronize()
+        t0 = time.perf_counter()
+        run()
+        wp.synchronize()
+        total = time.perf_counter() - t0
+    finally:
+        for owner, attr, inner in saved:
+            setattr(owner, attr, inner)
+    inside = sum(t for n, t in times.items() if n != "upload (every array)")
+    return {**times, "other": total - inside, "total (synchronised)": total}
 
 
 if __name__ == "__main__":

@@ -85,11 +85,13 @@ rm -rf /dev/shm/s-devices && synth "$PWD/s-disk" --devices all && rm -rf /dev/sh
 timeout 200 python bench/scale_out.py --frames 300000 --backend warp --batch 4096 --devices all --runs local,devices \
   --workdir /dev/shm/scale --json "$OUT/scale_out_h100_shm.json" 2>&1 | quiet | tail -4
 rm -rf /dev/shm/scale
-elif [ "$part" = fit ]; then
-timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py -k "cuda" 2>&1 \
+elif [ "$part" = fit ]; then  # issue #14: the fit's CUDA tests, then against smplfitter with the profile
+timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py tests/test_warp_upload.py -k "cuda" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
-timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 4 \
-  --smplfitter-iterations 1 3 --repeat 2 --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 | quiet | tail -16
+timeout 60 python bench/upload.py --frames 4096 --threads 1 4 8 16 --json "$OUT/upload.json" 2>&1 | quiet | tail -12
+timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 \
+  --smplfitter-iterations 1 3 --repeat 2 --profile --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 \
+  | quiet | tail -60
 elif [ "$part" = jobs ]; then  # issue #13: the cache job against the disk, synth on the device
 timeout 160 python bench/stream.py --frames 1000000 --backend warp --batch 4096 --writers 4 \
   --json "$OUT/stream_h100_f16.json" 2>&1 | quiet | tail -4

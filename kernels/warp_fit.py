@@ -91,56 +91,50 @@ def sum_partials(partial: wp.array3d(dtype=float), sums: wp.array2d(dtype=float)
     sums[b, 4] = dmax
 
 
-@wp.kernel
-def fit_moments(
-    rest: wp.array2d(dtype=wp.vec3),  # b×M
-    vec: wp.array2d(dtype=wp.vec3),  # r: b×M (vec_first = 0) or B×M (vec_first = the chunk's)
-    weights: wp.array2d(dtype=float),  # B×M
-    scale_by_weight: int,
-    segment_start: wp.array(dtype=int),  # n_segments+1, into vertex and coef
-    vertex: wp.array(dtype=int),  # the joints' CSR rows, joint after joint
-    coef: wp.array(dtype=float),
-    vec_first: int,
-    first: int,
-    moments: wp.array3d(dtype=float),  # out b×n_segments×16
-):
-    # thread per (segment, body): a segment is a piece of one joint's CSR row (rows cut
-    # into short pieces, so a chunk has many threads and none runs a long row alone);
-    # over its vertices, Σ c s_i r_i x̂_iᵀ (12, row-major 3×4) and Σ c ω_i x̂_i (4),
-    # x̂ = [rest; 1], s_i = ω_i when scale_by_weight else 1
-    seg, b = wp.tid()
-    acc = mat34()
-    mass = wp.vec4(0.0)
-    for e in range(segment_start[seg], segment_start[seg + 1]):
-        v = vertex[e]
-        x = rest[b, v]
-        cw = coef[e] * weights[first + b, v]
-        scale = coef[e]
-        if scale_by_weight != 0:
-            scale = cw
-        r = vec[vec_first + b, v] * scale
-        acc += mat34(r[0] * x[0], r[0] * x[1], r[0] * x[2], r[0],
-                     r[1] * x[0], r[1] * x[1], r[1] * x[2], r[1],
-                     r[2] * x[0], r[2] * x[1], r[2] * x[2], r[2])
-        mass += cw * wp.vec4(x[0], x[1], x[2], 1.0)
-    for r in range(3):
-        for c in range(4):
-            moments[b, seg, 4 * r + c] = acc[r, c]
-    for c in range(4):
-        moments[b, seg, 12 + c] = mass[c]
+vec16 = wp.types.vector(length=16, dtype=float)
 
 
-@wp.kernel
-def sum_segments(segments: wp.array3d(dtype=float), joint_start: wp.array(dtype=int),
-                 moments: wp.array3d(dtype=float)):
-    # thread per (joint, body): its segments' moments (joint_start[k]..joint_start[k+1])
-    # added in order
-    k, b = wp.tid()
-    for e in range(16):
-        acc = float(0.0)
-        for seg in range(joint_start[k], joint_start[k + 1]):
-            acc += segments[b, seg, e]
-        moments[b, k, e] = acc
+@functools.cache
+def fit_moments_kernel(block_dim: int):
+    """Moments over CSR rows per joint, launched with `wp.launch_tiled` over (bodies,
+    joints) with `block_dim` threads: a block per body and joint, its threads reading
+    neighbouring entries of the joint's row (vertices ascending, so neighbouring threads
+    read nearby vertices of one body), then one block sum (a fixed order for a fixed
+    block_dim, so reruns agree bit for bit)."""
+
+    @wp.kernel(module="unique", module_options={"enable_backward": False})
+    def fit_moments(
+        rest: wp.array2d(dtype=wp.vec3),  # b×M
+        vec: wp.array2d(dtype=wp.vec3),  # r: b×M (vec_first = 0) or B×M (vec_first = the chunk's)
+        weights: wp.array2d(dtype=float),  # B×M
+        scale_by_weight: int,
+        row_start: wp.array(dtype=int),  # K+1, into vertex and coef
+        vertex: wp.array(dtype=int),  # the joints' CSR rows, joint after joint
+        coef: wp.array(dtype=float),
+        vec_first: int,
+        first: int,
+        moments: wp.array3d(dtype=float),  # out b×K×16
+    ):
+        # over the row's vertices, Σ c s_i r_i x̂_iᵀ (12, row-major 3×4) and Σ c ω_i x̂_i
+        # (4), x̂ = [rest; 1], s_i = ω_i when scale_by_weight else 1
+        b, k, lane = wp.tid()
+        acc = vec16()
+        for e in range(row_start[k] + lane, row_start[k + 1], block_dim):
+            v = vertex[e]
+            x = rest[b, v]
+            cw = coef[e] * weights[first + b, v]
+            scale = coef[e]
+            if scale_by_weight != 0:
+                scale = cw
+            r = vec[vec_first + b, v] * scale
+            acc += vec16(r[0] * x[0], r[0] * x[1], r[0] * x[2], r[0],
+                         r[1] * x[0], r[1] * x[1], r[1] * x[2], r[1],
+                         r[2] * x[0], r[2] * x[1], r[2] * x[2], r[2],
+                         cw * x[0], cw * x[1], cw * x[2], cw)
+        total = wp.tile_sum(wp.tile(acc), axis=1)  # (16, block_dim) summed over the threads
+        wp.tile_store(moments[b, k], total)
+
+    return fit_moments
 
 
 @wp.kernel

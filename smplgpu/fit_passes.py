@@ -24,8 +24,6 @@ import numpy as np
 # Host memory one frame costs in a chunk: the NumPy-side per-vertex temporaries of the
 # host passes (float64, about 16 per coordinate).
 HOST_BYTES_PER_COORDINATE = 8 * 16
-# Entries of a joint's CSR row per thread of the Warp moments kernel
-SEGMENT = 64
 
 
 @dataclass
@@ -234,9 +232,10 @@ class WarpPass:
     name = "warp"
     # (bodies, vertices, K chunk) of blend_rest, (bodies, columns, K chunk) of
     # blend_transposed, its splits of the vertex range (so batch 4096 fills an H100 in
-    # a GEMM whose output is only B×(P+S)), threads per block. The CPU's few bodies per
-    # tile keep a test's handful of frames from computing 64 padded ones.
-    TILES = {"cuda": ((64, 32, 16), (64, 32, 32), 8, 128), "cpu": ((8, 32, 16), (8, 32, 32), 1, 1)}
+    # a GEMM whose output is only B×(P+S)), threads per block, and threads per block of
+    # fit_moments (a body's joint row: 130-1800 entries at SMPL's size). The CPU's few
+    # bodies per tile keep a test's handful of frames from computing 64 padded ones.
+    TILES = {"cuda": ((64, 32, 16), (64, 32, 32), 8, 128, 64), "cpu": ((8, 32, 16), (8, 32, 32), 1, 1, 1)}
 
     def __init__(self, prep, target, weights, device=None):
         try:
@@ -248,7 +247,7 @@ class WarpPass:
         from .kernels import warp_fit
         self.device = warp_device(device)
         self.wp, self.kernels, self.prep = wp, warp_fit, prep
-        self.rest_tile, self.turned_tile, self.splits, self.block_dim = self.TILES[
+        self.rest_tile, self.turned_tile, self.splits, self.block_dim, self.moment_threads = self.TILES[
             "cuda" if self.device.is_cuda else "cpu"]
         m, n_feat = prep.n_verts, prep.blend_dirs.shape[0]
         self.n_feat, self.n_pose = n_feat, n_feat - prep.n_betas
@@ -265,7 +264,7 @@ class WarpPass:
             held[self.device.alias] = dict(
                 dirs=up(dirs, float), dirs_t=up(dirs.T, float), template=up(prep.v_template, wp.vec3),
                 skin_joints=up(prep.skin_joints, int), skin_weights=up(prep.skin_weights, float),
-                skin_rows=self._segments(prep.weights), part_rows=self._segments(prep.parts))
+                skin_rows=self._rows(prep.weights), part_rows=self._rows(prep.parts))
         model = held[self.device.alias]
         self.dirs, self.dirs_t, self.template = model["dirs"], model["dirs_t"], model["template"]
         self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
@@ -277,29 +276,19 @@ class WarpPass:
                                     strides=(0, 4), device=self.device)
         else:
             self.weights = up(weights, float)
-        self.n_segments = max(self.skin_rows["n_segments"], self.part_rows["n_segments"])
         # device bytes of a frame's share of the workspace (float32 values)
         self.frame_bytes = 4 * (3 * m * 2 + 3 * self.m_pad + self.f_pad * (2 + self.splits)
-                                + self.kernels.LANES * self.kernels.PARTIALS + 16 * (self.n_segments + prep.n_joints))
+                                + self.kernels.LANES * self.kernels.PARTIALS + 16 * prep.n_joints)
         self.buf = None
 
-    def _segments(self, weights):
-        """M×K weights as CSR rows per joint cut into segments of at most SEGMENT
-        entries: uploaded (segment start, vertex, coefficient) and, on the host, the
-        first segment of each joint (K+1)."""
-        start, vertex, coef = csr(weights)
-        per_joint = -(-np.diff(start) // SEGMENT)
-        joint_start = np.concatenate([[0], np.cumsum(per_joint)])
-        cuts = [np.arange(start[k], start[k + 1], SEGMENT) for k in range(len(per_joint))]
-        segment_start = np.concatenate(cuts + [[start[-1]]])
+    def _rows(self, weights):
+        """M×K weights as CSR rows per joint, uploaded: (row start K+1, vertex, coefficient)."""
         up = self._upload
-        return dict(kernel=(up(segment_start, int), up(vertex, int), up(coef, float)),
-                    joint_start=up(joint_start, int), n_segments=int(joint_start[-1]))
+        return tuple(up(a, t) for a, t in zip(csr(weights), (int, int, float)))
 
     def _upload(self, a, dtype):
-        wp = self.wp
-        host = np.ascontiguousarray(a, dtype=np.int32 if dtype is int else np.float32)
-        return wp.array(host, dtype=dtype, device=self.device)
+        from .backends.warp_upload import upload
+        return upload(np.asarray(a), dtype, self.device)
 
     def targets_finite(self):
         """Whether every target is finite (a scan on the device; one value comes back)."""
@@ -317,19 +306,18 @@ class WarpPass:
         self.buf = dict(
             features=z(rows, self.f_pad), rest=z(chunk, m, dtype=wp.vec3), rho=z(chunk, m, dtype=wp.vec3),
             turned=z(rows, 3 * self.m_pad), partial=z(chunk, self.kernels.LANES, self.kernels.PARTIALS),
-            sums=z(chunk, self.kernels.PARTIALS), segments=z(chunk, self.n_segments, 16), moments=z(chunk, k, 16),
+            sums=z(chunk, self.kernels.PARTIALS), moments=z(chunk, k, 16),
             splits=z(self.splits * rows, self.f_pad), grad=z(rows, self.f_pad))
 
     def _launch(self, kernel, dim, inputs):
         self.wp.launch(kernel, dim=dim, inputs=inputs, device=self.device)
 
     def _moments(self, b, rows, vec, scale_by_weight, vec_first, first):
-        """fit_moments over `rows` (a _segments table) into buf["moments"] (b×K×16)."""
-        buf, k = self.buf, self.prep.n_joints
-        segments = buf["segments"][:b, :rows["n_segments"]]
-        self._launch(self.kernels.fit_moments, (rows["n_segments"], b), [
-            buf["rest"], vec, self.weights, scale_by_weight, *rows["kernel"], vec_first, first, segments])
-        self._launch(self.kernels.sum_segments, (k, b), [segments, rows["joint_start"], buf["moments"]])
+        """fit_moments over `rows` (a _rows table) into buf["moments"] (b×K×16)."""
+        self.wp.launch_tiled(self.kernels.fit_moments_kernel(self.moment_threads), device=self.device,
+                             dim=(b, self.prep.n_joints), block_dim=self.moment_threads, inputs=[
+                                 self.buf["rest"], vec, self.weights, scale_by_weight, *rows, vec_first, first,
+                                 self.buf["moments"][:b]])
 
     def _body_tiles(self, b):
         return -(-b // self.rest_tile[0])
