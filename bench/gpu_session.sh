@@ -17,7 +17,7 @@ fi
 quiet() { grep -v '^   \|^Warp\|^Module'; }  # Warp's banner, not the profiles' two-space rows
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | one | close12 | scale1 | fit | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | one | close12 | scale1 | fit | fitbench | jobs | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -85,8 +85,8 @@ rm -rf /dev/shm/s-devices && synth "$PWD/s-disk" --devices all && rm -rf /dev/sh
 timeout 200 python bench/scale_out.py --frames 300000 --backend warp --batch 4096 --devices all --runs local,devices \
   --workdir /dev/shm/scale --json "$OUT/scale_out_h100_shm.json" 2>&1 | quiet | tail -4
 rm -rf /dev/shm/scale
-elif [ "$part" = fit ]; then  # issue #14: the fit's CUDA tests, then against smplfitter with the profile
-timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py tests/test_warp_upload.py -k "cuda" 2>&1 \
+elif [ "$part" = fit ] || [ "$part" = fitbench ]; then  # issue #14: the fit's CUDA tests (fitbench: not), the upload, against smplfitter with the profile
+[ "$part" = fit ] && timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py tests/test_warp_upload.py -k "cuda" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
 timeout 60 python bench/upload.py --frames 4096 --threads 1 4 8 16 --json "$OUT/upload.json" 2>&1 | quiet | tail -12
 timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 \
