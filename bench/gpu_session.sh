@@ -89,7 +89,7 @@ elif [ "$part" = fit ] || [ "$part" = fitbench ]; then  # issue #14: the fit's C
 [ "$part" = fit ] && timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py tests/test_warp_upload.py -k "cuda" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
 timeout 60 python bench/upload.py --frames 4096 --threads 1 4 8 16 --json "$OUT/upload.json" 2>&1 | quiet | tail -12
-timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 \
+timeout 420 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 --run-frames 1024 4096 \
   --smplfitter-iterations 1 3 --repeat 2 --profile --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 \
   | quiet | tail -60
 elif [ "$part" = jobs ]; then  # issue #13: the cache job against the disk, synth on the device
