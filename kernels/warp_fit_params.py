@@ -35,6 +35,13 @@ def load3(a: wp.array3d(dtype=wp.float64), b: int, k: int):
 
 
 @wp.kernel
+def identity_rotations(rot: wp.array3d(dtype=wp.float64)):
+    # thread per (frame, joint, entry): the fit's starting rotations, made on the device
+    b, k, e = wp.tid()
+    rot[b, k, e] = wp.float64(1.0) if e == 0 or e == 4 or e == 8 else wp.float64(0.0)
+
+
+@wp.kernel
 def features(rot: wp.array3d(dtype=wp.float64), betas: wp.array2d(dtype=wp.float64), first: int,
              out: wp.array2d(dtype=float)):
     # thread per (chunk frame, feature): [R_k - I (k >= 1, row-major) | β] in float32

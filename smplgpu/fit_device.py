@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fit_passes import FrameInputs, WarpPass
+from .fit_passes import FrameInputs, WarpPass, model_arrays
 from .fit_solve import WarpSolver
 
 
@@ -71,9 +71,18 @@ class DeviceFit:
                                  device=self.device)
         i32 = lambda a: wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=int, device=self.device)  # noqa: E731
         z = lambda *shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=self.device)  # noqa: E731
-        self.parents, self.enough = i32(prep.parents), i32(prep.enough)
-        self.J_template, self.J_shapedirs = f64(prep.J_template), f64(prep.J_shapedirs)
-        self.rot = f64(np.tile(np.eye(3).reshape(9), (n, k, 1)))
+        # the model's arrays, uploaded once per prepared model and device (each small
+        # upload waits for the device: a dozen of them cost a fit call milliseconds)
+        held = model_arrays.setdefault(prep, {})
+        key = ("fit parameters", self.device.alias)
+        if key not in held:
+            held[key] = dict(parents=i32(prep.parents), enough=i32(prep.enough), J_template=f64(prep.J_template),
+                             J_shapedirs=f64(prep.J_shapedirs))
+        model = held[key]
+        self.parents, self.enough = model["parents"], model["enough"]
+        self.J_template, self.J_shapedirs = model["J_template"], model["J_shapedirs"]
+        self.rot = wp.empty((n, k, 9), dtype=wp.float64, device=self.device)
+        self._launch(warp_fit_params.identity_rotations, self.rot.shape, [self.rot])
         self.betas, self.trans = f64(betas), z(n, 3)
         self.rest_joints, self.world_rot, self.world_pos = z(n, k, 3), z(n, k, 9), z(n, k, 3)
         self.transforms, self.shape_d = z(n, k, 12), z(n, k, 3, s)

@@ -109,7 +109,7 @@ class Float32Pass:
     def __init__(self, prep):
         self.prep = prep
         self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
-        held = _model_arrays.setdefault(prep, {})
+        held = model_arrays.setdefault(prep, {})
         if "float32" not in held:  # 36 MB of float32 copies: made once per prepared model
             dirs = prep.blend_dirs.astype(np.float32)
             held["float32"] = dict(dirs=dirs, dirs_t=np.ascontiguousarray(dirs.T),  # the transposed product's operand
@@ -152,7 +152,7 @@ class OpenCLPass(Float32Pass):
         self.cl = cl
         # the context, program and model arrays, made once per prepared model and device
         # (a new context and build cost a fit call about 80 ms on the CPU)
-        held = _model_arrays.setdefault(prep, {})
+        held = model_arrays.setdefault(prep, {})
         dev, m = find_device(device), prep.n_verts
         key = ("opencl", dev.int_ptr)  # None and "opencl:0:0" may name one device
         if key not in held:
@@ -277,7 +277,7 @@ class WarpPass:
         up = self._upload
         # the model's arrays, uploaded once per prepared model and device (their upload
         # costs a fit call about 0.1 s on the CPU, as much as hundreds of frames' work)
-        held = _model_arrays.setdefault(prep, {})
+        held = model_arrays.setdefault(prep, {})
         if self.device.alias not in held:
             dirs = np.zeros((self.f_pad, 3 * self.m_pad), np.float32)
             dirs[:n_feat, :3 * m] = prep.blend_dirs
@@ -393,7 +393,7 @@ class WarpResidual:
 
 
 # prepared model (fitting's, cached per model): {Warp device alias: its uploaded arrays}
-_model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 # host-loop backend name: its pass (each imports its library when built)
 PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass}

@@ -21,6 +21,8 @@ the specification) or on the device in Warp (WarpSolver, float64 too).
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 # Marquardt damping relative to the diagonal, plus an absolute floor: keeps steps of
@@ -106,17 +108,16 @@ class WarpSolver:
         self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
         self.n_joints, self.with_shape = k, with_shape
         up, z = self._up, self._zeros
+        constants = self._constants(prep, mom, shape_pairs)
+        self.pair_joints, self.pairs = constants["pair_joints"], constants["pairs"]
+        self.pair_moments, self.joint_moments = constants["pair_moments"], constants["joint_moments"]
+        self.below, self.mass = constants["below"], float(mom.mass)
+        self.joint_single, self.posedirs_gram = constants["joint_single"], constants["posedirs_gram"]
         self.group = up(groups, int)
         order = np.argsort(groups, kind="stable")  # each group's frames in frame order
         self.group_start = up(np.searchsorted(groups[order], np.arange(self.n_groups + 1)), int)
         self.group_frames = up(order, int)
         self.slot_of, self.slot_frame = up(slots[0], int), up(slots[1], int)
-        self.pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
-        self.pairs = (*self.pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count))
-        self.pair_moments, self.joint_moments = up(mom.pair), up(mom.single)
-        self.below, self.mass = up(prep.below, int), float(mom.mass)
-        self.joint_single = up(mom.single[:, :3 * s].reshape(k, 3, s))
-        self.posedirs_gram = up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1)))
         n_slots = len(slots[1])
         self.Z, self.Y, self.single = z(n_slots, n_pairs, 16), z(n_slots, n_pairs, 12, s), z(n_slots, k, 4)
         self.h_ss, self.g_s = z(self.n_frames, s, s), z(self.n_frames, s)
@@ -134,6 +135,23 @@ class WarpSolver:
         self._kinds = {f: dict(h_ff=z(chunk, f, f), rhs=z(chunk, f, n_rhs), solved=z(self.n_frames, f, n_rhs),
                                products=products, step=z(self.n_frames, f))
                        for f in (3, 3 * k + 3)}
+
+    def _constants(self, prep, mom, shape_pairs):
+        """The model's and its moments' arrays on the device, uploaded once per moments
+        object and device (fitting keeps one per model for uniform vertex weights)."""
+        held = _solver_arrays.setdefault(mom, {})
+        if self.device.alias not in held:
+            up = self._up
+            phi, psi, zeta, count = shape_pairs
+            n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
+            pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
+            held[self.device.alias] = dict(
+                pair_joints=pair_joints,
+                pairs=(*pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count)),
+                pair_moments=up(mom.pair), joint_moments=up(mom.single), below=up(prep.below, int),
+                joint_single=up(mom.single[:, :3 * s].reshape(k, 3, s)),
+                posedirs_gram=up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1))))
+        return held[self.device.alias]
 
     def _up(self, a, dtype=None):
         wp = self.wp
@@ -241,3 +259,8 @@ class WarpSolver:
             self._eliminate(self.reduced_h, self.reduced_g, self.beta_solution, self.beta_products)
         self._launch(k.back_substitute, self.step.shape,
                      [solved, self.beta_rows, self.group, self.step])
+
+
+# fitting's moments (one per model for uniform vertex weights): {Warp device alias: the
+# solver's constant arrays}
+_solver_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

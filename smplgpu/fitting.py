@@ -783,6 +783,8 @@ def _cached_moments(model, prep, indices, weights) -> _Moments:
             return unit
         _moment_cache[model] = unit
     scale = mean[0]
+    if scale == 1:  # the same object each call, so what is kept per moments stays (fit_solve)
+        return unit
     return _Moments(pair=unit.pair * scale, single=unit.single * scale, mass=unit.mass * scale)
 
 

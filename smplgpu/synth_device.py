@@ -223,8 +223,9 @@ class WarpSampler(_DeviceBuffers):
         self.device, self.model = engine.native_device, engine.model
         self.seed, self.image_size = seed, image_size
         self._buffers = {}
-        self._none2d = {np.dtype(t): wp.empty((0, 0, 0), dtype=t, device=self.device)
-                        for t in (wp.float32, wp.float16)}
+        # keyed by NumPy's dtypes themselves (np.dtype(wp.float32) is not float32 under NumPy 1.x)
+        self._none2d = {np.dtype(n): wp.empty((0, 0, 0), dtype=t, device=self.device)
+                        for n, t in ((np.float32, wp.float32), (np.float16, wp.float16))}
 
     def _empty(self, shape, dtype):
         return self.wp.empty(shape, dtype=self.wp.dtype_from_numpy(dtype), device=self.device)
