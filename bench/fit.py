@@ -32,7 +32,7 @@ from functools import partial
 import numpy as np
 
 import smplgpu
-from smplgpu import benchmark, fitting, procedural, reference
+from smplgpu import benchmark, procedural, reference
 from smplgpu.fitting import fit
 from smplgpu.synthetic import write_published_pkl
 
@@ -187,9 +187,6 @@ def main(argv=None):
     parser.add_argument("--pool-release-threshold", type=float, default=None,
                         help="the CUDA memory pool's release threshold for our Warp fits, replacing "
                              "the library's (0: CUDA's default, freed memory handed back at each sync)")
-    parser.add_argument("--run-frames", type=int, nargs="+", default=None,
-                        help="our Warp fit's frames per run (fitting.DEVICE_RUN_FRAMES: the next run's "
-                             "targets upload while the device fits this one), each timed")
     parser.add_argument("--cache", help="Warp kernel cache directory")
     parser.add_argument("--compile-only", action="store_true")
     parser.add_argument("--arch", type=int, default=90, help="with --compile-only: CUDA arch")
@@ -213,7 +210,6 @@ def main(argv=None):
                   pool_release_threshold=args.pool_release_threshold,
                   host=platform.node(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
     rows, worst = [], None
-    run_frames = args.run_frames or [fitting.DEVICE_RUN_FRAMES]
     for batch in args.batch:
         clean, table, *_ = inputs(model, batch, args.seed)
         rng = np.random.default_rng(args.seed + 1)
@@ -221,8 +217,7 @@ def main(argv=None):
         # what a vertex cache holds: float32, frame-major (the reference returns its
         # vertices transposed; copying that layout cost the H100 fit 160-185 ms a batch)
         target = np.ascontiguousarray(target, dtype=np.float32)
-        def ours(frames, sequences, n, backend, run_frames):
-            fitting.DEVICE_RUN_FRAMES = run_frames
+        def ours(frames, sequences, n, backend):
             if backend == "warp" and args.pool_release_threshold is not None:
                 from smplgpu.backends.warp_backend import warp_device
                 device = warp_device(args.device)  # the library's setting first, then this one
@@ -242,10 +237,9 @@ def main(argv=None):
             on_card = peer.torch.as_tensor(target, device=peer.device)
             runs += [(("smplfitter", "torch, inputs on the card"), n, partial(peer.fit, on_card, n),
                       partial(peer.fit, on_card[:SEQUENCE_FRAMES], n)) for n in [None, *args.smplfitter_iterations]]
-        runs += [(("smplgpu", backend), n, partial(ours, target, table, n, backend, rf),
-                  partial(ours, first, None, n, backend, rf), rf)
-                 for backend in args.backend for rf in run_frames for n in args.iterations]
-        for (name, backend), n, run, warm_up, *rf in runs:
+        runs += [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
+                  partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
+        for (name, backend), n, run, warm_up in runs:
             seconds, out = timed(run, warm_up, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
             dist, fitted = mesh_errors(model, pose, betas, trans, clean)
@@ -253,15 +247,14 @@ def main(argv=None):
             if n is None:
                 n = peer.default_iterations()
             row = dict(common, fitter=name, batch=batch, iterations=n, settings=settings,
-                       backend=backend, run_frames=rf[0] if rf else None,
+                       backend=backend,
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
             if args.json:
                 benchmark.write_json(rows, args.json)
             label = f"{n} (its default)" if settings == "default" else f"{n}"
-            runs_of = f" runs of {rf[0]}" if rf else ""
-            print(f"{name:10s} {backend:6s} batch {batch:5d}{runs_of} iterations {label}: "
+            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {label}: "
                   f"{row['fits_per_s']:9.1f} fits/s, error mean {row['mean_error_mm']:.4f} mm, "
                   f"max {row['max_error_mm']:.4f} mm")
             if name == "smplgpu" and n == max(args.iterations):

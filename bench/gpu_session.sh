@@ -89,11 +89,9 @@ elif [ "$part" = fit ] || [ "$part" = fitbench ]; then  # issue #14: the fit's C
 [ "$part" = fit ] && timeout 120 python -m pytest -q -p no:cacheprovider tests/test_fit.py tests/test_warp_upload.py -k "cuda" 2>&1 \
   | tail -6 | tee "$OUT/tests_fit.txt"
 timeout 60 python bench/upload.py --frames 4096 --threads 4 8 --json "$OUT/upload.json" 2>&1 | quiet | tail -8
-timeout 300 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 --run-frames 2048 4096 \
+timeout 300 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 0 1 2 4 \
   --smplfitter-iterations 1 3 --repeat 2 --profile --json "$OUT/fit_gpu.json" --plot "$OUT/fit_gpu.png" 2>&1 \
   | quiet | grep -v "^  host\|^  device" | tail -40
-timeout 150 python bench/fit.py --backend warp --device cuda --batch 16384 --iterations 1 --run-frames 4096 16384 \
-  --no-smplfitter --repeat 2 --json "$OUT/fit_gpu_16384.json" 2>&1 | quiet | tail -4
 elif [ "$part" = jobs ]; then  # issue #13: the cache job against the disk, synth on the device
 timeout 160 python bench/stream.py --frames 1000000 --backend warp --batch 4096 --writers 4 \
   --json "$OUT/stream_h100_f16.json" 2>&1 | quiet | tail -4

@@ -7,11 +7,9 @@ update stay on the device, and only the fitted parameters and errors come back. 
 array is sized once per fit, so a step costs the host a fixed number of launches per
 chunk of frames (one chunk unless the frames outgrow the chunk budget).
 
-    DeviceFit(prep, mom, shape_pairs, inputs, betas, groups, fit_shape, device,
+    DeviceFit(prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, device,
               chunk_bytes).fit(iterations)
         -> (pose B×3K axis-angle, betas B×S, trans B×3, error B, max_error B), NumPy float64
-    RunUploads(target, weights, runs, device): each run's FrameInputs, the next run's
-        uploaded on a stream of its own while the device fits this one
 
 The kernels of the parameters are kernels/warp_fit_params.py.
 """
@@ -21,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fit_passes import FrameInputs, WarpPass, model_arrays
+from .fit_passes import WarpPass, model_arrays
 from .fit_solve import WarpSolver
 
 
@@ -55,12 +53,13 @@ class DeviceFit:
     """One fit's parameters, kinematics, pass and solver on the Warp device: betas B×S
     the start (or the fixed shape unless fit_shape), groups B the shape groups."""
 
-    def __init__(self, prep, mom, shape_pairs, inputs, betas, groups, fit_shape, device, chunk_bytes):
+    def __init__(self, prep, mom, shape_pairs, target, weights, betas, groups, fit_shape, device,
+                 chunk_bytes):
         from .kernels import warp_fit_params
         self.kernels, self.prep, self.fit_shape = warp_fit_params, prep, fit_shape
-        self.vertex_pass = WarpPass(prep, inputs, None, device)
+        self.vertex_pass = WarpPass(prep, target, weights, device)
         wp, self.wp, self.device = self.vertex_pass.wp, self.vertex_pass.wp, self.vertex_pass.device
-        n, k, s = inputs.target.shape[0], prep.n_joints, prep.n_betas
+        n, k, s = len(target), prep.n_joints, prep.n_betas
         self.n_frames = n
         per_frame = self.vertex_pass.frame_bytes + WarpSolver.frame_bytes(prep)
         chunk = int(max(1, min(n, chunk_bytes // per_frame)))
@@ -150,48 +149,13 @@ class DeviceFit:
                 self.max_error.numpy())
 
 
-    def launch(self, iterations):
+    def fit(self, iterations):
         """The closed-form start (twice: Kabsch, then a shape and trans step), the pose
-        iterations and the errors, queued on the device (results() reads them back)."""
+        iterations and the errors: results()."""
         for _ in range(2):
             self.kabsch()
             self.step(False)
         for _ in range(iterations):
             self.step(True)
         self.errors()
-
-    def fit(self, iterations):
-        self.launch(iterations)
         return self.results()
-
-
-class RunUploads:
-    """The targets and vertex weights of each run (slices of frames) on the device:
-    take(k) gives run k's FrameInputs, the device's stream ordered after their copies;
-    start(k) begins run k's copies. On CUDA they run on a stream of their own, so the
-    host's fill of the next run's staging buffers and their copies overlap the device's
-    work on this one; close() waits for copies in flight before their arrays may go."""
-
-    def __init__(self, target, weights, runs, device):
-        import warp as wp
-        self.wp, self.target, self.weights, self.runs, self.device = wp, target, weights, runs, device
-        self.stream = wp.Stream(device) if device.is_cuda else None
-        self.pending = {}
-
-    def start(self, k):
-        if k < len(self.runs) and k not in self.pending:
-            run = self.runs[k]
-            inputs = FrameInputs(self.target[run], self.weights[run], self.device, self.stream)
-            self.pending[k] = (inputs, None if self.stream is None else self.stream.record_event())
-
-    def take(self, k) -> FrameInputs:
-        self.start(k)
-        inputs, copied = self.pending.pop(k)
-        if copied is not None:
-            self.device.stream.wait_event(copied)
-        return inputs
-
-    def close(self):
-        if self.stream is not None:
-            self.wp.synchronize_stream(self.stream)
-        self.pending.clear()

@@ -222,32 +222,12 @@ class OpenCLPass(Float32Pass):
         return self.finish(self._get(buf["moments"]), partial, self._get(buf["local"]), with_q)
 
 
-class FrameInputs:
-    """Frames' targets (B×M×3) and vertex weights (B×M) on a Warp device, for WarpPass;
-    given a CUDA `stream`, copied on it (fit_device.RunUploads: the next run's go up
-    while the device fits this one)."""
-
-    def __init__(self, target, weights, device, stream=None):
-        import warp as wp
-
-        from .backends.warp_upload import upload
-        self.target = upload(target, wp.vec3, device, stream=stream)
-        if weights.strides[0] == 0:  # one row for every frame: uploaded once, read with row stride 0
-            self._weight_row = upload(weights[0], float, device, stream=stream)
-            self.weights = wp.array(ptr=self._weight_row.ptr, dtype=float, shape=weights.shape,
-                                    strides=(0, 4), device=device)
-        else:
-            self.weights = upload(weights, float, device, stream=stream)
-
-
 class WarpPass:
     """The per-vertex passes and both blend-shape GEMMs as Warp kernels
     (kernels/warp_fit.py, float32) on "cuda:N" or "cpu", device-resident (fit_device's
     loop): targets and vertex weights are uploaded once, the blend-shape features come
     from the parameters on the device, and the results (WarpResidual) stay there. One
-    workspace, sized once per fit for its largest chunk, serves every chunk. `target` is
-    B×M×3 NumPy (uploaded here with `weights`) or FrameInputs already on the device
-    (`weights` then unused)."""
+    workspace, sized once per fit for its largest chunk, serves every chunk."""
 
     name = "warp"
     # (bodies, vertices, K chunk) of blend_rest, (bodies, columns, K chunk) of
@@ -289,9 +269,13 @@ class WarpPass:
         self.dirs, self.dirs_t, self.template = model["dirs"], model["dirs_t"], model["template"]
         self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
         self.skin_rows, self.part_rows = model["skin_rows"], model["part_rows"]
-        if not isinstance(target, FrameInputs):
-            target = FrameInputs(target, weights, self.device)
-        self.inputs, self.target, self.weights = target, target.target, target.weights
+        self.target = up(target, wp.vec3)
+        if weights.strides[0] == 0:  # one row for every frame: uploaded once, read with row stride 0
+            self._weight_row = up(weights[0], float)
+            self.weights = wp.array(ptr=self._weight_row.ptr, dtype=float, shape=weights.shape,
+                                    strides=(0, 4), device=self.device)
+        else:
+            self.weights = up(weights, float)
         # device bytes of a frame's share of the workspace (float32 values)
         self.frame_bytes = 4 * (3 * m * 2 + 3 * self.m_pad + self.f_pad * (2 + self.splits)
                                 + self.kernels.LANES * self.kernels.PARTIALS + 16 * prep.n_joints)
@@ -392,7 +376,7 @@ class WarpResidual:
     n_pose: int
 
 
-# prepared model (fitting's, cached per model): {Warp device alias: its uploaded arrays}
+# prepared model (fitting's, cached per model): {a backend and device: the arrays made for it once}
 model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 # host-loop backend name: its pass (each imports its library when built)

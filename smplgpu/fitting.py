@@ -57,10 +57,6 @@ DEVICE_CHUNK_BYTES = 2 << 30
 # whole shape groups, one after the other, each run a fit of its own (groups share
 # nothing), so a long corpus or a 300-component model does not exhaust the device.
 DEVICE_FIT_BYTES = 16 << 30
-# Frames of a Warp fit's run (whole shape groups; one group may have more): the next
-# run's targets upload while the device fits this one. At SMPL's size 1024 frames are
-# 85 MB of targets, and their passes still fill an H100.
-DEVICE_RUN_FRAMES = 1024
 # A part needs this many vertices (with weight) for its own Kabsch rotation; fewer and
 # it takes its parent's world rotation.
 MIN_PART_VERTICES = 3
@@ -720,32 +716,19 @@ def _host_loop(name, prep, mom, target, weights, betas, groups, fit_shape, itera
 
 def _device_loop(name, prep, mom, target, weights, betas, groups, fit_shape, iterations, device):
     """The same fit resident on a Warp device (fit_device.py), the targets' scan for NaN
-    and Inf there too; in runs of whole shape groups of about DEVICE_RUN_FRAMES frames
-    (fewer when that many would hold more than DEVICE_FIT_BYTES), the next run's targets
-    uploaded while the device fits this one."""
-    try:
-        from .backends.warp_backend import warp_device
-    except ImportError as e:
-        raise ImportError(f"backend 'warp' is not available ({e}); install it with: pip install warp-lang") from e
-    from .fit_device import DeviceFit, RunUploads
+    and Inf there too; in runs of whole shape groups when every frame at once would
+    hold more than DEVICE_FIT_BYTES."""
+    from .fit_device import DeviceFit
     from .fit_solve import WarpSolver
-    device = warp_device(device)
     pairs, parts = shape_pairs(prep, mom), []
-    runs = group_runs(groups, min(DEVICE_RUN_FRAMES, DEVICE_FIT_BYTES // WarpSolver.frame_bytes(prep)))
-    uploads = RunUploads(target, weights, runs, device)
-    try:
-        for k, run in enumerate(runs):
-            _, local = np.unique(groups[run], return_inverse=True)  # the run's groups from 0
-            fitter = DeviceFit(prep, mom, pairs, uploads.take(k), betas[run], local.reshape(-1),
-                               fit_shape, device, DEVICE_CHUNK_BYTES)
-            if not fitter.vertex_pass.targets_finite():
-                _check_finite("vertices", target, as_float32=True)  # raises, naming the first
-            fitter.launch(iterations)
-            uploads.start(k + 1)  # while the device works on this run
-            parts.append(fitter.results())
-            del fitter  # its device arrays go before the next run's are made
-    finally:
-        uploads.close()
+    for run in group_runs(groups, DEVICE_FIT_BYTES // WarpSolver.frame_bytes(prep)):
+        _, local = np.unique(groups[run], return_inverse=True)  # the run's groups from 0
+        fitter = DeviceFit(prep, mom, pairs, target[run], weights[run], betas[run], local.reshape(-1),
+                           fit_shape, device, DEVICE_CHUNK_BYTES)
+        if not fitter.vertex_pass.targets_finite():
+            _check_finite("vertices", target, as_float32=True)  # raises, naming the first
+        parts.append(fitter.fit(iterations))
+        del fitter  # its device arrays go before the next run's are made
     return tuple(np.concatenate(a) for a in zip(*parts))
 
 

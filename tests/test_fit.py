@@ -204,12 +204,9 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
 
 
 @pytest.mark.parametrize("device", [d for b, d in BACKENDS if b == "warp"])
-@pytest.mark.parametrize("limit", ["DEVICE_FIT_BYTES", "DEVICE_RUN_FRAMES"])
-def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rng, monkeypatch, device, limit):
-    """Beyond DEVICE_FIT_BYTES, and in runs of DEVICE_RUN_FRAMES (the next run's targets
-    uploading, on CUDA on a stream of their own, while this one is fitted), a Warp fit
-    runs whole shape groups one run after the other: each sequence's shape and every
-    frame come out as from one run over every frame."""
+def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rng, monkeypatch, device):
+    """Beyond DEVICE_FIT_BYTES a Warp fit runs whole shape groups one run after the other:
+    each sequence's shape and every frame come out as from one run over every frame."""
     counts = [2, 3, 1, 2]
     n = sum(counts)
     pose = rng.normal(0, 0.3, (n, 3 * small_model.n_joints))
@@ -220,8 +217,7 @@ def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rn
     whole = fit(small_model, verts, **args)
     from smplgpu.fit_solve import WarpSolver
     frame = WarpSolver.frame_bytes(fitting._prepare(small_model, None))
-    # runs of frames [0, 2), [2, 5), [5, 8)
-    monkeypatch.setattr(fitting, limit, 3 * frame if limit == "DEVICE_FIT_BYTES" else 3)
+    monkeypatch.setattr(fitting, "DEVICE_FIT_BYTES", 3 * frame)  # runs of frames [0, 2), [2, 5), [5, 8)
     assert fitting.group_runs(np.repeat(np.arange(4), counts), 3) == [slice(0, 2), slice(2, 5), slice(5, 8)]
     runs = fit(small_model, verts, **args)
     mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731

@@ -72,37 +72,30 @@ def _copy_rows(stage, host, first, a, b):
         np.copyto(stage[a:b], host[first + a:first + b], casting="unsafe")
 
 
-def upload(host: np.ndarray, dtype, device, stage_bytes: int = STAGE_BYTES, stream=None):
+def upload(host: np.ndarray, dtype, device, stage_bytes: int = STAGE_BYTES):
     """`host` (any layout, any real dtype: cast to dtype's scalar type) as a new Warp
     array of `dtype` on `device`; a vector dtype takes host's last axis. The copy is
-    queued on the device's stream, so kernels launched after it see the data; or, given
-    a CUDA `stream`, staged on that stream whatever the size (the caller makes its
-    kernels wait for the stream, and keeps the array until the stream is done)."""
+    queued on the device's stream, so kernels launched after it see the data."""
     import warp as wp
     scalar = _scalar_dtype(wp, dtype)
     shape = host.shape[:-1] if wp.types.type_is_vector(dtype) else host.shape
     row_bytes = scalar.itemsize * int(np.prod(host.shape[1:], dtype=np.int64))
     nbytes = row_bytes * host.shape[0] if host.ndim else 0
-    staged = stream is not None and device.is_cuda and host.shape[0] > 0
-    if host.ndim == 0 or row_bytes > stage_bytes or not (staged or nbytes >= 2 * stage_bytes):
+    if host.ndim == 0 or nbytes < 2 * stage_bytes or row_bytes > stage_bytes:
         return wp.array(np.ascontiguousarray(host, dtype=scalar), dtype=dtype, device=device)
     out = wp.empty(shape, dtype=dtype, device=device)
     out_bytes = wp.array(ptr=out.ptr, dtype=wp.uint8, shape=(nbytes,), device=device)
-    if device.is_cuda:
-        if stream is None:
-            stream = device.stream
-        else:
-            stream.wait_stream(device.stream)  # out's allocation is ordered on the device's stream
     staging = _staging(wp, device, stage_bytes)
     with staging.lock:
-        _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, stream, stage_bytes)
+        _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, device, stage_bytes)
     return out
 
 
-def _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, stream, stage_bytes):
+def _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, device, stage_bytes):
     buffers, events = staging.buffers, staging.events
     rows_per_stage = stage_bytes // row_bytes
     pool = _copy_pool()
+    stream = device.stream if device.is_cuda else None
     for i, first in enumerate(range(0, host.shape[0], rows_per_stage)):
         slot = i % 2
         if events[slot] is not None:
@@ -112,7 +105,7 @@ def _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, stream, stage_
         stage = buffers[slot].numpy()[:rows * row_bytes].view(scalar).reshape((rows,) + host.shape[1:])
         cuts = np.linspace(0, rows, min(COPY_THREADS, rows) + 1).astype(int)
         list(pool.map(partial(_copy_rows, stage, host, first), cuts[:-1], cuts[1:]))
-        wp.copy(out_bytes, buffers[slot], dest_offset=first * row_bytes, count=rows * row_bytes, stream=stream)
+        wp.copy(out_bytes, buffers[slot], dest_offset=first * row_bytes, count=rows * row_bytes)
         if stream is not None:
             events[slot] = stream.record_event()
         # Warp's CPU copy is synchronous: the buffer is free again at once
