@@ -119,7 +119,7 @@ def fit_moments_kernel(block_dim: int):
         # (4), x̂ = [rest; 1], s_i = ω_i when scale_by_weight else 1
         b, k, lane = wp.tid()
         acc = vec16()
-        for e in range(row_start[k] + lane, row_start[k + 1], block_dim):
+        for e in range(row_start[k] + lane, row_start[k + 1], wp.block_dim()):
             v = vertex[e]
             x = rest[b, v]
             cw = coef[e] * weights[first + b, v]

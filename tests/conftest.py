@@ -49,9 +49,14 @@ def opencl_unavailable():
     if not importlib.util.find_spec("pyopencl"):
         return "pyopencl is not installed"
     try:
+        import pyopencl as cl
+
         from smplgpu.backends.opencl_backend import find_device
+    except (ImportError, OSError) as e:  # no ICD loader
+        return str(e)
+    try:
         find_device(None)
-    except Exception as e:  # no ICD loader, no platform, or no device that builds
+    except (RuntimeError, cl.Error) as e:  # no platform, or no device that builds
         return str(e)
     return None
 

@@ -56,7 +56,10 @@ def cannot_build(dev) -> str | None:
             _cannot_build[key] = None
         except cl.Error as e:
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip().startswith("error")]
-            _cannot_build[key] = lines[0] if lines else str(e).splitlines()[0]
+            why = lines[0] if lines else str(e).splitlines()[0]
+            if not isinstance(e, cl.RuntimeError) or "BUILD_PROGRAM_FAILURE" not in str(e):
+                return why  # a context that could not be made may be made later: not kept
+            _cannot_build[key] = why
     return _cannot_build[key]
 
 

@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
-from functools import partial
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 
@@ -25,6 +24,18 @@ COPY_THREADS = max(1, min(8, os.cpu_count() or 1))
 _lock = threading.Lock()
 _stages: dict = {}  # (device alias, stage bytes): _Staging
 _pool: ThreadPoolExecutor | None = None
+
+
+def _forget_after_fork():
+    # a forked child has none of the parent's pool threads, and a lock held at the fork
+    # stays held there: it starts afresh (its pinned buffers are the parent's pages)
+    global _lock, _pool
+    _lock, _pool = threading.Lock(), None
+    _stages.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_after_fork)
 
 
 def _copy_pool() -> ThreadPoolExecutor:
@@ -77,13 +88,24 @@ def upload(host: np.ndarray, dtype, device, stage_bytes: int = STAGE_BYTES):
     array of `dtype` on `device`; a vector dtype takes host's last axis. The copy is
     queued on the device's stream, so kernels launched after it see the data."""
     import warp as wp
+    device = wp.get_device(device)
+    if wp.types.type_is_vector(dtype):
+        if host.ndim < 2 or host.shape[-1] != dtype._length_:
+            raise ValueError(f"upload: an array for {dtype.__name__} must end in an axis of "
+                             f"{dtype._length_}, got shape {host.shape}")
+        shape = host.shape[:-1]
+    elif wp.types.type_is_scalar(dtype):
+        shape = host.shape
+    else:
+        raise TypeError(f"upload takes scalar and vector dtypes, got {dtype}")
     scalar = _scalar_dtype(wp, dtype)
-    shape = host.shape[:-1] if wp.types.type_is_vector(dtype) else host.shape
     row_bytes = scalar.itemsize * int(np.prod(host.shape[1:], dtype=np.int64))
     nbytes = row_bytes * host.shape[0] if host.ndim else 0
     if host.ndim == 0 or nbytes < 2 * stage_bytes or row_bytes > stage_bytes:
-        return wp.array(np.ascontiguousarray(host, dtype=scalar), dtype=dtype, device=device)
+        with np.errstate(over="ignore"):  # as staged: beyond float32's range becomes Inf
+            return wp.array(np.ascontiguousarray(host, dtype=scalar), dtype=dtype, device=device)
     out = wp.empty(shape, dtype=dtype, device=device)
+    assert out.capacity == nbytes, (out.capacity, nbytes)
     out_bytes = wp.array(ptr=out.ptr, dtype=wp.uint8, shape=(nbytes,), device=device)
     staging = _staging(wp, device, stage_bytes)
     with staging.lock:
@@ -104,8 +126,11 @@ def _staged_copy(wp, host, out_bytes, row_bytes, scalar, staging, device, stage_
         rows = min(rows_per_stage, host.shape[0] - first)
         stage = buffers[slot].numpy()[:rows * row_bytes].view(scalar).reshape((rows,) + host.shape[1:])
         cuts = np.linspace(0, rows, min(COPY_THREADS, rows) + 1).astype(int)
-        list(pool.map(partial(_copy_rows, stage, host, first), cuts[:-1], cuts[1:]))
-        wp.copy(out_bytes, buffers[slot], dest_offset=first * row_bytes, count=rows * row_bytes)
+        copies = [pool.submit(_copy_rows, stage, host, first, a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+        wait(copies)  # every thread done with the buffer before anything (an error too) goes on
+        for done in copies:
+            done.result()
+        wp.copy(out_bytes, buffers[slot], dest_offset=first * row_bytes, count=rows * row_bytes, stream=stream)
         if stream is not None:
             events[slot] = stream.record_event()
         # Warp's CPU copy is synchronous: the buffer is free again at once
