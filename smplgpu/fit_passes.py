@@ -65,32 +65,41 @@ class NumpyPass:
     def part_moments(self, sl, feats):
         """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
         with c the part weights."""
-        x = self.rest(feats)
-        b, m = x.shape[:2]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1) * self.weights[sl, :, None]
-        cols = np.concatenate([(self.target[sl][..., :, None] * xh[..., None, :]).reshape(b, m, 12), xh], axis=-1)
-        mom = self.prep.parts_t @ cols
-        return mom[..., :12].reshape(b, -1, 3, 4), mom[..., 12:]
+        x = self.rest(feats).transpose(1, 0, 2)  # vertex-major views (M×b×…), so that
+        m, b = x.shape[:2]  # every sum over the vertices is one GEMM (NumPy's broadcast
+        w = self.weights[sl].T  # matmul over the frames ran 20× slower)
+        xh = np.empty((m, b, 4))
+        xh[..., :3] = x * w[..., None]
+        xh[..., 3] = w
+        yx = self.target[sl].transpose(1, 0, 2)[..., :, None] * xh[..., None, :]  # M×b×3×4, contiguous
+        parts_t = self.prep.parts_t
+        moments = (parts_t @ yx.reshape(m, -1)).reshape(-1, b, 3, 4).transpose(1, 0, 2, 3)
+        return moments, (parts_t @ xh.reshape(m, -1)).reshape(-1, b, 4).transpose(1, 0, 2)
 
     def residual(self, sl, feats, transforms, trans, with_q) -> Residual:
         prep = self.prep
-        x = self.rest(feats)
-        b, m = x.shape[:2]
+        x = self.rest(feats).transpose(1, 0, 2)  # M×b×3, vertex-major as part_moments
+        m, b = x.shape[:2]
         k = prep.n_joints
         flat = transforms.transpose(1, 0, 2, 3).reshape(k, -1)
-        blend = (prep.weights @ flat).reshape(m, b, 3, 4).transpose(1, 0, 2, 3)  # b×M×3×4
+        blend = (prep.weights @ flat).reshape(m, b, 3, 4)  # M×b×3×4
         rb = blend[..., :3]
-        diff = (rb @ x[..., None])[..., 0] + blend[..., 3] + trans[:, None] - self.target[sl]
-        dist = np.linalg.norm(diff, axis=-1)
-        rho = diff * self.weights[sl, :, None]
-        xh = np.concatenate([x, np.ones((b, m, 1))], axis=-1)
-        e = prep.weights_t @ (rho[..., :, None] * xh[..., None, :]).reshape(b, m, 12)
-        local = np.einsum("bmcd,bmc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i
+        # B_i x_i + t_i + trans - y_i, the 3×3 products written out (NumPy's batched
+        # matmul of tiny matrices is slow)
+        diff = (rb[..., 0] * x[..., 0, None] + rb[..., 1] * x[..., 1, None] + rb[..., 2] * x[..., 2, None]
+                + blend[..., 3] + trans[None] - self.target[sl].transpose(1, 0, 2))
+        dist = np.sqrt(np.einsum("mbc,mbc->mb", diff, diff))
+        rho = diff * self.weights[sl].T[..., None]
+        # Σ_i w_ik ρ_i x̂_iᵀ as two GEMMs: the x columns, then the 1 column (Σ w ρ)
+        rx = (prep.weights_t @ (rho[..., :, None] * x[..., None, :]).reshape(m, -1)).reshape(k, b, 3, 3)
+        r = (prep.weights_t @ rho.reshape(m, -1)).reshape(k, b, 3, 1)
+        e = np.concatenate([rx, r], axis=-1).transpose(1, 0, 2, 3)
+        local = np.einsum("mbcd,mbc->bmd", rb, rho).reshape(b, -1)  # B_iᵀ ρ_i, frame-major
         n_pose = prep.blend_dirs.shape[0] - prep.n_betas
         grad = transposed_product(prep.blend_dirs, prep.blend_dirs_t, n_pose, local, with_q)
-        return Residual(E=e.reshape(b, k, 3, 4), sum_rho=rho.sum(axis=1),
+        return Residual(E=e, sum_rho=rho.sum(axis=0),
                         q=grad[:, :n_pose] if with_q else None, shape_grad=grad[:, -prep.n_betas:],
-                        dist_sum=dist.sum(axis=1), dist_max=dist.max(axis=1))
+                        dist_sum=dist.sum(axis=0), dist_max=dist.max(axis=0))
 
 
 def csr(dense):
