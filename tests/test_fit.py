@@ -204,6 +204,25 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
 
 
 @pytest.mark.parametrize("device", [d for b, d in BACKENDS if b == "warp"])
+def test_warp_fit_of_staged_targets_is_the_fit_of_directly_uploaded_ones(small_model, rng, monkeypatch, device):
+    """Targets (float64, transposed in memory) and per-frame vertex weights going up
+    through the staging buffers in many stages fit bit for bit as when uploaded whole."""
+    from smplgpu.backends import warp_upload
+    n = 12
+    pose = rng.normal(0, 0.3, (n, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose, np.zeros((n, small_model.n_betas)),
+                              rng.normal(0, 0.5, (n, 3))).vertices  # stored transposed (B×3×N)
+    weights = rng.uniform(0.5, 2.0, verts.shape[:2])
+    args = dict(vertex_weights=weights, iterations=2, backend="warp", device=device)
+    whole = fit(small_model, verts, **args)
+    row = 3 * 4 * small_model.n_verts  # a frame of float32 targets
+    monkeypatch.setattr(warp_upload, "STAGE_BYTES", 2 * row + 4)  # two frames a stage: 6 stages
+    staged = fit(small_model, verts, **args)
+    for name in ("pose", "betas", "trans", "error", "max_error"):
+        np.testing.assert_array_equal(getattr(staged, name), getattr(whole, name), err_msg=name)
+
+
+@pytest.mark.parametrize("device", [d for b, d in BACKENDS if b == "warp"])
 def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rng, monkeypatch, device):
     """Beyond DEVICE_FIT_BYTES a Warp fit runs whole shape groups one run after the other:
     each sequence's shape and every frame come out as from one run over every frame."""

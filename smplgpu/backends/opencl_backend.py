@@ -66,7 +66,7 @@ def cannot_build(dev) -> str | None:
 def _unbuildable(dev, why) -> str:
     hint = (" (PoCL's LLVM does not know this CPU; a newer PoCL, another OpenCL platform, "
             "or backend 'warp' or 'numpy' runs here)" if "target CPU" in why else "")
-    return f"OpenCL device {dev.name.strip()!r} cannot compile kernels: {why}{hint}"
+    return f"{dev.name.strip()!r}: {why}{hint}"
 
 
 def find_device(device):
@@ -100,7 +100,7 @@ def find_device(device):
     dev = platforms[p].get_devices()[d]
     why = cannot_build(dev)
     if why is not None:
-        raise RuntimeError(f"device {device!r}: {_unbuildable(dev, why)}")
+        raise RuntimeError(f"OpenCL device {device!r} cannot compile kernels: {_unbuildable(dev, why)}")
     return dev
 
 

@@ -83,12 +83,13 @@ def _copy_rows(stage, host, first, a, b):
         np.copyto(stage[a:b], host[first + a:first + b], casting="unsafe")
 
 
-def upload(host: np.ndarray, dtype, device, stage_bytes: int = STAGE_BYTES):
+def upload(host: np.ndarray, dtype, device, stage_bytes: int | None = None):
     """`host` (any layout, any real dtype: cast to dtype's scalar type) as a new Warp
     array of `dtype` on `device`; a vector dtype takes host's last axis. The copy is
     queued on the device's stream, so kernels launched after it see the data."""
     import warp as wp
     device = wp.get_device(device)
+    stage_bytes = STAGE_BYTES if stage_bytes is None else stage_bytes
     if wp.types.type_is_vector(dtype):
         if host.ndim < 2 or host.shape[-1] != dtype._length_:
             raise ValueError(f"upload: an array for {dtype.__name__} must end in an axis of "
