@@ -65,9 +65,11 @@ class NumpyPass:
     def part_moments(self, sl, feats):
         """Kabsch moments per part: (b×K×3×4 Σ_i c_ik ω_i y_i x̂_iᵀ, b×K×4 Σ_i c_ik ω_i x̂_i)
         with c the part weights."""
-        x = self.rest(feats).transpose(1, 0, 2)  # vertex-major views (M×b×…), so that
-        m, b = x.shape[:2]  # every sum over the vertices is one GEMM (NumPy's broadcast
-        w = self.weights[sl].T  # matmul over the frames ran 20× slower)
+        # vertex-major views (M×b×…), so that every sum over the vertices is one GEMM
+        # (NumPy's broadcast matmul over the frames ran 20× slower)
+        x = self.rest(feats).transpose(1, 0, 2)
+        m, b = x.shape[:2]
+        w = self.weights[sl].T
         xh = np.empty((m, b, 4))
         xh[..., :3] = x * w[..., None]
         xh[..., 3] = w

@@ -6,7 +6,7 @@ targets on the H100's host, 42 ms of a 4096-frame fit). Here a few host threads 
 rows into one pinned buffer (casting and making them contiguous in the same pass) while
 the other buffer's copy to the device runs.
 
-    upload(host, dtype, device, stage_bytes=STAGE_BYTES) -> Warp array on device
+    upload(host, dtype, device, stage_bytes=None) -> Warp array on device (STAGE_BYTES stages)
 """
 from __future__ import annotations
 
