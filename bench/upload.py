@@ -1,33 +1,19 @@
 """Host → device upload of a fit's targets: `wp.array` from pageable NumPy memory (the
 baseline, in the same process) against smplgpu's staged upload
 (smplgpu.backends.warp_upload) at several host thread counts, float32 and float64
-inputs. Median of --repeat synchronised calls; GB/s of the float32 bytes that arrive.
+inputs. Median of --repeat synchronised calls (benchmark.time_call); GB/s of the float32 bytes that arrive.
 
     python bench/upload.py --frames 4096 --json upload.json     # a CUDA device
 """
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
 
 from smplgpu import benchmark
 from smplgpu.backends import warp_upload
-
-
-def median_seconds(run, sync, repeat):
-    run()
-    sync()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = run()
-        sync()
-        times.append(time.perf_counter() - t0)
-        del out
-    return statistics.median(times)
 
 
 def main(argv=None):
@@ -57,17 +43,19 @@ def main(argv=None):
         if args.json:
             benchmark.write_json(rows, args.json)
 
-    sync = wp.synchronize
+    def median_seconds(run):  # every one of --repeat calls, after one warm-up
+        return benchmark.time_call(run, wp.synchronize, min_time=float("inf"), max_reps=args.repeat, warmup=1)[0]
+
     row("wp.array (pageable)", "float32", "-",
-        median_seconds(lambda: wp.array(host32, dtype=wp.vec3, device=device), sync, args.repeat))
+        median_seconds(lambda: wp.array(host32, dtype=wp.vec3, device=device)))
     row("wp.array after astype", "float64", "-", median_seconds(
-        lambda: wp.array(host64.astype(np.float32), dtype=wp.vec3, device=device), sync, args.repeat))
+        lambda: wp.array(host64.astype(np.float32), dtype=wp.vec3, device=device)))
     for threads in args.threads:
         warp_upload.COPY_THREADS = threads
         warp_upload._pool = None  # a pool of this size
         for name, host in (("float32", host32), ("float64", host64)):
             row("smplgpu staged upload", name, str(threads), median_seconds(
-                lambda host=host: warp_upload.upload(host, wp.vec3, device), sync, args.repeat))
+                lambda host=host: warp_upload.upload(host, wp.vec3, device)))
     return rows
 
 

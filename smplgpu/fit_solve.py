@@ -103,7 +103,7 @@ class WarpSolver:
         step builds; with_shape: β is fitted; chunk: the most frames a chunk has."""
         from .kernels import warp_solve
         self.wp, self.kernels, self.device = warp_pass.wp, warp_solve, warp_pass.device
-        phi, psi, zeta, count = shape_pairs
+        psi = shape_pairs[1]
         n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
         self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
         self.n_joints, self.with_shape = k, with_shape
