@@ -32,9 +32,10 @@ from functools import partial
 import numpy as np
 
 import smplgpu
-from smplgpu import benchmark, procedural, reference
-from smplgpu.fitting import fit
-from smplgpu.synthetic import write_published_pkl
+from smplgpu import benchmark, reference
+from smplgpu.core.random_model import write_published_pkl
+from smplgpu.fitting.fitter import fit
+from smplgpu.synth import procedural
 
 SEQUENCE_FRAMES = 32
 
@@ -147,8 +148,8 @@ def compile_warp_kernels(arch):
     import warp as wp
     from smplgpu.kernels import warp_fit, warp_fit_params, warp_solve
 
-    from smplgpu.fit_passes import WarpPass
-    from smplgpu.fit_solve import WarpSolver
+    from smplgpu.fitting.passes import WarpPass
+    from smplgpu.fitting.solve import WarpSolver
     rest_tile, turned_tile, _, block_dim, moment_threads = WarpPass.TILES["cuda"]
     model = smplgpu.synthetic_model(seed=0)
     modules = [(wp.get_module(warp_fit.__name__), 256), (wp.get_module(warp_fit_params.__name__), 256),
@@ -304,8 +305,9 @@ def phase_times(run):
     (input checks and host-side preparation)."""
     import warp as wp
 
-    from smplgpu import fit_device, fit_passes
     from smplgpu.backends import warp_upload
+    from smplgpu.fitting import device_loop as fit_device
+    from smplgpu.fitting import passes as fit_passes
     times = {}
 
     def timed_phase(owner, attr, name):

@@ -21,7 +21,7 @@ import numpy as np
 
 import smplgpu
 from smplgpu import benchmark
-from smplgpu.fitting import fit
+from smplgpu.fitting.fitter import fit
 
 LOOP = ("kabsch", "step", "errors")  # fit_device.DeviceFit's per-step methods
 

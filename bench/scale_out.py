@@ -17,8 +17,8 @@ import numpy as np
 
 from smplgpu import synthetic_model
 from smplgpu.benchmark import provenance, write_json
-from smplgpu.cache_job import CacheSettings, run_cache
-from smplgpu.procedural import MOTIONS, generate, write_amass_npz
+from smplgpu.jobs.cache import CacheSettings, run_cache
+from smplgpu.synth.procedural import MOTIONS, generate, write_amass_npz
 
 
 def corpus(work, frames, model):

@@ -19,8 +19,8 @@ import numpy as np
 
 from smplgpu import Engine, load_model, synthetic_model
 from smplgpu.benchmark import disk_write_rate, hash_rate, provenance, random_inputs, time_call, write_json
-from smplgpu.cache_job import CacheSettings, default_writers, run_cache
-from smplgpu.procedural import MOTIONS, generate, write_amass_npz
+from smplgpu.jobs.cache import CacheSettings, default_writers, run_cache
+from smplgpu.synth.procedural import MOTIONS, generate, write_amass_npz
 
 
 def main():

@@ -14,7 +14,7 @@ import tempfile
 import time
 
 from smplgpu.benchmark import disk_write_rate, host_profile, provenance, write_json
-from smplgpu.synth import SynthSettings, run_synth
+from smplgpu.jobs.synth import SynthSettings, run_synth
 
 
 def main():

@@ -20,10 +20,12 @@ import platform
 import time
 
 import numpy as np
+import training_data
 
 import smplgpu
-from smplgpu import training, training_data, training_pictures
 from smplgpu.benchmark import write_json
+from smplgpu.training import pictures as training_pictures
+from smplgpu.training import trainer as training
 
 
 def compile_warp_kernels(arch):

@@ -16,10 +16,11 @@ import os
 import time
 
 import numpy as np
+import training_data
 
 import smplgpu
-from smplgpu import training, training_data
 from smplgpu.benchmark import write_json
+from smplgpu.training import trainer as training
 
 PAPER_REGISTRATIONS = 1786
 

@@ -7,8 +7,8 @@ from typing import Any
 
 import warp as wp
 
-from smplgpu.counter_rng import DRAWS, GOLDEN, MIX
-from smplgpu.synth_sampling import KERNEL_CONSTANTS, VCHUNK
+from ..synth.counter_rng import DRAWS, GOLDEN, MIX
+from ..synth.sampling import KERNEL_CONSTANTS, VCHUNK
 
 wp.set_module_options({"enable_backward": False})
 

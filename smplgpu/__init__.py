@@ -1,13 +1,15 @@
 """smplgpu: batch skinning of SMPL-family body models on GPUs and CPUs."""
-from . import dataset, reference
+from . import old_paths, reference
+from .core.loaders import load_model
+from .core.model import BodyModel
+from .core.outputs import ForwardOutput
+from .core.random_model import synthetic_model, write_published_pkl
 from .engine import Engine
-from .fitting import FitResult, fit
-from .loaders import load_model
-from .model import BodyModel
-from .outputs import ForwardOutput
-from .synthetic import synthetic_model, write_published_pkl
-from .training import train
+from .fitting.fitter import FitResult, fit
+from .synth import dataset
+from .training.trainer import train
 
 __version__ = "0.1.0"
+old_paths.install()
 __all__ = ["Engine", "BodyModel", "ForwardOutput", "FitResult", "load_model", "synthetic_model",
            "write_published_pkl", "fit", "train", "dataset", "reference", "__version__"]

@@ -331,5 +331,5 @@ def roofline(rows, path) -> None:
 
 
 def write_json(rows, path) -> None:
-    from .jobfiles import atomic_write
+    from .core.atomic import atomic_write
     atomic_write(str(path), lambda f: f.write(json.dumps(rows, indent=1).encode()))

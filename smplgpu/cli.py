@@ -5,9 +5,9 @@ import argparse
 import logging
 import sys
 
-from .cache_job import UP_CHOICES
 from .engine import PRECISIONS
-from .writers import FORMATS
+from .formats.writers import FORMATS
+from .jobs.cache import UP_CHOICES
 
 
 def _int_list(text):
@@ -42,7 +42,7 @@ def _choice_list(choices):
 
 
 def cmd_info(args):
-    from .loaders import load_model
+    from .core.loaders import load_model
     m = load_model(args.model)
     print(f"model        {m.name}")
     print(f"vertices     {m.n_verts}")
@@ -63,8 +63,8 @@ def cmd_info(args):
 
 def cmd_bench(args):
     from . import benchmark
-    from .loaders import load_model
-    from .synthetic import synthetic_model
+    from .core.loaders import load_model
+    from .core.random_model import synthetic_model
     model = load_model(args.model) if args.model else synthetic_model(seed=0)
     rows, skipped = benchmark.run_benchmark(model, backends=args.backend, batches=args.batch,
                                             with_smplx=not args.no_smplx, min_time=args.min_time,
@@ -81,7 +81,7 @@ def cmd_bench(args):
 
 
 def cmd_cache(args):
-    from .cache_job import CacheSettings, run_cache
+    from .jobs.cache import CacheSettings, run_cache
     settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
                              backend=args.backend, device=args.device, batch=args.batch,
                              dtype=args.dtype, workers=args.workers, strict=args.strict,
@@ -94,7 +94,7 @@ def cmd_cache(args):
 
 
 def cmd_fit(args):
-    from .fit_job import FitSettings, run_fit
+    from .jobs.fit import FitSettings, run_fit
     settings = FitSettings(outdir=args.outdir, model=args.model, fps=args.fps, iterations=args.iterations,
                            backend=args.backend, device=args.device, up=args.up, strict=args.strict,
                            progress=not args.quiet, verify=args.verify)
@@ -104,7 +104,7 @@ def cmd_fit(args):
 
 
 def cmd_demo(args):
-    from .demo import run_demo
+    from .jobs.demo import run_demo
     written = run_demo(args.outdir, backend=args.backend, device=args.device, progress=not args.quiet)
     for what, path in written.items():
         print(f"{what:22s} {path}")
@@ -112,7 +112,7 @@ def cmd_demo(args):
 
 
 def cmd_synth(args):
-    from .synth import SynthSettings, run_synth
+    from .jobs.synth import SynthSettings, run_synth
     settings = SynthSettings(outdir=args.outdir, count=args.count, seed=args.seed, model=args.model,
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
                              dtype=args.dtype, backend=args.backend, device=args.device,
@@ -215,7 +215,7 @@ def build_parser():
     synth = sub.add_parser("synth", help="synthetic dataset: bodies, poses, cameras, 2D/3D joints",
                            description="Shards of plain NumPy arrays plus manifest.json; "
                            "deterministic per (seed, shard), resumable. Read them with "
-                           "smplgpu.dataset.open(OUTDIR).")
+                           "smplgpu.jobs.synth.dataset.open(OUTDIR).")
     synth.add_argument("-o", "--outdir", required=True)
     synth.add_argument("--count", type=int, required=True, help="samples")
     synth.add_argument("--seed", type=int, default=0)
@@ -238,7 +238,7 @@ def build_parser():
     _scale_out(synth)
     synth.set_defaults(func=cmd_synth)
 
-    from .training import add_train_command
+    from .training.trainer import add_train_command
     add_train_command(sub)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")

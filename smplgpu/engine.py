@@ -6,9 +6,9 @@ import dataclasses
 import numpy as np
 
 from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_choice, backend_class
-from .inputs import check_forward_inputs, nonfinite_message
-from .model_stack import ModelStack
-from .outputs import ForwardOutput
+from .core.inputs import check_forward_inputs, nonfinite_message
+from .core.model_stack import ModelStack
+from .core.outputs import ForwardOutput
 
 
 class Engine:
@@ -241,7 +241,7 @@ def _vertex_dtype(value) -> str:
 
 def _check_out(out, inputs, model, skin, vertex_dtype) -> None:
     """`out` must hold arrays of the inputs' library with the output shapes and dtypes."""
-    from .inputs import array_kind
+    from .core.inputs import array_kind
     b, n, k = inputs.batch, model.n_verts, model.n_joints
     want = {"vertices": ((b, n, 3), vertex_dtype) if skin else None,
             "joints": ((b, k, 3), "float32"), "transforms": ((b, k, 3, 4), "float32")}

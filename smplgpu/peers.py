@@ -56,7 +56,7 @@ class SmplxRunner(_TorchRunner):
 def smplfitter_model_root(model) -> str:
     """A folder holding `model` under the file names smplfitter's loader wants (SMPL's
     v1.1.0 neutral pickle and an all-zero kid_template.npy); the caller removes it."""
-    from .synthetic import write_published_pkl
+    from .core.random_model import write_published_pkl
     root = tempfile.mkdtemp(prefix="smplfitter-model-")
     write_published_pkl(model, os.path.join(root, "basicmodel_neutral_lbs_10_207_0_v1.1.0.pkl"),
                         version="1.1.0")

@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import BodyModel
-from .outputs import ForwardOutput
-from .rotations import rodrigues
+from .core.model import BodyModel
+from .core.outputs import ForwardOutput
+from .core.rotations import rodrigues
 
 
 def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:

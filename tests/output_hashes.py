@@ -60,10 +60,7 @@ def _without_timings(report) -> bytes:
 
 
 def _training_caches(work: str) -> list:
-    try:
-        import training_data  # tests/ (where the test helpers live)
-    except ImportError:
-        from smplgpu import training_data  # before the one-house move
+    import training_data  # a test helper, beside this file
 
     import smplgpu
 

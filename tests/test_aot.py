@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import pytest
 
 wp = pytest.importorskip("warp")
-from smplgpu import aot  # noqa: E402
+from smplgpu.backends import aot  # noqa: E402
 
 
 def _bundle(path, members):

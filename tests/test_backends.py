@@ -4,7 +4,7 @@ import pytest
 from conftest import BACKENDS, TOLERANCE, assert_matches_reference
 
 import smplgpu
-from smplgpu.rotations import rodrigues
+from smplgpu.core.rotations import rodrigues
 
 
 def random_inputs(rng, b, scale=1.0, n_betas=10):

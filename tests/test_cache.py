@@ -14,8 +14,8 @@ from conftest import BACKENDS, TOLERANCE
 from corpus import write_corpus
 
 import smplgpu
-from smplgpu.cache_job import CacheSettings, run_cache
-from smplgpu.motion import pose_for_model, read_motion
+from smplgpu.formats.motion import pose_for_model, read_motion
+from smplgpu.jobs.cache import CacheSettings, run_cache
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_mdd(few, tmp_path):
     root, good, model, out = _run(few, tmp_path, "mdd", fps=25.0)
     for path in good:
         times, cache = read_mdd(out / os.path.relpath(path, root).replace(".npz", ".mdd"))
-        from smplgpu.motion import resample
+        from smplgpu.formats.motion import resample
         seq = resample(read_motion(path), 25.0)
         assert len(cache) == seq.n_frames
         np.testing.assert_allclose(times, np.arange(seq.n_frames) / 25.0, rtol=1e-6)
@@ -238,7 +238,7 @@ def gendered_folders(tmp_path_factory):
     ("smplh", "neutral", "smplh", "SMPLH_FEMALE", False),  # no neutral: any model of the type
 ])
 def test_model_choice_keeps_gender(gendered_folders, folder, gender, model_type, expect, other_type):
-    from smplgpu.library import ModelLibrary
+    from smplgpu.jobs.library import ModelLibrary
     choice = ModelLibrary(gendered_folders / folder).choose(gender, model_type)
     assert choice.key == expect
     assert ("another shape space" in choice.note) == other_type
@@ -261,7 +261,7 @@ def test_stage_one_files_are_listed_as_skipped_not_failed(tmp_path, gendered_fol
 
 
 def test_a_hand_model_never_poses_a_body(tmp_path):
-    from smplgpu.library import ModelLibrary
+    from smplgpu.jobs.library import ModelLibrary
     (tmp_path / "mano").mkdir()
     (tmp_path / "smplx").mkdir()
     smplgpu.synthetic_model(n_verts=64, n_joints=16, seed=1).save_npz(tmp_path / "mano" / "MANO_RIGHT.npz")
@@ -289,7 +289,7 @@ def test_models_of_one_topology_share_an_engine_and_keep_their_bytes(
         tmp_path, one_topology_folder, backend, device, monkeypatch):
     """Frames of both genders go through one engine in shared batches; every cache holds
     the bytes an engine of its model alone computes."""
-    from smplgpu import cache_job
+    from smplgpu.jobs import cache as cache_job
     made = []
     monkeypatch.setattr(cache_job, "Engine", lambda models, **kw: made.append(models) or smplgpu.Engine(models, **kw))
     root = tmp_path / "corpus"
@@ -332,6 +332,6 @@ def test_writer_lanes_keep_every_byte(tmp_path, model_folder, batch):
 
 @pytest.mark.parametrize("writers", [0, 65])
 def test_writers_out_of_range_refused_by_name(few, tmp_path, writers):
-    from smplgpu.cache_job import JobError
+    from smplgpu.jobs.cache import JobError
     with pytest.raises(JobError, match="--writers must be between 1 and 64"):
         _run(few, tmp_path, "npy", writers=writers)

@@ -1,12 +1,12 @@
-"""Vertex caches written by smplgpu.writers read back by smplgpu.cache_readers."""
+"""Vertex caches written by smplgpu.writers read back by smplgpu.formats.readers."""
 import os
 import struct
 
 import numpy as np
 import pytest
 
-from smplgpu.cache_readers import read_cache
-from smplgpu.writers import FORMATS
+from smplgpu.formats.readers import read_cache
+from smplgpu.formats.writers import FORMATS
 
 N_VERTS, N_FRAMES, FPS = 40, 5, 24.0
 FACES = np.array([[0, 1, 2], [2, 3, 4], [5, 6, 7]], dtype=np.int32)

@@ -8,9 +8,9 @@ import pytest
 from conftest import TOLERANCE
 
 import smplgpu
-from smplgpu import procedural
-from smplgpu.families import SMPL_JOINT_NAMES
-from smplgpu.model import SMPL_PARENTS
+from smplgpu.core.families import SMPL_JOINT_NAMES
+from smplgpu.core.model import SMPL_PARENTS
+from smplgpu.synth import procedural
 
 
 @pytest.fixture(scope="module")
@@ -85,7 +85,7 @@ def test_procedural_motion(kind, body, tmp_path):
     soles = out[:, :, 1].min(axis=1)
     assert soles.min() > -0.15 and (kind == "jump" or soles.max() < 0.25)  # on the ground
     procedural.write_amass_npz(seq, tmp_path / "m.npz")
-    back = smplgpu.motion.read_motion(tmp_path / "m.npz")
+    back = smplgpu.formats.motion.read_motion(tmp_path / "m.npz")
     np.testing.assert_allclose(back.pose, seq.pose, atol=1e-6)
     assert back.fps == 20.0
 
@@ -124,7 +124,7 @@ def test_demo_end_to_end(tmp_path):
 
 
 def test_demo_never_replaces_a_file_it_did_not_write(tmp_path):
-    from smplgpu.demo import run_demo
+    from smplgpu.jobs.demo import run_demo
     kw = dict(backend="numpy", sequences=1, seconds=0.5, progress=False, size=32)
     run_demo(str(tmp_path / "a"), **kw)
     first = (tmp_path / "a" / "walk.gif").read_bytes()
@@ -140,8 +140,8 @@ def test_demo_never_replaces_a_file_it_did_not_write(tmp_path):
 
 
 def test_a_killed_demos_temporaries_are_removed_by_the_next_run(tmp_path):
-    from smplgpu.demo import run_demo
-    from smplgpu.jobfiles import temporary_path
+    from smplgpu.core.atomic import temporary_path
+    from smplgpu.jobs.demo import run_demo
     out = tmp_path / "demo"
     (out / "motion").mkdir(parents=True)
     # what a demo killed mid-write leaves: a temporary named by a job that holds no lock

@@ -13,8 +13,8 @@ import pytest
 from outputs import leftovers, tree
 
 import smplgpu
-from smplgpu.cache_job import CacheSettings, run_cache
-from smplgpu.synth import SynthSettings, run_synth
+from smplgpu.jobs.cache import CacheSettings, run_cache
+from smplgpu.jobs.synth import SynthSettings, run_synth
 
 ray = pytest.importorskip("ray")
 psutil = pytest.importorskip("psutil")
@@ -135,7 +135,7 @@ def test_synth_on_workers_killed_mid_run_resumes_to_identical_outputs(tmp_path):
 
 
 def test_a_workers_strict_failure_is_the_jobs_one_line_error(cluster, data, tmp_path):
-    from smplgpu.cache_job import JobError
+    from smplgpu.jobs.cache import JobError
     root, settings = data
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "bad.npz").write_bytes(b"PK not a zip")

@@ -9,7 +9,7 @@ from conftest import BACKENDS, TOLERANCE, assert_matches_reference, requires_ope
 
 import smplgpu
 from smplgpu.backends import WORKSPACE_LIMIT
-from smplgpu.rotations import rodrigues
+from smplgpu.core.rotations import rodrigues
 
 BACKEND_IDS = [b if d is None else f"{b}-{d}" for b, d in BACKENDS]
 

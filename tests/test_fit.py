@@ -5,8 +5,10 @@ import pytest
 from conftest import BACKENDS, FIT_TOLERANCE
 
 import smplgpu
-from smplgpu import fitting, procedural, reference
-from smplgpu.fitting import fit
+from smplgpu import reference
+from smplgpu.fitting import fitter as fitting
+from smplgpu.fitting.fitter import fit
+from smplgpu.synth import procedural
 
 MM = 1e-3
 # The issue's targets: noise-free mean ≤ 0.1 mm and max ≤ 1 mm; with 5 mm noise, mean
@@ -234,7 +236,7 @@ def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rn
     table = np.stack([np.cumsum(counts) - counts, counts], 1)
     args = dict(sequences=table, backend="warp", device=device)
     whole = fit(small_model, verts, **args)
-    from smplgpu.fit_solve import WarpSolver
+    from smplgpu.fitting.solve import WarpSolver
     frame = WarpSolver.frame_bytes(fitting._prepare(small_model, None))
     monkeypatch.setattr(fitting, "DEVICE_FIT_BYTES", 3 * frame)  # runs of frames [0, 2), [2, 5), [5, 8)
     assert fitting.group_runs(np.repeat(np.arange(4), counts), 3) == [slice(0, 2), slice(2, 5), slice(5, 8)]
@@ -355,8 +357,9 @@ def _warp_cpu_solver(model, rng, n_frames, groups, slots, with_shape=True):
     from smplgpu.kernels import warp_fit_params as kern
     from smplgpu.kernels.warp_lbs import mat34
 
-    from smplgpu import fit_device, fit_solve
-    from smplgpu.rotations import rodrigues
+    from smplgpu.core.rotations import rodrigues
+    from smplgpu.fitting import device_loop as fit_device
+    from smplgpu.fitting import solve as fit_solve
     prep = fitting._prepare(model, None)
     mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
     k, s = model.n_joints, model.n_betas
@@ -398,7 +401,7 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
     """The kinematics, shape moments, gradients and blocks H_ff (with pose), H_fs and
     H_ss built on the Warp device are fitting's host ones (two shapes among three
     frames)."""
-    from smplgpu.fit_passes import Residual, WarpResidual
+    from smplgpu.fitting.passes import Residual, WarpResidual
     n, k, s = 3, smpl_model.n_joints, smpl_model.n_betas
     slots = (np.array([0, 1, 0]), np.array([0, 1]))
     solver, prep, mom, kin, dev, betas = _warp_cpu_solver(smpl_model, rng, n, np.zeros(n, dtype=np.int64), slots)
@@ -452,7 +455,7 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
     """The Warp solver's elimination (the Schur complement over shape groups, chunk by
     chunk, then the back-substitution) gives the host solver's step and dβ on random SPD
     frame blocks."""
-    from smplgpu import fit_solve
+    from smplgpu.fitting import solve as fit_solve
     n, k, s = 5, small_model.n_joints, small_model.n_betas
     f = 3 * k + 3
     groups = np.array([0, 0, 1, 1, 2])
@@ -498,7 +501,7 @@ def test_warp_parameter_kernels_match_host(small_model, rng):
     import warp as wp
     from smplgpu.kernels import warp_fit_params as kern
 
-    from smplgpu.rotations import axis_angle_from_matrix, rodrigues
+    from smplgpu.core.rotations import axis_angle_from_matrix, rodrigues
     cpu = wp.get_device("cpu")
     f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
     n, k, s = 4, small_model.n_joints, small_model.n_betas

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import smplgpu
-from smplgpu.cache_job import CacheSettings, run_cache
-from smplgpu.fit_job import FitSettings, run_fit
-from smplgpu.procedural import generate, write_amass_npz
+from smplgpu.jobs.cache import CacheSettings, run_cache
+from smplgpu.jobs.fit import FitSettings, run_fit
+from smplgpu.synth.procedural import generate, write_amass_npz
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def test_motion_cache_fit_cache_round_trip(round_trip, tmp_path, fmt):
     assert run_cache([tmp_path / "fit"], CacheSettings(outdir=str(tmp_path / "c2"), format="npy", **base)).ok
     ref = smplgpu.reference
     for sub, kind in (("sub0", "walk"), ("sub1", "wave")):
-        seq = smplgpu.motion.read_motion(root / "motion" / sub / f"{kind}.npz")
+        seq = smplgpu.formats.motion.read_motion(root / "motion" / sub / f"{kind}.npz")
         truth = ref.forward(model, seq.pose, np.tile(seq.betas[:10], (seq.n_frames, 1)), seq.trans).vertices
         again = np.load(tmp_path / "c2" / sub / f"{kind}.npy")
         np.testing.assert_allclose(again, truth, atol=2e-4)
@@ -86,7 +86,7 @@ def test_bad_caches_fail_alone_and_named(round_trip, tmp_path):
 
 def test_a_cache_frame_rate_out_of_range_fails_alone(round_trip, tmp_path):
     """The cache's own rate becomes the fit's mocap_framerate: held to the --fps range."""
-    from smplgpu.writers import FORMATS
+    from smplgpu.formats.writers import FORMATS
     root, model = round_trip
     (tmp_path / "in").mkdir()
     frames = smplgpu.reference.forward(model, np.zeros((3, 72))).vertices.astype(np.float32)

@@ -14,10 +14,11 @@ from conftest import BACKENDS
 from outputs import leftovers, tree
 
 import smplgpu
-import smplgpu.dataset
-from smplgpu.cache_job import CacheSettings, JobError, run_cache
-from smplgpu.jobfiles import JobLock, temporary_path
-from smplgpu.synth import SynthSettings, run_synth
+from smplgpu.core.atomic import temporary_path
+from smplgpu.jobs.cache import CacheSettings, JobError, run_cache
+from smplgpu.jobs.files import JobLock
+from smplgpu.jobs.synth import SynthSettings, run_synth
+from smplgpu.synth import dataset as dataset  # noqa
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +108,7 @@ def test_split_synth_runs_share_one_folder(tmp_path):
     run_synth(SynthSettings(outdir=str(tmp_path / "split"), **kw), shards=[0, 2])
     run_synth(SynthSettings(outdir=str(tmp_path / "split"), **kw), shards=[1, 2, 3])
     assert tree(tmp_path / "split") == tree(tmp_path / "clean")
-    assert len(smplgpu.dataset.open(tmp_path / "split")) == 40
+    assert len(smplgpu.synth.dataset.open(tmp_path / "split")) == 40
 
 
 # --- nothing outside -o, inputs never overwritten ----------------------------------------
@@ -285,7 +286,7 @@ def test_changed_kernels_are_another_fingerprint(tmp_path, model_path, monkeypat
     the digest follows every kernel file's bytes."""
     import shutil
 
-    from smplgpu import fingerprint
+    from smplgpu.jobs import fingerprint
     corpus(tmp_path / "in", n=2)
     cache([tmp_path / "in"], tmp_path / "out", model_path)
     clean = tree(tmp_path / "out")
@@ -585,7 +586,7 @@ def test_jobs_of_other_kinds_do_not_share_a_folder(tmp_path, model_path):
 
 def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
     """Each saw no manifest yet: the first to open it claims the folder before writing."""
-    from smplgpu.manifest import Manifest
+    from smplgpu.jobs.manifest import Manifest
     first = Manifest(str(tmp_path), "cache")
     with pytest.raises(ValueError, match="output of `smplgpu cache`"):
         Manifest(str(tmp_path), "fit")
@@ -595,8 +596,8 @@ def test_jobs_of_other_kinds_started_at_once_on_a_new_folder_do_not_share_it(tmp
 
 def test_synth_jobs_of_other_settings_started_at_once_on_a_new_folder_do_not_share_it(tmp_path):
     """Each saw no settings record yet: the second to record its settings sees the first's."""
-    from smplgpu.manifest import Manifest
-    from smplgpu.synth import _settings_record
+    from smplgpu.jobs.manifest import Manifest
+    from smplgpu.jobs.synth import _settings_record
     d = str(tmp_path)
     first, second = Manifest(d, "synth"), Manifest(d, "synth")
     _settings_record(first, SynthSettings(outdir=d, count=10), "fp-a", d, ["neutral"])
@@ -646,7 +647,7 @@ def test_malformed_parts_and_lying_rates_fail_alone_and_cheaply(tmp_path, model_
     import io
     import zipfile
 
-    from smplgpu.motion import estimate_frames
+    from smplgpu.formats.motion import estimate_frames
     corpus(tmp_path / "in", n=1)
     np.savez(tmp_path / "in" / "scalar.npz", root_orient=np.array(1.0), pose_body=np.zeros((3, 63)))
     header = io.BytesIO()
@@ -661,7 +662,7 @@ def test_malformed_parts_and_lying_rates_fail_alone_and_cheaply(tmp_path, model_
 
 
 def _write_many(path, job_id, n):
-    from smplgpu.jobfiles import atomic_write
+    from smplgpu.core.atomic import atomic_write
     for _ in range(n):
         atomic_write(path, lambda f: f.write(b"same bytes" * 1000), job_id)
 
@@ -693,7 +694,8 @@ def test_an_interrupt_while_the_lanes_finish_aborts_only_after_they_stop(tmp_pat
     import threading
     import types
 
-    from smplgpu import cache_job, writers
+    from smplgpu.formats import writers
+    from smplgpu.jobs import cache as cache_job
     _same_length_corpus(tmp_path / "in", n=4, frames=20)
     in_write, aborted, log = threading.Event(), threading.Event(), []
     real_write, real_abort = writers._StreamWriter.write, cache_job._Job.abort
@@ -730,7 +732,7 @@ def test_an_interrupt_while_the_lanes_finish_aborts_only_after_they_stop(tmp_pat
 def test_a_lane_that_fails_the_job_writes_nothing_after(tmp_path, model_path, monkeypatch, failure):
     """One lane, a batch a sequence: the job stops at the first output's failure, and the
     batches already handed to the lane are not written (nor their outputs made done)."""
-    from smplgpu import writers
+    from smplgpu.formats import writers
     _same_length_corpus(tmp_path / "in")
     out = tmp_path / "out"
     out.mkdir()
@@ -757,7 +759,7 @@ def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypat
     import threading
     import time
 
-    from smplgpu import cache_job
+    from smplgpu.jobs import cache as cache_job
     _same_length_corpus(tmp_path / "in", n=2)
     out = tmp_path / "out"
     out.mkdir()
@@ -784,7 +786,7 @@ def test_write_time_of_rounds_is_each_rounds_own(tmp_path, model_path, monkeypat
 @pytest.mark.parametrize("writers, held", [(1, 9), (4, 15)])
 def test_the_memory_check_counts_the_batches_in_the_lanes(monkeypatch, writers, held):
     """scheduler.py's bound: (queue_depth 2 + 5 + 2 a writer lane) batches of vertices."""
-    from smplgpu import cache_job
+    from smplgpu.jobs import cache as cache_job
     model = smplgpu.synthetic_model(n_verts=200, n_joints=52, n_betas=16, seed=4)
     s = CacheSettings(outdir="unused", batch=1000, writers=writers)
     per_batch = 1000 * model.n_verts * 3 * 4

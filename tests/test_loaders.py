@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import smplgpu
-from smplgpu.loaders import RestrictedUnpickler
+from smplgpu.core.loaders import RestrictedUnpickler
 
 
 def assert_same_model(a, b):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import smplgpu
-from smplgpu import loaders
+from smplgpu.core import loaders
 
 MIB = 1 << 20
 

@@ -8,7 +8,7 @@ import pytest
 from conftest import BACKENDS, assert_matches_reference
 
 import smplgpu
-from smplgpu.model_stack import body_tiles, tile_capacity
+from smplgpu.core.model_stack import body_tiles, tile_capacity
 
 BACKEND_IDS = [b if d is None else f"{b}-{d}" for b, d in BACKENDS]
 NAMES = ("female", "male", "neutral")

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from smplgpu.families import FAMILIES, SMPL_JOINT_NAMES
-from smplgpu.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
-from smplgpu.rotations import rodrigues
+from smplgpu.core.families import FAMILIES, SMPL_JOINT_NAMES
+from smplgpu.core.rotations import rodrigues
+from smplgpu.formats.motion import MotionError, estimate_frames, pose_for_model, read_motion, resample
 
 SMPLH_JOINT_NAMES = FAMILIES["smplh"].joint_names
 SMPLX_JOINT_NAMES = FAMILIES["smplx"].joint_names
@@ -83,7 +83,7 @@ def test_pose_mapping_by_joint_name():
 
 
 def _seq(pose, trans, fps):
-    from smplgpu.motion import MotionSequence
+    from smplgpu.formats.motion import MotionSequence
     return MotionSequence("x", pose, trans, np.zeros(0), fps)
 
 
@@ -112,7 +112,7 @@ def test_resample_slerps_rotations_and_lerps_translation():
 
 def test_stage_one_and_shape_files_hold_no_motion(tmp_path):
     """MoSh++ writes {gender}_stagei.npz (shape only) into every AMASS SMPL-X subject."""
-    from smplgpu.motion import NotASequence, is_shape_only_name
+    from smplgpu.formats.motion import NotASequence, is_shape_only_name
     np.savez(tmp_path / "female_stagei.npz", betas=np.zeros(16), gender=np.array("female"),
              surface_model_type=np.array("smplx"))
     with pytest.raises(NotASequence):

@@ -11,8 +11,8 @@ from conftest import BACKENDS, SYNTH_TOLERANCE, TOLERANCE, requires_opencl
 from corpus import write_corpus
 
 import smplgpu
-import smplgpu.dataset
-from smplgpu.synth import SynthSettings, run_synth
+from smplgpu.jobs.synth import SynthSettings, run_synth
+from smplgpu.synth import dataset as dataset  # noqa
 
 
 def _synth(out, **kw):
@@ -28,7 +28,7 @@ def _shard_bytes(out):
 def test_reprojection_bbox_and_loading(tmp_path):
     out = tmp_path / "d"
     _synth(out, outputs=("joints", "joints2d", "bbox", "vertices", "vertices2d"), dtype="float32")
-    ds = smplgpu.dataset.open(out)
+    ds = smplgpu.synth.dataset.open(out)
     assert len(ds) == 300 and len(ds.shard_files) == 3
     body = smplgpu.load_model("default")
     seen = 0
@@ -79,7 +79,7 @@ def test_backends_agree(tmp_path, backend):
     _synth(ref, backend="numpy", **every)
     _synth(other, backend=backend, device="cpu" if backend == "warp" else None, **every)
     px = SYNTH_TOLERANCE["pixels"]
-    for x, y in zip(smplgpu.dataset.open(ref), smplgpu.dataset.open(other)):
+    for x, y in zip(smplgpu.synth.dataset.open(ref), smplgpu.synth.dataset.open(other)):
         np.testing.assert_array_equal(x["gender"], y["gender"])
         for name in ("pose", "betas", "trans", "cam_R", "cam_t", "cam_focal", "cam_center"):
             np.testing.assert_allclose(x[name], y[name], atol=SYNTH_TOLERANCE[name], rtol=0, err_msg=name)
@@ -113,7 +113,7 @@ def test_gender_mix_and_motion_corpus(tmp_path):
     write_corpus(corpus, 12, seed=4, broken=True)
     out = tmp_path / "d"
     _synth(out, count=100, shard_size=100, model=str(models), motion=str(corpus))
-    shard = next(iter(smplgpu.dataset.open(out)))
+    shard = next(iter(smplgpu.synth.dataset.open(out)))
     assert set(shard["gender"]) == {"male", "female"}
     assert np.isfinite(shard["joints2d"]).all()
 
@@ -160,7 +160,7 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
 def _each_sample_is_its_own_models(out, own, backend):
     """Shards of a female/male mix: betas as wide as the widest model drawn (16), zeros
     beyond a model's own, meshes and joints bit for bit its own model's engine's."""
-    shard = next(iter(smplgpu.dataset.open(out)))
+    shard = next(iter(smplgpu.synth.dataset.open(out)))
     assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
     for g, m in own.items():
         rows = shard["gender"] == g
@@ -193,7 +193,7 @@ def test_shards_are_np_savez_bytes(rng):
     # synth writes shards through its own zip (closed on errors), byte for byte np.savez's
     import io
 
-    from smplgpu.synth import save_npz
+    from smplgpu.jobs.synth import save_npz
     arrays = {"joints": rng.normal(0, 1, (7, 24, 3)).astype(np.float32), "gender": np.array([0, 1, 2], np.uint8),
               "cam_focal": np.float64(5.0), "empty": np.zeros((0, 3))}
     ours, numpys = io.BytesIO(), io.BytesIO()

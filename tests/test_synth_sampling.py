@@ -5,11 +5,11 @@ import pytest
 from conftest import BACKENDS, SYNTH_TOLERANCE, requires_opencl
 
 import smplgpu
-from smplgpu import counter_rng
-from smplgpu import synth_sampling as spec
-from smplgpu.mesh_blocks import mesh_blocks
-from smplgpu.synth import procedural_bank
-from smplgpu.synth_device import sampler, split_cameras
+from smplgpu.backends.mesh_blocks import mesh_blocks
+from smplgpu.jobs.synth import procedural_bank
+from smplgpu.synth import counter_rng
+from smplgpu.synth import sampling as spec
+from smplgpu.synth.device import sampler, split_cameras
 
 DEVICE_BACKENDS = [p for p in BACKENDS if p[0] != "numpy"]
 IMAGE = (640, 480)

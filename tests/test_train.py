@@ -5,10 +5,11 @@ import re
 
 import numpy as np
 import pytest
+import training_data
 from conftest import TRAIN_TOLERANCE
 
 import smplgpu
-from smplgpu import training, training_data
+from smplgpu.training import trainer as training
 
 MM = 1e-3
 
@@ -221,7 +222,7 @@ def test_far_or_non_finite_registrations_named_by_file(truth, tmp_path, monkeypa
 def _random_data_inputs(rng, n_regs=7, n_verts=40, n_subjects=3, n_cand=3):
     """Random chunk inputs of a small tree (5 joints): large and near-zero angles,
     sparse weights on up to 4 joints, registrations sorted by subject."""
-    from smplgpu.rotations import rodrigues
+    from smplgpu.core.rotations import rodrigues
     parents = np.array([-1, 0, 1, 0, 3])
     k = len(parents)
     angles = rng.normal(0, 1.2, (n_regs, k, 3))
@@ -248,7 +249,7 @@ def _close(got, want, err_msg=""):
 @pytest.mark.parametrize("chunk_bytes", [None, 1], ids=["one-chunk", "chunk-per-registration"])
 def test_warp_data_term_matches_numpy_chunk(rng, monkeypatch, chunk_bytes):
     pytest.importorskip("warp")
-    from smplgpu import training_warp
+    from smplgpu.training import data_warp as training_warp
     if chunk_bytes is not None:  # subjects then span chunks, whose sums add in order
         monkeypatch.setattr(training_warp, "DEVICE_CHUNK_BYTES", chunk_bytes)
     a = _random_data_inputs(rng)
@@ -280,7 +281,7 @@ def test_warp_data_term_matches_numpy_chunk(rng, monkeypatch, chunk_bytes):
 
 def test_warp_data_term_adjoint_is_transpose(rng):
     pytest.importorskip("warp")
-    from smplgpu import training_warp
+    from smplgpu.training import data_warp as training_warp
     a = _random_data_inputs(rng)
     dev = training_warp.WarpData(a["parents"], a["weights"], a["rot"], a["trans"], a["target"], a["subj"],
                                  a["n_subjects"], device="cpu")

@@ -4,8 +4,8 @@ import platform
 import numpy as np
 
 from .. import reference
-from ..inputs import out_of_range
-from ..outputs import ForwardOutput
+from ..core.inputs import out_of_range
+from ..core.outputs import ForwardOutput
 
 
 class NumpyBackend:

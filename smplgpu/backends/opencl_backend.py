@@ -8,11 +8,11 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from ..inputs import out_of_range
-from ..mesh_blocks import BLOCK, block_influences, skinning_blocks
-from ..model_stack import body_tiles, tile_capacity
-from ..outputs import ForwardOutput
+from ..core.inputs import out_of_range
+from ..core.model_stack import body_tiles, tile_capacity
+from ..core.outputs import ForwardOutput
 from . import WORKSPACE_LIMIT, WorkspaceKey, Workspaces
+from .mesh_blocks import BLOCK, block_influences, skinning_blocks
 
 # Skinning tile: VERTEX_TILE vertices (3·16 floats, three float16 vectors) by BODY_TILE
 # bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).

@@ -10,12 +10,11 @@ import weakref
 import numpy as np
 import warp as wp
 
-from .. import aot
-from ..inputs import VALUE_LIMITS
+from ..core.inputs import VALUE_LIMITS
+from ..core.model_stack import body_tiles, tile_capacity
+from ..core.outputs import ForwardOutput
 from ..kernels import warp_lbs
-from ..model_stack import body_tiles, tile_capacity
-from ..outputs import ForwardOutput
-from . import Ready, WorkspaceKey, Workspaces
+from . import Ready, WorkspaceKey, Workspaces, aot
 
 CHECKED_INPUTS = ("pose", "betas", "trans")  # the input check's order of counts
 

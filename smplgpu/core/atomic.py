@@ -1,0 +1,136 @@
+"""Files written whole or not at all: temporaries named by the writer's job id (that only
+this project's jobs write), atomic durable writes, hashing, and how a full disk is told.
+A leaf: nothing above it is needed for it."""
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import queue
+import re
+import secrets
+import shutil
+import threading
+
+TMP_PREFIX = ".smplgpu-tmp-"
+_JOB_ID = r"j[0-9]+-[0-9a-f]{8}"
+_TMP_NAME = re.compile(rf"^{re.escape(TMP_PREFIX)}({_JOB_ID})\.")
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def new_job_id() -> str:
+    return f"j{os.getpid()}-{secrets.token_hex(4)}"
+
+
+_process_ids: dict = {}
+
+
+def process_job_id() -> str:
+    """The identity of writes made outside a job (model files, pictures, benchmarks)."""
+    return _process_ids.setdefault(os.getpid(), new_job_id())
+
+
+def temporary_path(path: str, job_id: str | None = None) -> str:
+    """Where `path` is written before it is complete: beside it (one rename away), under
+    a name that carries the writer's job id and that no output of a job can take."""
+    head, tail = os.path.split(path)
+    return os.path.join(head, f"{TMP_PREFIX}{job_id or process_job_id()}.{tail}")
+
+
+def fsync_dir(path: str) -> None:
+    """Make a rename or creation in folder `path` durable."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write(path: str, write, job_id: str | None = None) -> None:
+    """Call write(fileobj) on a temporary beside `path`, fsync it, rename it into place
+    and fsync the folder (with the permissions a plain open() would give)."""
+    path = os.path.abspath(path)
+    directory = os.path.dirname(path)
+    os.makedirs(directory, exist_ok=True)
+    # the process in the name too: a job's workers may write one shared file (a folder's
+    # topology) at the same time, each through a temporary of its own
+    tmp = temporary_path(os.path.join(directory, f"p{os.getpid()}.{os.path.basename(path)}"), job_id)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_UMASK)
+        os.replace(tmp, path)
+        fsync_dir(directory)
+    except BaseException:
+        remove_path(tmp)
+        raise
+
+
+def remove_path(path: str) -> None:
+    """Remove a file or a folder tree if it is there."""
+    try:
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path)
+        else:
+            os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+# --- hashing ------------------------------------------------------------------------
+
+def holds_bytes(path: str, data: bytes) -> bool:
+    """Whether `path` is a regular file (not a link) holding exactly `data`: a file a job
+    would write that is already there, kept rather than replaced (a record of it lost,
+    or a user's copy of the very bytes)."""
+    return (os.path.isfile(path) and not os.path.islink(path) and os.path.getsize(path) == len(data)
+            and file_hash(path) == hashlib.sha256(data).hexdigest())
+
+
+def file_hash(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class BackgroundHash:
+    """SHA-256 fed on its own thread, in order: hashing a cache costs about as much as
+    writing it, and both release the GIL, so the two overlap instead of adding up.
+    Buffers handed to `update` must not change afterwards."""
+
+    def __init__(self, depth=2):
+        self._hash = hashlib.sha256()
+        self._queue = queue.Queue(maxsize=depth)  # bounds the bytes waiting to be hashed
+        self._thread = threading.Thread(target=self._run, name="hash", daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while (data := self._queue.get()) is not None:
+            self._hash.update(data)
+
+    def update(self, data):
+        self._queue.put(data)
+
+    def hexdigest(self) -> str:
+        self._queue.put(None)
+        self._thread.join()
+        return self._hash.hexdigest()
+
+
+# --- write errors -------------------------------------------------------------------
+
+DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+def is_disk_full(error: BaseException) -> bool:
+    return isinstance(error, OSError) and error.errno in DISK_FULL
+
+
+def disk_full_kind(error: BaseException) -> str:
+    """How a job names a disk-full error: EFBIG is a file-size limit (ulimit -f), not space."""
+    return "file-size limit" if getattr(error, "errno", None) == errno.EFBIG else "disk full"

@@ -1,0 +1,188 @@
+"""BodyModel: the static data of an SMPL-family body model, validated and
+prepared for the kernels (float32, precomputed joint regression, sparse skin weights)."""
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .atomic import atomic_write
+from .families import default_joint_names
+
+SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
+
+WEIGHT_SUM_TOLERANCE = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class BodyModel:
+    """An SMPL-family body model (SMPL, SMPL-H, SMPL-X, MANO or the same form).
+
+    Arrays (float32, C-contiguous unless noted; N vertices, K joints, S shape
+    components, P = 9(K-1) pose blend shapes):
+        v_template   N×3        rest mesh
+        shapedirs    N×3×S      shape blend shapes (SMPL-X: shape then expression)
+        posedirs     N×3×P      pose blend shapes, feature (R_k - I) row-major, k = 1..K-1
+        J_regressor  K×N        dense joint regressor (kept for saving)
+        weights      N×K        dense skinning weights (kept for saving)
+        parents      K int32    parent joint, -1 for the root; parent < child
+        faces        F×3 int32
+    Derived at construction:
+        J_template   K×3        J_regressor @ v_template
+        J_shapedirs  K×3×S      J_regressor @ shapedirs
+        skin_joints  N×T int32  the joints influencing each vertex, T = the most
+                                non-zero weights any vertex has (SMPL: 4; dense: K)
+        skin_weights N×T        their weights, exactly as in `weights` (0 in padding)
+    """
+
+    v_template: np.ndarray
+    shapedirs: np.ndarray
+    posedirs: np.ndarray
+    J_regressor: np.ndarray
+    weights: np.ndarray
+    parents: np.ndarray
+    faces: np.ndarray
+    joint_names: tuple = ()
+    name: str = "model"
+    extras: dict = field(default_factory=dict, repr=False)  # e.g. MANO hands_components
+    J_template: np.ndarray = field(init=False, repr=False)
+    J_shapedirs: np.ndarray = field(init=False, repr=False)
+    skin_joints: np.ndarray = field(init=False, repr=False)
+    skin_weights: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
+            set_(key, f32(getattr(self, key)))
+        set_("parents", np.ascontiguousarray(self.parents, dtype=np.int32))
+        set_("faces", np.ascontiguousarray(self.faces, dtype=np.int32))
+        validate_arrays(self.name, self.v_template, self.shapedirs, self.posedirs,
+                        self.J_regressor, self.weights, self.parents, self.faces)
+        if not self.joint_names:
+            set_("joint_names", default_joint_names(self.n_joints))
+        set_("joint_names", tuple(str(n) for n in self.joint_names))
+        if len(self.joint_names) != self.n_joints:
+            raise ValueError(f"{self.name}: {len(self.joint_names)} joint names for "
+                             f"{self.n_joints} joints")
+        # J is linear in the shaped mesh: regress template and blend shapes once.
+        reg = self.J_regressor.astype(np.float64)
+        set_("J_template", f32(reg @ self.v_template))
+        set_("J_shapedirs", f32(np.einsum("kn,ncs->kcs", reg, self.shapedirs)))
+        joints, weights = sparse_weights(self.weights)
+        set_("skin_joints", joints)
+        set_("skin_weights", weights)
+
+    @property
+    def n_verts(self) -> int:
+        return self.v_template.shape[0]
+
+    @property
+    def n_joints(self) -> int:
+        return self.parents.shape[0]
+
+    @property
+    def n_betas(self) -> int:
+        return self.shapedirs.shape[2]
+
+    @property
+    def n_pose_features(self) -> int:
+        return self.posedirs.shape[2]
+
+    @functools.cached_property
+    def has_pose_blend(self) -> bool:
+        """False when every pose blend shape is zero (the free body): backends skip the
+        pose blend then, which is most of the skinning's arithmetic."""
+        return bool(np.any(self.posedirs))
+
+    @property
+    def n_influences(self) -> int:
+        return self.skin_joints.shape[1]
+
+    def kintree_table(self) -> np.ndarray:
+        """2×K uint32 table as SMPL stores it (root parent 4294967295)."""
+        return np.stack([self.parents.astype(np.int64) % 2**32,
+                         np.arange(self.n_joints)]).astype(np.uint32)
+
+    def save_npz(self, path, compressed: bool = False) -> None:
+        """Write the model with smplx's keys (loadable by `load_model` and smplx)."""
+        path = os.fspath(path)
+        save = np.savez_compressed if compressed else np.savez
+        atomic_write(path, lambda f: save(
+            f, v_template=self.v_template, shapedirs=self.shapedirs,
+            posedirs=self.posedirs, J_regressor=self.J_regressor, weights=self.weights,
+            kintree_table=self.kintree_table().astype(np.int64), f=self.faces,
+            joint_names=np.array(self.joint_names)))
+
+    def __repr__(self):
+        return (f"BodyModel({self.name!r}, n_verts={self.n_verts}, n_joints={self.n_joints},"
+                f" n_betas={self.n_betas}, n_influences={self.n_influences})")
+
+
+# template and blend-shape entries, metres: far beyond any body (tests place one 300 km
+# away), and far enough below float32's 3.4e38 that blended (betas up to 1e4), regressed
+# and posed sums of them cannot overflow
+MAX_MODEL_COORDINATE = 1e9
+
+
+def validate_arrays(name, v_template, shapedirs, posedirs, J_regressor, weights, parents,
+                    faces) -> None:
+    """Raise ValueError naming `name` and the problem unless the arrays form a model."""
+    def fail(msg):
+        raise ValueError(f"{name}: {msg}")
+
+    if v_template.ndim != 2 or v_template.shape[1] != 3 or v_template.shape[0] == 0:
+        fail(f"v_template must be N×3, got shape {v_template.shape}")
+    n = v_template.shape[0]
+    k = parents.shape[0] if parents.ndim == 1 else -1
+    if k < 1:
+        fail(f"parents must be a non-empty 1-D array, got shape {parents.shape}")
+    expected = {"shapedirs": (n, 3, None), "posedirs": (n, 3, 9 * (k - 1)),
+                "J_regressor": (k, n), "weights": (n, k)}
+    for key, arr in (("shapedirs", shapedirs), ("posedirs", posedirs),
+                     ("J_regressor", J_regressor), ("weights", weights)):
+        shape = expected[key]
+        if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+            want = "×".join("S" if s is None else str(s) for s in shape)
+            fail(f"{key} must be {want} (N={n}, K={k}), got shape {arr.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        fail(f"faces must be F×3, got shape {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= n):
+        fail(f"faces index vertices outside 0..{n - 1}")
+    if parents[0] != -1:
+        fail(f"the root joint's parent must be -1, got {parents[0]}")
+    child = np.arange(1, k)
+    if np.any(parents[1:] < 0) or np.any(parents[1:] >= child):
+        bad = int(child[(parents[1:] < 0) | (parents[1:] >= child)][0])
+        fail(f"parents must form a tree with parent < child; joint {bad} has parent {parents[bad]}")
+    for key, arr in (("v_template", v_template), ("shapedirs", shapedirs),
+                     ("posedirs", posedirs), ("J_regressor", J_regressor), ("weights", weights)):
+        if not np.all(np.isfinite(arr)):
+            fail(f"{key} holds NaN or Inf (as float32, which the kernels compute in)")
+    for key, arr, unit in (("v_template", v_template, " m"), ("shapedirs", shapedirs, " m"),
+                           ("posedirs", posedirs, " m"), ("J_regressor", J_regressor, "")):
+        # finite in float32 is not enough: blended, regressed and posed, values near its
+        # limit overflow to Inf in the kernels' sums (the regressor's weights multiply
+        # the template's metres)
+        if arr.size and np.abs(arr).max() > MAX_MODEL_COORDINATE:
+            fail(f"{key} holds values beyond ±{MAX_MODEL_COORDINATE:g}{unit} (the largest is "
+                 f"{np.abs(arr).max():g}): the kernels' float32 sums of them would overflow")
+    if weights.min() < -1e-6:
+        fail(f"weights must be non-negative, min is {weights.min():g}")
+    sums = weights.sum(axis=1)
+    worst = int(np.argmax(np.abs(sums - 1)))
+    if abs(sums[worst] - 1) > WEIGHT_SUM_TOLERANCE:
+        fail(f"weights of each vertex must sum to 1; vertex {worst} sums to {sums[worst]:g}")
+
+
+def sparse_weights(weights: np.ndarray):
+    """Skinning weights per vertex as (joint indices, weights), N×T each, T the most
+    non-zero weights any vertex has: every non-zero weight is kept unchanged, so
+    skinning with them is exact (never a truncation); a vertex with fewer is padded
+    with joints it does not depend on, at weight 0. Largest weight first."""
+    t = max(1, int((weights != 0).sum(axis=1).max()))
+    order = np.argsort(-np.abs(weights), axis=1, kind="stable")[:, :t]
+    return (np.ascontiguousarray(order, dtype=np.int32),
+            np.ascontiguousarray(np.take_along_axis(weights, order, axis=1), dtype=np.float32))

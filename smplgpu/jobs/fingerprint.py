@@ -1,0 +1,47 @@
+"""What decides the bytes a job computes, for the fingerprints of cache and synth runs:
+outputs are byte-identical across machines and runs for equal fingerprints."""
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import json
+import os
+import pathlib
+
+from .. import __version__
+
+
+def code_digest() -> str:
+    """A digest of the source that computes outputs: the kernels (Warp and OpenCL) and
+    the backends that lay out their data. A kernel changed between a run and its rerun
+    (same version string, another commit) changes the fingerprint, so the rerun redoes
+    the outputs instead of mixing files of two kernels in one folder."""
+    here = pathlib.Path(__file__).parent
+    kernels = pathlib.Path(str(importlib.resources.files("smplgpu.kernels")))
+    files = sorted([*kernels.glob("*.cl"), *kernels.glob("*.py"), *(here / "backends").glob("*.py")])
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def compute_identity(engine) -> dict:
+    """The backend, the device's architecture, the precision and kernel tile it runs
+    with, and the versions of the code that computes."""
+    identity = {"backend": engine.backend, "device": str(getattr(engine, "device_info", engine.device)),
+                "precision": getattr(engine, "precision", "fp32"), "smplgpu": __version__,
+                "code": code_digest()}
+    if engine.backend == "warp":
+        import warp as wp
+        identity["warp"] = wp.config.version
+        identity["tile"] = os.environ.get("SMPLGPU_WARP_TILE", "")
+        if str(engine.device).startswith("cuda"):
+            identity["arch"] = wp.get_device(engine.device).arch
+    elif engine.backend == "opencl":
+        import pyopencl
+        identity["pyopencl"] = pyopencl.VERSION_TEXT
+    return identity
+
+
+def digest(what: dict) -> str:
+    return hashlib.sha256(json.dumps(what, sort_keys=True, default=list).encode()).hexdigest()[:16]

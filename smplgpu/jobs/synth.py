@@ -1,0 +1,491 @@
+"""`smplgpu synth`: synthetic human datasets (SURREAL/BEDLAM style) as shards of plain
+NumPy arrays plus a manifest. Every number of a sample is drawn from the counter-based
+generator (smplgpu.counter_rng) by (seed, global sample index, draw), on the engine's
+device (smplgpu.synth_device): a run killed and rerun, split across machines, or run
+with another batch size, gives byte-identical shards."""
+from __future__ import annotations
+
+import io
+import logging
+import os
+import time
+import zipfile
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..core.atomic import atomic_write, disk_full_kind, file_hash, holds_bytes, is_disk_full
+from ..core.rotations import axis_angle_from_matrix, rodrigues
+from ..formats.motion import MotionError, is_shape_only_name, pose_for_model, read_motion
+from ..synth.device import sampler, split_cameras
+from ..synth.procedural import MOTIONS, STAND_HEIGHT, generate
+from ..synth.sampling import genders, shard_files
+from .cache import find_motion_files, topology_engine, until_done
+from .files import JobLock, free_bytes, prepare_output_folder
+from .fingerprint import compute_identity, digest
+from .library import ModelLibrary
+from .manifest import Manifest
+
+OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
+log = logging.getLogger("smplgpu")
+# of sampling and shard layout: a folder of another version is refused. 3: counter-based
+# sampling on the device; gender as a code, no index array, intrinsics as focal + center
+FORMAT_VERSION = 3
+
+
+@dataclass
+class SynthSettings:
+    outdir: str
+    count: int
+    seed: int = 0
+    model: str = "default"
+    motion: str | None = None  # folder of motion files; None: procedural motion
+    shard_size: int = 10000
+    outputs: tuple = ("joints", "joints2d", "bbox")
+    dtype: str = "float16"  # of vertices and vertices2d
+    backend: str = "auto"
+    device: str | None = None
+    image_size: tuple = (512, 512)  # width, height in pixels
+    batch: int = 4096
+    progress: bool = True
+    genders: tuple = ("female", "male")  # the mix when --model is a folder
+    files_per_shard: int = 16  # motion files a shard draws its poses from
+    precision: str = "fp32"
+    ray: str | None = None  # "local", "auto" or a cluster address: shards run on Ray workers
+    devices: tuple = ()  # several devices of this host, a worker process each
+    writers: int = 2  # threads writing shards while the device computes the next
+
+    def fingerprint(self, library, identity: dict) -> str:
+        """What shard contents depend on (not where or how fast they are computed), the
+        backend that computes them included: shards of equal fingerprints are
+        byte-identical, so a resumed or split run never mixes backends."""
+        keep = {k: v for k, v in asdict(self).items()
+                if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices",
+                             "writers")}
+        keep["model"] = library.fingerprint()
+        keep["version"] = FORMAT_VERSION
+        keep["compute"] = identity
+        if self.motion:  # the folder, however it is spelled, and its files
+            keep["motion"] = os.path.realpath(self.motion)
+            keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
+        return digest(keep)
+
+
+def _motion_files(folder):
+    return [f for f in find_motion_files([folder]) if not is_shape_only_name(os.path.basename(f[0]))]
+
+
+MAX_IMAGE_SIZE = 1 << 16
+CPU_VERTEX_BYTES = 8 << 20  # skinned vertices of one batch on a CPU device (_Shards._batch_size)
+MAX_SHARD_SIZE = 1 << 20
+MAX_SHARDS = 10_000_000
+
+
+def _check(s: SynthSettings):
+    if not 1 <= s.shard_size <= MAX_SHARD_SIZE:
+        raise ValueError(f"--shard-size must be between 1 and {MAX_SHARD_SIZE}, got {s.shard_size}")
+    if not 1 <= s.count <= MAX_SHARDS * s.shard_size:
+        raise ValueError(f"--count must be between 1 and {MAX_SHARDS} shards of --shard-size "
+                         f"({MAX_SHARDS * s.shard_size}), got {s.count}")
+    if not 0 <= s.seed < 2**63:
+        raise ValueError(f"--seed must be an integer in [0, 2**63), got {s.seed}")
+    if not 1 <= s.batch <= MAX_SHARD_SIZE:
+        raise ValueError(f"--batch must be between 1 and {MAX_SHARD_SIZE}, got {s.batch}")
+    width, height = s.image_size
+    if not (1 <= width <= MAX_IMAGE_SIZE and 1 <= height <= MAX_IMAGE_SIZE):
+        raise ValueError(f"--width and --height must be between 1 and {MAX_IMAGE_SIZE} pixels, "
+                         f"got {width} and {height}")
+    bad = [o for o in s.outputs if o not in OUTPUTS]
+    if bad:
+        raise ValueError(f"--outputs must be among {OUTPUTS}, got {bad}")
+    if s.dtype not in ("float16", "float32"):
+        raise ValueError(f"--dtype must be float16 or float32, got {s.dtype!r}")
+    if s.devices and s.device:
+        raise ValueError(f"--devices and --device exclude each other, got --device {s.device}")
+    if not 1 <= s.writers <= 64:
+        raise ValueError(f"--writers must be between 1 and 64, got {s.writers}")
+    if s.motion and not os.path.isdir(s.motion):
+        raise ValueError(f"--motion must be a folder of motion files, got {s.motion!r}")
+
+
+# --- sampling: smplgpu.synth_sampling is the specification, synth_device runs it ---------
+
+def procedural_bank(seed: int, fps: float = 30.0, seconds: float = 4.0, per_kind: int = 6):
+    """Frames of every procedural motion with several variations: (pose F×72, trans F×3)."""
+    seqs = [generate(kind, seconds, fps, seed=seed * 1000 + k) for kind in MOTIONS for k in range(per_kind)]
+    return np.concatenate([s.pose for s in seqs]), np.concatenate([s.trans for s in seqs])
+
+
+_Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # -90° about X
+
+
+_warned: set = set()
+
+
+def _motion_bank(files, chosen, joint_names):
+    """The frames of motion files `chosen` (pose F×3K, Y-up) and their pelvis heights
+    (STAND_HEIGHT: motion files' own heights are of another world)."""
+    poses = []
+    for i in chosen:
+        try:
+            seq = read_motion(files[i])
+        except MotionError as e:  # a bad file gives no frames; the choice of files stays the same
+            if files[i] not in _warned:
+                _warned.add(files[i])
+                log.warning("synth: skipped motion file %s", e)
+            continue
+        pose = pose_for_model(seq.pose, joint_names)
+        root = rodrigues(pose[:, :3].reshape(-1, 3))
+        up = root[:, :, 1].mean(axis=0)  # where the body's up axis points in the world
+        if up[2] > up[1]:  # a Z-up world (AMASS): turn it Y-up
+            pose = pose.copy()
+            pose[:, :3] = axis_angle_from_matrix(_Z_UP_TO_Y_UP @ root)
+        poses.append(pose)
+    if not poses:
+        raise ValueError("no readable motion file among those drawn for this shard")
+    pose = np.concatenate(poses)
+    return pose, np.full(len(pose), STAND_HEIGHT)
+
+
+class _Shards:
+    """Computes shards: one engine per topology holding the mix's models of it (female
+    and male of a family pose in one launch, each body indexing its model) and one
+    device sampler per engine; every number of a sample drawn from the counter-based
+    generator by its global index."""
+
+    def __init__(self, s: SynthSettings, library: ModelLibrary):
+        self.s, self.library = s, library
+        self.engines, self.samplers = {}, {}
+        self.genders = gender_codes(s, library)
+        self.bank = None if s.motion else procedural_bank(s.seed)
+        self.files = [real for real, _, _ in _motion_files(s.motion)] if s.motion else None
+        if self.files is not None and not self.files:
+            raise ValueError(f"--motion {s.motion!r} holds no motion files")
+        self._motion = (None, None)  # (shard, its frames), read once for every engine
+
+    def engine(self, key):
+        """(engine key, the Engine of model `key`'s topology, `key`'s index in it)."""
+        return topology_engine(self.engines, self.library, key, self.s)
+
+    def _sampler(self, key, shard):
+        """The sampler on engine `key`, holding the bank that shard `shard` draws from
+        (procedural: one bank for every shard, uploaded once)."""
+        eng = self.engines[key]
+        if key not in self.samplers:
+            self.samplers[key] = [sampler(eng, self.s.seed, self.s.image_size), None]
+        entry = self.samplers[key]
+        bank_key = "procedural" if self.files is None else shard
+        if entry[1] != bank_key:
+            names = eng.model.joint_names  # one topology: its models' joints are one list
+            if self.files is None:
+                entry[0].set_bank(pose_for_model(self.bank[0], names), self.bank[1][:, 1])
+            else:
+                if self._motion[0] != shard:
+                    chosen = shard_files(self.s.seed, shard, len(self.files), self.s.files_per_shard)
+                    self._motion = shard, _motion_bank(self.files, chosen, names)
+                entry[0].set_bank(*self._motion[1])
+            entry[1] = bank_key
+        return entry[0]
+
+    def make(self, index: int) -> dict:
+        s = self.s
+        n = min(s.shard_size, s.count - index * s.shard_size)
+        first = index * s.shard_size
+        codes = genders(s.seed, first + np.arange(n), self.genders)
+        out = {"gender": codes.astype(np.uint8)}  # an index into the settings' gender table
+        chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
+        n_betas = max(c.model.n_betas for c in chosen.values())
+        groups = {}  # engine key -> the gender codes it poses
+        model_of = np.zeros(len(self.genders), np.int32)  # per gender code: its model in its engine
+        width_of = np.zeros(len(self.genders), np.int64)  # and that model's shape components
+        for code, c in chosen.items():
+            key, _, model_of[code] = self.engine(c.key)
+            width_of[code] = c.model.n_betas
+            groups.setdefault(key, []).append(code)
+        for key, members in groups.items():
+            smp, eng = self._sampler(key, index), self.engines[key]
+            rows = np.nonzero(np.isin(codes, members))[0].astype(np.int32)
+            step = self._batch_size(smp, eng)
+            for lo in range(0, len(rows), step):
+                r = rows[lo:lo + step]
+                for name, a in self._batch(smp, eng, first, r, model_of[codes[r]]).items():
+                    if name not in out:
+                        width = (n_betas,) if name == "betas" else a.shape[1:]
+                        out[name] = np.zeros((n, *width), a.dtype)
+                    if name == "betas":  # a model's betas beyond its own components stay 0
+                        widths = width_of[codes[r]]
+                        a = np.where(np.arange(a.shape[1]) < widths[:, None], a, 0).astype(a.dtype)
+                        out[name][r] = a[:, :n_betas]  # the engine may hold a wider model not drawn
+                    else:
+                        out[name][r] = a
+        return out
+
+    def _skins(self, smp, eng) -> bool:
+        """Whether batches go through forward (skinned meshes) rather than
+        forward_kinematics: meshes stored, or boxes the sampler cannot find from the
+        transforms alone (mesh_boxes: OpenCL, models without pose blend shapes)."""
+        want = set(self.s.outputs)
+        boxes_alone = getattr(smp, "boxes_from_transforms", False)
+        return bool(want & {"vertices", "vertices2d"}) or ("bbox" in want and not boxes_alone)
+
+    def _batch_size(self, smp, eng) -> int:
+        """--batch, or on a CPU with meshes skinned, as many bodies as fit their vertices
+        in CPU_VERTEX_BYTES: they are projected while still in the cache (the free body's
+        bbox path through forward ran 1.2-1.6x faster so, 52 bodies a batch, than with
+        4096 on the 2-core Xeon; mesh_boxes keeps no mesh and wants big batches)."""
+        if not self._skins(smp, eng) or eng.device_info["type"] != "cpu":
+            return self.s.batch
+        return max(1, min(self.s.batch, CPU_VERTEX_BYTES // (12 * eng.model.n_verts)))
+
+    def _batch(self, smp, eng, first, rows, model) -> dict:
+        """One batch of a shard's rows on the device (`model`: each row's model in the
+        engine); only the stored arrays come back. Betas are drawn as wide as the
+        engine's widest model: a narrower model's extra components meet zero blend
+        shapes, and the generator draws each component alike at any width."""
+        want = set(self.s.outputs)
+        skin = self._skins(smp, eng)
+        pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
+        run = eng.forward if skin else eng.forward_kinematics
+        res = run(pose, betas, trans, model=model if len(eng.models) > 1 else None, check_inputs=False,
+                  out=smp.outputs(len(rows), skin))
+        cameras, joints2d, boxes = smp.cameras(first, rows, res.joints)
+        vertices2d = None
+        if "bbox" in want and not skin:
+            smp.mesh_boxes(betas, res.transforms, trans, cameras, boxes)
+        elif want & {"bbox", "vertices2d"}:
+            vertices2d = smp.project_vertices(res.vertices, cameras, boxes,
+                                              self.s.dtype if "vertices2d" in want else None)
+        f32 = lambda a: smp.to_numpy(a).astype(np.float32, copy=False)  # noqa: E731
+        part = {"betas": f32(betas), "pose": f32(pose), "trans": f32(trans), **split_cameras(smp.to_numpy(cameras))}
+        if "joints" in want:
+            part["joints"] = f32(res.joints)
+        if "joints2d" in want:
+            part["joints2d"] = f32(joints2d)
+        if "bbox" in want:  # of the whole projected mesh, not of its joints
+            part["bbox"] = smp.boxes_to_numpy(boxes).astype(np.float32, copy=False)
+        if "vertices" in want:
+            part["vertices"] = f32(res.vertices).astype(self.s.dtype)
+        if "vertices2d" in want:  # pixels: float16 is within 0.25 px below 1024
+            part["vertices2d"] = smp.to_numpy(vertices2d)
+        return part
+
+
+def gender_codes(s: SynthSettings, library) -> tuple:
+    """The table a shard's gender codes index: the mix of a model folder, else neutral."""
+    return tuple(s.genders) if library.files else ("neutral",)
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
+@dataclass
+class SynthSummary:
+    written: int = 0  # shards this run
+    samples: int = 0  # samples this run
+    skipped: int = 0  # shards complete from an earlier run
+    elsewhere: int = 0  # shards claimed by another job sharing the folder
+    failures: list = None  # (shard, reason)
+    seconds: float = 0.0
+
+    def report(self, outdir) -> str:
+        lines = [f"{self.samples} samples in {self.written} shards under {outdir} ({self.seconds:.1f} s); "
+                 f"{self.skipped} shards already complete, {self.elsewhere} done by another job, "
+                 f"{len(self.failures)} failed"]
+        return "\n".join(lines + [f"  FAILED {name}: {reason}" for name, reason in self.failures])
+
+
+def _shard_done(outdir, entry, fp, verify) -> bool:
+    if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
+        return False
+    path = os.path.join(outdir, entry["unit"])
+    try:
+        if os.path.getsize(path) != entry.get("size"):
+            return False
+        return not verify or file_hash(path) == entry.get("sha256")
+    except OSError:
+        return False
+
+
+def _settings_record(manifest, s, fp, outdir, gender_table):
+    """The first record of a dataset: its settings and gender code table; a rerun must
+    match them."""
+    if os.path.exists(os.path.join(outdir, "manifest.json")):
+        raise ValueError(f"{outdir} holds a dataset of synth format version 1 (manifest.json); this "
+                         f"version writes format {FORMAT_VERSION} with other sampling: choose a new -o")
+    # of two jobs started at once on a new folder, the second sees the first's settings
+    have = manifest.append_once("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
+                                shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
+                                settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
+    if have.get("version") != FORMAT_VERSION:
+        raise ValueError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
+                         f"version writes format {FORMAT_VERSION} with other sampling and shard layout: "
+                         "it cannot be resumed, choose a new -o")
+    elif have.get("fingerprint") != fp or have.get("count") != s.count:
+        raise ValueError(f"{outdir} holds a dataset made with other settings (or another backend, "
+                         "device, version or build of the kernels); choose a new -o")
+
+
+def save_npz(f, arrays: dict) -> None:
+    """np.savez's bytes (stored members, zip64, each array in .npy format), with the zip
+    closed on the way out of an error: NumPy 1.24 left it open on a failed write, and its
+    __del__ later printed a traceback into the job's one-line disk-full message."""
+    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+        for name, value in arrays.items():
+            with z.open(name + ".npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
+
+
+def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
+    """Write shard `index` atomically; returns its manifest record. A file at its path
+    that the manifest does not record is kept if it holds exactly this shard, and is
+    otherwise left alone (the shard fails). A full disk stops the job (ValueError);
+    another write error is returned as the shard's failure ({"error": ...}). Safe on
+    several threads at once (one shard each)."""
+    target = os.path.join(outdir, shard_name(index))
+    if os.path.lexists(target) and not may_replace:
+        buf = io.BytesIO()
+        save_npz(buf, arrays)
+        if not holds_bytes(target, buf.getvalue()):
+            return {"error": f"{target} exists and was not written by smplgpu: it is not replaced"}
+    try:
+        atomic_write(target, lambda f: save_npz(f, arrays), job_id)
+    except OSError as e:
+        if is_disk_full(e):
+            raise ValueError(f"{disk_full_kind(e)} writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
+                             "free; a rerun finishes the rest") from None
+        return {"error": e.strerror or str(e)}
+    return {"state": "done", "samples": int(len(arrays["gender"])), "sha256": file_hash(target),
+            "size": os.path.getsize(target)}
+
+
+def make_shards(maker: "_Shards", writers: "WriterPool", outdir: str, job_id: str, shards) -> None:
+    """Each (index, may_replace) of `shards` made on this thread and handed to `writers`,
+    which store it (store_shard) while the next is made."""
+    for i, replace in shards:
+        arrays = maker.make(i)
+        writers.submit(i, lambda i=i, a=arrays, r=replace: store_shard(a, outdir, i, job_id, r))
+
+
+class WriterPool:
+    """Shards written by `threads` threads while the caller computes the next: at most
+    `threads` shards wait or are written at once (memory stays bounded); `finished`
+    runs on the caller's thread, in `submit` and `drain`."""
+
+    def __init__(self, threads: int, finished):
+        self.threads, self.finished = threads, finished
+        self.pool = ThreadPoolExecutor(threads, thread_name_prefix="smplgpu-shard-writer")
+        self.pending = []
+
+    def submit(self, index, write) -> None:
+        while len(self.pending) >= self.threads:
+            self._finish_one()
+        self.pending.append((index, self.pool.submit(write)))
+
+    def _finish_one(self):
+        done, _ = wait([f for _, f in self.pending], return_when=FIRST_COMPLETED)
+        for item in [p for p in self.pending if p[1] in done]:
+            self.pending.remove(item)
+            self.finished(item[0], item[1].result())
+
+    def drain(self) -> None:
+        while self.pending:
+            self._finish_one()
+
+    def close(self) -> None:
+        """Wait for the writes under way (a failure elsewhere leaves no thread writing)."""
+        self.pool.shutdown(wait=True)
+
+
+def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSummary:
+    """Write the dataset (or only the shard indices in `shards`, for splitting a run
+    across jobs and machines: jobs may share one folder, each shard is claimed by one);
+    returns the summary. With `verify`, finished shards are hashed again. With `s.ray`
+    or `s.devices`, shards are computed on workers (smplgpu.distributed)."""
+    from tqdm import tqdm
+
+    _check(s)
+    library = ModelLibrary(s.model)
+    outdir = prepare_output_folder(s.outdir)
+    n_shards = -(-s.count // s.shard_size)
+    indices = list(range(n_shards) if shards is None else shards)
+    bad = [i for i in indices if not (isinstance(i, (int, np.integer)) and 0 <= i < n_shards)]
+    if bad:
+        raise ValueError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
+    first = library.choose("neutral", "smpl")
+    pool = maker = writers = None
+    if s.ray or s.devices:
+        from .distributed import start_pool
+        pool = start_pool(s.ray, s.devices, s.backend)
+        identity = pool.identity(s, first)
+    else:
+        maker = _Shards(s, library)
+        identity = compute_identity(maker.engine(first.key)[1])
+    fp = s.fingerprint(library, identity)
+    summary = SynthSummary(failures=[])
+    t0 = time.perf_counter()
+    try:
+        with JobLock(outdir) as lock:
+            manifest = Manifest(outdir, "synth")
+            try:
+                _settings_record(manifest, s, fp, outdir, gender_codes(s, library))
+                lock.remove_dead_temporaries()
+                todo = []
+                for i in indices:
+                    if _shard_done(outdir, manifest.get(shard_name(i)), fp, verify):
+                        summary.skipped += 1
+                    else:
+                        todo.append(i)
+                bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
+                           unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
+
+                busy = []
+
+                def claim(i):
+                    name = shard_name(i)
+                    if not lock.claim(name):
+                        busy.append(i)  # another live job has it: tried again after the rest
+                        return False
+                    manifest.refresh()
+                    if _shard_done(outdir, manifest.get(name), fp, verify):
+                        lock.release(name)
+                        summary.elsewhere += 1
+                        return False
+                    return True
+
+                def finished(i, record):
+                    name = shard_name(i)
+                    if "error" in record:
+                        summary.failures.append((name, record["error"]))
+                    else:
+                        manifest.append(name, settings=fp, **record)
+                        summary.written += 1
+                        summary.samples += record["samples"]
+                        bar.update(record["samples"])
+                    lock.release(name)
+
+                def may_replace(i):
+                    return manifest.get(shard_name(i)) is not None
+
+                def run(indices):
+                    if pool is not None:
+                        pool.run_synth(s, outdir, lock.id, indices, claim, may_replace, finished)
+                        return {}
+                    make_shards(maker, writers, outdir, lock.id, ((i, may_replace(i)) for i in indices if claim(i)))
+                    writers.drain()
+                    return {}
+
+                if pool is None:
+                    writers = WriterPool(s.writers, finished)
+                until_done(todo, run, lambda: busy)
+                bar.close()
+            finally:
+                if writers is not None:
+                    writers.close()
+                manifest.close()
+    finally:
+        if pool is not None:
+            pool.close()
+    summary.seconds = time.perf_counter() - t0
+    return summary
