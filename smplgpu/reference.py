@@ -1,11 +1,13 @@
 """The NumPy float64 reference: the specification every backend is held to.
 
-Short and direct, loops over joints allowed. Same outputs as `Engine.forward`.
+Short and direct, loops over joints allowed (the shared float64 primitives are
+`smplgpu.core.lbs`'s). Same outputs as `Engine.forward`.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from .core.lbs import forward_kinematics, linear_blend, pose_feature
 from .core.model import BodyModel
 from .core.outputs import ForwardOutput
 from .core.rotations import rodrigues
@@ -30,11 +32,10 @@ def forward(model: BodyModel, pose, betas=None, trans=None) -> ForwardOutput:
     v_shaped = model.v_template + np.einsum("vcs,bs->bvc", shapedirs, betas, optimize=True)
     rest_joints = np.einsum("kn,bnc->bkc", model.J_regressor.astype(np.float64), v_shaped,
                             optimize=True)
-    pose_feature = (rot[:, 1:] - np.eye(3)).reshape(b, -1)
     v_posed = v_shaped
     if model.has_pose_blend:  # the free body's are all zero: nothing to add
         v_posed = v_shaped + np.einsum("vcp,bp->bvc", model.posedirs.astype(np.float64),
-                                       pose_feature, optimize=True)
+                                       pose_feature(rot), optimize=True)
 
     world_rot, world_pos, transforms = forward_kinematics(model.parents, rot, rest_joints)
     vertices = linear_blend(model.weights.astype(np.float64), transforms, v_posed) + trans[:, None]
@@ -63,27 +64,3 @@ def forward_mixed(models, model_index, pose, betas=None, trans=None) -> ForwardO
         for rows, part in parts.values():
             out[name][rows] = getattr(part, name)
     return ForwardOutput(**out)
-
-
-def forward_kinematics(parents, rot, rest_joints):
-    """World rotations B×K×3×3, joint positions B×K×3 and skinning transforms B×K×3×4
-    ([R | t] with the rest pose removed: G'_k x = R_k (x - j_k) + g_k)."""
-    b, k = rot.shape[:2]
-    world_rot = np.zeros((b, k, 3, 3))
-    world_pos = np.zeros((b, k, 3))
-    for j in range(k):
-        p = parents[j]
-        if p < 0:
-            world_rot[:, j], world_pos[:, j] = rot[:, j], rest_joints[:, j]
-        else:
-            offset = rest_joints[:, j] - rest_joints[:, p]
-            world_rot[:, j] = world_rot[:, p] @ rot[:, j]
-            world_pos[:, j] = world_pos[:, p] + np.einsum("bij,bj->bi", world_rot[:, p], offset)
-    skin_t = world_pos - np.einsum("bkij,bkj->bki", world_rot, rest_joints)
-    return world_rot, world_pos, np.concatenate([world_rot, skin_t[..., None]], axis=-1)
-
-
-def linear_blend(weights, transforms, vertices):
-    """Σ_k w_ik G'_k v_i for B×N×3 vertices, N×K weights and B×K×3×4 transforms."""
-    blend = np.einsum("vk,bkij->bvij", weights, transforms, optimize=True)
-    return np.einsum("bvij,bvj->bvi", blend[..., :3], vertices) + blend[..., 3]

@@ -149,7 +149,7 @@ def t_pose(verts, joints, weights):
     """Skin an A-posed body into SMPL's T-pose: upper arms, forearms and hands along ±X,
     thighs and shins straight down.
     Returns (vertices, joints) in the new rest pose."""
-    from ..reference import forward_kinematics, linear_blend
+    from .lbs import forward_kinematics, linear_blend
     idx = {n: i for i, n in enumerate(SMPL_JOINT_NAMES)}
     local = np.tile(np.eye(3), (len(SMPL_PARENTS), 1, 1))
     down = np.array([0.0, -1.0, 0.0])
