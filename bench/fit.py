@@ -29,6 +29,7 @@ import tempfile
 import time
 from functools import partial
 
+import helpers
 import numpy as np
 
 import smplgpu
@@ -275,13 +276,13 @@ def main(argv=None):
 def profile_fit(run, top=12):
     """Where one fit's time goes: wall time, device time summed by kernel or copy
     (Warp's activity timer), and the host functions with the most time of their own
-    (benchmark.host_profile: waits for the device show up where the host blocks).
+    (helpers.host_profile: waits for the device show up where the host blocks).
     Printed and returned."""
     import warp as wp
     wp.synchronize()
     phases = phase_times(run)
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
-    _, wall, host = benchmark.host_profile(lambda: (run(), wp.synchronize()), top)
+    _, wall, host = helpers.host_profile(lambda: (run(), wp.synchronize()), top)
     device = {}
     for r in wp.timing_end():
         name = r.name.split(" ")[-1] if r.name.startswith("forward kernel") else r.name

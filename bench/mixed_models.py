@@ -13,9 +13,10 @@ import dataclasses
 import time
 
 import numpy as np
+from helpers import provenance
 
 import smplgpu
-from smplgpu.benchmark import provenance, random_inputs, write_json
+from smplgpu.benchmark import random_inputs, write_json
 
 NAMES = ("female", "male", "neutral")
 

@@ -14,9 +14,10 @@ import tempfile
 import time
 
 import numpy as np
+from helpers import provenance
 
 from smplgpu import synthetic_model
-from smplgpu.benchmark import provenance, write_json
+from smplgpu.benchmark import write_json
 from smplgpu.jobs.cache import CacheSettings, run_cache
 from smplgpu.synth.procedural import MOTIONS, generate, write_amass_npz
 

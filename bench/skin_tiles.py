@@ -17,7 +17,6 @@ SHIPPED = ((128, 64, 32), 128)
 # (rows, columns, K chunk) of the blend GEMM per block, threads per block: the shipped
 # shape and the runners-up of the design probe (bench/RESULTS.md)
 SHAPES = [SHIPPED, ((128, 128, 32), 256), ((128, 256, 32), 256)]
-PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
 
 
 def variants(shapes, precisions, vertex_dtypes):
@@ -36,7 +35,7 @@ def variants(shapes, precisions, vertex_dtypes):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", default="4096,16384", help="comma-separated batch sizes")
-    ap.add_argument("--precision", default=",".join(PRECISIONS), help="comma-separated modes")
+    ap.add_argument("--precision", help="comma-separated modes (default: every one of the engine)")
     ap.add_argument("--vertex-dtype", default="float32,float16", help="comma-separated")
     ap.add_argument("--json", help="write rows here")
     ap.add_argument("--cache", help="Warp kernel cache directory")
@@ -59,7 +58,8 @@ def main(argv=None):
     if args.only:
         *tile, threads = map(int, args.only.split(","))
         shapes = [(tuple(tile), threads)]
-    jobs = variants(shapes, args.precision.split(","), args.vertex_dtype.split(","))
+    precisions = args.precision.split(",") if args.precision else list(benchmark.PRECISIONS)
+    jobs = variants(shapes, precisions, args.vertex_dtype.split(","))
     if args.compile_only:
         modules = [(wp.get_module(warp_lbs.__name__), 256)]
         gemms = {(tile, threads, p) for tile, threads, p, _ in jobs}  # the vertex type is skin's overload

@@ -16,9 +16,10 @@ import tempfile
 import time
 
 import numpy as np
+from helpers import disk_write_rate, hash_rate, provenance
 
 from smplgpu import Engine, load_model, synthetic_model
-from smplgpu.benchmark import disk_write_rate, hash_rate, provenance, random_inputs, time_call, write_json
+from smplgpu.benchmark import random_inputs, time_call, write_json
 from smplgpu.jobs.cache import CacheSettings, default_writers, run_cache
 from smplgpu.synth.procedural import MOTIONS, generate, write_amass_npz
 

@@ -13,7 +13,9 @@ import sys
 import tempfile
 import time
 
-from smplgpu.benchmark import disk_write_rate, host_profile, provenance, write_json
+from helpers import disk_write_rate, host_profile, provenance
+
+from smplgpu.benchmark import write_json
 from smplgpu.jobs.synth import SynthSettings, run_synth
 
 

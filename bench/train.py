@@ -23,9 +23,11 @@ import numpy as np
 import training_data
 
 import smplgpu
+from smplgpu import training
+from smplgpu.backends.registry import backend_names
 from smplgpu.benchmark import write_json
 from smplgpu.training import pictures as training_pictures
-from smplgpu.training import trainer as training
+from smplgpu.training.trainer import evaluate
 
 
 def compile_warp_kernels(arch):
@@ -57,7 +59,7 @@ def main():
     for key in ("Y", "U", "J", "P", "W"):
         p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(paper, key),
                        help=f"λ_{key} before the data-volume scaling (default: the paper's)")
-    p.add_argument("--backend", default="numpy", choices=tuple(training.DATA_TERMS),
+    p.add_argument("--backend", default="numpy", choices=backend_names("training"),
                    help="where the model step runs")
     p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu")
     p.add_argument("--json", help="append the JSON row here (required unless --compile-only)")
@@ -100,8 +102,8 @@ def main():
                             device=args.device, progress=True)
     seconds = time.perf_counter() - start
     m = result.model
-    held = {name: {"initial": training.evaluate(init, v, s), "trained": training.evaluate(m, v, s),
-                   "truth": training.evaluate(truth, v, s)}
+    held = {name: {"initial": evaluate(init, v, s), "trained": evaluate(m, v, s),
+                   "truth": evaluate(truth, v, s)}
             for name, (v, s) in (("seen_subjects", (seen_clean, seen_subjects)),
                                  ("new_subjects", (new_clean, new_subjects)),
                                  ("validation", (val_clean, val_subjects)))}

@@ -19,8 +19,9 @@ import numpy as np
 import training_data
 
 import smplgpu
+from smplgpu import training
 from smplgpu.benchmark import write_json
-from smplgpu.training import trainer as training
+from smplgpu.training.trainer import evaluate
 
 PAPER_REGISTRATIONS = 1786
 
@@ -70,7 +71,7 @@ def main():
                    "lambda_p": lam_p, "lambda_w": lam_w, "lambdas_used": lam.__dict__,
                    "seconds": time.perf_counter() - start,
                    "rms_mm": [r["rms_mm"] for r in result.report["iterations"]],
-                   **{name: training.evaluate(result.model, *data)["mean_mm"] for name, data in scored.items()}}
+                   **{name: evaluate(result.model, *data)["mean_mm"] for name, data in scored.items()}}
             print(json.dumps(row), flush=True)
             rows.append(row)
             write_json(rows, args.json)

@@ -1,8 +1,9 @@
 """Warp kernels of smplgpu.fit's parameters on the device (float64, as the host's
 NumPy): the blend-shape features, the kinematics and their shape derivative, the
 closed-form start's Kabsch rotations, the Gauss-Newton update, the errors and the
-pose's axis-angle read-back. The NumPy spec is fitting.py (_features, _Kinematics,
-_kabsch, _rotate, _errors) and rotations.axis_angle_from_matrix.
+pose's axis-angle read-back. The NumPy spec is smplgpu.fitting.normal_equations
+(blend_features, Kinematics), smplgpu.fitting.host_loop (kabsch, rotate, errors) and
+rotations.axis_angle_from_matrix.
 
 Layouts (B frames of the fit, b of a chunk, K joints, S betas, F frame unknowns):
 rot (local), world_rot B×K×9 and transforms B×K×12 ([R | t] row-major), world_pos,

@@ -2,17 +2,17 @@
 step's shape moments of its distinct shapes, the gradients from the per-vertex pass's
 results, the blocks; per frame the damped frame block is factored and eliminated, per
 shape group the reduced shape system is summed over its frames and solved, then every
-frame's step is back-substituted. The NumPy spec is fitting.py (_shape_moments,
-_normal_equations and the blocks) and fit_solve.HostSolver.
+frame's step is back-substituted. The NumPy spec is smplgpu.fitting.normal_equations (shape_moments,
+normal_equations and the blocks) and smplgpu.fitting.solve.HostSolver.
 
 Layouts (b frames, K joints, Pn joint pairs, F frame unknowns, S betas, G shape groups,
 Gs distinct shapes, D = 3S + 4): transforms b×K×12 ([R | t] row-major), world_rot, rot
 (local) b×K×9 (row-major), world_pos b×K×3, shape_d b×K×3×S; below K×K (1 where the
 column joint is the row joint or below it); pair Pn×D×D and single K×D, the pair
-moments (fitting._Moments); Z Gs×Pn×16, Y Gs×Pn×12×S and single Gs×K×4, the step's
-shape moments of its Gs distinct shapes (fitting._ShapeMoments, row-major), shape_of b
+moments (fitting.normal_equations.Moments); Z Gs×Pn×16, Y Gs×Pn×12×S and single Gs×K×4, the step's
+shape moments of its Gs distinct shapes (fitting.normal_equations.ShapeMoments, row-major), shape_of b
 each frame's; joint_single K×3×S, Σ_i ω w_ik S_i; the pairs' pair_k, pair_l, phi
-Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.shape_pairs); the per-vertex pass's
+Pn×3×S×3S, psi Pn×3×S, zeta, count Pn (fitting.normal_equations.shape_pairs); the per-vertex pass's
 moments b×K×16 (E row-major 3×4, then 4 unused), sums b×5, grad b×(P+S) (float32);
 h_ff b×F×F; rhs b×F×(1+S), [g_f | H_fs]; solved b×F×(1+S) H_ff⁻¹ rhs; products
 b×(1+S)×(1+S), rhsᵀ solved; h_ss b×S×S, g_s b×S; reduced_h G×S×S, reduced_g G×S."""
@@ -41,7 +41,7 @@ def shape_block(world_rot: wp.array3d(dtype=wp.float64), shape_d: wp.array4d(dty
                 h_ss: wp.array3d(dtype=wp.float64)):
     # thread per (frame, s, t): H_ss[s, t] (unsymmetrised) = Σ_p count_p (Σ_cd (R_kᵀ R_l)_cd
     # phi_p[c, s, d, t] + ((R_k psi_p)ᵀ D_l + D_kᵀ R_l psi_p + zeta_p D_kᵀ D_l)[s, t]),
-    # fitting.shape_block's sum over the joint pairs
+    # fitting.normal_equations.shape_block's sum over the joint pairs
     b, s, t = wp.tid()
     n_betas = shape_d.shape[3]
     acc = wp.float64(0.0)
@@ -195,7 +195,7 @@ def translation_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.arr
 
 @wp.func
 def vee(m: wp.mat33d):
-    # twice the axial vector of m's antisymmetric part (fitting._vee)
+    # twice the axial vector of m's antisymmetric part (fitting.normal_equations.vee)
     return wp.vec3d(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
 
 
@@ -208,7 +208,7 @@ def gradient_rows(transforms: wp.array3d(dtype=wp.float64), world_pos: wp.array3
     # thread per (frame, joint j; one joint without pose): g_f into rhs column 0, joint
     # j's rotation rows -vee(Σ_{k below j} G_k E_kᵀ - p_j ⊗ Σ n_k) plus the pose blend
     # shapes' R_world_j vee(R_jᵀ Q_j) (Q_j = q's 3×3 of joint j); joint 0's thread the
-    # translation rows Σ ρ (fitting._normal_equations)
+    # translation rows Σ ρ (fitting.normal_equations.normal_equations)
     b, j = wp.tid()
     f = rhs.shape[1]
     if with_pose != 0:
@@ -293,7 +293,7 @@ def shape_moments(pair: wp.array3d(dtype=wp.float64), betas: wp.array2d(dtype=wp
     # thread per (shape, joint pair, entry): the pair moments (Pn×D×D) contracted with
     # the shape's rest vertex (its β: betas of frame slot_frame[shape]); entries 0..15
     # Z[a, c] = Σ h_a h_c pair, then Y[(3c + e)S + s] = Σ pair[eS + s, :] h_c
-    # (fitting._shape_moments)
+    # (fitting.normal_equations.shape_moments)
     g, p, e = wp.tid()
     row = slot_frame[g]
     n_betas = betas.shape[1]

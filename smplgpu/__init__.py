@@ -6,7 +6,7 @@ from .core.outputs import ForwardOutput
 from .core.random_model import synthetic_model, write_published_pkl
 from .engine import Engine
 from .fitting.fitter import FitResult, fit
-from .synth import dataset
+from .jobs import dataset
 from .training.trainer import train
 
 __version__ = "0.1.0"

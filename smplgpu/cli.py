@@ -3,11 +3,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
+from . import training
+from .backends.registry import backend_names
+from .core.loaders import load_model
 from .engine import PRECISIONS
 from .formats.writers import FORMATS
 from .jobs.cache import UP_CHOICES
+from .training.files import PICTURES, check_paths, check_pictures, load_indices, read_subjects, write_pictures
+from .training.init import part_indices
+from .training.solve import check_lambda
 
 
 def _int_list(text):
@@ -124,6 +131,104 @@ def cmd_synth(args):
     return 1 if summary.failures else 0
 
 
+LAMBDA_KEYS = ("Y", "U", "J", "P", "W")
+
+
+def add_train_command(subparsers) -> None:
+    """`smplgpu train REGISTRATIONS... -o MODEL.npz --init MODEL ...` on build_parser's
+    subparsers."""
+    d = training.Lambdas()
+    p = subparsers.add_parser(
+        "train", help="learn a body model from registrations (SMPL paper, Sec. 4)",
+        description="Each REGISTRATIONS path is one subject's multi-pose registrations: a "
+        "vertex cache (NPY, PC2, MDD, USD) or a folder of OBJ/PLY frames, all in --init's "
+        "topology. --shapes caches hold the multi-shape set (every frame a different body). "
+        "Writes the model (smplx's .npz layout) and a JSON report.")
+    p.add_argument("registrations", nargs="+", metavar="REGISTRATIONS", help="one cache per subject")
+    p.add_argument("-o", "--output", required=True, help="model .npz to write")
+    p.add_argument("--init", required=True,
+                   help="model giving the template, faces, kinematic tree and start (file or 'default')")
+    p.add_argument("--degrade", action="store_true",
+                   help="start from --init's template with diffused weights, ring regressor, no 𝒫")
+    p.add_argument("--shapes", nargs="+", default=None, metavar="CACHE", help="multi-shape set")
+    p.add_argument("--held-out", nargs="+", default=None, metavar="CACHE",
+                   help="one cache per subject, reported on, never trained on")
+    p.add_argument("--segmentation", help=".npy of N part indices (default: --init's dominant joints)")
+    p.add_argument("--symmetry", help=".npy of N mirror vertex indices (default: from the template)")
+    p.add_argument("--iterations", type=int, default=4)
+    p.add_argument("--betas", type=int, default=10, help="shape components")
+    p.add_argument("--influences", type=int, default=4, help="joints a vertex may be skinned to")
+    p.add_argument("--fit-iterations", type=int, default=3)
+    p.add_argument("--fit-vertices", type=int, help="fit poses on this many vertices (default all)")
+    for key in LAMBDA_KEYS:
+        p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(d, key),
+                       help=f"λ_{key} (finite, >= 0)")
+    p.add_argument("--backend", default="numpy", choices=backend_names("training"),
+                   help="where the model step runs: numpy (float64 reference) or warp (float64 kernels)")
+    p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu (default: a GPU if any)")
+    p.add_argument("--report", help="JSON report (default: OUTPUT with .report.json)")
+    p.add_argument("--pictures", metavar="DIR",
+                   help="write DIR/weights.png (dominant joint) and DIR/correctives.png (‖𝒫_i‖); "
+                   "a file there that this project did not write is never replaced")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+
+def _train_paths(args, report_path):
+    """(outputs, inputs) of a train run for `check_paths`."""
+    outputs = [("--output", args.output, "the model file"), ("--report", report_path, "the report")]
+    if args.pictures:
+        outputs += [("--pictures", os.path.join(args.pictures, name), "the picture") for name in PICTURES]
+    inputs = [("registrations", path) for path in args.registrations]
+    for option, paths in (("--shapes", args.shapes), ("--held-out", args.held_out)):
+        inputs += [(option, path) for path in paths or ()]
+    for option, path in (("--init", args.init), ("--segmentation", args.segmentation),
+                         ("--symmetry", args.symmetry)):
+        if path is not None:
+            inputs.append((option, path))
+    return outputs, inputs
+
+
+def cmd_train(args) -> int:
+    # every argument and path is checked before the hours of work and before any output
+    lambdas = {key: getattr(args, f"lambda_{key.lower()}") for key in LAMBDA_KEYS}
+    for key, value in lambdas.items():
+        check_lambda(f"--lambda-{key.lower()}", value)
+    report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
+    check_paths(*_train_paths(args, report_path))
+    if args.pictures:
+        check_pictures(args.pictures)
+    init = load_model(args.init)
+    segmentation = load_indices("--segmentation", args.segmentation)
+    symmetry = load_indices("--symmetry", args.symmetry)
+    if args.degrade:
+        # the parts come from the template as given: the diffused weights' dominant
+        # joints lose small parts (toes), whose joints then have no ring
+        segmentation = part_indices(init, segmentation)
+        init = training.initial_model(init, segmentation)
+    verts, subjects = read_subjects(args.registrations, init.n_verts)
+    held_out = read_subjects(args.held_out, init.n_verts) if args.held_out else None
+    shapes = read_subjects(args.shapes, init.n_verts)[0] if args.shapes else None
+    result = training.train(verts, subjects, init, shapes=shapes, held_out=held_out,
+                            segmentation=segmentation, symmetry=symmetry,
+                            n_betas=args.betas, iterations=args.iterations, influences=args.influences,
+                            lambdas=training.Lambdas(**lambdas), fit_iterations=args.fit_iterations,
+                            fit_vertices=args.fit_vertices, backend=args.backend, device=args.device,
+                            progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])
+    training.write_report(result.report, report_path)  # first: a report JSON cannot hold writes nothing
+    result.model.save_npz(args.output)
+    if args.pictures:
+        write_pictures(args.pictures, init, result.model)
+    last = result.report["iterations"][-1]
+    print(f"{result.model}: {len(verts)} registrations of {len(args.registrations)} subjects, "
+          f"rms {last['rms_mm']:.2f} mm after {len(result.report['iterations'])} iterations")
+    if "held_out" in result.report:
+        h = result.report["held_out"]
+        print(f"held out: {h['trained']['mean_mm']:.2f} mm mean (initial model {h['initial']['mean_mm']:.2f} mm)")
+    print(f"wrote {args.output} and {report_path}")
+    return 0
+
+
 def _devices(text):
     devices = [d.strip() for d in text.split(",") if d.strip()]
     if not devices:
@@ -213,9 +318,9 @@ def build_parser():
     demo.set_defaults(func=cmd_demo)
 
     synth = sub.add_parser("synth", help="synthetic dataset: bodies, poses, cameras, 2D/3D joints",
-                           description="Shards of plain NumPy arrays plus manifest.json; "
+                           description="Shards of plain NumPy arrays plus the job's manifest; "
                            "deterministic per (seed, shard), resumable. Read them with "
-                           "smplgpu.jobs.synth.dataset.open(OUTDIR).")
+                           "smplgpu.dataset.open(OUTDIR).")
     synth.add_argument("-o", "--outdir", required=True)
     synth.add_argument("--count", type=int, required=True, help="samples")
     synth.add_argument("--seed", type=int, default=0)
@@ -238,7 +343,6 @@ def build_parser():
     _scale_out(synth)
     synth.set_defaults(func=cmd_synth)
 
-    from .training.trainer import add_train_command
     add_train_command(sub)
 
     bench = sub.add_parser("bench", help="forward-pass throughput against batch size")

@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_choice, backend_class
+from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_candidates, auto_context, device_context
 from .core.inputs import check_forward_inputs, nonfinite_message
 from .core.model_stack import ModelStack
 from .core.outputs import ForwardOutput
@@ -29,11 +29,18 @@ class Engine:
              a list or a dict name -> model: frames of all of them go through one launch,
              `forward(..., model=idx)` choosing each body's; betas are as wide as the
              widest model's (a narrower model's missing components are zero).
+    context: a smplgpu.backends.Context to run on (backend and device then come from it);
+             by default the one of (backend, device), shared by every engine, fit and
+             sampler of the process on that device. `engine.context` is the one used.
     Model data is uploaded once, at construction.
+    An engine is safe to call from several threads: its context's lock is held for the
+    whole of each call (workspace lookup and eviction, staging, launches, graph capture
+    or replay, the copy back; for `submit`'s result, until it is ready), so the calls
+    of every engine on one device run one after another.
     """
 
     def __init__(self, model, backend: str = "auto", device: str | None = None,
-                 precision: str = "fp32"):
+                 precision: str = "fp32", *, context=None):
         self._models = ModelStack.of(model)
         # one model: that BodyModel; several: the stack, which has the shared topology
         # (n_verts, n_joints, n_betas, parents, faces, joint_names)
@@ -43,21 +50,30 @@ class Engine:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
-        if backend == "auto":
+        if context is not None:
+            if backend not in ("auto", context.backend) or device not in (None, context.device):
+                raise ValueError(f"backend and device must be left out with context={context!r}, got "
+                                 f"backend={backend!r}, device={device!r}")
+            self._start(context)
+        elif backend != "auto" or device is not None:
+            self._start(device_context(backend, device))
+        else:
             errors = []
-            for name, dev in auto_choice() if device is None else []:
+            for name, kind in auto_candidates("engine"):  # the next candidate if one cannot start
                 try:
-                    self._backend = backend_class(name)(self._models, dev, precision)
+                    self._start(auto_context(name, kind))
                     break
                 except (ImportError, RuntimeError, ValueError) as e:
                     errors.append(f"{name}: {e}")
             else:
-                if device is not None:
-                    raise ValueError("device must be None with backend='auto'; name the "
-                                     f"backend to choose a device, got device={device!r}")
                 raise RuntimeError("no backend could start: " + "; ".join(errors))
-        else:
-            self._backend = backend_class(backend)(self._models, device, precision)
+
+    def _start(self, context) -> None:
+        self.context = context
+        # a batch's buffers (workspaces, staging, graphs, streaming slots) are reused call
+        # after call, and Warp's CPU tile arena is one per device: one call at a time
+        self._lock = context.lock
+        self._backend = context.feature("engine")(self._models, context, self.precision)
 
     @property
     def models(self) -> dict:
@@ -122,13 +138,15 @@ class Engine:
         Returns vertices B×N×3, joints B×K×3 (translated), transforms B×K×3×4
         (skinning transforms [R | t] with the rest pose removed, before `trans`).
         """
-        return self._run(pose, betas, trans, model, True, vertex_dtype, check_inputs, out)
+        with self._lock:
+            return self._run(pose, betas, trans, model, True, vertex_dtype, check_inputs, out)
 
     def forward_kinematics(self, pose, betas=None, trans=None, *, model=None, check_inputs=True,
                            out=None) -> ForwardOutput:
         """Like `forward` without skinning: joints and transforms only (vertices None);
         for joint-only datasets, at a small fraction of the cost."""
-        return self._run(pose, betas, trans, model, False, "float32", check_inputs, out)
+        with self._lock:
+            return self._run(pose, betas, trans, model, False, "float32", check_inputs, out)
 
     def submit(self, pose, betas=None, trans=None, vertex_dtype="float32", *, model=None):
         """Start `forward` without waiting for it; NumPy in, NumPy out, vertices as
@@ -137,13 +155,14 @@ class Engine:
         pinned staging buffers on separate copy and compute streams, so the copies of
         one batch overlap the kernels of the next (two batches in flight at most);
         elsewhere the work is done at once. `model` as for `forward`."""
-        inputs = self._inputs(pose, betas, trans, model, True)
-        if inputs.kind != "numpy":
-            raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
-        dtype = _vertex_dtype(vertex_dtype)
-        if hasattr(self._backend, "submit"):
-            return self._backend.submit(inputs, dtype)
-        return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, model, True, dtype, False, None))
+        with self._lock:
+            inputs = self._inputs(pose, betas, trans, model, True)
+            if inputs.kind != "numpy":
+                raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
+            dtype = _vertex_dtype(vertex_dtype)
+            if hasattr(self._backend, "submit"):
+                return _Locked(self._backend.submit(inputs, dtype), self._lock)
+            return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, model, True, dtype, False, None))
 
     def _inputs(self, pose, betas, trans, model, check_finite):
         m = self._models
@@ -219,6 +238,18 @@ class Engine:
     def __repr__(self):
         models = self.model if len(self._models) == 1 else list(self._models.names)
         return f"Engine({models!r}, backend={self.backend!r}, device={self.device!r})"
+
+
+class _Locked:
+    """A submitted batch whose `result()` waits for it under the engine's lock: its
+    slot's buffers are reused by a later submit, which must not run meanwhile."""
+
+    def __init__(self, pending, lock):
+        self._pending, self._lock = pending, lock
+
+    def result(self):
+        with self._lock:
+            return self._pending.result()
 
 
 def _padded(a, rows):

@@ -13,7 +13,7 @@ MOVED = {  # old module under smplgpu -> its home now
     "cache_job": "jobs.cache",
     "cache_readers": "formats.readers",
     "counter_rng": "synth.counter_rng",
-    "dataset": "synth.dataset",
+    "dataset": "jobs.dataset",
     "demo": "jobs.demo",
     "distributed": "jobs.distributed",
     "families": "core.families",
@@ -59,10 +59,12 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return f"{__package__}.{MOVED[fullname.rpartition('.')[2]]}"
 
     def create_module(self, spec):
-        return importlib.import_module(self._target(spec.name))
+        module = importlib.import_module(self._target(spec.name))
+        spec.loader_state = module.__spec__  # the import machinery sets __spec__ to the alias's
+        return module
 
-    def exec_module(self, module):
-        pass  # already executed at its new home
+    def exec_module(self, module):  # already executed at its new home: give its own spec back
+        module.__spec__ = module.__spec__.loader_state
 
     def get_code(self, fullname):  # python -m smplgpu.<old>: run the new module as __main__
         return importlib.util.find_spec(self._target(fullname)).loader.get_code(self._target(fullname))

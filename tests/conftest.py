@@ -51,7 +51,7 @@ def opencl_unavailable():
     try:
         import pyopencl as cl
 
-        from smplgpu.backends.opencl_backend import find_device
+        from smplgpu.backends.opencl_device import find_device
     except (ImportError, OSError) as e:  # no ICD loader
         return str(e)
     try:

@@ -3,7 +3,10 @@ pictures), synth, fit and train, on the NumPy backend (and Warp's CPU device whe
 
 `python tests/output_hashes.py OUT.json` records them with the machine and versions that
 made them; tests/test_output_bytes.py holds a later tree to the recorded file. Manifests
-and locks are left out: they hold job ids, times and paths.
+and a job's other bookkeeping are left out: they hold job ids, times and paths. Besides each file's hash,
+"exact" holds the hashes of what no floating-point arithmetic makes: the topology and
+faces files, and each integer, boolean or string array of an .npz (faces, kintree,
+joint names, genders, ids...), so another machine can still be held to those.
 """
 
 import hashlib
@@ -16,7 +19,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-LEFT_OUT = ("manifest.jsonl", ".smplgpu-locks")
+def left_out(name: str) -> bool:
+    """A job's own bookkeeping, never an output: the manifest, and the locks, temporaries
+    and records under the reserved ".smplgpu" prefix (job ids, times and paths)."""
+    return name == "manifest.jsonl" or name.startswith(".smplgpu")
 
 
 def machine() -> dict:
@@ -32,19 +38,48 @@ def machine() -> dict:
     return {"cpu": cpu, "python": platform.python_version(), "numpy": np.__version__, "warp": warp.__version__}
 
 
+# files copied from the model, never computed: the same bytes on every machine
+EXACT_FILES = ("topology-", "faces-")
+
+
+def exact_hashes(path: str) -> dict:
+    """{name: sha256} of the parts of the file at `path` that floating point cannot
+    change: the whole file for topology and faces files, each non-float array of an
+    .npz (named "path:key"); {} for anything else."""
+    name = os.path.basename(path)
+    if name.startswith(EXACT_FILES):
+        with open(path, "rb") as f:
+            return {"": hashlib.sha256(f.read()).hexdigest()}
+    if not name.endswith(".npz"):
+        return {}
+    out = {}
+    with np.load(path, allow_pickle=False) as npz:
+        for key in sorted(npz.files):
+            value = npz[key]
+            if value.dtype.kind in "biuSU":
+                out[f":{key}"] = hashlib.sha256(repr((value.dtype.str, value.shape)).encode()
+                                                + value.tobytes()).hexdigest()
+    return out
+
+
+def outputs(root: str):
+    """(relative path, path) of every output under `root`, manifests and locks left out."""
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if not left_out(d))
+        for name in sorted(files):
+            if not left_out(name):
+                path = os.path.join(folder, name)
+                yield os.path.relpath(path, root), path
+
+
 def folder_hashes(root: str) -> dict:
     out = {}
-    for folder, dirs, files in os.walk(root):
-        dirs[:] = sorted(d for d in dirs if d not in LEFT_OUT)
-        for name in sorted(files):
-            if name in LEFT_OUT:
-                continue
-            path = os.path.join(folder, name)
-            with open(path, "rb") as f:
-                data = f.read()
-            if name.endswith(".report.json"):
-                data = _without_timings(json.loads(data))
-            out[os.path.relpath(path, root)] = hashlib.sha256(data).hexdigest()
+    for rel, path in outputs(root):
+        with open(path, "rb") as f:
+            data = f.read()
+        if rel.endswith(".report.json"):
+            data = _without_timings(json.loads(data))
+        out[rel] = hashlib.sha256(data).hexdigest()
     return out
 
 
@@ -76,8 +111,14 @@ def _training_caches(work: str) -> list:
     return paths
 
 
+# each job's output folder; what the NumPy backend did not compute: cache_warp (Warp's CPU device)
+JOBS = ("demo", "cache_warp", "synth", "fit", "train/out")
+WARP_JOBS = ("cache_warp/",)
+
+
 def produce(work: str) -> dict:
-    """Runs every job into `work` and returns {job/relative path: sha256}."""
+    """Runs every job into `work`: {"hashes": {job/relative path: sha256}, "exact":
+    {job/relative path[:array]: sha256} (see exact_hashes)}."""
     from smplgpu import cli
 
     def run(*argv):
@@ -100,18 +141,20 @@ def produce(work: str) -> dict:
     run("train", *paths, "-o", os.path.join(train, "out", "model.npz"), "--init", os.path.join(train, "truth.npz"),
         "--degrade", "--iterations", "1", "--betas", "1", "--fit-iterations", "1", "--backend", "numpy", "-q",
         "--pictures", os.path.join(train, "out", "pics"))
-    hashes = {}
-    for job in ("demo", "cache_warp", "synth", "fit", "train/out"):
+    hashes, exact = {}, {}
+    for job in JOBS:
         for rel, digest in folder_hashes(os.path.join(work, job)).items():
             hashes[f"{job}/{rel}"] = digest
-    return hashes
+        for rel, path in outputs(os.path.join(work, job)):
+            exact.update({f"{job}/{rel}{part}": digest for part, digest in exact_hashes(path).items()})
+    return {"hashes": hashes, "exact": exact}
 
 
 if __name__ == "__main__":
     import tempfile
 
     with tempfile.TemporaryDirectory() as work:
-        record = {"machine": machine(), "hashes": produce(work)}
+        record = {"machine": machine(), **produce(work)}
     with open(sys.argv[1], "w") as f:
         json.dump(record, f, indent=1, sort_keys=True)
     print(f"{len(record['hashes'])} outputs hashed into {sys.argv[1]}")

@@ -84,11 +84,9 @@ def test_an_unwritable_cache_leaves_the_engine_working(shipped, tmp_path, monkey
         raise OSError(30, "Read-only file system")
     monkeypatch.setattr(aot, "install", refuse)
     from smplgpu.backends import warp_backend
+    from smplgpu.backends.context import Context
     device = SimpleNamespace(is_cuda=True, arch=42, alias="cuda:0", name="fake", is_cpu=False)
-    monkeypatch.setattr(warp_backend.wp, "get_device", lambda d=None: device)
-    monkeypatch.setattr(warp_backend.wp, "init", lambda: None)
-    monkeypatch.setattr(warp_backend, "keep_pool_memory", lambda device: None)  # Warp can't query a fake
     with pytest.raises(Exception) as raised:  # the fake device fails later, past the install
-        warp_backend.WarpBackend(None, device="cuda:0")
+        warp_backend.WarpBackend(None, Context("warp", "cuda:0", device))
     assert "Read-only" not in str(raised.value)
     assert "shipped kernels were not unpacked" in caplog.text

@@ -332,6 +332,6 @@ def test_writer_lanes_keep_every_byte(tmp_path, model_folder, batch):
 
 @pytest.mark.parametrize("writers", [0, 65])
 def test_writers_out_of_range_refused_by_name(few, tmp_path, writers):
-    from smplgpu.jobs.cache import JobError
+    from smplgpu.jobs.errors import JobError
     with pytest.raises(JobError, match="--writers must be between 1 and 64"):
         _run(few, tmp_path, "npy", writers=writers)

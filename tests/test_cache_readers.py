@@ -1,10 +1,10 @@
-"""Vertex caches written by smplgpu.writers read back by smplgpu.formats.readers."""
+"""Vertex caches written by smplgpu.formats.writers read back by smplgpu.formats.readers."""
 import os
-import struct
 
 import numpy as np
 import pytest
 
+from smplgpu.formats import mdd, pc2
 from smplgpu.formats.readers import read_cache
 from smplgpu.formats.writers import FORMATS
 
@@ -69,20 +69,37 @@ def test_truncated_file_named(tmp_path, rng, fmt):
         read_cache(path)
 
 
-@pytest.mark.parametrize("fmt,offset,fields", [
-    ("pc2", 16, "<i"),  # vertex count
-    ("pc2", 28, "<i"),  # frame count
-    ("mdd", 0, ">i"),   # frame count
-    ("mdd", 4, ">i"),   # vertex count
-])
-def test_header_lying_about_size(tmp_path, rng, fmt, offset, fields):
+HEADERS = {"pc2": pc2, "mdd": mdd}  # each binary format's one record of its header
+
+
+def _rewrite_header(path, fmt, **fields):
+    record = HEADERS[fmt]
+    with open(path, "r+b") as f:
+        values = dict(zip(record.FIELDS, record.HEADER.unpack(f.read(record.HEADER.size))))
+        f.seek(0)
+        f.write(record.HEADER.pack(*{**values, **fields}.values()))
+
+
+@pytest.mark.parametrize("fmt,field", [("pc2", "n_verts"), ("pc2", "n_frames"), ("mdd", "n_frames"),
+                                       ("mdd", "n_verts")])
+def test_header_lying_about_size(tmp_path, rng, fmt, field):
     """A header claiming 2^30 frames or vertices is refused before any allocation."""
     path = _write(tmp_path, fmt, _frames(rng))
-    with open(path, "r+b") as f:
-        f.seek(offset)
-        f.write(struct.pack(fields, 1 << 30))
+    _rewrite_header(path, fmt, **{field: 1 << 30})
     with pytest.raises(ValueError, match="needs .* bytes, the file has"):
         read_cache(path)
+
+
+@pytest.mark.parametrize("fmt", ["pc2", "mdd"])
+def test_frame_count_read_from_the_header_the_writer_wrote(tmp_path, rng, fmt):
+    path = _write(tmp_path, fmt, _frames(rng))
+    assert FORMATS[fmt].count_frames(path) == N_FRAMES
+    header = HEADERS[fmt].header(N_FRAMES, N_VERTS, *([FPS] if fmt == "mdd" else []))
+    with open(path, "rb") as f:
+        assert f.read(len(header)) == header
+    with open(path, "r+b") as f:
+        f.truncate(3)
+    assert FORMATS[fmt].count_frames(path) == -1
 
 
 def test_npy_header_lying_about_shape(tmp_path):

@@ -85,7 +85,7 @@ def test_a_worker_killed_mid_task_is_redone_elsewhere(cluster, data, tmp_path):
     def kill_one():
         deadline = time.time() + 60
         while time.time() < deadline and not killed:
-            busy = [p for p in _workers() if ".cache" in " ".join(p.info["cmdline"])]
+            busy = [p for p in _workers() if ".work" in " ".join(p.info["cmdline"])]
             if busy and (out / "manifest.jsonl").exists() and b'"done"' in (out / "manifest.jsonl").read_bytes():
                 busy[0].send_signal(signal.SIGKILL)
                 killed.append(busy[0].pid)
@@ -135,7 +135,7 @@ def test_synth_on_workers_killed_mid_run_resumes_to_identical_outputs(tmp_path):
 
 
 def test_a_workers_strict_failure_is_the_jobs_one_line_error(cluster, data, tmp_path):
-    from smplgpu.jobs.cache import JobError
+    from smplgpu.jobs.errors import JobError
     root, settings = data
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "bad.npz").write_bytes(b"PK not a zip")

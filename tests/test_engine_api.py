@@ -328,7 +328,7 @@ def test_opencl_outputs_dropped_before_they_are_read_leave_memory_alone(opencl_e
 OPENCL_BEYOND_ONE_BUFFER = """
 import sys
 import numpy as np, pyopencl as cl, pyopencl.array, smplgpu
-from smplgpu.backends.opencl_backend import find_device
+from smplgpu.backends.opencl_device import find_device
 device = sys.argv[1]
 dev = find_device(device)
 model = smplgpu.synthetic_model()
@@ -373,13 +373,13 @@ CUDA_DEVICES = [d for b, d in BACKENDS if b == "warp" and d.startswith("cuda")]
 def test_the_cuda_pool_keeps_freed_memory_unless_the_caller_set_it(device):
     import warp as wp
 
-    from smplgpu.backends import warp_backend
+    from smplgpu.backends import warp_device as warp_devices
     before = wp.get_mempool_release_threshold(device)
     try:
         for user_value, expected in ((0, None), (12345, 12345)):
             wp.set_mempool_release_threshold(device, user_value)
-            warp_backend._pools_set.discard(device)
-            warp_backend.warp_device(device)
+            warp_devices._pools_set.discard(device)  # noqa: SLF001 (the once-per-device memo, reset)
+            warp_devices.warp_device(device)
             kept = wp.get_mempool_release_threshold(device)
             if expected is None:  # CUDA's default: the library's share of the memory
                 assert kept > 0

@@ -120,16 +120,23 @@ def test_workspaces_are_bounded(engine):
     assert [key.batch for key in held] == list(range(2 * WORKSPACE_LIMIT, 3 * WORKSPACE_LIMIT))
 
 
-def test_an_opencl_engine_releases_its_context(small_model):
+def test_an_opencl_engine_releases_what_it_made_on_its_context(small_model):
+    """The context is the process's (one per device, shared); an engine's kernels,
+    workspaces and outputs go with the engine. The program and the model's arrays are
+    the context's, made by the first engine of the model and kept for the next."""
     requires_opencl()
     import pyopencl as cl
+    pose = np.zeros((2, 3 * small_model.n_joints), np.float32)
+    smplgpu.Engine(small_model, backend="opencl").forward(pose)
+    gc.collect()
+    context = smplgpu.backends.device_context("opencl").cl_context
+    before = context.get_info(cl.context_info.REFERENCE_COUNT)
     engine = smplgpu.Engine(small_model, backend="opencl")
-    engine.forward(np.zeros((2, 3 * small_model.n_joints), np.float32))
-    context = engine.native_device.context  # a reference of our own to the context
+    engine.forward(pose)
+    assert engine.native_device.context == context
     del engine
     gc.collect()
-    # nothing else (no program cache, no kernel) still holds the engine's context
-    assert context.get_info(cl.context_info.REFERENCE_COUNT) == 1
+    assert context.get_info(cl.context_info.REFERENCE_COUNT) == before
 
 
 @pytest.mark.parametrize("backend, device", BACKENDS)

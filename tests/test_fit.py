@@ -6,8 +6,10 @@ from conftest import BACKENDS, FIT_TOLERANCE
 
 import smplgpu
 from smplgpu import reference
-from smplgpu.fitting import fitter as fitting
-from smplgpu.fitting.fitter import fit
+from smplgpu.core.lbs import world_rotations
+from smplgpu.fitting import device_loop, host_loop
+from smplgpu.fitting import normal_equations as spec
+from smplgpu.fitting.fitter import Fitter, fit
 from smplgpu.synth import procedural
 
 MM = 1e-3
@@ -194,8 +196,8 @@ def test_chunks_fit_what_one_chunk_fits(small_model, rng, backend, device, monke
     weights = rng.uniform(0.5, 1.5, (n, small_model.n_verts))
     args = dict(sequences=[[0, 2], [2, 3]], vertex_weights=weights, backend=backend, device=device)
     whole = fit(small_model, verts, **args)
-    monkeypatch.setattr(fitting, "CHUNK_BYTES", 1)
-    monkeypatch.setattr(fitting, "DEVICE_CHUNK_BYTES", 1)
+    monkeypatch.setattr(host_loop, "CHUNK_BYTES", 1)
+    monkeypatch.setattr(device_loop, "DEVICE_CHUNK_BYTES", 1)
     chunked = fit(small_model, verts, **args)
     # float32 GEMMs round by their operands' shapes, so the two agree to the backends' tolerance
     mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
@@ -237,9 +239,9 @@ def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rn
     args = dict(sequences=table, backend="warp", device=device)
     whole = fit(small_model, verts, **args)
     from smplgpu.fitting.solve import WarpSolver
-    frame = WarpSolver.frame_bytes(fitting._prepare(small_model, None))
-    monkeypatch.setattr(fitting, "DEVICE_FIT_BYTES", 3 * frame)  # runs of frames [0, 2), [2, 5), [5, 8)
-    assert fitting.group_runs(np.repeat(np.arange(4), counts), 3) == [slice(0, 2), slice(2, 5), slice(5, 8)]
+    frame = WarpSolver.frame_bytes(Fitter(small_model, smplgpu.backends.device_context("numpy")).whole_mesh)
+    monkeypatch.setattr(device_loop, "DEVICE_FIT_BYTES", 3 * frame)  # runs of frames [0, 2), [2, 5), [5, 8)
+    assert device_loop.group_runs(np.repeat(np.arange(4), counts), 3) == [slice(0, 2), slice(2, 5), slice(5, 8)]
     runs = fit(small_model, verts, **args)
     mesh = lambda r: reference.forward(small_model, r.pose, r.betas, r.trans).vertices  # noqa: E731
     np.testing.assert_allclose(mesh(runs), mesh(whole), rtol=0, atol=FIT_TOLERANCE["mesh"])
@@ -249,10 +251,10 @@ def test_warp_fit_in_runs_of_whole_groups_fits_what_one_run_fits(small_model, rn
 
 def test_group_runs_keep_groups_whole():
     groups = np.repeat(np.arange(5), [4, 1, 1, 6, 2])
-    runs = fitting.group_runs(groups, 5)
+    runs = device_loop.group_runs(groups, 5)
     assert runs == [slice(0, 5), slice(5, 6), slice(6, 12), slice(12, 14)]  # the 6-frame group alone
-    assert fitting.group_runs(groups, 100) == [slice(0, 14)]
-    assert fitting.group_runs(np.arange(3), 1) == [slice(0, 1), slice(1, 2), slice(2, 3)]
+    assert device_loop.group_runs(groups, 100) == [slice(0, 14)]
+    assert device_loop.group_runs(np.arange(3), 1) == [slice(0, 1), slice(1, 2), slice(2, 3)]
 
 
 @pytest.mark.parametrize("backend,device", FIT_BACKENDS, ids=BACKEND_IDS)
@@ -266,13 +268,25 @@ def test_rerun_is_identical(small_model, rng, backend, device):
         np.testing.assert_array_equal(getattr(first, key), getattr(second, key), err_msg=key)
 
 
-def test_auto_picks_warp_on_cuda(monkeypatch):
-    import smplgpu.backends as backends
-    monkeypatch.setattr(backends, "auto_choice", lambda: [("warp", "cuda:0"), ("opencl", None)])
-    assert fitting.resolve_backend("auto") == "warp"
-    monkeypatch.setattr(backends, "auto_choice", lambda: [("opencl", None), ("numpy", None)])
-    assert fitting.resolve_backend("auto") in ("opencl", "numpy")
-    assert fitting.resolve_backend("warp") == "warp"
+def test_auto_fits_with_warp_on_cuda_only():
+    """The one "auto" order, less Warp's CPU for the fit (NumPy's loop is faster there)."""
+    from smplgpu.backends import auto_candidates
+    from smplgpu.fitting import resolve_backend
+    assert auto_candidates("fit_loop") == [("warp", "cuda"), ("opencl", None), ("numpy", None)]
+    assert auto_candidates("engine") == [("warp", "cuda"), ("opencl", None), ("warp", "cpu"), ("numpy", None)]
+    cuda = any(b == "warp" and d.startswith("cuda") for b, d in BACKENDS if d)
+    assert resolve_backend("auto") == ("warp" if cuda else "opencl" if ("opencl", None) in BACKENDS else "numpy")
+    assert resolve_backend("warp") == "warp"
+
+
+def test_fit_reuses_one_fitter_per_model_and_context(small_model):
+    """fit() makes a model's Fitter once per context: the model is prepared once."""
+    from smplgpu.fitting import fitter_for
+    first = fitter_for(small_model, "numpy")
+    assert fitter_for(small_model, "numpy") is first
+    assert first.whole_mesh is first.whole_mesh
+    other = smplgpu.synthetic_model(n_verts=60, n_joints=5, n_betas=4, seed=3)
+    assert fitter_for(other, "numpy") is not first
 
 
 def test_single_frame_rest_pose(small_model):
@@ -358,21 +372,21 @@ def _warp_cpu_solver(model, rng, n_frames, groups, slots, with_shape=True):
     from smplgpu.kernels.warp_lbs import mat34
 
     from smplgpu.core.rotations import rodrigues
-    from smplgpu.fitting import device_loop as fit_device
     from smplgpu.fitting import solve as fit_solve
-    prep = fitting._prepare(model, None)
-    mom = fitting._moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
+    prep = Fitter(model, smplgpu.backends.device_context("numpy")).whole_mesh
+    mom = spec.moments(prep, rng.uniform(0.5, 1.5, model.n_verts))
     k, s = model.n_joints, model.n_betas
     rot = rodrigues(rng.normal(0, 0.5, (n_frames, k, 3)))
     betas = rng.normal(0, 1, (n_frames, s))
     betas = betas[slots[1][slots[0]]]  # equal within a shape slot: its frame's
     cpu = wp.get_device("cpu")
-    solver = fit_solve.WarpSolver(types.SimpleNamespace(wp=wp, device=cpu), prep, mom, fitting.shape_pairs(prep, mom),
+    constants = fit_solve.WarpSolver.constants(cpu, prep, mom, spec.shape_pairs(prep, mom))
+    solver = fit_solve.WarpSolver(types.SimpleNamespace(wp=wp, device=cpu), prep, mom, constants,
                                   groups, slots, with_shape, n_frames)
     f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
     z = lambda *shape, dtype=wp.float64: wp.zeros(shape, dtype=dtype, device=cpu)  # noqa: E731
     parents = wp.array(prep.parents.astype(np.int32), dtype=int, device=cpu)
-    dev = fit_device.DeviceKinematics(z(n_frames, k, 12), z(n_frames, k, 3), z(n_frames, k, 9),
+    dev = device_loop.DeviceKinematics(z(n_frames, k, 12), z(n_frames, k, 3), z(n_frames, k, 9),
                                       f64(rot.reshape(n_frames, k, 9)), z(n_frames, k, 3, s), solver.slot_of,
                                       z(n_frames, k, dtype=mat34), z(n_frames, dtype=wp.vec3))
     betas_dev, js = f64(betas), f64(prep.J_shapedirs)
@@ -380,7 +394,7 @@ def _warp_cpu_solver(model, rng, n_frames, groups, slots, with_shape=True):
         dev.rot, betas_dev, z(n_frames, 3), parents, f64(prep.J_template), js, z(n_frames, k, 3),
         dev.world_rot, dev.world_pos, dev.transforms, dev.transforms32, dev.trans32])
     wp.launch(kern.shape_derivative, dim=(n_frames, s), device=cpu, inputs=[dev.world_rot, parents, js, dev.shape_d])
-    return solver, prep, mom, fitting._Kinematics(prep, rot, betas), dev, betas_dev
+    return solver, prep, mom, spec.Kinematics(prep, rot, betas), dev, betas_dev
 
 
 def _dominating_frame_blocks(prep, mom, shapes, kin, groups, h_ff):
@@ -388,8 +402,8 @@ def _dominating_frame_blocks(prep, mom, shapes, kin, groups, h_ff):
     Σ (H_ss - H_sf H_ff⁻¹ H_fs) stays positive definite (H_sf H_ff⁻¹ H_fs ≤ I/c): random
     frame blocks beside real coupling blocks may make a system no fit produces, which a
     Cholesky solve cannot take (the NumPy one can)."""
-    h_fs = fitting.coupling_block(prep, mom, shapes, kin, True)
-    h_ss = fitting.shape_block(prep, mom, kin)
+    h_fs = spec.coupling_block(prep, mom, shapes, kin, True)
+    h_ss = spec.shape_block(prep, mom, kin)
     c = max(2 * np.sum(groups == g) / np.linalg.eigvalsh(h_ss[groups == g].sum(axis=0)).min()
             for g in np.unique(groups))
     return h_ff + c * h_fs @ np.swapaxes(h_fs, 1, 2), h_fs, h_ss
@@ -411,13 +425,13 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
     close(dev.world_pos.numpy(), kin.world_pos)
     close(dev.shape_d.numpy(), kin.shape_d)
     solver.start(with_pose, betas)
-    sm = fitting._shape_moments(mom, betas.numpy()[slots[1]])
+    sm = spec.shape_moments(mom, betas.numpy()[slots[1]])
     close(solver.Z.numpy(), sm.Z.reshape(2, -1, 16))
     close(solver.Y.numpy(), sm.Y.reshape(2, len(prep.pairs), 12, s))
     close(solver.single.numpy(), sm.single)
-    frame_sm = fitting._ShapeMoments(Z=sm.Z[slots[0]], Y=sm.Y[slots[0]], single=sm.single[slots[0]])
+    frame_sm = spec.ShapeMoments(Z=sm.Z[slots[0]], Y=sm.Y[slots[0]], single=sm.single[slots[0]])
     if with_pose:
-        close(solver.frame_block(dev).numpy(), fitting.frame_block(prep, mom, frame_sm, kin))
+        close(solver.frame_block(dev).numpy(), spec.frame_block(prep, mom, frame_sm, kin))
     # the gradients from a per-vertex pass's (random) results
     n_pose = 9 * (k - 1)
     moments, sums = rng.normal(0, 1, (n, k, 16)).astype(np.float32), rng.normal(0, 1, (n, 5)).astype(np.float32)
@@ -428,13 +442,13 @@ def test_warp_blocks_match_host(smpl_model, rng, with_pose):
     ev = Residual(E=moments[..., :12].reshape(n, k, 3, 4).astype(np.float64), sum_rho=sums[:, :3].astype(np.float64),
                   q=grad[:, :n_pose].astype(np.float64), shape_grad=grad[:, n_pose:].astype(np.float64),
                   dist_sum=None, dist_max=None)
-    *_, g_f, g_s = fitting._normal_equations(prep, mom, frame_sm, kin, ev, with_pose, True)
+    *_, g_f, g_s = spec.normal_equations(prep, mom, frame_sm, kin, ev, with_pose, True)
     rhs = solver.arrays["rhs"].numpy()
     close(rhs[..., 0], g_f)
-    close(rhs[..., 1:], fitting.coupling_block(prep, mom, frame_sm, kin, with_pose))
+    close(rhs[..., 1:], spec.coupling_block(prep, mom, frame_sm, kin, with_pose))
     close(solver.g_s.numpy(), g_s)
     ours = solver.h_ss.numpy()
-    close(0.5 * (ours + np.swapaxes(ours, 1, 2)), fitting.shape_block(prep, mom, kin))
+    close(0.5 * (ours + np.swapaxes(ours, 1, 2)), spec.shape_block(prep, mom, kin))
 
 
 @pytest.mark.skipif(not any(b == "warp" for b, _ in FIT_BACKENDS), reason="no Warp")
@@ -466,8 +480,8 @@ def test_warp_solver_matches_host(small_model, rng, with_shape):
     g_f, g_s = rng.normal(0, 1, (n, f)), rng.normal(0, 1, (n, s))
     h_fs = h_ss = None
     if with_shape:  # a whole system that is positive definite, as a fit's is
-        shapes = fitting._shape_moments(mom, betas.numpy()[:1])
-        h_ff, h_fs, h_ss = _dominating_frame_blocks(prep, mom, fitting._ShapeMoments(
+        shapes = spec.shape_moments(mom, betas.numpy()[:1])
+        h_ff, h_fs, h_ss = _dominating_frame_blocks(prep, mom, spec.ShapeMoments(
             Z=shapes.Z[slots[0]], Y=shapes.Y[slots[0]], single=shapes.single[slots[0]]), kin, groups, h_ff)
     host = fit_solve.HostSolver(groups, s)
     host.start(f, with_shape)
@@ -505,7 +519,7 @@ def test_warp_parameter_kernels_match_host(small_model, rng):
     cpu = wp.get_device("cpu")
     f64 = lambda a: wp.array(np.ascontiguousarray(a, np.float64), dtype=wp.float64, device=cpu)  # noqa: E731
     n, k, s = 4, small_model.n_joints, small_model.n_betas
-    prep = fitting._prepare(small_model, None)
+    prep = Fitter(small_model, smplgpu.backends.device_context("numpy")).whole_mesh
     close = lambda ours, host: np.testing.assert_allclose(ours, host, rtol=0, atol=1e-12)  # noqa: E731
     # Kabsch: random moments [Σ ω y x̂ᵀ | Σ ω x̂] of positive mass (Σ ω), some of
     # whose closest orthogonal matrices are reflections
@@ -520,21 +534,21 @@ def test_warp_parameter_kernels_match_host(small_model, rng):
     d = np.sign(np.linalg.det(u @ vt))
     expect = u @ (np.stack([np.ones_like(d), np.ones_like(d), d], -1)[..., None] * vt)
     np.testing.assert_allclose(world.numpy().reshape(n, k, 3, 3), expect, rtol=0, atol=1e-9)
-    # the update against fitting._rotate
+    # the update against host_loop.rotate
     aa = rng.normal(0, 1, (n, k, 3))
     aa[0, 0], aa[1, 0], aa[2, 0] = 0, [np.pi, 0, 0], [1e-13, 0, 0]
     rot = rodrigues(aa)
     step = rng.normal(0, 0.1, (n, 3 * k + 3))
     beta_solution, group = rng.normal(0, 1, (2, s)), np.array([0, 0, 1, 1])
     betas, trans = rng.normal(0, 1, (n, s)), rng.normal(0, 1, (n, 3))
-    world_rot = fitting._world_rotations(prep.parents, rot)
+    world_rot = world_rotations(prep.parents, rot)
     rot_d, betas_d, trans_d = f64(rot.reshape(n, k, 9)), f64(betas), f64(trans)
     wp.launch(kern.update, dim=(n, k), device=cpu, inputs=[
         f64(step), f64(beta_solution), wp.array(group.astype(np.int32), dtype=int, device=cpu),
         f64(world_rot.reshape(n, k, 9)), 1, 1, rot_d, betas_d, trans_d])
-    state = fitting._State(n, k, betas, group)
+    state = host_loop.State(n, k, betas, group)
     state.rot = rot
-    fitting._rotate(state, prep, step[:, :-3].reshape(n, k, 3))
+    host_loop.rotate(state, prep, step[:, :-3].reshape(n, k, 3))
     close(rot_d.numpy().reshape(n, k, 3, 3), state.rot)
     close(trans_d.numpy(), trans + step[:, -3:])
     close(betas_d.numpy(), betas - beta_solution[group])
@@ -542,3 +556,35 @@ def test_warp_parameter_kernels_match_host(small_model, rng):
     pose = wp.zeros((n, 3 * k), dtype=wp.float64, device=cpu)
     wp.launch(kern.axis_angle, dim=(n, k), inputs=[f64(rot.reshape(n, k, 9)), pose], device=cpu)
     close(pose.numpy(), axis_angle_from_matrix(rot).reshape(n, -1))
+
+
+@pytest.mark.parametrize("backend,device", [("numpy", None), *FIT_BACKENDS], ids=["numpy", *BACKEND_IDS])
+def test_a_fitter_of_ones_own_fits_as_fit_does(small_model, rng, backend, device):
+    """Fitter(model, context) is what fit() uses: the same bits, and its model data made
+    once (the whole mesh's data and loop are attributes, kept across calls)."""
+    pose = rng.normal(0, 0.3, (3, 3 * small_model.n_joints))
+    verts = reference.forward(small_model, pose).vertices
+    fitter = Fitter(small_model, smplgpu.backends.device_context(backend, device, "fit_loop"))
+    ours = fitter.fit(verts, iterations=1)
+    loop = fitter.whole_mesh_loop
+    again = fitter.fit(verts, iterations=1)
+    assert fitter.whole_mesh_loop is loop
+    theirs = fit(small_model, verts, iterations=1, backend=backend, device=device)
+    for key in ("pose", "betas", "trans", "error", "max_error"):
+        np.testing.assert_array_equal(getattr(ours, key), getattr(theirs, key), err_msg=key)
+        np.testing.assert_array_equal(getattr(again, key), getattr(theirs, key), err_msg=key)
+
+
+def test_fits_fitter_goes_with_its_model():
+    """The Fitter that fit() keeps for a model is held by the context only while the
+    model lives (it keeps no reference to the model)."""
+    import gc
+    import weakref
+
+    from smplgpu.fitting import fitter_for
+    model = smplgpu.synthetic_model(n_verts=40, n_joints=4, n_betas=3, seed=7)
+    held = weakref.ref(fitter_for(model, "numpy"))
+    assert held() is not None
+    del model
+    gc.collect()
+    assert held() is None

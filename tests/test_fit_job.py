@@ -113,3 +113,20 @@ def test_a_fit_that_overflows_is_a_failure_not_a_result(round_trip, tmp_path):
     summary = run_fit([tmp_path / "in"], FitSettings(outdir=str(tmp_path / "o"), model=str(root / "SMPL_NEUTRAL.npz"),
                                                      backend="numpy", progress=False))
     assert [os.path.basename(p) for p, _ in summary.failures] == ["big.pc2"] and summary.sequences == 0
+
+
+def test_another_device_architecture_redoes_the_fits(round_trip, tmp_path, monkeypatch):
+    """The fit's fingerprint holds the compute identity, as cache's and synth's do: a
+    rerun on another card (here its architecture patched) redoes the units instead of
+    taking the first card's outputs as done."""
+    from smplgpu.jobs import fingerprint
+    root, model = round_trip
+    base = dict(model=str(root / "SMPL_NEUTRAL.npz"), backend="numpy", progress=False)
+    run_cache([root / "motion"], CacheSettings(outdir=str(tmp_path / "c"), format="npy", **base))
+    settings = FitSettings(outdir=str(tmp_path / "a"), **base)
+    assert run_fit([tmp_path / "c"], settings).sequences == 2
+    assert run_fit([tmp_path / "c"], settings).skipped == 2
+    identity = fingerprint.compute_identity
+    monkeypatch.setattr(fingerprint, "compute_identity", lambda engine: {**identity(engine), "arch": "sm_90"})
+    again = run_fit([tmp_path / "c"], settings)
+    assert again.skipped == 0 and again.sequences == 2, again.report()

@@ -107,6 +107,10 @@ def test_bad_models_name_the_problem(tmp_path, small_model):
         (r"J_regressor holds values beyond ±1e\+09 \(the largest is 3e\+38\): the kernels' float32 sums",
          dict(J_regressor=np.full(small_model.J_regressor.shape, 3e38))),
         ("faces index vertices outside", dict(f=small_model.faces + 100)),
+        # float faces were truncated silently: 1.5 became vertex 1
+        (r"key 'f' must hold whole vertex indices, got 1.5", dict(f=np.where(
+            np.arange(small_model.faces.size).reshape(small_model.faces.shape) == 4, 1.5, small_model.faces))),
+        (r"key 'f' must hold whole vertex indices, got nan", dict(f=np.full(small_model.faces.shape, np.nan))),
         ("parents must form a tree with parent < child; joint 2 has parent 3",
          dict(kintree_table=np.array([[2**32 - 1, 0, 3, 1, 1], [0, 1, 2, 3, 4]]))),
     ]
@@ -340,3 +344,15 @@ def test_joint_names_stored_as_bytes_are_names(tmp_path):
     arrays["joint_names"] = np.array([n.encode() for n in m.joint_names])
     np.savez(tmp_path / "b.npz", **arrays)
     assert smplgpu.load_model(tmp_path / "b.npz").joint_names == m.joint_names
+
+
+def test_float_faces_load_when_whole_and_are_refused_when_not(small_model):
+    """Faces stored as floats of whole numbers (some exporters write them) are the same
+    mesh; a fractional face is an error naming the model, never truncated."""
+    fields = dict(v_template=small_model.v_template, shapedirs=small_model.shapedirs,
+                  posedirs=small_model.posedirs, J_regressor=small_model.J_regressor,
+                  weights=small_model.weights, parents=small_model.parents, name="floaty")
+    whole = smplgpu.BodyModel(**fields, faces=small_model.faces.astype(np.float64))
+    np.testing.assert_array_equal(whole.faces, small_model.faces)
+    with pytest.raises(ValueError, match=r"floaty: faces must hold whole vertex indices, got \d+\.25"):
+        smplgpu.BodyModel(**fields, faces=small_model.faces + 0.25)

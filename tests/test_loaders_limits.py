@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import smplgpu
-from smplgpu.core import loaders
+from smplgpu.core import limits, loaders
 
 MIB = 1 << 20
 
@@ -133,7 +133,7 @@ def test_member_larger_than_its_header_is_counted_whole(small_model, tmp_path, m
 
 def test_expansion_bound_refuses_mostly_zeros_beyond_the_free_size(tmp_path, monkeypatch):
     """Blend shapes barely compress: past EXPANSION_FREE_BYTES, a file whose arrays expand
-    more than MAX_EXPANSION times is refused; the same model with its data loads."""
+    more than MAX_MODEL_EXPANSION times is refused; the same model with its data loads."""
     monkeypatch.setattr(loaders, "EXPANSION_FREE_BYTES", MIB)
     m = smplgpu.synthetic_model(n_verts=2000, seed=2)
     zeros = smplgpu.BodyModel(v_template=np.zeros_like(m.v_template), shapedirs=np.zeros_like(m.shapedirs),
@@ -142,7 +142,7 @@ def test_expansion_bound_refuses_mostly_zeros_beyond_the_free_size(tmp_path, mon
     zeros.save_npz(tmp_path / "zeros.npz", compressed=True)
     with pytest.raises(ValueError, match=r"zeros\.npz: its model arrays declare \d+ bytes, \d+ times "
                                          r"the \d+-byte file; beyond EXPANSION_FREE_BYTES=1048576 a "
-                                         r"body model expands at most MAX_EXPANSION=50 times"):
+                                         r"body model expands at most MAX_MODEL_EXPANSION=50 times"):
         smplgpu.load_model(tmp_path / "zeros.npz")
     m.save_npz(tmp_path / "data.npz", compressed=True)
     assert smplgpu.load_model(tmp_path / "data.npz").n_verts == 2000
@@ -266,3 +266,13 @@ def test_pickled_lists_repeating_one_object_are_refused_before_densifying(tmp_pa
     assert path.stat().st_size < 300_000  # it declares 400 million values
     with pytest.raises(ValueError, match="shapedirs"):
         smplgpu.load_model(path)
+
+
+def test_an_npz_member_expanding_past_its_bound_is_refused_before_decompressing(tmp_path):
+    """Motion and cache arrays: one member at most MAX_MEMBER_EXPANSION times its
+    compressed bytes (plus SLACK_BYTES); 32 MiB of zeros deflate about 1000 times."""
+    path = tmp_path / "zeros.npz"
+    np.savez_compressed(path, poses=np.zeros((1 << 19, 8)))
+    with pytest.raises(ValueError, match=rf"array 'poses' expands from \d+ to \d+ bytes, more than "
+                                         rf"{limits.MAX_MEMBER_EXPANSION}x: refused before decompressing"):
+        limits.npy_shapes(path)

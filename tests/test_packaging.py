@@ -14,12 +14,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def test_dataset_module_is_reachable_from_the_package(tmp_path):
-    """The README's `import smplgpu; smplgpu.synth.dataset.open(d)`, in a fresh interpreter
+    """The README's `import smplgpu; smplgpu.dataset.open(d)`, in a fresh interpreter
     (in this one another test may have imported smplgpu.dataset already). On a folder
     that is no dataset it gets as far as the dataset's own ValueError."""
     code = ("import sys, smplgpu\n"
             "try:\n"
-            "    smplgpu.synth.dataset.open(sys.argv[1])\n"
+            "    smplgpu.dataset.open(sys.argv[1])\n"
             "except ValueError as e:\n"
             "    print('ValueError', e)\n")
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True)

@@ -1,4 +1,4 @@
-"""The PyTorch peers of the forward benchmark compute the same bodies as the reference,
+"""The PyTorch peers of the forward benchmark (smplgpu.benchmark) compute the same bodies as the reference,
 and the benchmark's rows and pictures come out whole."""
 import json
 
@@ -14,15 +14,14 @@ pytest.importorskip("torch")
 
 @pytest.mark.parametrize("peer", ["torch-gemm", "smplfitter", "smplx"])
 def test_peers_match_the_reference(smpl_model, rng, peer):
-    from smplgpu import peers
     if peer == "smplfitter":
         pytest.importorskip("smplfitter")
-        runner = peers.SmplfitterRunner(smpl_model, "cpu")
+        runner = benchmark.SmplfitterRunner(smpl_model, "cpu")
     elif peer == "smplx":
         pytest.importorskip("smplx")
-        runner = peers.SmplxRunner(smpl_model, "cpu")
+        runner = benchmark.SmplxRunner(smpl_model, "cpu")
     else:
-        runner = peers.TorchGemmRunner(smpl_model, "cpu")
+        runner = benchmark.TorchGemmRunner(smpl_model, "cpu")
     pose = rng.normal(0, 0.8, (5, 72)).astype(np.float32)
     pose[0, 3:6] = 0  # an exactly zero rotation takes the series branch
     betas = rng.normal(0, 1, (5, smpl_model.n_betas)).astype(np.float32)
@@ -33,9 +32,8 @@ def test_peers_match_the_reference(smpl_model, rng, peer):
 
 
 def test_torch_gemm_refuses_an_unknown_mode(smpl_model):
-    from smplgpu.peers import TorchGemmRunner
     with pytest.raises(ValueError, match="precision must be one of"):
-        TorchGemmRunner(smpl_model, "cpu", precision="bf16")
+        benchmark.TorchGemmRunner(smpl_model, "cpu", precision="bf16")
 
 
 def test_bench_rows_and_roofline(tmp_path, capsys):

@@ -11,8 +11,8 @@ from conftest import BACKENDS, SYNTH_TOLERANCE, TOLERANCE, requires_opencl
 from corpus import write_corpus
 
 import smplgpu
+from smplgpu.jobs import dataset
 from smplgpu.jobs.synth import SynthSettings, run_synth
-from smplgpu.synth import dataset as dataset  # noqa
 
 
 def _synth(out, **kw):
@@ -28,7 +28,7 @@ def _shard_bytes(out):
 def test_reprojection_bbox_and_loading(tmp_path):
     out = tmp_path / "d"
     _synth(out, outputs=("joints", "joints2d", "bbox", "vertices", "vertices2d"), dtype="float32")
-    ds = smplgpu.synth.dataset.open(out)
+    ds = dataset.open(out)
     assert len(ds) == 300 and len(ds.shard_files) == 3
     body = smplgpu.load_model("default")
     seen = 0
@@ -79,7 +79,7 @@ def test_backends_agree(tmp_path, backend):
     _synth(ref, backend="numpy", **every)
     _synth(other, backend=backend, device="cpu" if backend == "warp" else None, **every)
     px = SYNTH_TOLERANCE["pixels"]
-    for x, y in zip(smplgpu.synth.dataset.open(ref), smplgpu.synth.dataset.open(other)):
+    for x, y in zip(dataset.open(ref), dataset.open(other)):
         np.testing.assert_array_equal(x["gender"], y["gender"])
         for name in ("pose", "betas", "trans", "cam_R", "cam_t", "cam_focal", "cam_center"):
             np.testing.assert_allclose(x[name], y[name], atol=SYNTH_TOLERANCE[name], rtol=0, err_msg=name)
@@ -113,7 +113,7 @@ def test_gender_mix_and_motion_corpus(tmp_path):
     write_corpus(corpus, 12, seed=4, broken=True)
     out = tmp_path / "d"
     _synth(out, count=100, shard_size=100, model=str(models), motion=str(corpus))
-    shard = next(iter(smplgpu.synth.dataset.open(out)))
+    shard = next(iter(dataset.open(out)))
     assert set(shard["gender"]) == {"male", "female"}
     assert np.isfinite(shard["joints2d"]).all()
 
@@ -160,7 +160,7 @@ def test_gender_mix_in_one_launch_is_each_model_alone(tmp_path, backend):
 def _each_sample_is_its_own_models(out, own, backend):
     """Shards of a female/male mix: betas as wide as the widest model drawn (16), zeros
     beyond a model's own, meshes and joints bit for bit its own model's engine's."""
-    shard = next(iter(smplgpu.synth.dataset.open(out)))
+    shard = next(iter(dataset.open(out)))
     assert set(shard["gender"]) == {"male", "female"} and shard["betas"].shape[1] == 16
     for g, m in own.items():
         rows = shard["gender"] == g

@@ -9,7 +9,8 @@ import training_data
 from conftest import TRAIN_TOLERANCE
 
 import smplgpu
-from smplgpu.training import trainer as training
+from smplgpu import training
+from smplgpu.training import data, solve, trainer
 
 MM = 1e-3
 
@@ -31,7 +32,7 @@ def trained(truth):
     result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes,
                             held_out=(new_clean, new_subjects), iterations=3,
                             fit_iterations=5, diffusion_steps=2, max_cg=30)
-    seen = training.evaluate(result.model, seen_clean, seen_subjects)
+    seen = trainer.evaluate(result.model, seen_clean, seen_subjects)
     return init, result, seen, seen_pose
 
 
@@ -78,7 +79,7 @@ def test_saved_model_loads_and_matches_engine(trained, tmp_path):
     betas = rng.normal(0, 1, (4, loaded.n_betas))
     trans = rng.normal(0, 0.5, (4, 3))
     out = smplgpu.Engine(loaded, backend="numpy").forward(pose, betas, trans)
-    own = training.posed_vertices(result.model, pose, betas, trans)
+    own = data.posed_vertices(result.model, pose, betas, trans)
     np.testing.assert_allclose(out.vertices, own, atol=1e-5, rtol=0)
 
 
@@ -86,7 +87,7 @@ def test_nnls_matches_scipy():
     scipy_nnls = pytest.importorskip("scipy.optimize").nnls
     rng = np.random.default_rng(7)
     a, b = rng.normal(size=(30, 20)), rng.normal(size=30)
-    np.testing.assert_allclose(training.nnls(a, b), scipy_nnls(a, b)[0], atol=1e-9)
+    np.testing.assert_allclose(solve.nnls(a, b), scipy_nnls(a, b)[0], atol=1e-9)
 
 
 def test_bad_inputs_named(truth):
@@ -113,7 +114,7 @@ def test_inputs_the_end_of_training_needs_checked_before_any_fit(truth, monkeypa
 
     def no_fit(*args, **kwargs):
         raise AssertionError("fitted before the inputs were checked")
-    monkeypatch.setattr(training, "fit", no_fit)
+    monkeypatch.setattr(trainer, "fit", no_fit)
     one = subjects == subjects[0]
     with pytest.raises(ValueError, match="needs at least 2 subjects, got 1; pass shapes"):
         training.train(verts[one], subjects[one], truth)
@@ -254,7 +255,7 @@ def test_warp_data_term_matches_numpy_chunk(rng, monkeypatch, chunk_bytes):
         monkeypatch.setattr(training_warp, "DEVICE_CHUNK_BYTES", chunk_bytes)
     a = _random_data_inputs(rng)
     args = (a["parents"], a["weights"], a["rot"], a["trans"], a["target"], a["subj"], a["n_subjects"])
-    chunk = training._Chunk(*args[:-1])
+    chunk = data.RegistrationChunk(*args[:-1])
     dev = training_warp.WarpData(*args, device="cpu")
     w, params, s = a["weights"], a["params"], a["n_subjects"]
     _close(dev.forward(w, *params), chunk.forward(w, *params), "forward")

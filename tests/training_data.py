@@ -15,7 +15,7 @@ from smplgpu import reference
 from smplgpu.core.model import BodyModel
 from smplgpu.core.rotations import rodrigues
 from smplgpu.synth import procedural
-from smplgpu.training.trainer import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
+from smplgpu.training.init import joint_symmetry, mesh_edges, ring_regressor, symmetry_map
 
 MIRROR = np.array([-1.0, 1.0, 1.0])
 # Radians per axis added to every joint of the procedural poses: the most the fitter

@@ -1,7 +1,9 @@
-"""Backends: one small protocol, found through a registry of lazy imports.
+"""Backends: one small protocol, found through one registry of lazy imports
+(registry.py: every backend's classes per feature, and the one "auto" order), run on a
+Context per (backend, device) (context.py: the queue or stream, the built programs).
 
-A backend is built as `Backend(models, device, precision)` from a ModelStack (one model
-or several of one topology) and offers
+An engine backend is built as `Backend(models, context, precision)` from a ModelStack
+(one model or several of one topology) and a Context of its backend, and offers
     name, device                      strings
     native_device                     its own handle for making arrays (or None)
     tile                              its skinning kernel's tile shape (or None)
@@ -21,18 +23,15 @@ and may offer
 """
 from __future__ import annotations
 
-import importlib
 from collections import OrderedDict
 from typing import NamedTuple
 
-# name: (module, class, what to install when it is missing)
-REGISTRY = {
-    "warp": ("smplgpu.backends.warp_backend", "WarpBackend", "pip install warp-lang"),
-    "opencl": ("smplgpu.backends.opencl_backend", "OpenCLBackend",
-               "pip install 'smplgpu[opencl]' (pyopencl with PoCL for the CPU)"),
-    "numpy": ("smplgpu.backends.numpy_backend", "NumpyBackend", "pip install numpy"),
-}
+from .context import Context, auto_context, device_context
+from .registry import REGISTRY, auto_candidates, backend_names, check_backend, feature_class
 
+__all__ = ["Context", "PRECISIONS", "REGISTRY", "Ready", "VERTEX_DTYPES", "WORKSPACE_LIMIT", "WorkspaceKey",
+           "Workspaces", "auto_candidates", "auto_context", "backend_names", "check_backend", "device_context",
+           "feature_class"]
 
 PRECISIONS = ("fp32", "tf32", "fp16", "bf16")
 VERTEX_DTYPES = ("float32", "float16")
@@ -107,28 +106,3 @@ class Ready:
 
     def result(self):
         return self.value
-
-
-def backend_class(name: str):
-    if name not in REGISTRY:
-        raise ValueError(f"backend must be one of {['auto', *REGISTRY]}, got {name!r}")
-    module, cls, install = REGISTRY[name]
-    try:
-        return getattr(importlib.import_module(module), cls)
-    except ImportError as e:
-        raise ImportError(f"backend {name!r} is not available ({e}); install it with: "
-                          f"{install}") from e
-
-
-def auto_choice() -> list[tuple[str, str | None]]:
-    """(backend, device) in order of preference: Warp on CUDA, OpenCL, Warp CPU, NumPy."""
-    order = []
-    try:
-        import warp as wp
-        wp.init()
-        if wp.get_cuda_device_count() > 0:
-            order.append(("warp", "cuda:0"))
-    except ImportError:
-        pass
-    order += [("opencl", None), ("warp", "cpu"), ("numpy", None)]
-    return order

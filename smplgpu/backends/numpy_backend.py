@@ -11,10 +11,8 @@ from ..core.outputs import ForwardOutput
 class NumpyBackend:
     name = "numpy"
 
-    def __init__(self, models, device=None, precision="fp32"):
-        if device not in (None, "cpu"):
-            raise ValueError(f"device for the numpy backend must be None or 'cpu', got {device!r}")
-        self.models, self.device, self.native_device, self.tile = models, "cpu", None, None
+    def __init__(self, models, context, precision="fp32"):
+        self.models, self.device, self.native_device, self.tile = models, context.device, None, None
         self.device_info = {"name": platform.processor() or "cpu", "type": "cpu"}
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):

@@ -1,7 +1,6 @@
 """OpenCL backend through PyOpenCL: any OpenCL 1.2 device; PoCL gives the CPU's cores."""
 from __future__ import annotations
 
-import importlib.resources
 import weakref
 
 import numpy as np
@@ -13,6 +12,7 @@ from ..core.model_stack import body_tiles, tile_capacity
 from ..core.outputs import ForwardOutput
 from . import WORKSPACE_LIMIT, WorkspaceKey, Workspaces
 from .mesh_blocks import BLOCK, block_influences, skinning_blocks
+from .opencl_device import device_type
 
 # Skinning tile: VERTEX_TILE vertices (3·16 floats, three float16 vectors) by BODY_TILE
 # bodies held in registers (12 float16 accumulators: AVX-512 has 32 registers).
@@ -21,95 +21,6 @@ BODY_TILE = 4
 # A CPU launch's bodies at most: 256 SMPL bodies' vertices are 21 MB; batches of 1024 in
 # four launches ran about 1.3x faster than in one (bench/RESULTS.md)
 CPU_RUN_BODIES = 256
-
-
-def _source():
-    return importlib.resources.files("smplgpu.kernels").joinpath("lbs.cl").read_text()
-
-
-def build_kernels(ctx, options):
-    """lbs.cl built for `ctx` with `options`: (forward_kinematics, skin_vertices). The
-    caller keeps them as long as its context; nothing here holds either, and PyOpenCL's
-    binary cache (on disk, keyed by source, options and device) makes the build of an
-    engine after the first take milliseconds."""
-    try:
-        prg = cl.Program(ctx, _source()).build(options=list(options))
-    except cl.RuntimeError as e:
-        path = importlib.resources.files("smplgpu.kernels").joinpath("lbs.cl")
-        raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-    return cl.Kernel(prg, "forward_kinematics"), cl.Kernel(prg, "skin_vertices")
-
-
-# A one-line kernel that every device able to compile OpenCL C builds.
-_PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
-_cannot_build: dict = {}  # device handle: None, or why it cannot compile OpenCL C
-
-
-def cannot_build(dev) -> str | None:
-    """Why OpenCL device `dev` cannot compile OpenCL C, or None if it can (a probe build,
-    once per device and process). PoCL built on an LLVM that does not know the host CPU
-    (PoCL 3.0 on AMD Zen 5, for one) fails every build with "unknown target CPU"."""
-    key = dev.int_ptr
-    if key not in _cannot_build:
-        try:
-            cl.Program(cl.Context([dev]), _PROBE_SOURCE).build()
-            _cannot_build[key] = None
-        except cl.Error as e:
-            lines = [ln.strip() for ln in str(e).splitlines() if ln.strip().startswith("error")]
-            why = lines[0] if lines else str(e).splitlines()[0]
-            if not isinstance(e, cl.RuntimeError) or "BUILD_PROGRAM_FAILURE" not in str(e):
-                return why  # a context that could not be made may be made later: not kept
-            _cannot_build[key] = why
-    return _cannot_build[key]
-
-
-def _unbuildable(dev, why) -> str:
-    hint = (" (PoCL's LLVM does not know this CPU; a newer PoCL, another OpenCL platform, "
-            "or backend 'warp' or 'numpy' runs here)" if "target CPU" in why else "")
-    return f"{dev.name.strip()!r}: {why}{hint}"
-
-
-def find_device(device):
-    """'opencl:P:D' (platform, device index) or None (the first GPU, else the first
-    device, that compiles OpenCL C)."""
-    try:
-        platforms = cl.get_platforms()
-    except cl.LogicError:
-        platforms = []
-    if not platforms:
-        raise RuntimeError("no OpenCL platform found; for the CPU install PoCL with "
-                           "`pip install 'pyopencl[pocl]'` (or the smplgpu[opencl] extra)")
-    if device is None:
-        devices = [d for p in platforms for d in p.get_devices()]
-        gpus = [d for d in devices if d.type & cl.device_type.GPU]
-        reasons = []
-        for dev in gpus + [d for d in devices if d not in gpus]:
-            why = cannot_build(dev)
-            if why is None:
-                return dev
-            reasons.append(_unbuildable(dev, why))
-        raise RuntimeError("no OpenCL device here can compile kernels: " + "; ".join(reasons))
-    parts = str(device).split(":")
-    if len(parts) != 3 or parts[0] != "opencl" or not all(x.isdigit() for x in parts[1:]):
-        raise ValueError(f"device for the opencl backend must be 'opencl:P:D' or None, got {device!r}")
-    p, d = int(parts[1]), int(parts[2])
-    if p >= len(platforms) or d >= len(platforms[p].get_devices()):
-        listing = [f"opencl:{i}:{j} {dev.name}" for i, pl in enumerate(platforms)
-                   for j, dev in enumerate(pl.get_devices())]
-        raise ValueError(f"device {device!r} is not available; available: {listing}")
-    dev = platforms[p].get_devices()[d]
-    why = cannot_build(dev)
-    if why is not None:
-        raise RuntimeError(f"OpenCL device {device!r} cannot compile kernels: {_unbuildable(dev, why)}")
-    return dev
-
-
-def _device_type(dev) -> str:
-    # some runtimes (PoCL) report CPU | DEFAULT | ALL bits together
-    for bit, name in ((cl.device_type.GPU, "gpu"), (cl.device_type.CPU, "cpu")):
-        if dev.type & bit:
-            return name
-    return "accelerator"
 
 
 def planar_rows(rows, ids):
@@ -132,17 +43,13 @@ def item_runs(tile_model, per_item) -> np.ndarray:
 class OpenCLBackend:
     name = "opencl"
 
-    def __init__(self, models, device=None, precision="fp32"):
+    def __init__(self, models, context, precision="fp32"):
         # every precision mode computes in fp32 here: OpenCL has no portable tensor cores
-        self._dev = find_device(device)
-        self.ctx = cl.Context([self._dev])
-        self.queue = self.native_device = cl.CommandQueue(self.ctx)
-        platforms = cl.get_platforms()
-        pi = platforms.index(self._dev.platform)
-        self.device = f"opencl:{pi}:{platforms[pi].get_devices().index(self._dev)}"
+        self._dev, self.ctx, self.device = context.cl_device, context.cl_context, context.device
+        self.queue = self.native_device = context.queue
         # the stack: shared sizes, model data stacked model first (one model: its own bytes)
         self.models, self.tile = models, (VERTEX_TILE, BODY_TILE)
-        self.device_info = {"name": self._dev.name.strip(), "type": _device_type(self._dev),
+        self.device_info = {"name": self._dev.name.strip(), "type": device_type(self._dev),
                             "compute_units": self._dev.max_compute_units}
         # vertices in blocks of 16 that share few joints (model 0's: every model of the
         # stack has the topology, and the order only changes the speed), chunks of them
@@ -160,21 +67,33 @@ class OpenCLBackend:
         # CPUs: a work-item walks many bodies over cached columns; GPUs want many items.
         self._cpu = bool(self._dev.type & cl.device_type.CPU)
         self._max_alloc, self._memory = self._dev.max_mem_alloc_size, self._dev.global_mem_size  # read once
-        self._fk, self._skin = build_kernels(self.ctx, options)
-        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
-        self.v_template = up(planar_rows(models.v_template[:, None], ids))  # M×1×blocks×3×16
-        self.shapedirs = up(planar_rows(models.shapedirs.transpose(0, 3, 1, 2), ids))  # M×S×…
-        self.posedirs = up(planar_rows(models.posedirs.transpose(0, 3, 1, 2), ids))  # M×P×…
-        self.block_vertex, self.block_size = up(ids, np.int32), up(size, np.int32)
-        self.J_template = up(models.J_template)
-        self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2))  # M×K×S×3
-        self.parents = up(models.parents, np.int32)
-        start, joint, weight = block_influences(np.stack([m.weights for m in models.models]), ids)
-        self.block_start, self.block_joint, self.block_weight = up(start, np.int32), up(joint, np.int32), up(weight)
+        # kernels of this backend's own (their arguments are set per launch)
+        program = context.program("lbs.cl", options)
+        self._fk, self._skin = cl.Kernel(program, "forward_kinematics"), cl.Kernel(program, "skin_vertices")
+        # the models' arrays, uploaded once per context: engines of these models share them
+        held = context.model_data(models.models, "opencl engine", lambda: self._upload_models(ids, size))
+        self.v_template, self.shapedirs, self.posedirs = held["v_template"], held["shapedirs"], held["posedirs"]
+        self.block_vertex, self.block_size = held["block_vertex"], held["block_size"]
+        self.J_template, self.J_shapedirs, self.parents = held["J_template"], held["J_shapedirs"], held["parents"]
+        self.block_start, self.block_joint, self.block_weight = (held[name] for name in (
+            "block_start", "block_joint", "block_weight"))
         self._no_betas = cla.empty(self.queue, (1,), np.float32)  # a valid pointer, never read
         self._no_index = cla.empty(self.queue, (1,), np.int32)  # one model: never read
         self.workspaces = Workspaces(lambda key: _Workspace(self, key))
         self._copies = []  # host->device copies not known to have run (see _keep)
+
+    def _upload_models(self, ids, size) -> dict:
+        """The stacked model data in the skinning kernel's layout (vertex blocks `ids`)."""
+        models = self.models
+        up = lambda a, dtype=np.float32: cla.to_device(self.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
+        start, joint, weight = block_influences(np.stack([m.weights for m in models.models]), ids)
+        return dict(v_template=up(planar_rows(models.v_template[:, None], ids)),  # M×1×blocks×3×16
+                    shapedirs=up(planar_rows(models.shapedirs.transpose(0, 3, 1, 2), ids)),  # M×S×…
+                    posedirs=up(planar_rows(models.posedirs.transpose(0, 3, 1, 2), ids)),  # M×P×…
+                    block_vertex=up(ids, np.int32), block_size=up(size, np.int32), J_template=up(models.J_template),
+                    J_shapedirs=up(models.J_shapedirs.transpose(0, 1, 3, 2)),  # M×K×S×3
+                    parents=up(models.parents, np.int32), block_start=up(start, np.int32),
+                    block_joint=up(joint, np.int32), block_weight=up(weight))
 
     def _device_array(self, name, x, ws):
         """Input `name` (NumPy or a PyOpenCL array of this context) as float32 device

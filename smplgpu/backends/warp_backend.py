@@ -15,6 +15,7 @@ from ..core.model_stack import body_tiles, tile_capacity
 from ..core.outputs import ForwardOutput
 from ..kernels import warp_lbs
 from . import Ready, WorkspaceKey, Workspaces, aot
+from .warp_device import warp_device  # noqa: F401 (its old home: training.data_warp imports it from here)
 
 CHECKED_INPUTS = ("pose", "betas", "trans")  # the input check's order of counts
 
@@ -27,8 +28,8 @@ GRAPHS_PER_WORKSPACE = 2
 class WarpBackend:
     name = "warp"
 
-    def __init__(self, models, device=None, precision="fp32"):
-        self._device = warp_device(device)
+    def __init__(self, models, context, precision="fp32"):
+        self._device = context.native
         self.device, self.native_device = self._device.alias, self._device
         self.device_info = {"name": self._device.name, "type": "cuda" if self._device.is_cuda else "cpu"}
         if self._device.is_cuda:
@@ -42,17 +43,13 @@ class WarpBackend:
         # models without pose correctives (the free body) leave the pose blend out of the GEMM
         self.n_pose = models.n_pose_features if models.has_pose_blend else 0
         self._operand = warp_lbs.OPERAND_DTYPE[precision]
-        up = self._upload
         self.skin_tile, self.block_dim = _skin_tile_setting()
         self.tile = (*self.skin_tile, self.block_dim)
-        # stacked model data with the model axis folded into the first (M·K, M·N)
-        m, k, n = len(models), models.n_joints, models.n_verts
-        self.J_template = up(models.J_template.reshape(m * k, 3), wp.vec3)
-        self.J_shapedirs = up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, models.n_betas, 3), wp.vec3)
-        self.parents = up(models.parents, int)
-        self.v_template = up(models.v_template.reshape(m * n, 3), wp.vec3)
-        self.skin_joints = up(models.skin_joints.reshape(m * n, -1), int)
-        self.skin_weights = up(models.skin_weights.reshape(m * n, -1), float)
+        # the models' arrays, uploaded once per device: engines of these models share them
+        held = context.model_data(models.models, "warp engine", self._upload_models)
+        self.J_template, self.J_shapedirs, self.parents = held["J_template"], held["J_shapedirs"], held["parents"]
+        self.v_template, self.skin_joints, self.skin_weights = (held[name] for name in (
+            "v_template", "skin_joints", "skin_weights"))
         self.empty_rotations = wp.empty((0, 0), dtype=wp.mat33, device=self._device)
         self.empty_axis_angles = wp.empty((0, 0), dtype=wp.vec3, device=self._device)
         self.no_betas = wp.empty((1, 0), dtype=float, device=self._device)  # 1×0: Warp cannot slice N×0
@@ -65,6 +62,16 @@ class WarpBackend:
         if self._device.is_cuda:  # for the input check's 4-byte read-back
             self._flags = wp.zeros(3, dtype=int, device=self._device)
             self._flags_host = wp.zeros(3, dtype=int, device="cpu", pinned=True)
+
+    def _upload_models(self) -> dict:
+        """The stacked model data, the model axis folded into the first (M·K, M·N)."""
+        models, up = self.models, self._upload
+        m, k, n = len(models), models.n_joints, models.n_verts
+        return dict(J_template=up(models.J_template.reshape(m * k, 3), wp.vec3),
+                    J_shapedirs=up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, models.n_betas, 3), wp.vec3),
+                    parents=up(models.parents, int), v_template=up(models.v_template.reshape(m * n, 3), wp.vec3),
+                    skin_joints=up(models.skin_joints.reshape(m * n, -1), int),
+                    skin_weights=up(models.skin_weights.reshape(m * n, -1), float))
 
     def _upload(self, a, dtype):
         return wp.array(np.ascontiguousarray(a), dtype=dtype, device=self._device)
@@ -308,40 +315,6 @@ class WarpBackend:
         scalar = wp.float16 if array.dtype == wp.vec3h else wp.float32
         flat = _view(array, _scalar_shape(array), scalar)
         return wp.to_torch(flat) if kind == "torch" else flat
-
-
-def warp_device(device=None):
-    """The Warp device named `device` ("cuda:N", "cpu"; None: the first CUDA device, else
-    the CPU), or a ValueError naming it and the devices Warp has."""
-    wp.init()
-    if device is None:
-        device = "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
-    try:
-        found = wp.get_device(device)
-    except Exception as e:  # noqa: BLE001 (Warp raises RuntimeError/ValueError for unknown devices)
-        available = [d.alias for d in wp.get_devices()]
-        raise ValueError(f"device {device!r} is not available to Warp ({e}); "
-                         f"available: {available}") from None
-    keep_pool_memory(found)
-    return found
-
-
-# The share of a CUDA device's memory that its Warp memory pool keeps once freed.
-POOL_KEEP_FRACTION = 0.25
-_pools_set: set = set()
-
-
-def keep_pool_memory(device):
-    """Let the device's Warp memory pool keep up to POOL_KEEP_FRACTION of its memory
-    after it is freed. CUDA's default, 0, hands freed memory back to the driver at every
-    synchronisation, so each call that allocates (a fit's workspace, new outputs) maps
-    its memory afresh. Done once per device, and only while the threshold is CUDA's
-    default: a threshold the caller set is theirs."""
-    if not device.is_cuda or device.alias in _pools_set:
-        return
-    _pools_set.add(device.alias)
-    if wp.is_mempool_enabled(device) and wp.get_mempool_release_threshold(device) == 0:
-        wp.set_mempool_release_threshold(device, POOL_KEEP_FRACTION)
 
 
 def _skin_tile_setting():

@@ -13,10 +13,29 @@ import shutil
 import threading
 
 TMP_PREFIX = ".smplgpu-tmp-"
-_JOB_ID = r"j[0-9]+-[0-9a-f]{8}"
-_TMP_NAME = re.compile(rf"^{re.escape(TMP_PREFIX)}({_JOB_ID})\.")
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+JOB_ID_PATTERN = r"j[0-9]+-[0-9a-f]{8}"
+TEMPORARY_NAME = re.compile(rf"^{re.escape(TMP_PREFIX)}({JOB_ID_PATTERN})\.")
+_UMASK_LOCK = threading.Lock()
+
+
+def read_umask() -> int:
+    """The process's umask, without changing it where the system can tell it (Linux:
+    /proc/self/status): setting it, even for an instant, races with threads creating
+    files. Elsewhere it is set and restored at once, under a lock."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    with _UMASK_LOCK:
+        mask = os.umask(0o077)  # the safest value for the instant it holds
+        os.umask(mask)
+    return mask
+
+
+_UMASK = read_umask()  # what a plain open() would apply, read once as before
 
 
 def new_job_id() -> str:

@@ -1,8 +1,9 @@
 """Size limits checked before anything is allocated: a small file must not make a job
-allocate gigabytes. An array read from a file may declare at most MAX_ARRAY_BYTES, and
-at most MAX_EXPANSION times the bytes it takes in the file (plus SLACK_BYTES, so small
-arrays of zeros stay fine); a motion sequence holds at most MAX_FRAMES frames, also
-after resampling."""
+allocate gigabytes (the one home of every such bound). An array read from a file may
+declare at most MAX_ARRAY_BYTES, and an .npz member at most MAX_MEMBER_EXPANSION times
+the bytes it takes in the file (plus SLACK_BYTES, so small arrays of zeros stay fine); a
+motion sequence holds at most MAX_FRAMES frames, also after resampling. A body model
+file is held to the MAX_VERTICES ... MAX_MODEL_EXPANSION bounds below."""
 from __future__ import annotations
 
 import math
@@ -13,9 +14,27 @@ import zipfile
 import numpy as np
 
 MAX_ARRAY_BYTES = 2 << 30  # 2 GiB: AMASS's longest SMPL-X sequences are ~100 MB
-MAX_EXPANSION = 100  # deflate of real mocap floats gains < 3x; only runs of zeros gain more
+MAX_MEMBER_EXPANSION = 100  # deflate of real mocap floats gains < 3x; only runs of zeros gain more
 SLACK_BYTES = 1 << 20
 MAX_FRAMES = 10_000_000  # about 23 hours at 120 fps
+# Vertex caches and registrations are bodies in metres: at 1e30 a fit's squares overflow
+# (training ended in "SVD did not converge") and float32 fits lose every digit.
+MAX_COORDINATE = 1e5
+
+# What a body model can be, checked against the sizes a file declares before anything is
+# decompressed or densified, so that a bogus file fails in milliseconds instead of
+# taking the machine's memory. Each is several times the largest published model.
+MAX_VERTICES = 100_000      # SMPL-X 10,475; SMPL and SMPL-H 6,890; MANO 778
+MAX_JOINTS = 256            # SMPL-X 55; SUPR 75; SMPL-H 52; SMPL 24
+MAX_COMPONENTS = 1_024      # shape (+ expression) components; SMPL-X ships 300 + 100
+MAX_FACES = 4 * MAX_VERTICES  # a closed triangle mesh has about two faces a vertex
+MAX_MODEL_BYTES = 2 << 30   # all model arrays of one file; SMPL-X in float64 is 0.25 GB
+# Blend shapes barely compress; a model's zeros (an unused pose space, sparse weights)
+# do, so a small model may expand freely and a large one, all arrays of the file
+# together, at most MAX_MODEL_EXPANSION times the file (stricter than one member's
+# MAX_MEMBER_EXPANSION: a model is mostly blend shapes, a motion member may be zeros).
+MAX_MODEL_EXPANSION = 50
+EXPANSION_FREE_BYTES = 256 << 20
 
 
 def npy_header(f):
@@ -71,9 +90,9 @@ def npy_shapes(path) -> dict:
             if not info.filename.endswith(".npy"):
                 continue
             name = info.filename[:-4]
-            if info.file_size > MAX_EXPANSION * info.compress_size + SLACK_BYTES:
+            if info.file_size > MAX_MEMBER_EXPANSION * info.compress_size + SLACK_BYTES:
                 raise ValueError(f"array {name!r} expands from {info.compress_size} to {info.file_size} "
-                                 f"bytes, more than {MAX_EXPANSION}x: refused before decompressing")
+                                 f"bytes, more than {MAX_MEMBER_EXPANSION}x: refused before decompressing")
             with z.open(info) as f:
                 shape, _, dtype, head = npy_header(f)
             nbytes = _declared_bytes(f"array {name!r}", shape, dtype)

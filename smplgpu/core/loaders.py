@@ -11,8 +11,17 @@ import zlib
 
 import numpy as np
 
-from .limits import npy_header
-from .model import BodyModel
+from .limits import (
+    EXPANSION_FREE_BYTES,
+    MAX_COMPONENTS,
+    MAX_FACES,
+    MAX_JOINTS,
+    MAX_MODEL_BYTES,
+    MAX_MODEL_EXPANSION,
+    MAX_VERTICES,
+    npy_header,
+)
+from .model import BodyModel, integral
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights",
                  "kintree_table", "f")
@@ -20,19 +29,6 @@ REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"
 EXTRA_KEYS = ("hands_components", "hands_mean", "hands_componentsl", "hands_meanl",
               "hands_componentsr", "hands_meanr")
 MODEL_KEYS = REQUIRED_KEYS + EXTRA_KEYS + ("joint_names",)
-
-# What a body model can be, checked against the sizes a file declares before anything is
-# decompressed or densified, so that a bogus file fails in milliseconds instead of
-# taking the machine's memory. Each is several times the largest published model.
-MAX_VERTICES = 100_000      # SMPL-X 10,475; SMPL and SMPL-H 6,890; MANO 778
-MAX_JOINTS = 256            # SMPL-X 55; SUPR 75; SMPL-H 52; SMPL 24
-MAX_COMPONENTS = 1_024      # shape (+ expression) components; SMPL-X ships 300 + 100
-MAX_FACES = 4 * MAX_VERTICES  # a closed triangle mesh has about two faces a vertex
-MAX_MODEL_BYTES = 2 << 30   # all model arrays of one file; SMPL-X in float64 is 0.25 GB
-# Blend shapes barely compress; a model's zeros (an unused pose space, sparse weights)
-# do, so a small model may expand freely and a large one at most MAX_EXPANSION times.
-MAX_EXPANSION = 50
-EXPANSION_FREE_BYTES = 256 << 20
 
 _POSE_FEATURES = 9 * (MAX_JOINTS - 1)
 # The most values each model array can hold, and how that follows from the limits.
@@ -303,7 +299,7 @@ def check_npz_sizes(path: str, keys=MODEL_KEYS) -> None:
     and each .npy header (a few hundred bytes decompressed), before np.load allocates
     and decompresses them: each against a body model's limits (MAX_VERTICES,
     MAX_JOINTS, MAX_COMPONENTS, MAX_FACES), all together against MAX_MODEL_BYTES and,
-    beyond EXPANSION_FREE_BYTES, against MAX_EXPANSION times the file's size."""
+    beyond EXPANSION_FREE_BYTES, against MAX_MODEL_EXPANSION times the file's size."""
     total = 0
     with zipfile.ZipFile(path) as archive:
         for info in archive.infolist():
@@ -324,10 +320,10 @@ def check_npz_sizes(path: str, keys=MODEL_KEYS) -> None:
     if total > MAX_MODEL_BYTES:
         raise ValueError(f"{path}: its model arrays declare {total} bytes; a body model holds "
                          f"at most MAX_MODEL_BYTES={MAX_MODEL_BYTES}")
-    if total > max(EXPANSION_FREE_BYTES, MAX_EXPANSION * size):
+    if total > max(EXPANSION_FREE_BYTES, MAX_MODEL_EXPANSION * size):
         raise ValueError(f"{path}: its model arrays declare {total} bytes, {total / size:.0f} times "
                          f"the {size}-byte file; beyond EXPANSION_FREE_BYTES={EXPANSION_FREE_BYTES} "
-                         f"a body model expands at most MAX_EXPANSION={MAX_EXPANSION} times "
+                         f"a body model expands at most MAX_MODEL_EXPANSION={MAX_MODEL_EXPANSION} times "
                          "(blend shapes barely compress)")
 
 
@@ -377,6 +373,7 @@ def model_from_arrays(data: dict, name: str) -> BodyModel:
     missing = [k for k in REQUIRED_KEYS if k not in data]
     if missing:
         raise ValueError(f"{name}: missing model keys {missing}; found {sorted(data)}")
+    integral(name, "key 'f'", data["f"])  # faces of 1.7 are refused, not truncated to 1
     arrays = {}
     for key in REQUIRED_KEYS:
         try:
@@ -441,4 +438,4 @@ def load_model(path_or_name) -> BodyModel:
 
 __all__ = ["load_model", "read_pickle", "read_npz", "check_npz_sizes", "model_from_arrays",
            "RestrictedUnpickler", "MAX_VERTICES", "MAX_JOINTS", "MAX_COMPONENTS", "MAX_FACES",
-           "MAX_MODEL_BYTES", "MAX_EXPANSION", "EXPANSION_FREE_BYTES"]
+           "MAX_MODEL_BYTES", "MAX_MODEL_EXPANSION", "EXPANSION_FREE_BYTES"]

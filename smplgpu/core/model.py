@@ -58,7 +58,7 @@ class BodyModel:
         for key in ("v_template", "shapedirs", "posedirs", "J_regressor", "weights"):
             set_(key, f32(getattr(self, key)))
         set_("parents", np.ascontiguousarray(self.parents, dtype=np.int32))
-        set_("faces", np.ascontiguousarray(self.faces, dtype=np.int32))
+        set_("faces", np.ascontiguousarray(integral(self.name, "faces", self.faces), dtype=np.int32))
         validate_arrays(self.name, self.v_template, self.shapedirs, self.posedirs,
                         self.J_regressor, self.weights, self.parents, self.faces)
         if not self.joint_names:
@@ -119,6 +119,17 @@ class BodyModel:
     def __repr__(self):
         return (f"BodyModel({self.name!r}, n_verts={self.n_verts}, n_joints={self.n_joints},"
                 f" n_betas={self.n_betas}, n_influences={self.n_influences})")
+
+
+def integral(name: str, key: str, values) -> np.ndarray:
+    """`values` as an array, ValueError naming `name` and `key` if it holds numbers that
+    are not whole (a cast to int would truncate 1.7 to vertex 1 without a word)."""
+    array = np.asarray(values)
+    if array.dtype.kind in "fc":
+        whole = np.isfinite(array) & (array == np.round(array.real))
+        if not whole.all():
+            raise ValueError(f"{name}: {key} must hold whole vertex indices, got {array[~whole][0].item()!r}")
+    return array
 
 
 # template and blend-shape entries, metres: far beyond any body (tests place one 300 km

@@ -1,4 +1,4 @@
-"""Fitting meshes back to pose, shape and translation (`smplgpu.fit`)."""
-from .fitter import BACKENDS, FitResult, fit, resolve_backend
+"""Fitting meshes back to pose, shape and translation (`smplgpu.fit`, `Fitter`)."""
+from .fitter import BACKENDS, FitResult, Fitter, fit, fitter_for, resolve_backend
 
-__all__ = ["BACKENDS", "FitResult", "fit", "resolve_backend"]
+__all__ = ["BACKENDS", "FitResult", "Fitter", "fit", "fitter_for", "resolve_backend"]

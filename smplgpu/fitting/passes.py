@@ -1,25 +1,29 @@
 """The per-vertex passes of `smplgpu.fit`, one class per backend. The host loop's
 passes (numpy, opencl) share one protocol:
 
-    Pass(prep, target, weights, device)   prep: fitting's model data for the M fitted
-                                          vertices; target B×M×3, weights B×M: every frame
+    Pass.model_data(prep, context)        what the pass reads of the model on the
+                                          context's device, made once per Fitter
+    Pass(prep, data, target, weights, context)
+                                          prep: fitting's model data for the M fitted
+                                          vertices; data: model_data's; target B×M×3,
+                                          weights B×M: every frame
     name                                  the backend's name
     frame_bytes                           host memory one frame of a chunk costs
     part_moments(sl, feats)               Kabsch moments of frames `sl`
     residual(sl, feats, transforms, trans, with_q) -> Residual
 
 `feats` are the frames' blend-shape coefficients (b×(P+S)); the small per-frame
-systems built from what the passes return are fitting's (float64 NumPy) and are
-solved by fit_solve.py. WarpPass is the device-resident loop's (fit_device.py): the
-same passes on device arrays, its results left on the device.
+systems built from what the passes return are normal_equations.py's (float64 NumPy)
+and are solved by solve.py. WarpPass is the device-resident loop's (device_loop.py):
+the same passes on device arrays, its results left on the device.
 """
 from __future__ import annotations
 
-import importlib.resources
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..backends.warp_upload import upload
 
 # Host memory one frame costs in a chunk: the NumPy-side per-vertex temporaries of the
 # host passes (float64, about 16 per coordinate).
@@ -53,7 +57,11 @@ class NumpyPass:
 
     name = "numpy"
 
-    def __init__(self, prep, target, weights, device=None):
+    @staticmethod
+    def model_data(prep, context):
+        return None  # it reads prep's float64 arrays as they are
+
+    def __init__(self, prep, data, target, weights, context):
         self.prep, self.target, self.weights = prep, target, weights
         self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
 
@@ -117,15 +125,18 @@ class Float32Pass:
     """A float32 pass whose blend-shape GEMMs run in float32 NumPy BLAS on the host
     (rest meshes in, the transposed product out): OpenCL's. Warp runs them on its device."""
 
-    def __init__(self, prep):
+    @staticmethod
+    def float32_data(prep) -> dict:
+        """36 MB of float32 copies (SMPL): the blend shapes, their transpose (the
+        transposed product's operand) and the template."""
+        dirs = prep.blend_dirs.astype(np.float32)
+        return dict(dirs=dirs, dirs_t=np.ascontiguousarray(dirs.T),
+                    template=prep.v_template.astype(np.float32).reshape(-1))
+
+    def __init__(self, prep, data):
         self.prep = prep
         self.frame_bytes = prep.n_verts * 3 * HOST_BYTES_PER_COORDINATE
-        held = model_arrays.setdefault(prep, {})
-        if "float32" not in held:  # 36 MB of float32 copies: made once per prepared model
-            dirs = prep.blend_dirs.astype(np.float32)
-            held["float32"] = dict(dirs=dirs, dirs_t=np.ascontiguousarray(dirs.T),  # the transposed product's operand
-                                   template=prep.v_template.astype(np.float32).reshape(-1))
-        self.dirs, self.dirs_t, self.template = (held["float32"][k] for k in ("dirs", "dirs_t", "template"))
+        self.dirs, self.dirs_t, self.template = (data[k] for k in ("dirs", "dirs_t", "template"))
         self.n_pose = prep.blend_dirs.shape[0] - prep.n_betas
 
     def rest(self, feats):
@@ -154,44 +165,34 @@ class OpenCLPass(Float32Pass):
     name = "opencl"
     VERTEX_BLOCK = 64  # vertices per work-item of fit_residual
 
-    def __init__(self, prep, target, weights, device=None):
+    @classmethod
+    def model_data(cls, prep, context) -> dict:
+        """The float32 copies, fit.cl built for the model's sizes and the skinning
+        tables, on the context's queue (a build and upload cost a fit call about 80 ms
+        on the CPU)."""
+        import pyopencl.array as cla
+        up = lambda a, dtype=np.float32: cla.to_device(context.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
+        rows = lambda w: tuple(up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
+        options = [f"-DK={prep.n_joints}", f"-DM={prep.n_verts}", f"-DT={prep.skin_joints.shape[1]}",
+                   f"-DVB={cls.VERTEX_BLOCK}", "-cl-mad-enable"]
+        return dict(cls.float32_data(prep), program=context.program("fit.cl", options),
+                    skin_joints=up(prep.skin_joints, np.int32), skin_weights=up(prep.skin_weights),
+                    skin_csr=rows(prep.weights), part_csr=rows(prep.parts))
+
+    def __init__(self, prep, data, target, weights, context):
         import pyopencl as cl
         import pyopencl.array as cla
-
-        from ..backends.opencl_backend import find_device
-        super().__init__(prep)
-        self.cl = cl
-        # the context, program and model arrays, made once per prepared model and device
-        # (a new context and build cost a fit call about 80 ms on the CPU)
-        held = model_arrays.setdefault(prep, {})
-        dev, m = find_device(device), prep.n_verts
-        key = ("opencl", dev.int_ptr)  # None and "opencl:0:0" may name one device
-        if key not in held:
-            ctx = cl.Context([dev])
-            held[key] = dict(ctx=ctx, queue=cl.CommandQueue(ctx))
-        model = held[key]
-        self.ctx, self.queue = model["ctx"], model["queue"]
+        super().__init__(prep, data)
+        self.cl, self.queue = cl, context.queue
         self._up = lambda a, dtype=np.float32: cla.to_device(  # noqa: E731
             self.queue, np.ascontiguousarray(a, dtype=dtype))
-        if "program" not in model:
-            options = [f"-DK={prep.n_joints}", f"-DM={m}", f"-DT={prep.skin_joints.shape[1]}",
-                       f"-DVB={self.VERTEX_BLOCK}", "-cl-mad-enable"]
-            path = importlib.resources.files("smplgpu.kernels").joinpath("fit.cl")
-            try:
-                prg = cl.Program(self.ctx, path.read_text()).build(options=options)
-            except cl.RuntimeError as e:
-                raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
-            rows = lambda w: tuple(self._up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
-            model.update(program=prg, skin_joints=self._up(prep.skin_joints, np.int32),
-                         skin_weights=self._up(prep.skin_weights), skin_csr=rows(prep.weights),
-                         part_csr=rows(prep.parts))
         # kernels of this pass's own (their arguments are set per launch)
-        self._residual = cl.Kernel(model["program"], "fit_residual")
-        self._moments = cl.Kernel(model["program"], "fit_moments")
+        self._residual = cl.Kernel(data["program"], "fit_residual")
+        self._moments = cl.Kernel(data["program"], "fit_moments")
         self.target, self.weights = self._up(target), self._up(weights)
-        self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
-        self.skin_csr, self.part_csr = model["skin_csr"], model["part_csr"]
-        self.n_blocks = -(-m // self.VERTEX_BLOCK)
+        self.skin_joints, self.skin_weights = data["skin_joints"], data["skin_weights"]
+        self.skin_csr, self.part_csr = data["skin_csr"], data["part_csr"]
+        self.n_blocks = -(-prep.n_verts // self.VERTEX_BLOCK)
         self._cla, self._buffers = cla, {}
 
     def _chunk(self, b):
@@ -235,7 +236,7 @@ class OpenCLPass(Float32Pass):
 
 class WarpPass:
     """The per-vertex passes and both blend-shape GEMMs as Warp kernels
-    (kernels/warp_fit.py, float32) on "cuda:N" or "cpu", device-resident (fit_device's
+    (kernels/warp_fit.py, float32) on "cuda:N" or "cpu", device-resident (device_loop's
     loop): targets and vertex weights are uploaded once, the blend-shape features come
     from the parameters on the device, and the results (WarpResidual) stay there. One
     workspace, sized once per fit for its largest chunk, serves every chunk."""
@@ -248,15 +249,29 @@ class WarpPass:
     # bodies per tile keep a test's handful of frames from computing 64 padded ones.
     TILES = {"cuda": ((64, 32, 16), (64, 32, 32), 8, 128, 64), "cpu": ((8, 32, 16), (8, 32, 32), 1, 1, 1)}
 
-    def __init__(self, prep, target, weights, device=None):
-        try:
-            import warp as wp
-        except ImportError as e:
-            raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
-                              "pip install warp-lang") from e
-        from ..backends.warp_backend import warp_device
+    @classmethod
+    def model_data(cls, prep, context) -> dict:
+        """The model's arrays on the context's Warp device (their upload costs a fit call
+        about 0.1 s on the CPU, as much as hundreds of frames' work)."""
+        import warp as wp
+        device = context.native
+        m, n_feat = prep.n_verts, prep.blend_dirs.shape[0]
+        rest_tile, turned_tile = cls.TILES["cuda" if device.is_cuda else "cpu"][:2]
+        m_pad = -(-m // rest_tile[1]) * rest_tile[1]
+        f_pad = -(-n_feat // turned_tile[1]) * turned_tile[1]
+        up = lambda a, dtype: upload(np.asarray(a), dtype, device)  # noqa: E731
+        rows = lambda w: tuple(up(a, t) for a, t in zip(csr(w), (int, int, float)))  # noqa: E731
+        dirs = np.zeros((f_pad, 3 * m_pad), np.float32)
+        dirs[:n_feat, :3 * m] = prep.blend_dirs
+        return dict(dirs=up(dirs, float), dirs_t=up(dirs.T, float), template=up(prep.v_template, wp.vec3),
+                    skin_joints=up(prep.skin_joints, int), skin_weights=up(prep.skin_weights, float),
+                    skin_rows=rows(prep.weights), part_rows=rows(prep.parts))
+
+    def __init__(self, prep, data, target, weights, context):
+        import warp as wp
+
         from ..kernels import warp_fit
-        self.device = warp_device(device)
+        self.device = context.native
         self.wp, self.kernels, self.prep = wp, warp_fit, prep
         self.rest_tile, self.turned_tile, self.splits, self.block_dim, self.moment_threads = self.TILES[
             "cuda" if self.device.is_cuda else "cpu"]
@@ -266,20 +281,9 @@ class WarpPass:
         self.m_pad = -(-m // self.rest_tile[1]) * self.rest_tile[1]
         self.f_pad = -(-n_feat // cols) * cols
         up = self._upload
-        # the model's arrays, uploaded once per prepared model and device (their upload
-        # costs a fit call about 0.1 s on the CPU, as much as hundreds of frames' work)
-        held = model_arrays.setdefault(prep, {})
-        if self.device.alias not in held:
-            dirs = np.zeros((self.f_pad, 3 * self.m_pad), np.float32)
-            dirs[:n_feat, :3 * m] = prep.blend_dirs
-            held[self.device.alias] = dict(
-                dirs=up(dirs, float), dirs_t=up(dirs.T, float), template=up(prep.v_template, wp.vec3),
-                skin_joints=up(prep.skin_joints, int), skin_weights=up(prep.skin_weights, float),
-                skin_rows=self._rows(prep.weights), part_rows=self._rows(prep.parts))
-        model = held[self.device.alias]
-        self.dirs, self.dirs_t, self.template = model["dirs"], model["dirs_t"], model["template"]
-        self.skin_joints, self.skin_weights = model["skin_joints"], model["skin_weights"]
-        self.skin_rows, self.part_rows = model["skin_rows"], model["part_rows"]
+        self.dirs, self.dirs_t, self.template = data["dirs"], data["dirs_t"], data["template"]
+        self.skin_joints, self.skin_weights = data["skin_joints"], data["skin_weights"]
+        self.skin_rows, self.part_rows = data["skin_rows"], data["part_rows"]
         self.target = up(target, wp.vec3)
         if weights.strides[0] == 0:  # one row for every frame: uploaded once, read with row stride 0
             self._weight_row = up(weights[0], float)
@@ -292,13 +296,7 @@ class WarpPass:
                                 + self.kernels.LANES * self.kernels.PARTIALS + 16 * prep.n_joints)
         self.buf = None
 
-    def _rows(self, weights):
-        """M×K weights as CSR rows per joint, uploaded: (row start K+1, vertex, coefficient)."""
-        up = self._upload
-        return tuple(up(a, t) for a, t in zip(csr(weights), (int, int, float)))
-
     def _upload(self, a, dtype):
-        from ..backends.warp_upload import upload
         return upload(np.asarray(a), dtype, self.device)
 
     def targets_finite(self):
@@ -386,9 +384,3 @@ class WarpResidual:
     grad: object
     n_pose: int
 
-
-# prepared model (fitting's, cached per model): {a backend and device: the arrays made for it once}
-model_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-
-# host-loop backend name: its pass (each imports its library when built)
-PASSES = {"numpy": NumpyPass, "opencl": OpenCLPass}

@@ -1,6 +1,6 @@
 """The Gauss-Newton solve of `smplgpu.fit`: frame unknowns (joint turns, trans) per
 frame, β per shape group. HostSolver (float64 NumPy, the numpy and opencl backends':
-the specification) takes the blocks fitting._normal_equations builds, chunk by chunk:
+the specification) takes the blocks normal_equations.normal_equations builds, chunk by chunk:
 
     HostSolver(groups, n_betas)         once per fit: groups B, a shape group per frame
     start(n_frame_unknowns, with_shape) before each step's chunks
@@ -9,7 +9,7 @@ the specification) takes the blocks fitting._normal_equations builds, chunk by c
     solve() -> (step B×F, dβ G×S or None)  the step that adds to the parameters
 
 WarpSolver (float64 Warp kernels) builds the blocks itself on the device from what
-fit_device leaves there, and leaves its step there.
+the device loop leaves there, and leaves its step there.
 
 Shape couples the frames of a group (a sequence sharing β), so the frames are not
 solved alone: each frame's block is eliminated (Schur complement), x_g = H_ff⁻¹ g_f,
@@ -20,8 +20,6 @@ meet, so a frame costs one F×F factorisation, on the host (HostSolver, float64 
 the specification) or on the device in Warp (WarpSolver, float64 too).
 """
 from __future__ import annotations
-
-import weakref
 
 import numpy as np
 
@@ -71,7 +69,7 @@ class HostSolver:
 class WarpSolver:
     """The same solve as Warp kernels (kernels/warp_solve.py) on the Warp pass's device,
     device-resident: every block built there from the kinematics and the per-vertex
-    pass's results that fit_device leaves on the device, the step (B×F) and the groups'
+    pass's results that the device loop leaves on the device, the step (B×F) and the groups'
     dβ (-beta_solution, G×S) left there for its update. A thread per entry of a frame's
     H_ss sums the joint pairs, a block per frame factors its damped H_ff and eliminates
     it, a thread per entry of a group's reduced system sums it over the group's frames
@@ -97,18 +95,17 @@ class WarpSolver:
         return 8 * (n_pairs * (16 + 16 + 12 * s) + 27 * k + 15 * k * s + f * f + 2 * f * (1 + s)
                     + (1 + s) ** 2 + s * s + s + f + 4 * k)
 
-    def __init__(self, warp_pass, prep, mom, shape_pairs, groups, slots, with_shape, chunk):
-        """groups B: each frame's shape group; slots (slot_of B, slot_frame Gs): each
-        frame's distinct shape and a frame of each (its β), the shapes whose moments a
-        step builds; with_shape: β is fitted; chunk: the most frames a chunk has."""
+    def __init__(self, warp_pass, prep, mom, constants, groups, slots, with_shape, chunk):
+        """constants: WarpSolver.constants' of prep and mom on the pass's device; groups
+        B: each frame's shape group; slots (slot_of B, slot_frame Gs): each frame's
+        distinct shape and a frame of each (its β), the shapes whose moments a step
+        builds; with_shape: β is fitted; chunk: the most frames a chunk has."""
         from ..kernels import warp_solve
         self.wp, self.kernels, self.device = warp_pass.wp, warp_solve, warp_pass.device
-        psi = shape_pairs[1]
-        n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
+        n_pairs, s, k = len(prep.pairs), prep.n_betas, prep.n_joints
         self.n_frames, self.n_betas, self.n_groups = len(groups), s, int(groups.max()) + 1
         self.n_joints, self.with_shape = k, with_shape
         up, z = self._up, self._zeros
-        constants = self._constants(prep, mom, shape_pairs)
         self.pair_joints, self.pairs = constants["pair_joints"], constants["pairs"]
         self.pair_moments, self.joint_moments = constants["pair_moments"], constants["joint_moments"]
         self.below, self.mass = constants["below"], float(mom.mass)
@@ -136,28 +133,23 @@ class WarpSolver:
                                products=products, step=z(self.n_frames, f))
                        for f in (3, 3 * k + 3)}
 
-    def _constants(self, prep, mom, shape_pairs):
-        """The model's and its moments' arrays on the device, uploaded once per moments
-        object and device (fitting keeps one per model for uniform vertex weights)."""
-        held = _solver_arrays.setdefault(mom, {})
-        if self.device.alias not in held:
-            up = self._up
-            phi, psi, zeta, count = shape_pairs
-            n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
-            pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
-            held[self.device.alias] = dict(
-                pair_joints=pair_joints,
-                pairs=(*pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count)),
-                pair_moments=up(mom.pair), joint_moments=up(mom.single), below=up(prep.below, int),
-                joint_single=up(mom.single[:, :3 * s].reshape(k, 3, s)),
-                posedirs_gram=up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1))))
-        return held[self.device.alias]
+    @staticmethod
+    def constants(device, prep, mom, shape_pairs) -> dict:
+        """The model's and its moments' arrays on Warp `device`, the same for every fit
+        with these moments (the fit's loop keeps them with the moments they were made of)."""
+        import warp as wp
+        up = lambda a, dtype=None: _upload(wp, device, a, dtype)  # noqa: E731
+        phi, psi, zeta, count = shape_pairs
+        n_pairs, s, k = psi.shape[0], psi.shape[-1], prep.n_joints
+        pair_joints = (up(prep.pairs[:, 0], int), up(prep.pairs[:, 1], int))
+        return dict(pair_joints=pair_joints,
+                    pairs=(*pair_joints, up(phi.reshape(n_pairs, 3, s, 3 * s)), up(psi), up(zeta), up(count)),
+                    pair_moments=up(mom.pair), joint_moments=up(mom.single), below=up(prep.below, int),
+                    joint_single=up(mom.single[:, :3 * s].reshape(k, 3, s)),
+                    posedirs_gram=up(prep.posedirs_gram.reshape(9 * (k - 1), 9 * (k - 1))))
 
     def _up(self, a, dtype=None):
-        wp = self.wp
-        if dtype is int:
-            return wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=int, device=self.device)
-        return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64, device=self.device)
+        return _upload(self.wp, self.device, a, dtype)
 
     def _zeros(self, *shape):
         return self.wp.zeros(shape, dtype=self.wp.float64, device=self.device)
@@ -261,6 +253,8 @@ class WarpSolver:
                      [solved, self.beta_rows, self.group, self.step])
 
 
-# fitting's moments (one per model for uniform vertex weights): {Warp device alias: the
-# solver's constant arrays}
-_solver_arrays: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+def _upload(wp, device, a, dtype=None):
+    """`a` on the device as int32 (dtype int) or float64."""
+    if dtype is int:
+        return wp.array(np.ascontiguousarray(a, dtype=np.int32), dtype=int, device=device)
+    return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=wp.float64, device=device)

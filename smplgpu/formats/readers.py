@@ -1,4 +1,4 @@
-"""Vertex-cache readers: the formats `smplgpu.writers` produces (NPY float32/float16,
+"""Vertex-cache readers: the formats `formats.writers` produces (NPY float32/float16,
 PC2, MDD, USD, folders of per-frame OBJ or PLY) back into T×N×3 float32 and a frame
 rate (None where the format stores none: NPY, PC2, OBJ/PLY folders).
 
@@ -13,42 +13,17 @@ import io
 import math
 import os
 import stat
-import struct
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.limits import npy_header
+from .mdd import read_mdd
+from .pc2 import read_pc2
+from .stream import VertexCache, check_counts, check_size, fail
 from .writers import pxr_reason
 
-PC2_HEADER = struct.Struct("<12siiffi")
-MDD_HEADER = struct.Struct(">ii")
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 MESH_EXTENSIONS = (".obj", ".ply")
-
-
-@dataclass
-class VertexCache:
-    """vertices T×N×3 float32; fps frames per second or None; path as given."""
-
-    vertices: np.ndarray
-    fps: float | None
-    path: str
-
-
-def _fail(path, msg):
-    raise ValueError(f"{path}: {msg}")
-
-
-def _check_size(path, expected, what):
-    actual = os.path.getsize(path)
-    if actual != expected:
-        _fail(path, f"{what} needs {expected} bytes, the file has {actual}")
-
-
-def _check_counts(path, n_frames, n_verts):
-    if n_frames < 1 or n_verts < 1:
-        _fail(path, f"header gives {n_frames} frames of {n_verts} vertices; expected >= 1 of each")
 
 
 def read_npy(path) -> VertexCache:
@@ -57,58 +32,17 @@ def read_npy(path) -> VertexCache:
         try:
             shape, fortran, dtype, offset = npy_header(f)
         except ValueError as e:
-            _fail(path, f"not a readable .npy file ({e})")
+            fail(path, f"not a readable .npy file ({e})")
     if dtype.kind != "f" or dtype.itemsize not in (2, 4):
-        _fail(path, f"vertices must be float32 or float16, the file holds {dtype}")
+        fail(path, f"vertices must be float32 or float16, the file holds {dtype}")
     if len(shape) != 3 or shape[2] != 3 or fortran:
-        _fail(path, f"expected a C-ordered T×N×3 array, the header says shape {shape}"
+        fail(path, f"expected a C-ordered T×N×3 array, the header says shape {shape}"
                     f"{' (Fortran order)' if fortran else ''}")
-    _check_counts(path, shape[0], shape[1])
-    _check_size(path, offset + math.prod(shape) * dtype.itemsize,  # np.prod wraps past 2^63
+    check_counts(path, shape[0], shape[1])
+    check_size(path, offset + math.prod(shape) * dtype.itemsize,  # np.prod wraps past 2^63
                 f"a {shape} {dtype} array")
     data = np.fromfile(path, dtype=dtype, offset=offset).reshape(shape)
     return VertexCache(data.astype(np.float32), None, os.fspath(path))
-
-
-def read_pc2(path) -> VertexCache:
-    """Point cache 2 (Blender, Houdini, 3ds Max); its sample rate is not a frame rate,
-    so fps is None."""
-    with open(path, "rb") as f:
-        head = f.read(PC2_HEADER.size)
-    if len(head) < PC2_HEADER.size:
-        _fail(path, f"a PC2 header is {PC2_HEADER.size} bytes, the file has {len(head)}")
-    magic, version, n_verts, _start, _rate, n_frames = PC2_HEADER.unpack(head)
-    if magic != b"POINTCACHE2\0":
-        _fail(path, f"not a PC2 file (signature {magic!r})")
-    if version != 1:
-        _fail(path, f"PC2 version {version} is not supported (expected 1)")
-    _check_counts(path, n_frames, n_verts)
-    _check_size(path, PC2_HEADER.size + 12 * n_frames * n_verts,
-                f"{n_frames} frames of {n_verts} vertices")
-    data = np.fromfile(path, dtype="<f4", offset=PC2_HEADER.size)
-    return VertexCache(data.reshape(n_frames, n_verts, 3).astype(np.float32), None, os.fspath(path))
-
-
-def read_mdd(path) -> VertexCache:
-    """LightWave MDD (big-endian); fps from its frame times (None for one frame)."""
-    with open(path, "rb") as f:
-        head = f.read(MDD_HEADER.size)
-        if len(head) < MDD_HEADER.size:
-            _fail(path, f"an MDD header is {MDD_HEADER.size} bytes, the file has {len(head)}")
-        n_frames, n_verts = MDD_HEADER.unpack(head)
-        _check_counts(path, n_frames, n_verts)
-        _check_size(path, MDD_HEADER.size + 4 * n_frames + 12 * n_frames * n_verts,
-                    f"{n_frames} frames of {n_verts} vertices")
-        times = np.frombuffer(f.read(4 * n_frames), dtype=">f4").astype(np.float64)
-        data = np.frombuffer(f.read(), dtype=">f4")
-    fps = None
-    if n_frames > 1:
-        span = times[-1] - times[0]
-        if not span > 0:
-            _fail(path, f"frame times must increase, got {times[0]:g} .. {times[-1]:g}")
-        # float32 times: the mean step over the whole span, rounded past their precision
-        fps = round((n_frames - 1) / span, 3)
-    return VertexCache(data.reshape(n_frames, n_verts, 3).astype(np.float32), fps, os.fspath(path))
 
 
 def read_usd(path) -> VertexCache:
@@ -121,21 +55,21 @@ def read_usd(path) -> VertexCache:
     try:
         stage = Usd.Stage.Open(os.fspath(path))
     except RuntimeError as e:  # Tf.ErrorException: a malformed file fails alone, not the job
-        _fail(path, "USD could not open the file (" + pxr_reason(e) + ")")
+        fail(path, "USD could not open the file (" + pxr_reason(e) + ")")
     if stage is None:
-        _fail(path, "USD could not open the file")
+        fail(path, "USD could not open the file")
     root = stage.GetDefaultPrim() or stage.GetPseudoRoot()
     mesh = next((p for p in Usd.PrimRange(root) if p.IsA(UsdGeom.Mesh)), None)
     if mesh is None:
-        _fail(path, "no UsdGeom.Mesh in the stage")
+        fail(path, "no UsdGeom.Mesh in the stage")
     points = UsdGeom.Mesh(mesh).GetPointsAttr()
     times = points.GetTimeSamples() or [Usd.TimeCode.Default()]
     frames = [points.Get(t) for t in times]
     if any(f is None for f in frames):
-        _fail(path, f"{mesh.GetPath()} has no points")
+        fail(path, f"{mesh.GetPath()} has no points")
     counts = {len(f) for f in frames}
     if len(counts) != 1 or 0 in counts:
-        _fail(path, f"{mesh.GetPath()}: every frame needs the same, non-zero vertex count, "
+        fail(path, f"{mesh.GetPath()}: every frame needs the same, non-zero vertex count, "
                     f"got counts {sorted(counts)}")
     data = np.stack([np.asarray(f, dtype=np.float32) for f in frames])
     return VertexCache(data, float(stage.GetTimeCodesPerSecond()), os.fspath(path))
@@ -148,9 +82,9 @@ def read_mesh_folder(path) -> VertexCache:
                    and not n.startswith("."))
     kinds = {os.path.splitext(n)[1].lower() for n in names}
     if not names:
-        _fail(path, f"no {' or '.join(MESH_EXTENSIONS)} frames in the folder")
+        fail(path, f"no {' or '.join(MESH_EXTENSIONS)} frames in the folder")
     if len(kinds) > 1:
-        _fail(path, f"the folder mixes {sorted(kinds)} frames; expected one kind")
+        fail(path, f"the folder mixes {sorted(kinds)} frames; expected one kind")
     frames = []
     # OBJ loading otherwise drops vertices no face uses and reorders by face use
     options = {"maintain_order": True} if kinds == {".obj"} else {}
@@ -164,11 +98,11 @@ def read_mesh_folder(path) -> VertexCache:
                                 force="mesh", **options)
             frames.append(np.asarray(mesh.vertices, dtype=np.float32))
         except Exception as e:  # noqa: BLE001 - trimesh raises IndexError, KeyError, ... on bad files
-            _fail(path, f"{name} is not a readable mesh ({type(e).__name__}: {e})")
+            fail(path, f"{name} is not a readable mesh ({type(e).__name__}: {e})")
         if len(frames[-1]) == 0:
-            _fail(path, f"{name} has no vertices")
+            fail(path, f"{name} has no vertices")
         if len(frames[-1]) != len(frames[0]):
-            _fail(path, f"{name} has {len(frames[-1])} vertices, {names[0]} has {len(frames[0])}")
+            fail(path, f"{name} has {len(frames[-1])} vertices, {names[0]} has {len(frames[0])}")
     return VertexCache(np.stack(frames), None, os.fspath(path))
 
 
@@ -192,8 +126,8 @@ def read_cache(path, n_verts: int | None = None) -> VertexCache:
         except FileNotFoundError:
             raise FileNotFoundError(errno.ENOENT, "no such vertex-cache file", path) from None
         if not stat.S_ISREG(mode):
-            _fail(path, "not a regular file")
+            fail(path, "not a regular file")
         cache = READERS[ext](path)
     if n_verts is not None and cache.vertices.shape[1] != n_verts:
-        _fail(path, f"{cache.vertices.shape[1]} vertices per frame, the model has {n_verts}")
+        fail(path, f"{cache.vertices.shape[1]} vertices per frame, the model has {n_verts}")
     return cache

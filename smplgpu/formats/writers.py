@@ -1,96 +1,26 @@
-"""Vertex-cache writers and the one table of output formats. A writer fills a temporary
-(named by the job that owns it), frames appended in order; `finish` makes it durable and
-returns its SHA-256; the job renames it into place (`jobfiles`), never the writer."""
+"""Vertex-cache writers and the one table of output formats (PC2 and MDD each have their
+own module, `pc2` and `mdd`). A writer fills a temporary (named by the job that owns it),
+frames appended in order; `finish` makes it durable and returns its SHA-256; the job
+renames it into place (`jobs.files`), never the writer."""
 from __future__ import annotations
 
 import hashlib
 import io
 import os
-import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.atomic import DISK_FULL, BackgroundHash, file_hash, fsync_dir, remove_path
+from ..core.atomic import DISK_FULL, file_hash, fsync_dir, remove_path
 from ..core.limits import npy_header
+from . import mdd, pc2
+from .stream import StreamWriter, raw_frames
 
 # Up-axis conventions an output can declare or be rotated into (right-handed, metres).
 UP_AXES = ("y", "z")
 
 
-def _raw(frames, dtype):
-    """Frames as bytes in `dtype`, without a further copy (a view of one converted array)."""
-    return memoryview(np.ascontiguousarray(frames, dtype=dtype)).cast("B")
-
-
-class _StreamWriter:
-    """Base for single-file formats written as a header then frames."""
-
-    def __init__(self, tmp, n_frames, n_verts, fps, faces, dtype=np.float32, up="y"):
-        self.tmp = tmp
-        self.n_frames, self.n_verts, self.fps, self.faces = n_frames, n_verts, fps, faces
-        self.dtype = np.dtype(dtype)
-        self.written = 0
-        self.hash = BackgroundHash()
-        self.file = open(self.tmp, "xb")  # a job's temporaries are its own: never reuse one
-        try:
-            self._put(self.header())
-        except BaseException:
-            self.abort()
-            raise
-
-    def _put(self, data):
-        self.file.write(data)
-        self.hash.update(data)
-
-    def write(self, frames: np.ndarray):
-        """Append frames (n × N × 3 float32) in order."""
-        if self.written + len(frames) > self.n_frames:
-            raise ValueError(f"{self.tmp}: more frames than the {self.n_frames} announced")
-        self._put(self.encode(frames))
-        self.written += len(frames)
-
-    def finish(self) -> str:
-        """Flush and fsync the temporary; returns the SHA-256 of its bytes."""
-        if self.written != self.n_frames:
-            raise ValueError(f"{self.tmp}: {self.written} of {self.n_frames} frames written")
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
-        return self.hash.hexdigest()
-
-    def abort(self):
-        try:
-            self.file.close()  # may fail again flushing onto a full disk
-        except OSError:
-            pass
-        self.hash.hexdigest()  # ends its thread
-        remove_path(self.tmp)
-
-    def encode(self, frames):
-        return _raw(frames, "<f4")
-
-
-class PC2Writer(_StreamWriter):
-    """Blender/Houdini/3ds Max point cache: little-endian header, float32 xyz frames.
-    PC2 has no frame rate (the header's rate is samples per frame): the job reports it."""
-
-    def header(self):
-        return struct.pack("<12siiffi", b"POINTCACHE2\0", 1, self.n_verts, 0.0, 1.0, self.n_frames)
-
-
-class MDDWriter(_StreamWriter):
-    """LightWave MDD: big-endian frame and vertex counts, frame times, float32 xyz frames."""
-
-    def header(self):
-        times = (np.arange(self.n_frames) / self.fps).astype(">f4")  # big-endian seconds
-        return struct.pack(">ii", self.n_frames, self.n_verts) + times.tobytes()
-
-    def encode(self, frames):
-        return _raw(frames, ">f4")
-
-
-class NPYWriter(_StreamWriter):
+class NPYWriter(StreamWriter):
     """T × N × 3 .npy (float32 or float16), memory-mappable with np.load(mmap_mode='r')."""
 
     def header(self):
@@ -101,7 +31,7 @@ class NPYWriter(_StreamWriter):
         return buf.getvalue()
 
     def encode(self, frames):
-        return _raw(frames, self.dtype.newbyteorder("<"))
+        return raw_frames(frames, self.dtype.newbyteorder("<"))
 
 
 class USDWriter:
@@ -218,14 +148,6 @@ def _mesh_frames(file_type):
 
 # --- reading back what a writer wrote: frame counts for the resume check ----------------
 
-def _stream_frames(offset, fmt):
-    def frames(path):
-        with open(path, "rb") as f:
-            head = f.read(offset + 4)
-        return struct.unpack(fmt, head[offset:offset + 4])[0] if len(head) == offset + 4 else -1
-    return frames
-
-
 def _npy_frames(path):
     with open(path, "rb") as f:
         return npy_header(f)[0][0]
@@ -277,8 +199,8 @@ class OutputFormat:
 
 
 FORMATS = {f.name: f for f in (
-    OutputFormat("pc2", ".pc2", PC2Writer, True, ("float32",), _stream_frames(28, "<i")),
-    OutputFormat("mdd", ".mdd", MDDWriter, True, ("float32",), _stream_frames(0, ">i")),
+    OutputFormat("pc2", ".pc2", pc2.PC2Writer, True, ("float32",), pc2.count_frames),
+    OutputFormat("mdd", ".mdd", mdd.MDDWriter, True, ("float32",), mdd.count_frames),
     OutputFormat("usd", ".usd", USDWriter, False, ("float32",), _usd_frames),
     OutputFormat("npy", ".npy", NPYWriter, True, ("float32", "float16"), _npy_frames),
     OutputFormat("obj", ".obj.d", _mesh_frames("obj"), False, ("float32",), _folder_frames("obj")),
@@ -289,14 +211,6 @@ FORMATS = {f.name: f for f in (
 # Names in an output folder that belong to the job, never to a sequence's output.
 def topology_names(key: str) -> tuple:
     return f"topology-{key}.obj", f"faces-{key}.npy"
-
-
-def is_reserved_name(name: str) -> bool:
-    """Output names a sequence may not take: the manifest, locks, temporaries and the
-    topology files of point-only formats."""
-    return (name in ("manifest.jsonl", "manifest.json") or name.startswith(".smplgpu")
-            or (name.startswith("topology-") and name.endswith(".obj"))
-            or (name.startswith("faces-") and name.endswith(".npy")))
 
 
 def topology_bytes(key: str, model) -> dict:

@@ -8,7 +8,10 @@ input tree. The job is plan -> read -> pack -> compute -> write:
   folder share the work; frames are resampled and mapped onto the chosen model;
 - pack/compute: frames of many sequences in fixed batches through the engine;
 - write: frames streamed into the unit's temporary, which is renamed into place and
-  recorded in the manifest when complete.
+  recorded in the manifest when complete (jobs.commit).
+
+The plan, claims, fingerprint and resume are the job protocol's (jobs.run.run_job);
+this module is the kind (`CacheJob`) and its read/pack/compute/write stream.
 
 One failure policy: what belongs to one input (a bad file, an output that cannot be
 written) fails that input, named, and the job goes on (`--strict` stops); everything
@@ -25,39 +28,34 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core.atomic import (
-    atomic_write,
-    disk_full_kind,
-    fsync_dir,
-    holds_bytes,
-    is_disk_full,
-    remove_path,
-    temporary_path,
-)
+from ..core.atomic import holds_bytes, is_disk_full, remove_path, temporary_path
 from ..core.rotations import axis_angle_from_matrix, rodrigues
 from ..engine import Engine
 from ..formats.motion import (
-    FPS_RANGE,
     READERS,
     MotionError,
     NotASequence,
     estimate_frames,
-    fps_in_range,
-    is_shape_only_name,
     pose_for_model,
     read_motion,
     resample,
 )
-from ..formats.writers import FORMATS, UP_AXES, is_reserved_name, output_hash, output_size, topology_bytes
-from .files import JobLock, find_files, free_bytes, is_inside, prepare_output_folder, resolve_output
-from .fingerprint import compute_identity, digest
+from ..formats.writers import FORMATS, UP_AXES, topology_bytes
+from .commit import commit_bytes, commit_temporary, input_identity
+from .errors import InputFailed, JobError, disk_full_message, os_reason
+from .files import find_files, resolve_output
+from .kind import JobKind
 from .library import ModelLibrary
-from .manifest import Manifest
+from .manifest import SHARED_FILE_KIND
+from .plan import Unit
+from .run import run_job
 from .scheduler import FramePacker, Pipeline
+from .settings import JobSettings
+from .summary import JobSummary
 
 MOTION_EXTENSIONS = tuple(READERS)  # the formats motion.read_motion knows
 MAX_BATCH = 1 << 20
-MANIFEST = "manifest.jsonl"
+MAX_WORKERS = 256
 UP_CHOICES = ("source",) + UP_AXES
 # Rotations taking coordinates from one up axis to the other: Z-up to Y-up is
 # (x, y, z) -> (x, z, -y).
@@ -66,6 +64,9 @@ _UP_ROTATION = {("z", "y"): np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),
 
 
 LANE_BATCHES = 2  # batches the writer lanes may hold at once, beyond the pipeline's own
+# Work handed to a worker of a distributed run at once: enough frames for a few kernel
+# batches, so batches stay full and the driver hears back often.
+CHUNK_BATCHES = 4
 
 
 def writer_lanes(s) -> int:
@@ -80,7 +81,7 @@ def default_writers() -> int:
 
 
 @dataclass
-class CacheSettings:
+class CacheSettings(JobSettings):
     outdir: str
     model: str = "default"
     format: str = "pc2"
@@ -100,42 +101,38 @@ class CacheSettings:
     devices: tuple = ()  # several devices of this host, a worker process each
 
 
-class JobError(ValueError):
-    """Stops the whole job; the message is the one line the command prints."""
+    def check(self) -> None:
+        if self.format not in FORMATS:
+            raise JobError(f"--format must be one of {sorted(FORMATS)}, got {self.format!r}")
+        if self.dtype not in FORMATS[self.format].dtypes:
+            raise JobError(f"--dtype {self.dtype} is not stored by --format {self.format} "
+                           f"(it stores {', '.join(FORMATS[self.format].dtypes)}); float16 is for --format npy")
+        self.check_between("--batch", self.batch, 1, MAX_BATCH)
+        self.check_between("--workers", self.workers, 1, MAX_WORKERS)
+        if self.fps is not None:
+            self.check_fps(self.fps)
+        if self.up not in UP_CHOICES:
+            raise JobError(f"--up must be one of {UP_CHOICES}, got {self.up!r}")
+        self.check_scale_out()
 
-
-class InputFailed(Exception):
-    """One input's failure: the job records (path, reason) and goes on."""
-
-    def __init__(self, path, reason):
-        super().__init__(f"{path}: {reason}")
-        self.path, self.reason = path, reason
+    def output_settings(self) -> dict:
+        return {"format": self.format, "fps": self.fps, "dtype": self.dtype, "up": self.up}
 
 
 @dataclass
-class CacheSummary:
+class CacheSummary(JobSummary):
+    """Of cache and fit jobs: a unit is a sequence."""
+
     sequences: int = 0
     frames: int = 0
-    skipped: int = 0  # already complete from an earlier run
-    elsewhere: int = 0  # claimed by another job sharing the folder
     shape_only: list = field(default_factory=list)  # files holding a shape, no motion
-    failures: list = field(default_factory=list)  # (path, reason)
     written: list = field(default_factory=list)  # (output, frames, fps, model key, note)
-    seconds: float = 0.0
-    stages: dict = field(default_factory=dict)
-
-    workers: dict = field(default_factory=dict)  # worker -> (frames, busy seconds), distributed runs
-
-    @property
-    def ok(self) -> bool:
-        return not self.failures
 
     def merge(self, other: "CacheSummary") -> None:
-        """Add what another part of the job (a worker, a chunk) did."""
-        for name in ("sequences", "frames", "elsewhere"):
-            setattr(self, name, getattr(self, name) + getattr(other, name))
+        super().merge(other)
+        self.sequences += other.sequences
+        self.frames += other.frames
         self.shape_only += other.shape_only
-        self.failures += other.failures
         self.written += other.written
 
     def report(self) -> str:
@@ -155,36 +152,6 @@ class CacheSummary:
         return "\n".join(lines)
 
 
-@dataclass
-class Unit:
-    """One sequence: its input (real path) and its output (relative to -o, and real)."""
-
-    index: int
-    path: str
-    rel: str
-    out: str
-
-
-def _check_settings(s: CacheSettings):
-    if s.format not in FORMATS:
-        raise JobError(f"--format must be one of {sorted(FORMATS)}, got {s.format!r}")
-    if s.dtype not in FORMATS[s.format].dtypes:
-        raise JobError(f"--dtype {s.dtype} is not stored by --format {s.format} "
-                       f"(it stores {', '.join(FORMATS[s.format].dtypes)}); float16 is for --format npy")
-    if not 1 <= s.batch <= MAX_BATCH:
-        raise JobError(f"--batch must be between 1 and {MAX_BATCH}, got {s.batch}")
-    if not 1 <= s.workers <= 256:
-        raise JobError(f"--workers must be between 1 and 256, got {s.workers}")
-    if not 1 <= s.writers <= 64:
-        raise JobError(f"--writers must be between 1 and 64, got {s.writers}")
-    if s.fps is not None and not fps_in_range(s.fps):
-        raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {s.fps}")
-    if s.up not in UP_CHOICES:
-        raise JobError(f"--up must be one of {UP_CHOICES}, got {s.up!r}")
-    if s.devices and s.device:
-        raise JobError(f"--devices and --device exclude each other, got --device {s.device}")
-
-
 def _check_memory(s: CacheSettings, model):
     """The scheduler's bound on vertex buffers (see scheduler.py) against this machine."""
     lanes = writer_lanes(s)
@@ -200,130 +167,9 @@ def _check_memory(s: CacheSettings, model):
                        f"machine's {total / 2**30:.0f} GiB")
 
 
-def fingerprint(s: CacheSettings, library: ModelLibrary, identity: dict) -> str:
-    """Everything that changes an output's bytes (`identity`: what computes them, see
-    smplgpu.fingerprint); a resume redoes units made otherwise."""
-    return digest({"format": s.format, "fps": s.fps, "dtype": s.dtype, "up": s.up,
-                   "model": library.fingerprint(), "compute": identity})
-
-
 def find_motion_files(specs):
     """(real path, real root, path relative to root) of the motion files `specs` name."""
     return find_files(specs, lambda name: name.lower().endswith(MOTION_EXTENSIONS) and not name.startswith("."))
-
-
-class _Plan:
-    """Resolved paths, locks, manifest and the units still to do, for a job that makes
-    one output per input sequence (cache, fit): `discover(specs)` finds the inputs,
-    `output_rel(rel)` names each one's output, `count_frames(path)` reads an output's
-    frame count back for the resume check."""
-
-    def __init__(self, specs, s, job="cache", discover=find_motion_files, output_rel=None, count_frames=None):
-        self.s, self.specs, self.job = s, specs, job
-        self.library = ModelLibrary(s.model)  # models are checked before anything is touched
-        self.output_rel = output_rel or (lambda rel: os.path.splitext(rel)[0] + FORMATS[s.format].suffix)
-        self.count_frames = count_frames or FORMATS[s.format].count_frames
-        found = discover(specs)
-        self.outdir = prepare_output_folder(s.outdir)
-        self.summary = CacheSummary()
-        inputs = self._inputs(found)  # refused before the job leaves anything in the folder
-        self.lock = JobLock(self.outdir)
-        try:
-            self.manifest = Manifest(self.outdir, job)
-            self._make_units(found, inputs)
-        except BaseException:
-            self.lock.close()
-            raise
-
-    def _fail(self, path, reason):
-        if self.s.strict:
-            raise JobError(f"{path}: {reason}")
-        self.summary.failures.append((path, reason))
-
-    def _inputs(self, found) -> set:
-        """The real paths of the inputs; files under -o that a job of this project wrote
-        are outputs, not inputs, and any other input under -o refuses the job."""
-        recorded = set()
-        if os.path.isfile(os.path.join(self.outdir, MANIFEST)) and any(is_inside(r, self.outdir) for r, _, _ in found):
-            earlier = Manifest(self.outdir, self.job, readonly=True)
-            earlier.close()
-            recorded = {r.get("output") for r in earlier.entries.values()}
-        inputs = set()
-        for real, root, rel in found:
-            if is_inside(real, self.outdir):
-                rel_here = os.path.relpath(real, self.outdir)
-                if rel_here in recorded or is_reserved_name(os.path.basename(real)) \
-                        or rel_here.split(os.sep)[0].startswith(".smplgpu"):
-                    continue  # an output of a job of this project, not an input
-                raise JobError(f"-o {self.s.outdir!r} lies in the input tree and input {real} lies "
-                               "under it; choose an output folder that holds no inputs")
-            inputs.add(real)
-        if not inputs and not any(is_shape_only_name(os.path.basename(r)) for r, _, _ in found):
-            raise JobError("no input files found in " + ", ".join(map(str, self.specs)))
-        return inputs
-
-    def _make_units(self, found, inputs):
-        self.lock.remove_dead_temporaries()
-        self.units, claimed, folders = [], {}, set()
-        for real, root, rel in found:
-            if real not in inputs:
-                continue
-            if is_shape_only_name(os.path.basename(real)):
-                self.summary.shape_only.append(real)
-                continue
-            rel_out = self.output_rel(rel)
-            parents = {os.path.dirname(rel_out)} | {p for p in _parents(rel_out)}
-            try:
-                if rel_out.split(os.sep)[0] == "..":
-                    raise ValueError(f"its output {rel_out} would lie outside the output folder")
-                out = resolve_output(self.outdir, rel_out)
-                if out in inputs:
-                    raise ValueError(f"its output {out} is an input")
-                if any(is_reserved_name(part) for part in rel_out.split(os.sep)):
-                    raise ValueError(f"its output {rel_out} takes a name the job reserves "
-                                     "(manifest, locks, topology-*.obj, faces-*.npy)")
-                if out in claimed:
-                    raise ValueError(f"its output {out} is already the output of {claimed[out]}")
-                if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
-                    raise ValueError(f"its output {out} collides with a folder or file of another "
-                                     "input's output")
-            except ValueError as e:
-                self._fail(real, str(e))
-                continue
-            claimed[out] = real
-            folders |= {os.path.join(self.outdir, p) for p in parents if p}
-            self.units.append(Unit(len(self.units), real, rel_out, out))
-
-    def is_ours(self, rel_out: str) -> bool:
-        """Whether a file at output `rel_out` was written by a job of this project: the
-        manifest records it. (A record lost to damage is not trusted: the output is
-        recomputed and kept only if identical, see `_Job._commit`.)"""
-        return self.manifest.get(rel_out) is not None
-
-    def is_done(self, unit: Unit, fp: str) -> bool:
-        """The manifest says the unit is done with these settings and this input, and the
-        output still has its size and frame count (and hash with --verify)."""
-        entry = self.manifest.get(unit.rel)
-        if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
-            return False
-        try:
-            st = os.stat(unit.path)
-            if (entry.get("input_size"), entry.get("input_mtime_ns")) != (st.st_size, st.st_mtime_ns):
-                return False
-            if output_size(unit.out) != entry.get("size"):
-                return False
-            if self.count_frames(unit.out) != entry.get("frames"):
-                return False
-            return not self.s.verify or output_hash(unit.out) == entry.get("sha256")
-        except (OSError, ValueError):
-            return False
-
-
-def _parents(rel):
-    head = os.path.dirname(rel)
-    while head:
-        yield head
-        head = os.path.dirname(head)
 
 
 @dataclass
@@ -338,6 +184,7 @@ class _Prepared:
     key: str
     note: str
     up: str  # the axis the output's coordinates have up
+    source: dict  # the input's identity when it was read (commit.input_identity)
     n_frames: int = 0
 
     def __post_init__(self):
@@ -354,58 +201,21 @@ def _reorient(pose, trans, betas, model, rotation):
     return pose, (trans + j0) @ rotation.T - j0
 
 
-class LocalLedger:
-    """Where a job on this machine claims units and records them: its locks and the
-    manifest, shared with other jobs on the folder."""
-
-    def __init__(self, plan: _Plan, fp: str):
-        self.plan, self.fp, self.job_id = plan, fp, plan.lock.id
-        self.mutex = threading.Lock()  # manifest and locks are shared by the job's threads
-
-    def claim(self, unit: Unit) -> str:
-        """"ok", or why the unit is not this job's to do now: "busy" (another live job
-        holds it: try again later) or "elsewhere" (another job finished it)."""
-        with self.mutex:
-            if not self.plan.lock.claim(unit.rel):
-                return "busy"
-            self.plan.manifest.refresh()
-            if self.plan.is_done(unit, self.fp):
-                self.plan.lock.release(unit.rel)
-                return "elsewhere"
-            return "ok"
-
-    def release(self, unit: Unit) -> None:
-        with self.mutex:
-            self.plan.lock.release(unit.rel)
-
-    def may_replace(self, rel: str) -> bool:
-        with self.mutex:
-            return self.plan.is_ours(rel)
-
-    def recorded(self, rel: str):
-        with self.mutex:
-            return self.plan.manifest.get(rel)
-
-    def record(self, rel: str, **record) -> None:
-        with self.mutex:
-            self.plan.manifest.append(rel, **record)
-
-
 class _Job:
-    """The state one run shares between its reader threads, its compute thread (through
-    the pipeline) and its writer thread. `ledger` claims and records units: the local
-    locks and manifest, or (on a worker of a distributed run) the driver's."""
+    """The state one call of `CacheJob.work` shares between its reader threads, its
+    compute thread (through the pipeline) and its writer lanes. `ledger` claims and
+    records units: the local locks and manifest, or (on a worker of a distributed run)
+    the driver's."""
 
-    def __init__(self, s: CacheSettings, outdir: str, library: ModelLibrary, fp: str, ledger, bar, engines):
-        self.s, self.outdir, self.library, self.fp, self.ledger, self.bar = s, outdir, library, fp, ledger, bar
-        self.summary = CacheSummary()
-        self.engines = engines  # topology (its first model's key) -> Engine of its models
+    def __init__(self, s: CacheSettings, state: "CacheWorker", ledger, bar, summary: CacheSummary):
+        self.s, self.library, self.ledger, self.bar, self.summary = s, state.library, ledger, bar, summary
+        self.outdir, self.fp = ledger.outdir, ledger.fp
+        self.engines = state.engines  # topology (its first model's key) -> Engine of its models
         self.models = {}
         self.meta = {}  # unit index -> its _Prepared (arrays dropped once packed)
         self.open = {}  # unit index -> writer
         self.failed = set()
         self.topology_done = set()
-        self.busy = []  # units another live job held when this one came to them
         self.mutex = threading.Lock()  # the summary is shared by the threads
         self.topology_mutex = threading.Lock()  # two lanes may open outputs in one folder
         self.lanes = writer_lanes(s)
@@ -418,15 +228,10 @@ class _Job:
 
     def prepare(self, unit: Unit):
         """Claim, read, resample and map one sequence; None if there is nothing to do."""
-        claim = self.ledger.claim(unit)
-        if claim != "ok":
-            with self.mutex:
-                if claim == "busy":
-                    self.busy.append(unit)
-                else:
-                    self.summary.elsewhere += 1
+        if not self.ledger.take(unit):
             return None
         try:
+            source = input_identity(unit.path)
             seq = read_motion(unit.path)
             if self.s.fps:
                 seq = resample(seq, self.s.fps)
@@ -440,15 +245,17 @@ class _Job:
             if target != seq.up:
                 pose, trans = _reorient(pose, trans, betas, model, _UP_ROTATION[(seq.up, target)])
             return _Prepared(unit, pose.astype(np.float32), betas.astype(np.float32),
-                             trans.astype(np.float32), seq.fps, choice.key, choice.note, target), model
+                             trans.astype(np.float32), seq.fps, choice.key, choice.note, target, source), model
         except NotASequence:
             self.ledger.release(unit)
             with self.mutex:
                 self.summary.shape_only.append(unit.path)
             return None
-        except (MotionError, ValueError) as e:
+        except (MotionError, ValueError, OSError) as e:
             self.ledger.release(unit)
-            raise InputFailed(unit.path, str(e).removeprefix(unit.path + ": ")) from None
+            if isinstance(e, OSError) and is_disk_full(e):
+                raise
+            raise InputFailed(unit.path, os_reason(e).removeprefix(unit.path + ": ")) from None
 
     # --- compute --------------------------------------------------------------------
 
@@ -530,7 +337,7 @@ class _Job:
                 if is_disk_full(e) or not isinstance(e, (OSError, ValueError)):
                     raise
                 self.failed.add(seg.seq)
-                self.input_failed(prep.unit, f"writing {prep.unit.out}: {_os_reason(e)}")
+                self.input_failed(prep.unit, f"writing {prep.unit.out}: {os_reason(e)}")
         return frames
 
     def input_failed(self, unit, reason):
@@ -558,40 +365,24 @@ class _Job:
         return writer
 
     def _write_topology(self, folder, key, model):
-        """The rest mesh and faces beside point-only caches; a file of that name that no
-        job of this project wrote is left alone and fails the input."""
+        """The rest mesh and faces beside point-only caches, once per folder and model; a
+        file of that name that no job of this project wrote is left alone and fails the
+        input."""
         for name, data in topology_bytes(key, model).items():
             path = os.path.join(folder, name)
             rel = os.path.relpath(path, self.outdir)
-            digest = hashlib.sha256(data).hexdigest()
             entry = self.ledger.recorded(rel)
-            if os.path.lexists(path):
-                if (entry or {}).get("sha256", digest) == digest and holds_bytes(path, data):
-                    continue
-                if not self.ledger.may_replace(rel):
-                    raise ValueError(f"{path} exists and was not written by smplgpu: it is not replaced")
-            atomic_write(path, lambda f, d=data: f.write(d), self.ledger.job_id)
-            self.ledger.record(rel, output=rel, state="done", kind="topology", sha256=digest, size=len(data))
+            if entry and entry.get("sha256") == hashlib.sha256(data).hexdigest() and holds_bytes(path, data):
+                continue  # written by an earlier run
+            commit_bytes(self.ledger, rel, path, data, mark_writing=False, kind=SHARED_FILE_KIND)
 
     def _commit(self, prep, writer):
-        """Make the finished temporary the output: recorded as being written (so a rerun
-        knows the path holds a project output), renamed into place, recorded as done."""
+        """Make the finished temporary the output (jobs.commit)."""
         unit = prep.unit
         digest = writer.finish()
         del self.open[unit.index]
-        st = os.stat(unit.path)
-        if os.path.lexists(unit.out) and not self.ledger.may_replace(unit.rel):
-            same = _same_output(unit.out, writer.tmp, digest)
-            remove_path(writer.tmp)
-            if not same:
-                raise ValueError(f"{unit.out} exists and was not written by smplgpu (the manifest has no "
-                                 "record of it): it is not replaced")
-        else:
-            self.ledger.record(unit.rel, output=unit.rel, state="writing", job_id=self.ledger.job_id)
-            _replace(writer.tmp, unit.out, temporary_path(unit.out + ".old", self.ledger.job_id))
-        self.ledger.record(unit.rel, output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
-                           input_mtime_ns=st.st_mtime_ns, settings=self.fp, sha256=digest,
-                           size=output_size(unit.out), frames=prep.n_frames, fps=prep.fps, model=prep.key)
+        commit_temporary(self.ledger, unit.rel, unit.out, writer.tmp, digest, **prep.source, settings=self.fp,
+                         frames=prep.n_frames, fps=prep.fps, model=prep.key)
         self.ledger.release(unit)
         with self.mutex:
             self.summary.sequences += 1
@@ -613,102 +404,6 @@ def topology_engine(engines, library, key, s):
     if first not in engines:
         engines[first] = Engine(group, backend=s.backend, device=s.device, precision=s.precision)
     return first, engines[first], list(group).index(key)
-
-
-def _same_output(out, tmp, digest) -> bool:
-    """Whether an unrecorded output already holds exactly what was computed (a record lost
-    to a damaged manifest): then it is kept and recorded, never replaced."""
-    try:
-        return (os.path.isdir(out) == os.path.isdir(tmp) and not os.path.islink(out)
-                and output_size(out) == output_size(tmp) and output_hash(out) == digest)
-    except OSError:
-        return False
-
-
-def _replace(tmp, out, aside):
-    """Rename `tmp` onto `out`; an earlier output folder there is moved aside first (a
-    folder cannot be renamed over) and removed after."""
-    if os.path.isdir(out) and not os.path.islink(out):
-        os.rename(out, aside)
-        os.rename(tmp, out)
-        remove_path(aside)
-    else:
-        os.replace(tmp, out)
-    fsync_dir(os.path.dirname(out))
-
-
-def _os_reason(e) -> str:
-    if isinstance(e, OSError) and e.strerror:
-        return f"{e.strerror}" + (f" ({e.filename})" if e.filename else "")
-    return str(e)
-
-
-def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
-    """Write one cache per motion sequence; returns the summary (failures listed). With
-    `settings.ray` or `settings.devices`, units run on workers (smplgpu.distributed)."""
-    from tqdm import tqdm
-
-    t_start = time.perf_counter()
-    _check_settings(settings)
-    plan = _Plan(motion_specs, settings)
-    summary = plan.summary
-    try:
-        first = plan.library.choose("neutral", "smpl")
-        _check_memory(settings, first.model)
-        pool = engines = None
-        if settings.ray or settings.devices:
-            from .distributed import start_pool
-            pool = start_pool(settings.ray, settings.devices, settings.backend)
-            identity = pool.identity(settings, first)
-        else:
-            engines = {}
-            identity = compute_identity(topology_engine(engines, plan.library, first.key, settings)[1])
-        fp = fingerprint(settings, plan.library, identity)
-        todo = []
-        for unit in plan.units:
-            if plan.is_done(unit, fp):
-                summary.skipped += 1
-            else:
-                todo.append(unit)
-        bar = tqdm(total=sum(estimate_frames(u.path, settings.fps) for u in todo), unit="frame",
-                   unit_scale=True, desc="cache", disable=None if settings.progress else True,
-                   dynamic_ncols=True)
-        try:
-            ledger = LocalLedger(plan, fp)
-            if pool is not None:
-                stages = pool.run_cache(plan, ledger, todo, bar)
-            else:
-                job = _Job(settings, plan.outdir, plan.library, fp, ledger, bar, engines)
-                try:
-                    stages = until_done(todo, lambda units: _stream(job, units), lambda: job.busy)
-                finally:
-                    summary.merge(job.summary)
-        finally:
-            bar.close()
-            if pool is not None:
-                pool.close()
-    finally:
-        plan.manifest.close()
-        plan.lock.close()
-    summary.seconds = time.perf_counter() - t_start
-    summary.stages = stages
-    return summary
-
-
-def until_done(units, run, busy, poll=0.2) -> dict:
-    """run(units), then again for those another live job held (busy() lists them), until
-    none is left: each ends done by this job or by the other, or is taken over when the
-    other dies (its lock frees). No lock is held while waiting, so two jobs that wait on
-    each other's units cannot deadlock. Returns the stage times, summed."""
-    stages: dict = {}
-    while units:
-        busy().clear()
-        for k, v in run(units).items():
-            stages[k] = stages.get(k, 0.0) + v
-        units = list(busy())
-        if units:
-            time.sleep(poll)
-    return stages
 
 
 def _stream(job: _Job, todo) -> dict:
@@ -781,16 +476,53 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
             "write (summed over lanes)": sum(job.lane_busy)}
 
 
-def disk_full_message(outdir, e, bar, models=(), dtype=None) -> str:
-    """The one line a job stops with on a full disk (or past a file-size limit); with
-    `models` and `dtype`, the progress bar counts frames and the vertex bytes still to
-    write are estimated (a fit's bar counts sequences: no estimate)."""
-    what = disk_full_kind(e)
-    model = next(iter(models), None)
-    need = ""
-    if model is not None and dtype is not None:
-        remaining = bar.total - bar.n if bar.total else 0
-        need = (", the outputs still to write need about "
-                f"{remaining * model.n_verts * 3 * np.dtype(dtype).itemsize / 2**20:.0f} MiB")
-    return (f"{what} while writing under {outdir}: {free_bytes(outdir) / 2**20:.0f} MiB free{need}; "
-            "this job's temporaries are removed and a rerun finishes the rest")
+@dataclass
+class CacheWorker:
+    """What a cache worker keeps between calls: the model library and one engine per
+    topology (its first model's key -> the Engine of its models)."""
+
+    library: ModelLibrary
+    engines: dict = field(default_factory=dict)
+
+
+class CacheJob(JobKind):
+    """`smplgpu cache` as a kind of job (see JobKind)."""
+
+    name = "cache"
+
+    def discover(self) -> list:
+        return find_motion_files(self.specs)
+
+    def output_name(self, rel: str) -> str:
+        return os.path.splitext(rel)[0] + FORMATS[self.settings.format].suffix
+
+    def count_frames(self, path: str) -> int:
+        return FORMATS[self.settings.format].count_frames(path)
+
+    def prepare(self, library) -> CacheWorker:
+        return CacheWorker(library)
+
+    def identity_engine(self, state: CacheWorker):
+        first = state.library.choose("neutral", "smpl")
+        return topology_engine(state.engines, state.library, first.key, self.settings)[1]
+
+    def begin(self, plan, fp: str) -> None:
+        _check_memory(self.settings, plan.library.choose("neutral", "smpl").model)
+
+    def progress(self, unit) -> int:
+        return estimate_frames(unit.path, self.settings.fps)
+
+    def chunk_size(self) -> int:
+        return CHUNK_BATCHES * self.settings.batch
+
+    def new_summary(self) -> CacheSummary:
+        return CacheSummary()
+
+    def work(self, units, ledger, state, bar, summary) -> dict:
+        return _stream(_Job(self.settings, state, ledger, bar, summary), units)
+
+
+def run_cache(motion_specs, settings: CacheSettings) -> CacheSummary:
+    """Write one cache per motion sequence; returns the summary (failures listed). With
+    `settings.ray` or `settings.devices`, units run on workers (jobs.distributed)."""
+    return run_job(CacheJob(settings, motion_specs))

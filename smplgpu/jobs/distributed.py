@@ -4,56 +4,28 @@ alone appends the manifest as workers report finished units; each worker keeps i
 engines and uploaded models between units and writes into the shared output folder
 through the same temporary + rename path as a local run, under the driver job's id (so
 a dead driver's temporaries are recognised and removed by the next job). Units are
-deterministic: outputs equal a local run's for an equal fingerprint."""
+deterministic: outputs equal a local run's for an equal fingerprint.
+
+The pools drive only the job protocol: a kind (jobs.kind.JobKind, pickled to the
+workers) says how its units are prepared and done; nothing here knows a kind's
+internals."""
 from __future__ import annotations
 
 import concurrent.futures
 import concurrent.futures.process
-import dataclasses
 import multiprocessing
 import os
 import time
 
-from ..formats.motion import estimate_frames
-from .cache import JobError, _Job, _stream, until_done
-from .fingerprint import compute_identity
+from . import fingerprint
+from .errors import JobError
+from .ledger import WorkerLedger, until_done
 from .library import ModelLibrary
-
-# Work handed to a worker at once: enough frames for a few kernel batches, so batches
-# stay full and the driver hears back often.
-CHUNK_BATCHES = 4
-# Synth shards handed to a worker at once: several, so that the worker writes one while
-# it makes the next (one shard a call left its device idle while it wrote: half the
-# local rate on an H100).
-SHARDS_PER_CALL = 8
-
-
-class _WorkerLedger:
-    """A worker's side of the ledger: the driver claimed the units and recorded them as
-    being written; the records of finished units go back to it."""
-
-    def __init__(self, job_id: str, replaceable, trust_all: bool):
-        self.job_id, self.replaceable, self.trust_all, self.records = job_id, set(replaceable), trust_all, []
-
-    def claim(self, unit):
-        return "ok"
-
-    def release(self, unit):
-        pass
-
-    def may_replace(self, rel):
-        return self.trust_all or rel in self.replaceable
-
-    def recorded(self, rel):
-        return None
-
-    def record(self, rel, **record):
-        if record.get("state") != "writing":  # the driver recorded that before handing the unit out
-            self.records.append((rel, record))
+from .manifest import SHARED_FILE_KIND
 
 
 class _Count:
-    """The progress bar a worker has: a frame count the driver reads back."""
+    """The progress bar a worker has: a count (frames, samples) the driver reads back."""
 
     total = 0
 
@@ -72,57 +44,39 @@ class UnitWorker:
 
     def __init__(self, backend: str, device: str | None):
         self.backend, self.device = backend, device
-        self._libraries, self._engines, self._makers = {}, {}, {}
-
-    def _settings(self, s):
-        return dataclasses.replace(s, backend=self.backend, device=self.device, ray=None, devices=(),
-                                   progress=False)
+        self._libraries, self._states = {}, {}
 
     def _library(self, spec):
         if spec not in self._libraries:
             self._libraries[spec] = ModelLibrary(spec)
         return self._libraries[spec]
 
-    def identity(self, s) -> dict:
+    def _prepared(self, kind):
+        """`kind` on this worker's device, and its state (engines, uploaded models)."""
+        kind = kind.on_worker(self.backend, self.device)
+        key = kind.worker_key()
+        if key not in self._states:
+            self._states[key] = kind.prepare(self._library(kind.settings.model))
+        return kind, self._states[key]
+
+    def identity(self, kind) -> dict:
         """What this worker computes with, for the job's fingerprint."""
-        from ..engine import Engine
-        first = self._library(s.model).choose("neutral", "smpl")
-        key = (s.model, first.key, s.precision)
-        if key not in self._engines:
-            self._engines[key] = Engine(first.model, backend=self.backend, device=self.device,
-                                        precision=s.precision)
-        return compute_identity(self._engines[key])
+        kind, state = self._prepared(kind)
+        return fingerprint.compute_identity(kind.identity_engine(state))
 
     def pid(self) -> int:
         return os.getpid()
 
-    def cache(self, s, outdir, fp, job_id, units, replaceable, trust_all):
-        """Run `units` of a cache job; returns the summary, the records and stage times."""
-        s = self._settings(s)
-        ledger = _WorkerLedger(job_id, replaceable, trust_all)
-        engines = self._engines.setdefault(("cache", s.model, s.precision), {})
-        job = _Job(s, outdir, self._library(s.model), fp, ledger, _Count(), engines)
+    def work(self, kind, outdir, fp, job_id, units, entries, trust_all) -> dict:
+        """Do `units` of a job of `kind` (the driver claimed them); returns the summary,
+        the records, the progress made and the stage times."""
+        kind, state = self._prepared(kind)
+        ledger = WorkerLedger(outdir, kind.name, job_id, fp, entries, trust_all)
+        summary, count = kind.new_summary(), _Count()
         t0 = time.perf_counter()
-        stages = _stream(job, units)
-        return {"summary": job.summary, "records": ledger.records, "stages": stages,
+        stages = kind.work(units, ledger, state, count, summary)
+        return {"summary": summary, "records": ledger.records, "stages": stages, "progress": count.n,
                 "busy": time.perf_counter() - t0, "worker": f"{os.uname().nodename}:{os.getpid()}"}
-
-    def synth(self, s, outdir, job_id, shards) -> dict:
-        """Make and write `shards` ((index, may_replace) each) as a local run does, the
-        next made while the last is written; returns {index: its manifest record}."""
-        from .synth import WriterPool, _Shards, make_shards
-        s = self._settings(s)
-        key = dataclasses.astuple(dataclasses.replace(s, outdir="", count=0))
-        if key not in self._makers:
-            self._makers[key] = _Shards(s, self._library(s.model))
-        records = {}
-        writers = WriterPool(s.writers, records.__setitem__)
-        try:
-            make_shards(self._makers[key], writers, outdir, job_id, shards)
-            writers.drain()
-        finally:
-            writers.close()
-        return records
 
 
 # --- pools ----------------------------------------------------------------------------
@@ -133,49 +87,45 @@ class _Pool:
 
     workers: list
 
-    def identity(self, s, first) -> dict:
-        identities = self._gather([(w, "identity", (s,)) for w in self.workers])
+    def identity(self, kind) -> dict:
+        identities = self._gather([(w, "identity", (kind,)) for w in self.workers])
         if any(i != identities[0] for i in identities):
             raise JobError("the workers compute with different backends, devices or versions "
                            f"({identities}); outputs would differ: give them one kind of device")
         return identities[0]
 
-    def run_cache(self, plan, ledger, todo, bar) -> dict:
-        """Every unit in `todo` through the workers; the driver records what they report."""
-        s = plan.s
+    def run(self, kind, plan, ledger, todo, bar) -> dict:
+        """Every unit in `todo` through the workers, in chunks of about kind.chunk_size();
+        the driver claims each unit as its chunk goes out and records what the workers
+        report."""
         summary = plan.summary
 
         def chunked(units):
-            chunks, chunk, frames = [], [], 0
+            chunks, chunk, size = [], [], 0
             for unit in units:
                 chunk.append(unit)
-                frames += max(1, estimate_frames(unit.path, s.fps))
-                if frames >= CHUNK_BATCHES * s.batch:
+                size += max(1, kind.progress(unit))
+                if size >= kind.chunk_size():
                     chunks.append(chunk)
-                    chunk, frames = [], 0
+                    chunk, size = [], 0
             return chunks + ([chunk] if chunk else [])
 
         stages: dict = {}
-        busy = []
 
         def call(chunk):
-            mine = []
-            for unit in chunk:
-                claim = ledger.claim(unit)
-                if claim == "ok":
-                    ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
-                    mine.append(unit)
-                elif claim == "busy":
-                    busy.append(unit)
-                else:
-                    summary.elsewhere += 1
+            mine = [unit for unit in chunk if ledger.take(unit)]
             if not mine:
                 return None
-            # what the worker may replace: its units' outputs and topology files of the project
+            if kind.marks_writing:
+                for unit in mine:
+                    ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
+            # the records of what the worker may touch: its units' outputs and the files
+            # its units' folders share (topology of point-only caches)
             folders = {os.path.dirname(u.rel) for u in mine}
-            replaceable = [u.rel for u in mine] + [rel for rel, e in plan.manifest.entries.items()
-                                                   if e.get("kind") == "topology" and os.path.dirname(rel) in folders]
-            return "cache", (s, plan.outdir, ledger.fp, ledger.job_id, mine, replaceable, plan.manifest.damaged > 0)
+            entries = {rel: e for rel, e in plan.manifest.entries.items()
+                       if e.get("kind") == SHARED_FILE_KIND and os.path.dirname(rel) in folders}
+            entries.update((u.rel, plan.manifest.get(u.rel)) for u in mine if plan.manifest.get(u.rel))
+            return "work", (kind, plan.outdir, ledger.fp, ledger.job_id, mine, entries, plan.manifest.damaged > 0)
 
         def done(chunk, result):
             for rel, record in result["records"]:
@@ -183,30 +133,15 @@ class _Pool:
             for unit in chunk:
                 ledger.release(unit)
             summary.merge(result["summary"])
-            frames_done = result["summary"].frames
-            bar.update(frames_done)
+            bar.update(result["progress"])
             name = result["worker"]
             have = summary.workers.get(name, (0, 0.0))
-            summary.workers[name] = (have[0] + frames_done, have[1] + result["busy"])
+            summary.workers[name] = (have[0] + result["progress"], have[1] + result["busy"])
             for k, v in result["stages"].items():
                 stages[k] = stages.get(k, 0.0) + v
 
-        until_done(todo, lambda units: self._feed(chunked(units), call, done) or {}, lambda: busy)
+        until_done(todo, lambda units: self._feed(chunked(units), call, done), ledger)
         return {f"{k.split(' (')[0]} (summed over workers)": v for k, v in stages.items()}
-
-    def run_synth(self, s, outdir, job_id, todo, claim, may_replace, finished) -> None:
-        """Shards in calls of SHARDS_PER_CALL, each claimed as its call goes out."""
-        def call(chunk):
-            shards = [(i, may_replace(i)) for i in chunk if claim(i)]
-            return ("synth", (s, outdir, job_id, shards)) if shards else None
-
-        def done(chunk, records):
-            for i, record in records.items():
-                finished(i, record)
-
-        todo = list(todo)
-        calls = [todo[k:k + SHARDS_PER_CALL] for k in range(0, len(todo), SHARDS_PER_CALL)]
-        self._feed(calls, call, done)
 
     def _feed(self, items, call, done):
         """call(item) -> (method, args) or None (nothing to do); done(item, result) on

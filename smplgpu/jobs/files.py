@@ -15,10 +15,20 @@ import hashlib
 import os
 import re
 
-from ..core.atomic import _JOB_ID, _TMP_NAME, new_job_id, remove_path, temporary_path
+from ..core.atomic import JOB_ID_PATTERN, TEMPORARY_NAME, new_job_id, remove_path, temporary_path
+from ..formats.writers import topology_names
+from .manifest import NAMES
 
-LOCK_DIR = ".smplgpu-locks"
+RESERVED_PREFIX = ".smplgpu"  # of the lock folder, temporaries and the manifest's kind record
+LOCK_DIR = RESERVED_PREFIX + "-locks"
 _UNIT_HASH = 24  # hex digits of a unit lock's name: unit-<hash>.lock
+
+
+def is_reserved_name(name: str) -> bool:
+    """Output names a unit may not take: the manifest, locks, temporaries and the
+    topology files of point-only formats."""
+    return (name in NAMES or name.startswith(RESERVED_PREFIX)
+            or any(fnmatch.fnmatchcase(name, pattern) for pattern in topology_names("*")))
 
 
 # --- locks --------------------------------------------------------------------------
@@ -126,14 +136,14 @@ class JobLock:
                 dirnames.remove(LOCK_DIR)
             for names, is_dir in ((list(dirnames), True), (filenames, False)):
                 for name in names:
-                    m = _TMP_NAME.match(name)
+                    m = TEMPORARY_NAME.match(name)
                     if m and not is_alive(m.group(1), os.path.abspath(dirpath)):
                         remove_path(os.path.join(dirpath, name))
                         removed += 1
                         if is_dir:
                             dirnames.remove(name)
         for name in os.listdir(self.lock_dir):  # lock files of jobs killed before cleanup
-            m = re.fullmatch(rf"job-({_JOB_ID})\.lock", name)
+            m = re.fullmatch(rf"job-({JOB_ID_PATTERN})\.lock", name)
             if m:
                 is_alive(m.group(1), self.lock_dir)
             elif re.fullmatch(rf"unit-[0-9a-f]{{{_UNIT_HASH}}}\.lock", name):

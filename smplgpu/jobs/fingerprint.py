@@ -1,5 +1,7 @@
-"""What decides the bytes a job computes, for the fingerprints of cache and synth runs:
-outputs are byte-identical across machines and runs for equal fingerprints."""
+"""The one fingerprint rule of every job (cache, synth, fit): what decides the bytes a
+job computes, its kind, settings, models and compute identity; outputs are
+byte-identical across machines and runs for equal fingerprints, and a resume redoes
+the units made under another."""
 from __future__ import annotations
 
 import hashlib
@@ -16,9 +18,9 @@ def code_digest() -> str:
     the backends that lay out their data. A kernel changed between a run and its rerun
     (same version string, another commit) changes the fingerprint, so the rerun redoes
     the outputs instead of mixing files of two kernels in one folder."""
-    here = pathlib.Path(__file__).parent
+    backends = pathlib.Path(__file__).parent.parent / "backends"
     kernels = pathlib.Path(str(importlib.resources.files("smplgpu.kernels")))
-    files = sorted([*kernels.glob("*.cl"), *kernels.glob("*.py"), *(here / "backends").glob("*.py")])
+    files = sorted([*kernels.glob("*.cl"), *kernels.glob("*.py"), *backends.glob("*.py")])
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
@@ -41,6 +43,13 @@ def compute_identity(engine) -> dict:
         import pyopencl
         identity["pyopencl"] = pyopencl.VERSION_TEXT
     return identity
+
+
+def job_fingerprint(kind: str, settings: dict, library, identity: dict) -> str:
+    """The fingerprint of a job of `kind`: `settings`, what of its settings changes the
+    outputs' bytes; `library`, the models it may use; `identity`, what computes them
+    (compute_identity)."""
+    return digest({"kind": kind, "settings": settings, "model": library.fingerprint(), "compute": identity})
 
 
 def digest(what: dict) -> str:

@@ -5,31 +5,33 @@ reads, one per sequence, mirroring the input tree. The same job shape and guaran
 (betas shared over its frames)."""
 from __future__ import annotations
 
-import hashlib
 import io
 import os
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.atomic import atomic_write, holds_bytes, is_disk_full
+from ..core.atomic import is_disk_full
 from ..core.families import type_of
+from ..engine import Engine
 from ..fitting.fitter import BACKENDS as FIT_BACKENDS
 from ..fitting.fitter import fit, resolve_backend
 from ..formats.motion import FPS_RANGE, fps_in_range
 from ..formats.readers import MESH_EXTENSIONS, READERS, read_cache
-from ..formats.writers import is_reserved_name
-from .cache import CacheSummary, InputFailed, JobError, LocalLedger, _Plan, disk_full_message, until_done
-from .files import find_files
-from .fingerprint import digest
-from .library import _gender_from_name
+from .cache import CacheSummary
+from .commit import commit_bytes, input_identity
+from .errors import InputFailed, JobError, disk_full_message
+from .files import find_files, is_reserved_name
+from .kind import JobKind
+from .library import gender_from_name
+from .run import run_job
+from .settings import JobSettings
 
 MAX_COORDINATE = 1e5  # metres: caches beyond this are not bodies in metres, and float32 fits overflow
 
 
 @dataclass
-class FitSettings:
+class FitSettings(JobSettings):
     outdir: str
     model: str = "default"
     fps: float = 30.0  # of inputs whose format stores none (NPY, PC2, OBJ/PLY)
@@ -40,6 +42,18 @@ class FitSettings:
     strict: bool = False
     progress: bool = True
     verify: bool = False
+
+    def check(self) -> None:
+        self.check_fps(self.fps)
+        if isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100:
+            raise JobError(f"--iterations must be between 0 and 100, got {self.iterations}")
+        if self.up not in ("y", "z"):
+            raise JobError(f"--up must be 'y' or 'z', got {self.up!r}")
+        if self.backend not in FIT_BACKENDS:
+            raise JobError(f"--backend must be one of {FIT_BACKENDS} for fitting, got {self.backend!r}")
+
+    def output_settings(self) -> dict:
+        return {"fps": self.fps, "iterations": self.iterations, "up": self.up}
 
 
 def find_caches(specs):
@@ -71,77 +85,73 @@ def _npz_frames(path):
         return len(data["poses"])
 
 
-def _check(s: FitSettings):
-    if not fps_in_range(s.fps):
-        raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {s.fps}")
-    if isinstance(s.iterations, bool) or not 0 <= s.iterations <= 100:
-        raise JobError(f"--iterations must be between 0 and 100, got {s.iterations}")
-    if s.up not in ("y", "z"):
-        raise JobError(f"--up must be 'y' or 'z', got {s.up!r}")
-    if s.backend not in FIT_BACKENDS:
-        raise JobError(f"--backend must be one of {FIT_BACKENDS} for fitting, got {s.backend!r}")
+@dataclass
+class FitWorker:
+    """The model every sequence is fitted with, its key and gender (from --model's
+    name), and an engine of the fit's backend and device (for the compute identity)."""
+
+    model: object
+    key: str
+    gender: str
+    engine: Engine
+
+
+class FitJob(JobKind):
+    """`smplgpu fit` as a kind of job (see JobKind): a unit is a sequence."""
+
+    name = "fit"
+    progress_unit, progress_scale = "sequence", False
+
+    def discover(self) -> list:
+        return find_caches(self.specs)
+
+    def output_name(self, rel: str) -> str:
+        return _fit_output_rel(rel)
+
+    def count_frames(self, path: str) -> int:
+        return _npz_frames(path)
+
+    def prepare(self, library) -> FitWorker:
+        s = self.settings
+        choice = library.choose("neutral", "smpl")
+        engine = Engine(choice.model, backend=resolve_backend(s.backend), device=s.device)
+        return FitWorker(choice.model, choice.key, gender_from_name(os.path.basename(s.model)), engine)
+
+    def identity_engine(self, state: FitWorker):
+        return state.engine
+
+    def new_summary(self) -> CacheSummary:
+        return CacheSummary()
+
+    def work(self, units, ledger, state, bar, summary) -> dict:
+        for unit in units:
+            if not ledger.take(unit):
+                continue
+            try:
+                _fit_one(unit, self.settings, state, ledger, summary)
+            except InputFailed as e:
+                ledger.release(unit)
+                if self.settings.strict:
+                    raise JobError(str(e)) from None
+                summary.failures.append((e.path, e.reason))
+            except OSError as e:
+                ledger.release(unit)
+                if is_disk_full(e):
+                    raise JobError(disk_full_message(ledger.outdir, e, bar)) from None
+                raise
+            bar.update(1)
+        return {}
 
 
 def run_fit(specs, s: FitSettings) -> CacheSummary:
     """Fit every cache; returns the summary (per-sequence errors in `written`)."""
-    from tqdm import tqdm
+    return run_job(FitJob(s, specs))
 
-    import smplgpu
 
-    t0 = time.perf_counter()
-    _check(s)
-    plan = _Plan(specs, s, job="fit", discover=find_caches, output_rel=_fit_output_rel, count_frames=_npz_frames)
-    summary = plan.summary
+def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
+    model, key = state.model, state.key
     try:
-        choice = plan.library.choose("neutral", "smpl")
-        model = choice.model
-        fp = digest({"job": "fit", "fps": s.fps, "iterations": s.iterations, "backend": resolve_backend(s.backend),
-                     "up": s.up, "model": plan.library.fingerprint(), "smplgpu": smplgpu.__version__})
-        ledger = LocalLedger(plan, fp)
-        todo = [u for u in plan.units if not plan.is_done(u, fp)]
-        summary.skipped = len(plan.units) - len(todo)
-        bar = tqdm(total=len(todo), unit="sequence", desc="fit", disable=None if s.progress else True,
-                   dynamic_ncols=True)
-        gender = _gender_from_name(os.path.basename(s.model))
-        busy = []
-
-        def run(units):
-            for unit in units:
-                claim = ledger.claim(unit)
-                if claim != "ok":
-                    if claim == "busy":
-                        busy.append(unit)
-                    else:
-                        summary.elsewhere += 1
-                    continue
-                try:
-                    _fit_one(unit, s, model, choice.key, gender, fp, ledger, summary)
-                except InputFailed as e:
-                    ledger.release(unit)
-                    if s.strict:
-                        raise JobError(str(e)) from None
-                    summary.failures.append((e.path, e.reason))
-                except OSError as e:
-                    ledger.release(unit)
-                    if is_disk_full(e):
-                        raise JobError(disk_full_message(plan.outdir, e, bar)) from None
-                    raise
-                bar.update(1)
-            return {}
-
-        try:
-            until_done(todo, run, lambda: busy)
-        finally:
-            bar.close()
-    finally:
-        plan.manifest.close()
-        plan.lock.close()
-    summary.seconds = time.perf_counter() - t0
-    return summary
-
-
-def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
-    try:
+        source = input_identity(unit.path)
         cache = read_cache(unit.path, n_verts=model.n_verts)
         if cache.fps is not None and not fps_in_range(cache.fps):  # written as the fit's mocap_framerate
             raise ValueError(f"its frame rate {cache.fps:g} is not between {FPS_RANGE[0]:g} and "
@@ -163,22 +173,15 @@ def _fit_one(unit, s, model, key, gender, fp, ledger, summary):
         raise InputFailed(unit.path, str(e).removeprefix(unit.path + ": ")) from None
     fps = cache.fps or s.fps
     buf = io.BytesIO()
-    np.savez(buf, poses=result.pose, trans=result.trans, betas=result.betas[0], gender=np.array(gender),
+    np.savez(buf, poses=result.pose, trans=result.trans, betas=result.betas[0], gender=np.array(state.gender),
              mocap_framerate=np.array(fps), surface_model_type=np.array(type_of(model.n_joints)),
              up_axis=np.array(s.up), fit_error=result.error, fit_max_error=result.max_error)
-    data = buf.getvalue()
-    os.makedirs(os.path.dirname(unit.out), exist_ok=True)
-    if os.path.lexists(unit.out) and not ledger.may_replace(unit.rel):
-        if not holds_bytes(unit.out, data):  # else a record lost to damage
-            raise InputFailed(unit.path, f"{unit.out} exists and was not written by smplgpu: it is not replaced")
-    else:
-        ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
-        atomic_write(unit.out, lambda f: f.write(data), ledger.job_id)
-    st = os.stat(unit.path)
-    ledger.record(unit.rel, output=unit.rel, state="done", input=unit.path, input_size=st.st_size,
-                  input_mtime_ns=st.st_mtime_ns, settings=fp, sha256=hashlib.sha256(data).hexdigest(),
-                  size=len(data), frames=len(result.pose), fps=fps, model=key,
-                  mean_error=float(result.error.mean()), max_error=float(result.max_error.max()))
+    try:
+        commit_bytes(ledger, unit.rel, unit.out, buf.getvalue(), **source, settings=ledger.fp,
+                     frames=len(result.pose), fps=fps, model=key, mean_error=float(result.error.mean()),
+                     max_error=float(result.max_error.max()))
+    except ValueError as e:  # what is at the output is not ours
+        raise InputFailed(unit.path, str(e)) from None
     ledger.release(unit)
     summary.sequences += 1
     summary.frames += len(result.pose)

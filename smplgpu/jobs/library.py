@@ -14,7 +14,8 @@ from ..core.model_stack import topology_groups
 MODEL_EXTENSIONS = (".pkl", ".npz")
 
 
-def _gender_from_name(path: str) -> str:
+def gender_from_name(path: str) -> str:
+    """The gender a model file's name says (SMPL_MALE.pkl, basicModel_f_..., female/), else neutral."""
     tokens = re.split(r"[^a-z]+", path.lower())
     for gender, aliases in (("female", {"female", "f"}), ("male", {"male", "m"}),
                             ("neutral", {"neutral", "n"})):
@@ -80,7 +81,7 @@ class ModelLibrary:
             self._entries = []
             for path in self.files:
                 model = self._load(path)
-                self._entries.append((path, _gender_from_name(os.path.relpath(path, self.spec)),
+                self._entries.append((path, gender_from_name(os.path.relpath(path, self.spec)),
                                       type_of(model.n_joints)))
         return self._entries
 

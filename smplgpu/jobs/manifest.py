@@ -16,7 +16,17 @@ log = logging.getLogger("smplgpu")
 
 LAYOUT = 2  # of outputs and records; folders written by another layout are refused
 NAME = "manifest.jsonl"
+SYNTH_FORMAT_1_NAME = "manifest.json"  # the one file of synth datasets of format 1
+NAMES = (NAME, SYNTH_FORMAT_1_NAME)  # no output takes these names
+# the `kind` of records of files that the units of one folder share (the topology
+# beside point-only caches), not outputs of one unit
+SHARED_FILE_KIND = "topology"
 KIND_UNIT = ".smplgpu-job"  # a new manifest's first record, naming the job; no output takes the name
+
+
+def has_manifest(outdir: str) -> bool:
+    """Whether a job has recorded anything in `outdir`."""
+    return os.path.isfile(os.path.join(outdir, NAME))
 
 
 class Manifest:

@@ -5,27 +5,32 @@ device (smplgpu.synth_device): a run killed and rerun, split across machines, or
 with another batch size, gives byte-identical shards."""
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import os
-import time
 import zipfile
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..core.atomic import atomic_write, disk_full_kind, file_hash, holds_bytes, is_disk_full
+from ..core.atomic import atomic_write, file_hash, holds_bytes, is_disk_full
 from ..core.rotations import axis_angle_from_matrix, rodrigues
 from ..formats.motion import MotionError, is_shape_only_name, pose_for_model, read_motion
 from ..synth.device import sampler, split_cameras
 from ..synth.procedural import MOTIONS, STAND_HEIGHT, generate
 from ..synth.sampling import genders, shard_files
-from .cache import find_motion_files, topology_engine, until_done
-from .files import JobLock, free_bytes, prepare_output_folder
-from .fingerprint import compute_identity, digest
+from .cache import find_motion_files, topology_engine
+from .commit import commit
+from .dataset import shard_index, shard_name
+from .errors import JobError, disk_full_message
+from .kind import JobKind
 from .library import ModelLibrary
-from .manifest import Manifest
+from .manifest import SYNTH_FORMAT_1_NAME
+from .run import run_job
+from .settings import JobSettings
+from .summary import JobSummary
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
 log = logging.getLogger("smplgpu")
@@ -35,7 +40,7 @@ FORMAT_VERSION = 3
 
 
 @dataclass
-class SynthSettings:
+class SynthSettings(JobSettings):
     outdir: str
     count: int
     seed: int = 0
@@ -56,20 +61,40 @@ class SynthSettings:
     devices: tuple = ()  # several devices of this host, a worker process each
     writers: int = 2  # threads writing shards while the device computes the next
 
-    def fingerprint(self, library, identity: dict) -> str:
-        """What shard contents depend on (not where or how fast they are computed), the
-        backend that computes them included: shards of equal fingerprints are
-        byte-identical, so a resumed or split run never mixes backends."""
+    def check(self) -> None:
+        self.check_between("--shard-size", self.shard_size, 1, MAX_SHARD_SIZE)
+        if not 1 <= self.count <= MAX_SHARDS * self.shard_size:
+            raise JobError(f"--count must be between 1 and {MAX_SHARDS} shards of --shard-size "
+                           f"({MAX_SHARDS * self.shard_size}), got {self.count}")
+        if not 0 <= self.seed < 2**63:
+            raise JobError(f"--seed must be an integer in [0, 2**63), got {self.seed}")
+        self.check_between("--batch", self.batch, 1, MAX_SHARD_SIZE)
+        width, height = self.image_size
+        if not (1 <= width <= MAX_IMAGE_SIZE and 1 <= height <= MAX_IMAGE_SIZE):
+            raise JobError(f"--width and --height must be between 1 and {MAX_IMAGE_SIZE} pixels, "
+                           f"got {width} and {height}")
+        bad = [o for o in self.outputs if o not in OUTPUTS]
+        if bad:
+            raise JobError(f"--outputs must be among {OUTPUTS}, got {bad}")
+        if self.dtype not in ("float16", "float32"):
+            raise JobError(f"--dtype must be float16 or float32, got {self.dtype!r}")
+        self.check_scale_out()
+        if self.motion and not os.path.isdir(self.motion):
+            raise JobError(f"--motion must be a folder of motion files, got {self.motion!r}")
+
+    def output_settings(self) -> dict:
+        """What shard contents depend on (not where or how fast they are computed; the
+        backend that computes them is the fingerprint's compute identity): shards of
+        equal fingerprints are byte-identical, so a resumed or split run never mixes
+        backends."""
         keep = {k: v for k, v in asdict(self).items()
-                if k not in ("outdir", "count", "backend", "device", "batch", "progress", "ray", "devices",
-                             "writers")}
-        keep["model"] = library.fingerprint()
+                if k not in ("outdir", "count", "model", "backend", "device", "batch", "progress", "ray",
+                             "devices", "writers")}  # the models are the fingerprint's own part
         keep["version"] = FORMAT_VERSION
-        keep["compute"] = identity
         if self.motion:  # the folder, however it is spelled, and its files
             keep["motion"] = os.path.realpath(self.motion)
             keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
-        return digest(keep)
+        return keep
 
 
 def _motion_files(folder):
@@ -80,33 +105,6 @@ MAX_IMAGE_SIZE = 1 << 16
 CPU_VERTEX_BYTES = 8 << 20  # skinned vertices of one batch on a CPU device (_Shards._batch_size)
 MAX_SHARD_SIZE = 1 << 20
 MAX_SHARDS = 10_000_000
-
-
-def _check(s: SynthSettings):
-    if not 1 <= s.shard_size <= MAX_SHARD_SIZE:
-        raise ValueError(f"--shard-size must be between 1 and {MAX_SHARD_SIZE}, got {s.shard_size}")
-    if not 1 <= s.count <= MAX_SHARDS * s.shard_size:
-        raise ValueError(f"--count must be between 1 and {MAX_SHARDS} shards of --shard-size "
-                         f"({MAX_SHARDS * s.shard_size}), got {s.count}")
-    if not 0 <= s.seed < 2**63:
-        raise ValueError(f"--seed must be an integer in [0, 2**63), got {s.seed}")
-    if not 1 <= s.batch <= MAX_SHARD_SIZE:
-        raise ValueError(f"--batch must be between 1 and {MAX_SHARD_SIZE}, got {s.batch}")
-    width, height = s.image_size
-    if not (1 <= width <= MAX_IMAGE_SIZE and 1 <= height <= MAX_IMAGE_SIZE):
-        raise ValueError(f"--width and --height must be between 1 and {MAX_IMAGE_SIZE} pixels, "
-                         f"got {width} and {height}")
-    bad = [o for o in s.outputs if o not in OUTPUTS]
-    if bad:
-        raise ValueError(f"--outputs must be among {OUTPUTS}, got {bad}")
-    if s.dtype not in ("float16", "float32"):
-        raise ValueError(f"--dtype must be float16 or float32, got {s.dtype!r}")
-    if s.devices and s.device:
-        raise ValueError(f"--devices and --device exclude each other, got --device {s.device}")
-    if not 1 <= s.writers <= 64:
-        raise ValueError(f"--writers must be between 1 and 64, got {s.writers}")
-    if s.motion and not os.path.isdir(s.motion):
-        raise ValueError(f"--motion must be a folder of motion files, got {s.motion!r}")
 
 
 # --- sampling: smplgpu.synth_sampling is the specification, synth_device runs it ---------
@@ -276,18 +274,17 @@ def gender_codes(s: SynthSettings, library) -> tuple:
     return tuple(s.genders) if library.files else ("neutral",)
 
 
-def shard_name(index: int) -> str:
-    return f"shard_{index:05d}.npz"
-
-
 @dataclass
-class SynthSummary:
+class SynthSummary(JobSummary):
+    """Of a synth job: a unit is a shard."""
+
     written: int = 0  # shards this run
     samples: int = 0  # samples this run
-    skipped: int = 0  # shards complete from an earlier run
-    elsewhere: int = 0  # shards claimed by another job sharing the folder
-    failures: list = None  # (shard, reason)
-    seconds: float = 0.0
+
+    def merge(self, other: "SynthSummary") -> None:
+        super().merge(other)
+        self.written += other.written
+        self.samples += other.samples
 
     def report(self, outdir) -> str:
         lines = [f"{self.samples} samples in {self.written} shards under {outdir} ({self.seconds:.1f} s); "
@@ -296,34 +293,22 @@ class SynthSummary:
         return "\n".join(lines + [f"  FAILED {name}: {reason}" for name, reason in self.failures])
 
 
-def _shard_done(outdir, entry, fp, verify) -> bool:
-    if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
-        return False
-    path = os.path.join(outdir, entry["unit"])
-    try:
-        if os.path.getsize(path) != entry.get("size"):
-            return False
-        return not verify or file_hash(path) == entry.get("sha256")
-    except OSError:
-        return False
-
-
 def _settings_record(manifest, s, fp, outdir, gender_table):
     """The first record of a dataset: its settings and gender code table; a rerun must
     match them."""
-    if os.path.exists(os.path.join(outdir, "manifest.json")):
-        raise ValueError(f"{outdir} holds a dataset of synth format version 1 (manifest.json); this "
+    if os.path.exists(os.path.join(outdir, SYNTH_FORMAT_1_NAME)):
+        raise JobError(f"{outdir} holds a dataset of synth format version 1 ({SYNTH_FORMAT_1_NAME}); this "
                          f"version writes format {FORMAT_VERSION} with other sampling: choose a new -o")
     # of two jobs started at once on a new folder, the second sees the first's settings
     have = manifest.append_once("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
                                 shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
                                 settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
     if have.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
+        raise JobError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
                          f"version writes format {FORMAT_VERSION} with other sampling and shard layout: "
                          "it cannot be resumed, choose a new -o")
     elif have.get("fingerprint") != fp or have.get("count") != s.count:
-        raise ValueError(f"{outdir} holds a dataset made with other settings (or another backend, "
+        raise JobError(f"{outdir} holds a dataset made with other settings (or another backend, "
                          "device, version or build of the kernels); choose a new -o")
 
 
@@ -337,35 +322,28 @@ def save_npz(f, arrays: dict) -> None:
                 np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
-def store_shard(arrays: dict, outdir: str, index: int, job_id: str, may_replace: bool) -> dict:
-    """Write shard `index` atomically; returns its manifest record. A file at its path
-    that the manifest does not record is kept if it holds exactly this shard, and is
-    otherwise left alone (the shard fails). A full disk stops the job (ValueError);
-    another write error is returned as the shard's failure ({"error": ...}). Safe on
-    several threads at once (one shard each)."""
-    target = os.path.join(outdir, shard_name(index))
-    if os.path.lexists(target) and not may_replace:
+def store_shard(arrays: dict, unit, ledger) -> dict:
+    """Write shard `unit` through the one commit path (jobs.commit); returns its done
+    record, or {"error": reason} for a write error of this shard or a file at its path
+    that is not the project's (left alone). A full disk stops the job (JobError). Safe
+    on several threads at once (one shard each)."""
+    def holds_same():
         buf = io.BytesIO()
         save_npz(buf, arrays)
-        if not holds_bytes(target, buf.getvalue()):
-            return {"error": f"{target} exists and was not written by smplgpu: it is not replaced"}
+        return holds_bytes(unit.out, buf.getvalue())
+
     try:
-        atomic_write(target, lambda f: save_npz(f, arrays), job_id)
+        return commit(ledger, unit.rel, unit.out,
+                      lambda: atomic_write(unit.out, lambda f: save_npz(f, arrays), ledger.job_id), holds_same,
+                      lambda: {"settings": ledger.fp, "samples": int(len(arrays["gender"])),
+                               "sha256": file_hash(unit.out), "size": os.path.getsize(unit.out)},
+                      mark_writing=False)
+    except ValueError as e:
+        return {"error": str(e)}
     except OSError as e:
         if is_disk_full(e):
-            raise ValueError(f"{disk_full_kind(e)} writing {target}: {free_bytes(outdir) / 2**20:.0f} MiB "
-                             "free; a rerun finishes the rest") from None
+            raise JobError(disk_full_message(ledger.outdir, e, None)) from None
         return {"error": e.strerror or str(e)}
-    return {"state": "done", "samples": int(len(arrays["gender"])), "sha256": file_hash(target),
-            "size": os.path.getsize(target)}
-
-
-def make_shards(maker: "_Shards", writers: "WriterPool", outdir: str, job_id: str, shards) -> None:
-    """Each (index, may_replace) of `shards` made on this thread and handed to `writers`,
-    which store it (store_shard) while the next is made."""
-    for i, replace in shards:
-        arrays = maker.make(i)
-        writers.submit(i, lambda i=i, a=arrays, r=replace: store_shard(a, outdir, i, job_id, r))
 
 
 class WriterPool:
@@ -378,10 +356,10 @@ class WriterPool:
         self.pool = ThreadPoolExecutor(threads, thread_name_prefix="smplgpu-shard-writer")
         self.pending = []
 
-    def submit(self, index, write) -> None:
+    def submit(self, unit, write) -> None:
         while len(self.pending) >= self.threads:
             self._finish_one()
-        self.pending.append((index, self.pool.submit(write)))
+        self.pending.append((unit, self.pool.submit(write)))
 
     def _finish_one(self):
         done, _ = wait([f for _, f in self.pending], return_when=FIRST_COMPLETED)
@@ -398,94 +376,89 @@ class WriterPool:
         self.pool.shutdown(wait=True)
 
 
+# Shards handed to a worker of a distributed run at once: several, so that the worker
+# writes one while it makes the next (one shard a call left its device idle while it
+# wrote: half the local rate on an H100).
+SHARDS_PER_CALL = 8
+
+
+class SynthJob(JobKind):
+    """`smplgpu synth` as a kind of job (see JobKind): a unit is a shard, made from the
+    settings alone; `shards`: the indices to do (None: all)."""
+
+    name = "synth"
+    reads_inputs = False
+    marks_writing = False
+    progress_unit = "sample"
+
+    def __init__(self, settings: SynthSettings, shards=None, verify: bool = False):
+        super().__init__(settings, verify=verify)
+        self.shards = shards
+
+    def discover(self) -> list:
+        s = self.settings
+        n_shards = -(-s.count // s.shard_size)
+        indices = list(range(n_shards) if self.shards is None else self.shards)
+        bad = [i for i in indices if not (isinstance(i, (int, np.integer)) and 0 <= i < n_shards)]
+        if bad:
+            raise JobError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
+        return [(None, None, shard_name(i)) for i in indices]
+
+    def output_name(self, rel: str) -> str:
+        return rel
+
+    def count_frames(self, path: str) -> None:
+        return None  # a shard's size and hash are checked
+
+    def prepare(self, library) -> _Shards:
+        return _Shards(self.settings, library)
+
+    def identity_engine(self, state: _Shards):
+        return state.engine(state.library.choose("neutral", "smpl").key)[1]
+
+    def begin(self, plan, fp: str) -> None:
+        _settings_record(plan.manifest, self.settings, fp, plan.outdir, gender_codes(self.settings, plan.library))
+
+    def progress(self, unit) -> int:
+        s = self.settings
+        return min(s.shard_size, s.count - shard_index(unit.rel) * s.shard_size)
+
+    def chunk_size(self) -> int:
+        return SHARDS_PER_CALL * self.settings.shard_size
+
+    def new_summary(self) -> SynthSummary:
+        return SynthSummary()
+
+    def worker_key(self):
+        return dataclasses.astuple(dataclasses.replace(self.settings, outdir="", count=0))
+
+    def work(self, units, ledger, maker, bar, summary) -> dict:
+        """Each shard made on this thread and handed to the writer threads, which store it
+        while the next is made."""
+        def finished(unit, record):
+            if "error" in record:
+                summary.failures.append((unit.rel, record["error"]))
+            else:
+                summary.written += 1
+                summary.samples += record["samples"]
+                bar.update(record["samples"])
+            ledger.release(unit)
+
+        writers = WriterPool(self.settings.writers, finished)
+        try:
+            for unit in units:
+                if ledger.take(unit):
+                    arrays = maker.make(shard_index(unit.rel))
+                    writers.submit(unit, lambda u=unit, a=arrays: store_shard(a, u, ledger))
+            writers.drain()
+        finally:
+            writers.close()
+        return {}
+
+
 def run_synth(s: SynthSettings, shards=None, verify: bool = False) -> SynthSummary:
     """Write the dataset (or only the shard indices in `shards`, for splitting a run
     across jobs and machines: jobs may share one folder, each shard is claimed by one);
     returns the summary. With `verify`, finished shards are hashed again. With `s.ray`
-    or `s.devices`, shards are computed on workers (smplgpu.distributed)."""
-    from tqdm import tqdm
-
-    _check(s)
-    library = ModelLibrary(s.model)
-    outdir = prepare_output_folder(s.outdir)
-    n_shards = -(-s.count // s.shard_size)
-    indices = list(range(n_shards) if shards is None else shards)
-    bad = [i for i in indices if not (isinstance(i, (int, np.integer)) and 0 <= i < n_shards)]
-    if bad:
-        raise ValueError(f"shards must be indices in [0, {n_shards}), got {bad[:5]}")
-    first = library.choose("neutral", "smpl")
-    pool = maker = writers = None
-    if s.ray or s.devices:
-        from .distributed import start_pool
-        pool = start_pool(s.ray, s.devices, s.backend)
-        identity = pool.identity(s, first)
-    else:
-        maker = _Shards(s, library)
-        identity = compute_identity(maker.engine(first.key)[1])
-    fp = s.fingerprint(library, identity)
-    summary = SynthSummary(failures=[])
-    t0 = time.perf_counter()
-    try:
-        with JobLock(outdir) as lock:
-            manifest = Manifest(outdir, "synth")
-            try:
-                _settings_record(manifest, s, fp, outdir, gender_codes(s, library))
-                lock.remove_dead_temporaries()
-                todo = []
-                for i in indices:
-                    if _shard_done(outdir, manifest.get(shard_name(i)), fp, verify):
-                        summary.skipped += 1
-                    else:
-                        todo.append(i)
-                bar = tqdm(total=sum(min(s.shard_size, s.count - i * s.shard_size) for i in todo), unit="sample",
-                           unit_scale=True, desc="synth", disable=None if s.progress else True, dynamic_ncols=True)
-
-                busy = []
-
-                def claim(i):
-                    name = shard_name(i)
-                    if not lock.claim(name):
-                        busy.append(i)  # another live job has it: tried again after the rest
-                        return False
-                    manifest.refresh()
-                    if _shard_done(outdir, manifest.get(name), fp, verify):
-                        lock.release(name)
-                        summary.elsewhere += 1
-                        return False
-                    return True
-
-                def finished(i, record):
-                    name = shard_name(i)
-                    if "error" in record:
-                        summary.failures.append((name, record["error"]))
-                    else:
-                        manifest.append(name, settings=fp, **record)
-                        summary.written += 1
-                        summary.samples += record["samples"]
-                        bar.update(record["samples"])
-                    lock.release(name)
-
-                def may_replace(i):
-                    return manifest.get(shard_name(i)) is not None
-
-                def run(indices):
-                    if pool is not None:
-                        pool.run_synth(s, outdir, lock.id, indices, claim, may_replace, finished)
-                        return {}
-                    make_shards(maker, writers, outdir, lock.id, ((i, may_replace(i)) for i in indices if claim(i)))
-                    writers.drain()
-                    return {}
-
-                if pool is None:
-                    writers = WriterPool(s.writers, finished)
-                until_done(todo, run, lambda: busy)
-                bar.close()
-            finally:
-                if writers is not None:
-                    writers.close()
-                manifest.close()
-    finally:
-        if pool is not None:
-            pool.close()
-    summary.seconds = time.perf_counter() - t0
-    return summary
+    or `s.devices`, shards are computed on workers (jobs.distributed)."""
+    return run_job(SynthJob(s, shards, verify))

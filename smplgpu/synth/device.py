@@ -1,5 +1,5 @@
 """The sampling, cameras and projection of `smplgpu synth` on an engine's device: one
-small protocol per backend, found through a registry as the engines' backends are.
+small protocol per backend, found through the backends' registry (feature "synth").
 
 A sampler is built as `Sampler(engine, seed, image_size)` and offers
     set_bank(pose F×3K, height F)          the frames samples draw from (uploaded once)
@@ -20,8 +20,6 @@ all in the engine's own arrays; `first` is the shard's first global sample index
 `rows` (int32, n) the shard rows of the batch. A camera is CAMERA float32s: focal,
 principal point (2), R row-major (9), t (3)."""
 from __future__ import annotations
-
-import importlib.resources
 
 import numpy as np
 
@@ -81,10 +79,6 @@ class NumpySampler:
     boxes_to_numpy = to_numpy
 
 
-def _kernel_path(name):
-    return importlib.resources.files("smplgpu.kernels").joinpath(name)
-
-
 class _DeviceBuffers:
     """Buffers reused by every batch of one shape (each batch is read back before the
     next is sampled), made by the subclass's `_empty(shape, dtype)`."""
@@ -126,10 +120,7 @@ class OpenCLSampler(_DeviceBuffers):
                    f"-DNG={1 if b is None else len(b.group_first)}", f"-DBB={self._mesh_bodies}",
                    *counter_rng.opencl_options(),
                    *(f"-D{k}={float(v)!r}f" for k, v in synth_sampling.KERNEL_CONSTANTS.items())]
-        try:
-            prg = cl.Program(self.queue.context, _kernel_path("synth.cl").read_text()).build(options=options)
-        except cl.RuntimeError as e:
-            raise RuntimeError(f"building {_kernel_path('synth.cl')} with {' '.join(options)} failed:\n{e}") from e
+        prg = engine.context.program("synth.cl", options)
         self.kernels = {name: cl.Kernel(prg, name) for name in
                         ("sample_bodies", "place_cameras", "project_vertices", "hash_draws", "mesh_boxes")}
         if b is not None:
@@ -275,9 +266,6 @@ class WarpSampler(_DeviceBuffers):
         return out.numpy()
 
 
-SAMPLERS = {"numpy": NumpySampler, "opencl": OpenCLSampler, "warp": WarpSampler}
-
-
 def sampler(engine, seed, image_size):
-    """The sampler for `engine`'s backend, on its device."""
-    return SAMPLERS[engine.backend](engine, seed, image_size)
+    """The sampler for `engine`'s backend (the registry's "synth" feature), on its device."""
+    return engine.context.feature("synth")(engine, seed, image_size)

@@ -1,5 +1,5 @@
 """The data term of smplgpu.train's model step on a Warp device (kernels/warp_train.py,
-float64), behind `training.NumpyData`'s protocol.
+float64), behind `data.NumpyData`'s protocol.
 
 The registrations, their poses' world rotations, the blended rotations and every
 per-vertex buffer live on the device, in chunks; per product only the conjugate
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.lbs import pose_feature, world_rotations
 from ..fitting.passes import csr
-from .trainer import pose_features, world_rotations
 
 # Device memory a chunk of registrations may take (its buffers are about 24 float64 a
 # vertex and registration: 1.3 MB at 6890 vertices, so the paper's 1786 fit in one).
@@ -43,7 +43,7 @@ class WarpData:
         if np.any(np.diff(subj) < 0):
             raise ValueError("subj must be sorted (registrations grouped by subject)")
         self.parents, self.rot, self.subj, self.n_subjects = parents, rot.copy(), subj.copy(), n_subjects
-        self.feat = pose_features(rot)
+        self.feat = pose_feature(rot)
         r, n = target.shape[:2]
         k, p = len(parents), self.feat.shape[1]
         self.n_verts, self.n_joints, self.n_pose = n, k, p
@@ -70,7 +70,7 @@ class WarpData:
         except ImportError as e:
             raise ImportError(f"backend 'warp' is not available ({e}); install it with: "
                               "pip install warp-lang") from e
-        from ..backends.warp_backend import warp_device
+        from ..backends.warp_device import warp_device
         return warp_device(device)
 
     # --- device buffers ------------------------------------------------------------

@@ -35,7 +35,7 @@ def _figure(models, titles, values, cmap, label, vmin, vmax, path):
         ax.axis("off")
     if label:
         fig.colorbar(art, ax=list(axes[0]), shrink=0.6, label=label)
-    fig.savefig(path, bbox_inches="tight")
+    fig.savefig(path, format="png", bbox_inches="tight")  # path: a file name or a binary file
     plt.close(fig)
 
 

@@ -5,8 +5,17 @@ import os
 
 import numpy as np
 
-from ..jobs.manifest import Manifest
-from .sampling import intrinsics
+from ..synth.sampling import intrinsics
+from .manifest import NAME, Manifest, has_manifest
+
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
+def shard_index(name: str) -> int:
+    """The index of the shard named `name` (shard_name's inverse)."""
+    return int(name[len("shard_"):-len(".npz")])
 
 
 class Dataset:
@@ -18,8 +27,8 @@ class Dataset:
 
     def __init__(self, outdir):
         self.outdir = os.fspath(outdir)
-        if not os.path.isfile(os.path.join(self.outdir, "manifest.jsonl")):
-            raise ValueError(f"{self.outdir}: no manifest.jsonl (not an `smplgpu synth` output)")
+        if not has_manifest(self.outdir):
+            raise ValueError(f"{self.outdir}: no {NAME} (not an `smplgpu synth` output)")
         manifest = Manifest(self.outdir, "synth", readonly=True)
         manifest.close()
         self.settings = manifest.get("settings")
@@ -41,12 +50,12 @@ class Dataset:
     def _decoded(self, shard, path):
         if "index" in shard:  # format 2 stored every field as it is given
             return shard
-        first = int(os.path.basename(path)[len("shard_"):-len(".npz")]) * self.settings["shard_size"]
+        first = shard_index(os.path.basename(path)) * self.settings["shard_size"]
         codes = shard["gender"]
         return {"index": np.arange(first, first + len(codes)),
                 **shard, "gender": np.array(self.settings["gender_codes"], dtype="<U7")[codes],
                 "cam_K": intrinsics(shard["cam_focal"], shard["cam_center"])}
 
 
-def open(outdir) -> Dataset:  # noqa: A001 - the documented name, smplgpu.synth.dataset.open
+def open(outdir) -> Dataset:  # noqa: A001 - the documented name, smplgpu.dataset.open
     return Dataset(outdir)

@@ -1,0 +1,128 @@
+"""Where a job claims its units and records them: one claim loop for every kind.
+
+A unit is claimed just before its work starts: "ok" (this job does it now), "busy"
+(another live job holds it: tried again once the rest is done) or "elsewhere" (another
+job finished it meanwhile). `LocalLedger` claims with the folder's locks and records in
+its manifest; `WorkerLedger` is a worker's side of a distributed run, whose driver
+claimed the units and appends the records the worker sends back."""
+from __future__ import annotations
+
+import threading
+import time
+
+from .commit import is_ours
+
+
+class Ledger:
+    """The protocol: claim, release, may_replace, recorded, record; and `take`, the one
+    claim loop's step, which keeps the units to try again (`busy`) and counts those
+    another job did (`elsewhere`). Safe on several threads at once."""
+
+    def __init__(self, outdir: str, job: str, job_id: str, fp: str):
+        self.outdir, self.job, self.job_id, self.fp = outdir, job, job_id, fp
+        self.mutex = threading.Lock()
+        self.busy: list = []  # units another live job held when this one came to them
+        self.elsewhere = 0
+
+    def claim(self, unit) -> str:
+        raise NotImplementedError
+
+    def release(self, unit) -> None:
+        raise NotImplementedError
+
+    def may_replace(self, rel: str) -> bool:
+        """Whether what is at output `rel` is a project output this job may replace: the
+        one rule (commit.is_ours) over the record of `rel`."""
+        return is_ours(self.recorded(rel))
+
+    def recorded(self, rel: str):
+        """The manifest's record of output `rel`, or None."""
+        raise NotImplementedError
+
+    def record(self, rel: str, **record) -> None:
+        raise NotImplementedError
+
+    def take(self, unit) -> bool:
+        """Claim `unit`: True if it is this job's to do now."""
+        claim = self.claim(unit)
+        if claim != "ok":
+            with self.mutex:
+                if claim == "busy":
+                    self.busy.append(unit)
+                else:
+                    self.elsewhere += 1
+        return claim == "ok"
+
+
+class LocalLedger(Ledger):
+    """A job on this machine: the folder's locks (`lock`, a JobLock) and its manifest,
+    shared with other jobs on the folder; `is_done(unit)` is the plan's resume check."""
+
+    def __init__(self, lock, manifest, fp: str = "", is_done=lambda unit: False):
+        super().__init__(lock.outdir, manifest.job, lock.id, fp)
+        self.lock, self.manifest, self.is_done = lock, manifest, is_done
+
+    def claim(self, unit) -> str:
+        with self.mutex:
+            if not self.lock.claim(unit.rel):
+                return "busy"
+            self.manifest.refresh()
+            if self.is_done(unit):
+                self.lock.release(unit.rel)
+                return "elsewhere"
+            return "ok"
+
+    def release(self, unit) -> None:
+        with self.mutex:
+            self.lock.release(unit.rel)
+
+    def recorded(self, rel: str):
+        with self.mutex:
+            return self.manifest.get(rel)
+
+    def record(self, rel: str, **record) -> None:
+        with self.mutex:
+            self.manifest.append(rel, **record)
+
+
+class WorkerLedger(Ledger):
+    """A worker's side: the driver claimed the units (and recorded them as being
+    written) and sent the manifest's records of the outputs they may touch (`entries`;
+    with `trust_all`, every output may be replaced); the records of finished units go
+    back to it (`records`)."""
+
+    def __init__(self, outdir: str, job: str, job_id: str, fp: str, entries: dict, trust_all: bool):
+        super().__init__(outdir, job, job_id, fp)
+        self.entries, self.trust_all, self.records = entries, trust_all, []
+
+    def claim(self, unit) -> str:
+        return "ok"
+
+    def release(self, unit) -> None:
+        pass
+
+    def may_replace(self, rel: str) -> bool:
+        return self.trust_all or super().may_replace(rel)
+
+    def recorded(self, rel: str):
+        return self.entries.get(rel)
+
+    def record(self, rel: str, **record) -> None:
+        if record.get("state") != "writing":  # the driver recorded that before handing the unit out
+            self.records.append((rel, record))
+
+
+def until_done(units, work, ledger: Ledger, poll=0.2) -> dict:
+    """work(units), then again for those another live job held (ledger.busy), until
+    none is left: each ends done by this job or by the other, or is taken over when the
+    other dies (its lock frees). No lock is held while waiting, so two jobs that wait on
+    each other's units cannot deadlock. Returns the stage times, summed."""
+    stages: dict = {}
+    while units:
+        ledger.busy.clear()
+        for k, v in (work(units) or {}).items():
+            stages[k] = stages.get(k, 0.0) + v
+        units = list(ledger.busy)
+        if units:
+            time.sleep(poll)
+    return stages

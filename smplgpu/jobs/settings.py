@@ -1,0 +1,51 @@
+"""What the settings of every job share: a base class with the checks several kinds
+make (one message each), and the copy of the settings a worker of a distributed run
+computes with."""
+from __future__ import annotations
+
+import dataclasses
+
+from ..formats.motion import FPS_RANGE, fps_in_range
+from .errors import JobError
+
+MAX_WRITERS = 64
+
+
+class JobSettings:
+    """Base of CacheSettings, FitSettings and SynthSettings (dataclasses, each with
+    `outdir`, `model`, `backend`, `device` and `progress`). `check` raises JobError
+    naming the option, before anything is read or written."""
+
+    def check(self) -> None:
+        raise NotImplementedError
+
+    def output_settings(self) -> dict:
+        """What of the settings changes the bytes of the outputs (for the fingerprint)."""
+        raise NotImplementedError
+
+    def on_worker(self, backend: str, device: str | None):
+        """These settings as a worker of a distributed run computes with them: its own
+        backend and device, no workers of its own, no progress bar."""
+        return dataclasses.replace(self, backend=backend, device=device, ray=None, devices=(), progress=False)
+
+    # --- checks shared by kinds -------------------------------------------------------
+
+    @staticmethod
+    def check_between(option: str, value, low, high) -> None:
+        if not low <= value <= high:
+            raise JobError(f"{option} must be between {low} and {high}, got {value}")
+
+    @staticmethod
+    def check_fps(fps) -> None:
+        if not fps_in_range(fps):
+            raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {fps}")
+
+    def check_scale_out(self) -> None:
+        """--writers, and --devices against --device (cache and synth)."""
+        self.check_between("--writers", self.writers, 1, MAX_WRITERS)
+        if self.devices and self.device:
+            raise JobError(f"--devices and --device exclude each other, got --device {self.device}")
+
+    def distributed(self) -> bool:
+        """Whether units run on workers (--ray, --devices; cache and synth)."""
+        return bool(getattr(self, "ray", None) or getattr(self, "devices", ()))

@@ -1,0 +1,72 @@
+"""Every import path and `python -m` entry the README documents still works, and every
+module path of the flat layout before the one-house move (smplgpu/old_paths.py) is the
+module at its new home: the same object, so patches and isinstance hold."""
+import importlib
+import importlib.util
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+import smplgpu
+from smplgpu import old_paths
+
+README = os.path.join(os.path.dirname(__file__), os.pardir, "README.md")
+with open(README, encoding="utf-8") as _f:
+    _TEXT = _f.read()
+# dotted names in code spans: `smplgpu.x.y(...)`, `smplgpu.x.y` and `python -m smplgpu.x`
+DOTTED = sorted(set(re.findall(r"`(?:python -m )?(smplgpu(?:\.[A-Za-z_]\w*)+)", _TEXT)))
+MAIN_ENTRIES = sorted(set(re.findall(r"python -m (smplgpu(?:\.\w+)*)", _TEXT)))
+
+
+def resolve(dotted: str):
+    """The object `dotted` names: the longest importable module prefix, then attributes."""
+    parts = dotted.split(".")
+    for cut in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:cut]))
+        except ModuleNotFoundError:
+            continue
+        for name in parts[cut:]:
+            obj = getattr(obj, name)
+        return obj
+    raise ModuleNotFoundError(dotted)
+
+
+def test_the_readme_names_paths():
+    assert len(DOTTED) > 10 and MAIN_ENTRIES
+
+
+@pytest.mark.parametrize("dotted", DOTTED)
+def test_a_documented_path_imports(dotted):
+    assert resolve(dotted) is not None
+
+
+@pytest.mark.parametrize("old", sorted(old_paths.MOVED))
+def test_an_old_flat_path_is_the_module_at_its_new_home(old):
+    new = importlib.import_module(f"smplgpu.{old_paths.MOVED[old]}")
+    assert importlib.import_module(f"smplgpu.{old}") is new
+
+
+@pytest.mark.parametrize("entry", MAIN_ENTRIES)
+def test_a_documented_python_m_entry_runs(entry):
+    """`python -m` finds it and it starts: `--help` exits 0 (in a fresh interpreter)."""
+    done = subprocess.run([sys.executable, "-m", entry, "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("old", sorted(old_paths.MOVED))
+def test_an_old_path_leaves_the_new_modules_own_spec(old):
+    """Importing through an old name must not rebind the module's __spec__ to the alias:
+    `python -m`, importlib.reload and find_spec of the new name read it."""
+    new = f"smplgpu.{old_paths.MOVED[old]}"
+    importlib.import_module(f"smplgpu.{old}")
+    assert importlib.util.find_spec(new).name == new
+
+
+def test_the_package_entry_runs():
+    done = subprocess.run([sys.executable, "-m", "smplgpu", "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "usage" in done.stdout, done.stderr[-2000:]
+    assert smplgpu.__version__
