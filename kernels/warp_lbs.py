@@ -11,8 +11,8 @@ kernel reads model 0, as it always did.
 Precision modes of the blend GEMM (the template is added in fp32 outside it in every
 mode): "fp32", one fp32 product (FMA, no tensor cores); "tf32" one TF32 tensor-core
 product; "fp16"/"bf16" operands stored in that type. All accumulate in fp32. (Three
-TF32 products on hi/lo splits give fp32 accuracy on tensor cores, but on an H100 they ran
-at half the fp32 product's rate: the kernel is not bound by its GEMM; bench/RESULTS.md.)"""
+TF32 products on hi/lo splits give fp32 accuracy on tensor cores, but ran slower than the
+fp32 product: the kernel is not bound by its GEMM; bench/RESULTS.md.)"""
 import functools
 from typing import Any
 
@@ -139,9 +139,9 @@ def chain(
 
 
 # threads per block of the chain: a thread is a body walking its joints one after another,
-# so small blocks spread a batch over more SMs (256 bodies took 135 µs in one block of
-# 256 on an H100, against 15 µs for one body: their scattered stores of body-major
-# transforms shared one SM)
+# so small blocks spread a batch over more SMs (in one large block the bodies' scattered
+# stores of body-major transforms share one SM; measured in bench/RESULTS.md, H100
+# 2026-12-15 15:39)
 CHAIN_BLOCK_DIM = 32
 
 
@@ -165,9 +165,9 @@ def blend_kernel(tile_rows: int, tile_cols: int, tile_k: int, precision: str = "
     vertex (C = 3N padded), on cuBLASDx through `wp.tile_matmul`, accumulated in fp32;
     launched with `wp.launch_tiled` over (row tiles, column tiles).
 
-    Two passes, this GEMM then `skin`, ran 1.5× the rate of one fused kernel (the GEMM
-    and the skinning of a tile in one block) on an H100: the fused kernel's small tiles
-    saturated L1/shared memory and held occupancy to 25 % (bench/RESULTS.md)."""
+    Two passes, this GEMM then `skin`, outran one fused kernel (the GEMM and the
+    skinning of a tile in one block): the fused kernel's small tiles saturated L1/shared
+    memory and held its occupancy down (bench/RESULTS.md, "The skinning kernel on the GPU")."""
     operand = OPERAND_DTYPE[precision]
     tf32 = precision == "tf32"
 

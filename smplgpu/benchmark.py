@@ -138,7 +138,9 @@ def make_runners(model, backends, with_smplx=True, precisions=("fp32",), vertex_
     if want & {"all", "warp"}:
         try:
             import warp as wp
-            wp.init()
+
+            from .backends.warp_device import init_warp
+            init_warp()
             candidates += [("warp", f"cuda:{i}") for i in range(wp.get_cuda_device_count())]
         except ImportError as e:
             skipped.append(f"warp: {e}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .backends.warp_device import init_warp
+
 BODY_COLOUR = np.array([0.56, 0.70, 0.86])
 BACKGROUND = np.array([1.0, 1.0, 1.0])
 
@@ -39,7 +41,7 @@ def render(vertices, faces, size=256, azimuth=25.0, elevation=10.0, center=None,
         extent = 1.1 * max(np.ptp(cam[..., 0], axis=1).max(), np.ptp(cam[..., 1], axis=1).max())
     scale = size / extent  # orthographic: metres to pixels
     screen = np.stack([cam[..., 0] * scale + size / 2, size / 2 - cam[..., 1] * scale, -cam[..., 2]], axis=-1)
-    wp.init()
+    init_warp()
     device = device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
     depth = wp.full((n, size, size), np.inf, dtype=float, device=device)
     shade = wp.zeros((n, size, size), dtype=float, device=device)

@@ -108,11 +108,13 @@ def build(archs=ARCHS, cache: str | None = None) -> list[Path]:
     cubins and metadata as one bundle an architecture. `cache`: a Warp kernel cache to
     compile into (what is already there is reused); by default a fresh one per arch."""
     import warp as wp
+
+    from .warp_device import init_warp
     written = []
     for arch in archs:
         with tempfile.TemporaryDirectory() as scratch:
             wp.config.kernel_cache_dir = cache or scratch
-            wp.init()
+            init_warp()
             folder = Path(wp.config.kernel_cache_dir)  # the first init adds Warp's version to it
             names = []
             for module, block_dim in shipped_modules():

@@ -1,8 +1,8 @@
 """Large NumPy arrays onto a Warp device through two reused staging buffers.
 
 `wp.array(numpy_array, device="cuda")` copies from pageable memory: the driver stages it
-through its own small pinned buffers one after another (8 GB/s for the fit's 338 MB of
-targets on the H100's host, 42 ms of a 4096-frame fit). Here a few host threads copy
+through its own small pinned buffers one after another (a large part of a fit call's
+time at batch 4096: bench/RESULTS.md, 2026-12-25). Here a few host threads copy
 rows into one pinned buffer (casting and making them contiguous in the same pass) while
 the other buffer's copy to the device runs.
 

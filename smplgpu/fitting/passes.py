@@ -168,8 +168,7 @@ class OpenCLPass(Float32Pass):
     @classmethod
     def model_data(cls, prep, context) -> dict:
         """The float32 copies, fit.cl built for the model's sizes and the skinning
-        tables, on the context's queue (a build and upload cost a fit call about 80 ms
-        on the CPU)."""
+        tables, on the context's queue: built and uploaded once per Fitter, not per call."""
         import pyopencl.array as cla
         up = lambda a, dtype=np.float32: cla.to_device(context.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
         rows = lambda w: tuple(up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731

@@ -71,7 +71,7 @@ import numpy as np
 
 from ..backends.registry import feature_class
 from ..core.atomic import atomic_write
-from ..core.limits import MAX_COORDINATE
+from ..core.limits import check_extent
 from ..core.loaders import load_model
 from ..core.model import BodyModel
 from ..core.rotations import rodrigues
@@ -155,15 +155,6 @@ def check_registrations(name, vertices, n_verts):
         raise ValueError(f"{name} holds NaN or Inf")
     check_extent(name, arr)
     return arr
-
-
-def check_extent(name, vertices):
-    """ValueError unless every coordinate is finite and within MAX_COORDINATE."""
-    with np.errstate(invalid="ignore"):
-        extent = float(np.abs(vertices).max())
-    if not extent <= MAX_COORDINATE:
-        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not finite); "
-                         "registrations are bodies in metres")
 
 
 def check_subjects(name, subjects, n):
