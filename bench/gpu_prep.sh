@@ -24,7 +24,7 @@ find .device/py -name __pycache__ -prune -exec rm -rf {} +
 du -sh .device/py
 rm -rf .device/kcache .device/kc && mkdir -p .device/kc
 python bench/skin_tiles.py --compile-only --arch 90 --cache .device/kcache | grep compiled
-python -m smplgpu.aot --arch 90 --cache .device/kcache | grep wrote  # the shipped sm_90 bundle, from the same entries
+python -m smplgpu.backends.aot --arch 90 --cache .device/kcache | grep wrote  # the shipped sm_90 bundle, from the same entries
 python bench/fit.py --compile-only --arch 90 --cache .device/kcache | grep compiled  # the fit's kernels
 
 tar -C .device/kcache -cf - --exclude=lto "$(python -c 'import warp; print(warp.__version__)')" \

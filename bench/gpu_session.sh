@@ -17,7 +17,7 @@ fi
 quiet() { grep -v '^   \|^Warp\|^Module'; }  # Warp's banner, not the profiles' two-space rows
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm,driver_version --format=csv | tee "$OUT/gpu.txt"
 date -u +%FT%TZ | tee -a "$OUT/gpu.txt"
-part=${1:-kernels}  # kernels | short | min | one | close12 | scale1 | fit | fitbench | jobs | train | peers: a call each, each under the 600 s a call may run
+part=${1:-kernels}  # kernels | short | min | one | close12 | scale1 | fit | fitbench | jobs | house | train | peers: a call each, each under the 600 s a call may run
 if [ "$part" = kernels ]; then
 timeout 60 python bench/skin_tiles.py --only 128,64,32,128 --batch 16384 --json "$OUT/skin_tiles.json" 2>&1 | quiet | tail -8
 timeout 80 python bench/latency.py --calls 500 --json "$OUT/latency.json" 2>&1 | quiet | grep -v "^kernel memcpy\|^kernel memset" | tail -30
@@ -99,6 +99,15 @@ timeout 80 python bench/stream.py --frames 300000 --backend warp --batch 4096 --
   --writers 4 --json "$OUT/stream_h100_pc2.json" 2>&1 | quiet | tail -4
 timeout 100 python bench/synth.py --backend warp --count 5000000 --bbox-count 1000000 --writers 4 --profile \
   --json "$OUT/synth_h100.json" 2>&1 | quiet | tail -20
+elif [ "$part" = house ]; then  # issue #29: the one-house refactor on CUDA (contexts, the engine lock, the Fitter), then speed against its earlier rows
+timeout 200 python -m pytest -q -p no:cacheprovider --tb=short tests/test_backends.py tests/test_engine_api.py \
+  tests/test_engine_exact.py tests/test_engine_modes.py tests/test_mixed_models.py tests/test_aot.py tests/test_synth_sampling.py \
+  tests/test_fit.py tests/test_warp_upload.py tests/test_engine_threads.py tests/test_contexts.py \
+  -k "cuda and not tile_setting" 2>&1 | tail -12 | tee "$OUT/tests_house.txt"
+timeout 100 python bench/forward.py --backend warp --batch 1,16384 --precision fp32,bf16 --vertex-dtype float32 \
+  --min-time 0.2 --json "$OUT/forward_house.json" 2>&1 | grep -v '^bench' | tail -10
+timeout 120 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 --no-smplfitter \
+  --repeat 2 --json "$OUT/fit_house.json" 2>&1 | quiet | tail -6
 elif [ "$part" = train ]; then  # issue #15 at the paper's sizes, the model step's data term on the GPU
 timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
   --backend warp --device cuda --json "$OUT/train_h100.json" --pictures "$OUT/train_h100_pictures" 2>&1 \

@@ -12,6 +12,7 @@ from .core.loaders import load_model
 from .engine import PRECISIONS
 from .formats.writers import FORMATS
 from .jobs.cache import UP_CHOICES
+from .jobs.settings import DEFAULT_RAY_TIMEOUT
 from .training.files import PICTURES, check_paths, check_pictures, load_indices, read_subjects, write_pictures
 from .training.init import part_indices
 from .training.solve import check_lambda
@@ -93,7 +94,8 @@ def cmd_cache(args):
                              backend=args.backend, device=args.device, batch=args.batch,
                              dtype=args.dtype, workers=args.workers, strict=args.strict,
                              progress=not args.quiet, up=args.up, verify=args.verify,
-                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()),
+                             precision=args.precision, ray=args.ray, ray_timeout=args.ray_timeout,
+                             devices=tuple(args.devices or ()),
                              **({"writers": args.writers} if args.writers is not None else {}))
     summary = run_cache(args.motion, settings)
     print(summary.report())
@@ -124,8 +126,9 @@ def cmd_synth(args):
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
                              dtype=args.dtype, backend=args.backend, device=args.device,
                              image_size=(args.width, args.height), progress=not args.quiet,
-                             precision=args.precision, ray=args.ray, devices=tuple(args.devices or ()),
-                             **({"writers": args.writers} if args.writers else {}))
+                             precision=args.precision, ray=args.ray, ray_timeout=args.ray_timeout,
+                             devices=tuple(args.devices or ()),
+                             **({"writers": args.writers} if args.writers is not None else {}))
     summary = run_synth(settings, verify=args.verify)
     print(summary.report(args.outdir))
     return 1 if summary.failures else 0
@@ -237,7 +240,7 @@ def _devices(text):
 
 
 def _scale_out(parser):
-    """--ray / --devices / --precision, shared by cache and synth."""
+    """--ray / --ray-timeout / --devices / --precision, shared by cache and synth."""
     parser.add_argument("--precision", default="fp32", choices=list(PRECISIONS),
                         help="the blend product's mode on CUDA (see README)")
     where = parser.add_mutually_exclusive_group()
@@ -246,6 +249,9 @@ def _scale_out(parser):
     where.add_argument("--devices", type=_devices, metavar="LIST",
                        help="every device of this host, a worker each: 'all' (every CUDA device) or "
                        "e.g. cuda:0,cuda:1 (with --backend)")
+    parser.add_argument("--ray-timeout", type=float, default=DEFAULT_RAY_TIMEOUT, metavar="SECONDS",
+                        help="with --ray ADDRESS: stop if the cluster does not answer within this time "
+                        f"(default {DEFAULT_RAY_TIMEOUT:g})")
 
 
 def build_parser():
@@ -389,6 +395,13 @@ def main(argv=None):
     except OSError as e:
         print(f"smplgpu {args.command}: error: {_os_error(e)}", file=sys.stderr)
         return 2
+    except MemoryError:  # one line, as a full disk is: what ran out, not where
+        print(f"smplgpu {args.command}: error: out of memory (try a smaller --batch, or fewer or shorter inputs)",
+              file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # Ctrl-C: the job cleaned up on its way out; a traceback tells nothing more
+        print(f"smplgpu {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.abc
+import importlib.machinery
 import importlib.util
 import sys
 
@@ -46,14 +47,27 @@ MOVED = {  # old module under smplgpu -> its home now
 }
 
 
+class _AliasSpec(importlib.machinery.ModuleSpec):
+    """An old name's spec whose package is the new home's: `python -m` sets __package__
+    from it, so the module's relative imports resolve where the module now lives."""
+
+    def __init__(self, name, loader, origin, home):
+        super().__init__(name, loader, origin=origin)
+        self.home = home
+
+    @property
+    def parent(self):
+        return self.home
+
+
 class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def find_spec(self, fullname, path=None, target=None):
         package, _, leaf = fullname.rpartition(".")
         if package != __package__ or leaf not in MOVED:
             return None
         # the new file as origin: `python -m` puts it in sys.argv[0]
-        return importlib.util.spec_from_loader(fullname, self, origin=importlib.util.find_spec(
-            self._target(fullname)).origin)
+        target = importlib.util.find_spec(self._target(fullname))
+        return _AliasSpec(fullname, self, origin=target.origin, home=target.parent)
 
     def _target(self, fullname):
         return f"{__package__}.{MOVED[fullname.rpartition('.')[2]]}"

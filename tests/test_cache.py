@@ -335,3 +335,12 @@ def test_writers_out_of_range_refused_by_name(few, tmp_path, writers):
     from smplgpu.jobs.errors import JobError
     with pytest.raises(JobError, match="--writers must be between 1 and 64"):
         _run(few, tmp_path, "npy", writers=writers)
+
+
+def test_model_keys_differing_only_in_case_are_refused_naming_both(tmp_path):
+    # topology-<key>.obj of both would be one file on macOS and Windows
+    from smplgpu.jobs.library import ModelLibrary
+    smplgpu.synthetic_model(n_verts=64, seed=1).save_npz(tmp_path / "Female.npz")
+    smplgpu.synthetic_model(n_verts=64, seed=2).save_npz(tmp_path / "female.npz")
+    with pytest.raises(ValueError, match=r"Female\.npz and female\.npz|female\.npz and Female\.npz"):
+        ModelLibrary(tmp_path)

@@ -166,3 +166,18 @@ def test_frames_with_non_utf8_names_read(tmp_path, rng, fmt):
     os.rename(os.path.join(folder, first), os.path.join(folder, os.fsdecode(b"\xff" + os.fsencode(first))))
     cache = read_cache(folder, n_verts=N_VERTS)
     np.testing.assert_allclose(cache.vertices, np.roll(frames, -1, axis=0), rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("special", ["/dev/zero", "fifo"])
+def test_a_frame_that_is_not_a_regular_file_is_refused_unread(tmp_path, special):
+    # /dev/zero would fill the memory, a FIFO hang the read: refused from its stat alone
+    folder = tmp_path / "w.obj.d"
+    folder.mkdir()
+    (folder / "frame_000000.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    frame = folder / "frame_000001.obj"
+    if special == "fifo":
+        os.mkfifo(frame)
+    else:
+        frame.symlink_to(special)
+    with pytest.raises(ValueError, match="frame_000001.obj is not a regular frame file"):
+        read_cache(str(folder))

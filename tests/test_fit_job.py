@@ -113,6 +113,7 @@ def test_a_fit_that_overflows_is_a_failure_not_a_result(round_trip, tmp_path):
     summary = run_fit([tmp_path / "in"], FitSettings(outdir=str(tmp_path / "o"), model=str(root / "SMPL_NEUTRAL.npz"),
                                                      backend="numpy", progress=False))
     assert [os.path.basename(p) for p, _ in summary.failures] == ["big.pc2"] and summary.sequences == 0
+    assert "vertices reach 3e+38: beyond 100000 m" in summary.failures[0][1]  # core.limits.check_extent
 
 
 def test_another_device_architecture_redoes_the_fits(round_trip, tmp_path, monkeypatch):
@@ -130,3 +131,12 @@ def test_another_device_architecture_redoes_the_fits(round_trip, tmp_path, monke
     monkeypatch.setattr(fingerprint, "compute_identity", lambda engine: {**identity(engine), "arch": "sm_90"})
     again = run_fit([tmp_path / "c"], settings)
     assert again.skipped == 0 and again.sequences == 2, again.report()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -2e5])
+def test_check_extent_is_the_one_bound_of_fit_and_train(bad):
+    from smplgpu.core.limits import MAX_COORDINATE, check_extent
+    check_extent("vertices", np.zeros((0, 3)))
+    check_extent("vertices", np.full((2, 3), -MAX_COORDINATE))
+    with pytest.raises(ValueError, match=r"^caches reach .*beyond 100000 m"):
+        check_extent("caches", np.array([[0.0, bad, 1.0]]))

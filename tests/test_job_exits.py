@@ -56,7 +56,6 @@ def _no_frames(path):
     np.save(path.with_suffix(".npy"), np.zeros((0, 72), np.float32))
 
 
-@pytest.mark.xfail(reason="issue 30 item 9: not fixed yet", strict=True)
 @pytest.mark.parametrize("make_bad", [_wide_poses, _no_frames], ids=["216-wide poses", "0-frame npy"])
 def test_synth_names_and_skips_an_unmappable_motion_file(capsys, tmp_path, make_bad):
     for i in range(2):
@@ -72,7 +71,6 @@ def test_synth_names_and_skips_an_unmappable_motion_file(capsys, tmp_path, make_
 
 # --- 10: a Ray address that cannot be reached -------------------------------------------
 
-@pytest.mark.xfail(reason="issue 30 item 10: not fixed yet", strict=True)
 def test_unreachable_ray_address_stops_in_one_line_before_the_folder_is_touched(tmp_path):
     out = tmp_path / "out"
     started = time.monotonic()
@@ -105,7 +103,6 @@ def test_fit_on_a_bogus_device_stops_once_with_exit_2(capsys, tmp_path, small_mo
 # digits), and atomic_write's adds "p<pid>.": with a pid of 3 digits or more, names 27 bytes
 # short of NAME_MAX (a streamed cache) and 30 short (a fit's .npz) still overflow.
 
-@pytest.mark.xfail(reason="issue 30 item 13: not fixed yet", strict=True)
 def test_a_cache_name_27_bytes_short_of_name_max_is_written(capsys, tmp_path, small_model):
     stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 27 - len(".pc2"))
     write_motion(tmp_path / "in" / f"{stem}.npz")
@@ -115,7 +112,6 @@ def test_a_cache_name_27_bytes_short_of_name_max_is_written(capsys, tmp_path, sm
     assert os.path.getsize(tmp_path / "out" / f"{stem}.pc2") > 0
 
 
-@pytest.mark.xfail(reason="issue 30 item 13: not fixed yet", strict=True)
 def test_a_fit_name_30_bytes_short_of_name_max_is_written(capsys, tmp_path, small_model):
     stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 30 - len(".npz"))
     write_motion(tmp_path / "in" / "short.npz")
@@ -127,9 +123,37 @@ def test_a_fit_name_30_bytes_short_of_name_max_is_written(capsys, tmp_path, smal
     assert os.path.getsize(tmp_path / "fits" / f"{stem}.npz") > 0
 
 
+def test_an_output_name_longer_than_name_max_fails_its_input_named(capsys, tmp_path, small_model):
+    stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - len(".npz"))  # its .obj.d is 2 bytes too long
+    write_motion(tmp_path / "in" / f"{stem}.npz")
+    write_motion(tmp_path / "in" / "short.npz", seed=1)
+    out = tmp_path / "out"
+    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
+                   "-q", "--format", "obj")
+    assert rc == 1 and "1 failed" in said and f"{stem}.npz" in said and "longer than" in said, said
+    assert os.path.isdir(out / "short.obj.d")
+
+
+def test_a_dead_jobs_shortened_temporary_is_removed(capsys, tmp_path, small_model):
+    from smplgpu.core.atomic import TEMPORARY_NAME, temporary_path
+
+    stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 10 - len(".pc2"))
+    write_motion(tmp_path / "in" / f"{stem}.npz")
+    out = tmp_path / "out"
+    dead = temporary_path(str(out / f"{stem}.pc2"), "j1-0000dead")  # no lock of job j1-0000dead: it is gone
+    name = os.path.basename(dead)
+    assert TEMPORARY_NAME.match(name) and len(name) < 80
+    os.makedirs(out)
+    with open(dead, "wb") as f:
+        f.write(b"half a cache")
+    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
+                   "-q")
+    assert rc == 0, said
+    assert not os.path.exists(dead)
+
+
 # --- 14: outputs that differ only in case ------------------------------------------------
 
-@pytest.mark.xfail(reason="issue 30 item 14: not fixed yet", strict=True)
 def test_outputs_differing_only_in_case_fail_the_second_input_named(capsys, tmp_path, small_model):
     # on macOS or Windows both would be one file: the check holds on every file system
     write_motion(tmp_path / "in" / "Walk.npz", seed=0)
@@ -142,9 +166,34 @@ def test_outputs_differing_only_in_case_fail_the_second_input_named(capsys, tmp_
     assert len([f for f in os.listdir(out) if f.lower() == "walk.pc2"]) == 1
 
 
+def test_an_output_differing_only_in_case_from_a_recorded_one_fails_named(capsys, tmp_path, small_model):
+    write_motion(tmp_path / "in" / "Walk.npz", seed=0)
+    out = tmp_path / "out"
+    base = ["--model", small_model, "--backend", "numpy", "-q"]
+    assert run(capsys, "cache", tmp_path / "in", "-o", out, *base)[0] == 0
+    os.rename(tmp_path / "in" / "Walk.npz", tmp_path / "in" / "walk.npz")
+    before = (out / "Walk.pc2").read_bytes()
+    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, *base)
+    assert rc == 1 and "walk.npz" in said and "only in case" in said, said
+    assert (out / "Walk.pc2").read_bytes() == before and not (out / "walk.pc2").exists()
+
+
+def test_demo_never_replaces_a_users_picture(capsys, tmp_path, monkeypatch):
+    # a reader that refuses every motion ends the demo after its motion files, fast
+    def refuse(path):
+        raise ValueError("stopped by the test after the demo's motion files")
+
+    monkeypatch.setitem(smplgpu.formats.motion.READERS, ".npz", refuse)
+    out = tmp_path / "demo"
+    (out / "motion").mkdir(parents=True)
+    (out / "motion" / "walk_000.npz").write_bytes(b"a user's own file")  # there before any demo
+    rc, said = run(capsys, "demo", "-o", out, "--backend", "numpy", "-q")
+    assert (out / "motion" / "walk_000.npz").read_bytes() == b"a user's own file"
+    assert rc == 2 and "walk_000.npz" in said, said
+
+
 # --- 15: Ctrl-C, the disk-full estimate, synth --writers 0 -------------------------------
 
-@pytest.mark.xfail(reason="issue 30 item 15 (Ctrl-C): not fixed yet", strict=True)
 def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, small_model):
     for i in range(60):
         write_motion(tmp_path / "in" / f"m{i:02d}.npz", seed=i, frames=300)
@@ -164,7 +213,6 @@ def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, small_model):
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
-@pytest.mark.xfail(reason="issue 30 item 15 (disk-full estimate): not fixed yet", strict=True)
 def test_disk_full_estimate_counts_only_outputs_still_to_write(tmp_path):
     # the free body (13,380 vertices): a 10-frame cache is 1.5 MiB, the 160-frame one 24.5 MiB
     n_verts = smplgpu.load_model("default").n_verts
@@ -184,9 +232,27 @@ def test_disk_full_estimate_counts_only_outputs_still_to_write(tmp_path):
     assert abs(int(need.group(1)) - left * n_verts * 3 * 4 / 2**20) <= 1, r.stderr
 
 
-@pytest.mark.xfail(reason="issue 30 item 15 (synth --writers 0): not fixed yet", strict=True)
 def test_synth_refuses_zero_writers_by_name(capsys, tmp_path):
     rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
                    "--writers", "0")
     assert rc == 2 and "--writers" in said, said
     assert not os.path.exists(tmp_path / "out")
+
+
+@pytest.mark.parametrize("timeout", ["0", "nan", "-1"])
+def test_a_ray_timeout_out_of_range_is_refused_by_name(capsys, tmp_path, timeout):
+    rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
+                   "--ray", "10.255.255.1:6379", "--ray-timeout", timeout)
+    assert rc == 2 and "--ray-timeout" in said, said
+    assert not os.path.exists(tmp_path / "out")
+
+
+def test_synth_with_no_usable_motion_file_stops_with_exit_2(capsys, tmp_path):
+    _wide_poses(tmp_path / "motion" / "wide.npz")
+    _no_frames(tmp_path / "motion" / "empty.npz")
+    rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--motion", tmp_path / "motion",
+                   "--backend", "numpy", "-q")
+    assert rc == 2, said
+    errors = [line for line in said.splitlines() if ": error: " in line]
+    assert len(errors) == 1 and "no usable motion file" in errors[0], said
+    assert "wide.npz" in said and "empty.npy" in said, said  # each skipped file named

@@ -16,18 +16,29 @@ from smplgpu.jobs.synth import SynthSettings, run_synth
 model_path = job_cases.model_path  # the small model every test here takes: a fixture
 
 
-def test_resume_redoes_truncated_or_altered_outputs(tmp_path, model_path):
+def test_resume_redoes_altered_outputs_and_keeps_files_changed_since(tmp_path, model_path):
     corpus(tmp_path / "in", n=3)
     out = tmp_path / "out"
     cache([tmp_path / "in"], out, model_path)
     clean = tree(out)
+    # truncated: no longer the file the manifest records (size, mtime): someone else's
+    # now, kept and named; once moved away the unit is redone
     with open(out / "s0" / "m0.pc2", "r+b") as f:
         f.truncate(100)
     summary = cache([tmp_path / "in"], out, model_path)
+    assert summary.sequences == 0 and summary.skipped == 2 and os.path.getsize(out / "s0" / "m0.pc2") == 100
+    assert [os.path.basename(p) for p, _ in summary.failures] == ["m0.npz"]
+    assert "not written by smplgpu" in summary.failures[0][1]
+    os.unlink(out / "s0" / "m0.pc2")
+    summary = cache([tmp_path / "in"], out, model_path)
     assert summary.sequences == 1 and summary.skipped == 2 and tree(out) == clean
-    data = bytearray((out / "s1" / "m1.pc2").read_bytes())
-    data[-1] ^= 0xFF  # same size, same frame count: only the hash tells
-    (out / "s1" / "m1.pc2").write_bytes(bytes(data))
+    # altered with its size and mtime kept: still the recorded file, and only the hash tells
+    path = out / "s1" / "m1.pc2"
+    st = os.stat(path)
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
     assert cache([tmp_path / "in"], out, model_path).skipped == 3
     assert cache([tmp_path / "in"], out, model_path, verify=True).sequences == 1 and tree(out) == clean
 

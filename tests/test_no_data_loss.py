@@ -40,7 +40,6 @@ def cache(capsys, motion_dir, out, model, *extra):
     return rc, captured.out + captured.err
 
 
-@pytest.mark.xfail(reason="issue 30 item 1: not fixed yet", strict=True)
 def test_output_link_to_a_users_file_is_never_written(capsys, tmp_path, motion_dir, small_model):
     out = tmp_path / "out"
     assert cache(capsys, motion_dir, out, small_model)[0] == 0
@@ -56,7 +55,6 @@ def test_output_link_to_a_users_file_is_never_written(capsys, tmp_path, motion_d
     assert rc == 1 and "wave" in said and "1 failed" in said, said
 
 
-@pytest.mark.xfail(reason="issue 30 item 2: not fixed yet", strict=True)
 def test_user_files_inside_a_per_frame_folder_are_never_deleted(capsys, tmp_path, motion_dir, small_model):
     out = tmp_path / "out"
     assert cache(capsys, motion_dir, out, small_model, "--format", "obj")[0] == 0
@@ -70,7 +68,6 @@ def test_user_files_inside_a_per_frame_folder_are_never_deleted(capsys, tmp_path
     assert rc == 1 and "wave" in said, said
 
 
-@pytest.mark.xfail(reason="issue 30 item 2: not fixed yet", strict=True)
 def test_a_users_folder_at_an_output_path_is_never_deleted(capsys, tmp_path, motion_dir, small_model):
     out = tmp_path / "out"
     assert cache(capsys, motion_dir, out, small_model)[0] == 0
@@ -82,7 +79,6 @@ def test_a_users_folder_at_an_output_path_is_never_deleted(capsys, tmp_path, mot
     assert rc == 1 and "wave.pc2" in said, said
 
 
-@pytest.mark.xfail(reason="issue 30 item 14 (demo -o): not fixed yet", strict=True)
 def test_demo_never_replaces_a_users_file_put_where_its_motion_was(capsys, tmp_path, monkeypatch):
     # the demo writes (and records) its motion files first, then runs its cache jobs: a
     # reader that refuses every motion ends each run there, in a second instead of a minute
@@ -103,3 +99,134 @@ def test_demo_never_replaces_a_users_file_put_where_its_motion_was(capsys, tmp_p
     said = capsys.readouterr().err
     assert mine.read_bytes() == USER_BYTES
     assert rc == 2 and "walk_000.npz" in said, said
+
+
+def run(capsys, *args):
+    """(exit status, stdout + stderr) of any command run in this process."""
+    capsys.readouterr()
+    rc = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return rc, captured.out + captured.err
+
+
+def link_to_a_users_file(path, keep):
+    """Replace the output at `path` by a link to a user's file in folder `keep`."""
+    keep.mkdir()
+    (keep / ("important" + path.suffix)).write_bytes(USER_BYTES)
+    os.unlink(path)
+    os.symlink(os.path.join(keep.name, "important" + path.suffix), path)
+    return keep / ("important" + path.suffix)
+
+
+def fit(capsys, caches, out, model, *extra):
+    return run(capsys, "fit", caches, "-o", out, "--model", model, "--backend", "numpy", "-q",
+               "--iterations", "0", *extra)
+
+
+def synth(capsys, out, *extra):
+    return run(capsys, "synth", "-o", out, "--count", "10", "--shard-size", "10", "--backend", "numpy", "-q",
+               *extra)
+
+
+def test_fit_output_link_to_a_users_file_is_never_written(capsys, tmp_path, motion_dir, small_model):
+    assert cache(capsys, motion_dir, tmp_path / "caches", small_model)[0] == 0
+    out = tmp_path / "fits"
+    assert fit(capsys, tmp_path / "caches", out, small_model)[0] == 0
+    mine = link_to_a_users_file(out / "wave.npz", out / "keep")
+    rc, said = fit(capsys, tmp_path / "caches", out, small_model, "--iterations", "1")  # other settings
+    assert mine.read_bytes() == USER_BYTES and os.path.islink(out / "wave.npz")
+    assert rc == 1 and "wave.pc2" in said and "1 failed" in said, said
+
+
+def test_fit_never_removes_a_users_folder_at_its_output_path(capsys, tmp_path, motion_dir, small_model):
+    assert cache(capsys, motion_dir, tmp_path / "caches", small_model)[0] == 0
+    out = tmp_path / "fits"
+    assert fit(capsys, tmp_path / "caches", out, small_model)[0] == 0
+    os.unlink(out / "wave.npz")
+    (out / "wave.npz").mkdir()
+    (out / "wave.npz" / "mine.txt").write_bytes(USER_BYTES)
+    rc, said = fit(capsys, tmp_path / "caches", out, small_model)
+    assert (out / "wave.npz" / "mine.txt").read_bytes() == USER_BYTES
+    assert rc == 1 and "wave.npz" in said, said
+
+
+@pytest.mark.parametrize("make", ["link", "folder"])
+def test_synth_never_writes_through_or_removes_what_replaced_a_shard(capsys, tmp_path, make):
+    out = tmp_path / "d"
+    assert synth(capsys, out)[0] == 0
+    shard = out / "shard_00000.npz"
+    if make == "link":
+        mine = link_to_a_users_file(shard, out / "keep")
+    else:
+        os.unlink(shard)
+        shard.mkdir()
+        mine = shard / "mine.txt"
+        mine.write_bytes(USER_BYTES)
+    rc, said = synth(capsys, out)
+    assert mine.read_bytes() == USER_BYTES and os.path.islink(shard) == (make == "link")
+    assert rc == 1 and "shard_00000.npz" in said, said
+
+
+def test_a_users_file_where_a_per_frame_folder_was_is_never_removed(capsys, tmp_path, motion_dir, small_model):
+    out = tmp_path / "out"
+    assert cache(capsys, motion_dir, out, small_model, "--format", "obj")[0] == 0
+    frames = out / "wave.obj.d"
+    for name in os.listdir(frames):
+        os.unlink(frames / name)
+    os.rmdir(frames)
+    frames.write_bytes(USER_BYTES)  # a file where the job's folder was
+    rc, said = cache(capsys, motion_dir, out, small_model, "--format", "obj")
+    assert frames.read_bytes() == USER_BYTES
+    assert rc == 1 and "wave.obj.d" in said, said
+
+
+def test_a_link_to_a_users_folder_at_a_per_frame_output_is_never_written(capsys, tmp_path, motion_dir,
+                                                                        small_model):
+    out = tmp_path / "out"
+    assert cache(capsys, motion_dir, out, small_model, "--format", "obj")[0] == 0
+    frames = out / "wave.obj.d"
+    keep = tmp_path / "renders"  # the user's folder, of frames named as the job's
+    os.rename(frames, keep)
+    os.symlink(keep, frames)
+    before = {name: (keep / name).read_bytes() for name in os.listdir(keep)}
+    rc, said = cache(capsys, motion_dir, out, small_model, "--format", "obj", "--up", "y")
+    assert {name: (keep / name).read_bytes() for name in os.listdir(keep)} == before
+    assert os.path.islink(frames) and rc == 1 and "wave.obj.d" in said, said
+
+
+def test_the_jobs_own_per_frame_folder_is_replaced_when_settings_change(capsys, tmp_path, motion_dir,
+                                                                        small_model):
+    out = tmp_path / "out"
+    assert cache(capsys, motion_dir, out, small_model, "--format", "obj")[0] == 0
+    frames = sorted(os.listdir(out / "wave.obj.d"))
+    rc, said = cache(capsys, motion_dir, out, small_model, "--format", "obj", "--up", "y")
+    assert rc == 0 and "0 failed" in said, said
+    assert sorted(os.listdir(out / "wave.obj.d")) == frames
+    assert not [n for n in os.listdir(out) if n.startswith(".smplgpu-tmp")]
+
+
+def test_a_link_at_a_topology_path_is_never_written_through(capsys, tmp_path, motion_dir, small_model):
+    out = tmp_path / "out"
+    assert cache(capsys, motion_dir, out, small_model)[0] == 0
+    topology = next(n for n in os.listdir(out) if n.startswith("topology-"))
+    mine = link_to_a_users_file(out / topology, tmp_path / "keep")
+    rc, said = cache(capsys, motion_dir, out, small_model, "--up", "y")  # other settings: the unit is redone
+    assert mine.read_bytes() == USER_BYTES and os.path.islink(out / topology)
+    assert rc == 1 and topology in said, said
+
+
+def test_distributed_workers_never_replace_a_users_file_with_a_damaged_manifest(tmp_path, motion_dir,
+                                                                             small_model):
+    from smplgpu.jobs.cache import CacheSettings, run_cache
+
+    settings = dict(model=str(small_model), backend="numpy", progress=False)
+    out = tmp_path / "out"
+    assert run_cache([str(motion_dir)], CacheSettings(outdir=str(out), **settings)).ok
+    with open(out / "manifest.jsonl", "ab") as f:
+        f.write(b"{torn line\n")  # a damaged record: the workers once took every file as theirs
+    os.unlink(out / "wave.pc2")
+    (out / "wave.pc2").write_bytes(USER_BYTES)
+    summary = run_cache([str(motion_dir)], CacheSettings(outdir=str(out), devices=("cpu", "cpu"), up="y",
+                                                         **settings))
+    assert (out / "wave.pc2").read_bytes() == USER_BYTES
+    assert [os.path.basename(p) for p, _ in summary.failures] == ["wave.npz"], summary.failures

@@ -71,7 +71,6 @@ def save(model, path):
         model.save_npz(path)
 
 
-@pytest.mark.xfail(reason="issue 30 item 4: not fixed yet", strict=True)
 @pytest.mark.parametrize("first, second", [("smpl/female.npz", "smpl_female.npz"), ("female.npz", "female.pkl")])
 def test_model_files_whose_keys_collide_never_pose_with_another_models_data(capsys, tmp_path, first, second):
     # both files of a pair get one key today ("smpl_female", "female")
@@ -115,7 +114,6 @@ def rewrite_after_reading(monkeypatch, times):
     return rewritten
 
 
-@pytest.mark.xfail(reason="issue 30 item 5: not fixed yet", strict=True)
 def test_cache_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, tmp_path, small_model,
                                                                       monkeypatch):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
@@ -131,7 +129,6 @@ def test_cache_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, 
     assert rc == 0 and out.read_bytes() == clean.read_bytes(), said
 
 
-@pytest.mark.xfail(reason="issue 30 item 5: not fixed yet", strict=True)
 def test_cache_input_that_keeps_changing_while_read_fails_named(capsys, tmp_path, small_model, monkeypatch):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     rewrite_after_reading(monkeypatch, times=10)
@@ -142,7 +139,41 @@ def test_cache_input_that_keeps_changing_while_read_fails_named(capsys, tmp_path
     assert not (tmp_path / "out" / "wave.pc2").exists()
 
 
-@pytest.mark.xfail(reason="issue 30 item 5 (fit): not fixed yet", strict=True)
+def test_with_verify_an_input_rewritten_keeping_size_and_mtime_is_redone(capsys, tmp_path, small_model,
+                                                                         monkeypatch):
+    write_motion(tmp_path / "in" / "wave.npz", seed=0)
+    args = ["cache", tmp_path / "in", "--model", small_model, "--backend", "numpy", "-q", "--verify"]
+    read_npz = smplgpu.formats.motion.READERS[".npz"]
+    rewritten = []
+
+    def read_then_rewrite(path):  # a new take in the same file, its mtime put back: only the hash tells
+        seq = read_npz(path)
+        if not rewritten:
+            rewritten.append(path)
+            st = os.stat(path)
+            with open(path, "r+b") as f:
+                f.write(_same_size_take(path, seed=5))
+            os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+        return seq
+
+    monkeypatch.setitem(smplgpu.formats.motion.READERS, ".npz", read_then_rewrite)
+    rc, said = run(capsys, *args, "-o", tmp_path / "out")
+    monkeypatch.undo()
+    assert rewritten and rc == 0, said
+    assert run(capsys, *args, "-o", tmp_path / "clean")[0] == 0
+    assert (tmp_path / "out" / "wave.pc2").read_bytes() == (tmp_path / "clean" / "wave.pc2").read_bytes()
+
+
+def _same_size_take(path, seed):
+    """The bytes of another take of the motion file at `path`, of the same size."""
+    other = os.path.join(os.path.dirname(path), ".other-take.npz")
+    write_motion(other, seed)
+    data = open(other, "rb").read()
+    os.unlink(other)
+    assert len(data) == os.path.getsize(path)
+    return data
+
+
 def test_fit_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, tmp_path, small_model,
                                                                      monkeypatch):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
@@ -177,7 +208,6 @@ def test_fit_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, tm
     same_fit(tmp_path / "fits" / "wave.npz", tmp_path / "clean" / "wave.npz")
 
 
-@pytest.mark.xfail(reason="issue 30 item 6: not fixed yet", strict=True)
 def test_fit_resume_sees_a_changed_frame_of_an_obj_folder(capsys, tmp_path, small_model):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     base = ["--model", small_model, "--backend", "numpy", "-q"]
@@ -197,7 +227,6 @@ def shards(folder):
     return {f: (folder / f).read_bytes() for f in sorted(os.listdir(folder)) if f.endswith(".npz")}
 
 
-@pytest.mark.xfail(reason="issue 30 item 7: not fixed yet", strict=True)
 def test_synth_resume_never_mixes_motions_edited_in_place(capsys, tmp_path):
     for i in range(2):
         write_motion(tmp_path / "motion" / f"m{i}.npz", seed=i, frames=8)

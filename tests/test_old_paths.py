@@ -70,3 +70,15 @@ def test_the_package_entry_runs():
     done = subprocess.run([sys.executable, "-m", "smplgpu", "--help"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "usage" in done.stdout, done.stderr[-2000:]
     assert smplgpu.__version__
+
+
+def test_python_m_on_an_old_path_resolves_relative_imports_at_the_new_home():
+    # `python -m smplgpu.aot` runs backends/aot.py's code as __main__ under the old name;
+    # build()'s function-local `from .warp_device import ...` must resolve in
+    # smplgpu.backends, not in smplgpu (no architectures given: nothing is compiled). In a
+    # fresh interpreter, as `python -m` starts one: here the old name is already imported.
+    code = ("import runpy; ns = runpy.run_module('smplgpu.aot', run_name='not_main'); "
+            "assert ns['__package__'] == 'smplgpu.backends', ns['__package__']; "
+            "assert ns['build']([], None) == []")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr

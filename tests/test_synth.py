@@ -200,3 +200,30 @@ def test_shards_are_np_savez_bytes(rng):
     save_npz(ours, arrays)
     np.savez(numpys, **arrays)
     assert ours.getvalue() == numpys.getvalue()
+
+
+def test_motion_digests_are_recorded_and_reused_until_a_file_changes(tmp_path, monkeypatch):
+    """synth --motion fingerprints its motion files by content; the SHA-256 of a file of
+    unchanged size, mtime_ns and inode is taken from the record beside the outputs."""
+    from smplgpu.jobs import fingerprint
+    motion = tmp_path / "motion"
+    motion.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        np.savez(motion / f"m{i}.npz", poses=rng.normal(0, 0.3, (8, 72)), trans=np.zeros((8, 3)),
+                 betas=np.zeros(10), mocap_framerate=np.array(30.0))
+        os.utime(motion / f"m{i}.npz", ns=(10**18, 10**18))  # long ago: no racy stat
+    hashed, file_hash = [], fingerprint.file_hash
+    monkeypatch.setattr(fingerprint, "file_hash", lambda p: hashed.append(p) or file_hash(p))
+    kw = dict(count=10, shard_size=10, motion=str(motion), backend="numpy")
+    _synth(tmp_path / "d", **kw)
+    assert len(hashed) == 2 and (tmp_path / "d" / fingerprint.CONTENT_DIGESTS).exists()
+    hashed.clear()
+    _synth(tmp_path / "d", **kw)  # nothing changed: every digest from the record
+    assert hashed == []
+    np.savez(motion / "m1.npz", poses=rng.normal(0, 0.3, (8, 72)), trans=np.zeros((8, 3)),
+             betas=np.zeros(10), mocap_framerate=np.array(30.0))  # same size, new content
+    os.utime(motion / "m1.npz", ns=(10**18 + 1, 10**18 + 1))
+    with pytest.raises(ValueError, match="other settings"):
+        _synth(tmp_path / "d", **kw)
+    assert [os.path.basename(p) for p in hashed] == ["m1.npz"]

@@ -9,7 +9,7 @@ On first use on a device of that architecture the entries are copied into Warp's
 their content hash; a changed kernel, another Warp version or another architecture finds
 nothing and compiles as usual.
 
-    python -m smplgpu.aot --arch 80,86,89,90     # rebuild the bundles (no GPU needed)
+    python -m smplgpu.backends.aot --arch 80,86,89,90     # rebuild the bundles (no GPU needed)
 """
 from __future__ import annotations
 

@@ -15,6 +15,9 @@ import threading
 TMP_PREFIX = ".smplgpu-tmp-"
 JOB_ID_PATTERN = r"j[0-9]+-[0-9a-f]{8}"
 TEMPORARY_NAME = re.compile(rf"^{re.escape(TMP_PREFIX)}({JOB_ID_PATTERN})\.")
+# the longest file name (bytes) of Linux and macOS file systems: longer output names fail
+NAME_MAX = 255
+_HASHED_NAME = 32  # hex digits of a shortened temporary's name
 _UMASK_LOCK = threading.Lock()
 
 
@@ -52,9 +55,16 @@ def process_job_id() -> str:
 
 def temporary_path(path: str, job_id: str | None = None) -> str:
     """Where `path` is written before it is complete: beside it (one rename away), under
-    a name that carries the writer's job id and that no output of a job can take."""
+    a name that carries the writer's job id and that no output of a job can take. A
+    name too long for that (the prefix takes about 30 bytes of NAME_MAX) is shortened
+    to a hash of it, keeping the prefix, the job id (the cleanup tells whose it is)
+    and a short extension (a writer may choose its format by it)."""
     head, tail = os.path.split(path)
-    return os.path.join(head, f"{TMP_PREFIX}{job_id or process_job_id()}.{tail}")
+    name = f"{TMP_PREFIX}{job_id or process_job_id()}."
+    if len(os.fsencode(name + tail)) > NAME_MAX:
+        ext = os.path.splitext(tail)[1]
+        tail = hashlib.sha256(os.fsencode(tail)).hexdigest()[:_HASHED_NAME] + (ext if len(ext) <= 16 else "")
+    return os.path.join(head, name + tail)
 
 
 def fsync_dir(path: str) -> None:
@@ -69,8 +79,10 @@ def fsync_dir(path: str) -> None:
 def atomic_write(path: str, write, job_id: str | None = None) -> None:
     """Call write(fileobj) on a temporary beside `path`, fsync it, rename it into place
     and fsync the folder (with the permissions a plain open() would give)."""
-    path = os.path.abspath(path)
-    directory = os.path.dirname(path)
+    # the folder as the kernel resolves it (abspath would drop `link/..` as text and write
+    # beside the link instead of beside its target), the last component kept as given
+    directory = os.path.realpath(os.path.dirname(path) or ".")
+    path = os.path.join(directory, os.path.basename(path))
     os.makedirs(directory, exist_ok=True)
     # the process in the name too: a job's workers may write one shared file (a folder's
     # topology) at the same time, each through a temporary of its own

@@ -17,6 +17,7 @@ MAX_ARRAY_BYTES = 2 << 30  # 2 GiB: AMASS's longest SMPL-X sequences are ~100 MB
 MAX_MEMBER_EXPANSION = 100  # deflate of real mocap floats gains < 3x; only runs of zeros gain more
 SLACK_BYTES = 1 << 20
 MAX_FRAMES = 10_000_000  # about 23 hours at 120 fps
+MAX_FRAME_FILE_BYTES = 256 << 20  # one OBJ/PLY frame: a 100,000-vertex ASCII mesh with faces is ~15 MB
 # Vertex caches and registrations are bodies in metres: at 1e30 a fit's squares overflow
 # (training ended in "SVD did not converge") and float32 fits lose every digit.
 MAX_COORDINATE = 1e5
@@ -106,3 +107,13 @@ def npy_shapes(path) -> dict:
 def check_frames(what: str, frames: int) -> None:
     if frames > MAX_FRAMES:
         raise ValueError(f"{what} would have {frames} frames, over the limit of {MAX_FRAMES}")
+
+
+def check_extent(name: str, values) -> None:
+    """ValueError naming `name` unless every coordinate of `values` is finite and within
+    MAX_COORDINATE (vertex caches and registrations are bodies in metres); empty passes."""
+    with np.errstate(invalid="ignore"):
+        extent = float(np.abs(values).max()) if np.size(values) else 0.0
+    if not extent <= MAX_COORDINATE:  # NaN compares false too
+        raise ValueError(f"{name} reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not finite); "
+                         "a body in metres lies well inside")

@@ -174,6 +174,8 @@ def read_npy(path) -> MotionSequence:
         _fail(path, f"not a readable .npy ({e})")
     if pose.dtype.kind != "f" or pose.ndim < 2:
         _fail(path, f"expected a T×3J float pose array, got {pose.dtype} {pose.shape}")
+    if pose.size == 0:  # reshape(0, -1) cannot infer the width
+        _fail(path, f"holds no frames (shape {pose.shape})")
     pose = pose.reshape(len(pose), -1).astype(np.float64)
     trans = np.zeros((len(pose), 3))
     _check(path, pose, trans, np.zeros(0), DEFAULT_FPS)

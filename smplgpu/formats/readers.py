@@ -16,7 +16,7 @@ import stat
 
 import numpy as np
 
-from ..core.limits import npy_header
+from ..core.limits import MAX_FRAME_FILE_BYTES, npy_header
 from .mdd import read_mdd
 from .pc2 import read_pc2
 from .stream import VertexCache, check_counts, check_size, fail
@@ -89,11 +89,15 @@ def read_mesh_folder(path) -> VertexCache:
     # OBJ loading otherwise drops vertices no face uses and reorders by face use
     options = {"maintain_order": True} if kinds == {".obj"} else {}
     for name in names:
+        frame = os.path.join(path, name)
+        st = os.stat(frame)  # a FIFO would hang the read, /dev/zero fill the memory
+        if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_FRAME_FILE_BYTES:
+            fail(path, f"{name} is not a regular frame file of at most {MAX_FRAME_FILE_BYTES >> 20} MiB")
         try:
             # from the bytes, nameless: trimesh encodes a file's name as UTF-8 (in its
             # scene graph's hash), so a non-UTF-8 name failed a good frame
-            with open(os.path.join(path, name), "rb") as f:
-                data = io.BytesIO(f.read())
+            with open(frame, "rb") as f:
+                data = io.BytesIO(f.read(MAX_FRAME_FILE_BYTES + 1))
             mesh = trimesh.load(data, file_type=os.path.splitext(name)[1][1:].lower(), process=False,
                                 force="mesh", **options)
             frames.append(np.asarray(mesh.vertices, dtype=np.float32))

@@ -41,7 +41,7 @@ from ..formats.motion import (
     resample,
 )
 from ..formats.writers import FORMATS, UP_AXES, topology_bytes
-from .commit import commit_bytes, commit_temporary, input_identity
+from .commit import InputChanged, commit_bytes, commit_temporary, input_identity
 from .errors import InputFailed, JobError, disk_full_message, os_reason
 from .files import find_files, resolve_output
 from .kind import JobKind
@@ -50,7 +50,7 @@ from .manifest import SHARED_FILE_KIND
 from .plan import Unit
 from .run import run_job
 from .scheduler import FramePacker, Pipeline
-from .settings import JobSettings
+from .settings import DEFAULT_RAY_TIMEOUT, JobSettings
 from .summary import JobSummary
 
 MOTION_EXTENSIONS = tuple(READERS)  # the formats motion.read_motion knows
@@ -98,6 +98,7 @@ class CacheSettings(JobSettings):
     verify: bool = False  # resume checks the SHA-256 of finished outputs, not only size and frames
     precision: str = "fp32"
     ray: str | None = None  # "local", "auto" or a cluster address: units run on Ray workers
+    ray_timeout: float = DEFAULT_RAY_TIMEOUT  # seconds a cluster address may take to answer
     devices: tuple = ()  # several devices of this host, a worker process each
 
 
@@ -231,7 +232,7 @@ class _Job:
         if not self.ledger.take(unit):
             return None
         try:
-            source = input_identity(unit.path)
+            source = input_identity(unit.path, with_hash=self.s.verify)
             seq = read_motion(unit.path)
             if self.s.fps:
                 seq = resample(seq, self.s.fps)
@@ -377,12 +378,19 @@ class _Job:
             commit_bytes(self.ledger, rel, path, data, mark_writing=False, kind=SHARED_FILE_KIND)
 
     def _commit(self, prep, writer):
-        """Make the finished temporary the output (jobs.commit)."""
+        """Make the finished temporary the output (jobs.commit); a unit whose input
+        changed since it was read is redone once, then fails."""
         unit = prep.unit
         digest = writer.finish()
         del self.open[unit.index]
-        commit_temporary(self.ledger, unit.rel, unit.out, writer.tmp, digest, **prep.source, settings=self.fp,
-                         frames=prep.n_frames, fps=prep.fps, model=prep.key)
+        try:
+            commit_temporary(self.ledger, unit.rel, unit.out, writer.tmp, digest, source=prep.source,
+                             settings=self.fp, frames=prep.n_frames, fps=prep.fps, model=prep.key)
+        except InputChanged as e:
+            if not self.ledger.redo(unit):
+                self.failed.add(unit.index)
+                self.input_failed(unit, str(e).removeprefix(unit.path + ": "))
+            return
         self.ledger.release(unit)
         with self.mutex:
             self.summary.sequences += 1
@@ -469,11 +477,21 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
         job.finish_lanes(errors=False)  # no lane writes while the outputs are aborted
         job.abort()
         if is_disk_full(e):
-            raise JobError(disk_full_message(job.outdir, e, job.bar, job.models.values(), job.s.dtype)) from None
+            raise JobError(disk_full_message(job.outdir, e, _bytes_still_to_write(job))) from None
         raise
     # the write stage only hands batches to the lanes: their own work is the writing
     return {"read (summed over readers)": read_time, "compute": pipeline.timings()["compute"],
             "write (summed over lanes)": sum(job.lane_busy)}
+
+
+def _bytes_still_to_write(job: _Job) -> int | None:
+    """The vertex bytes of the outputs not yet in place: the frames of this run less
+    those of the outputs committed (an output cut short is written again whole); None
+    where the bar has no total (a worker of a distributed run)."""
+    model = next(iter(job.models.values()), None)
+    if model is None or not job.bar.total:
+        return None
+    return (job.bar.total - job.summary.frames) * model.n_verts * 3 * np.dtype(job.s.dtype).itemsize
 
 
 @dataclass

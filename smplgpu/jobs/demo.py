@@ -12,7 +12,7 @@ from ..render import contact_sheet, render, write_gif, write_png
 from ..synth.procedural import MOTIONS, generate, write_amass
 from .cache import CacheSettings, run_cache
 from .commit import commit_bytes
-from .files import JobLock, prepare_output_folder
+from .files import JobLock, is_inside, prepare_output_folder, resolve_output
 from .ledger import LocalLedger
 from .manifest import Manifest
 
@@ -25,7 +25,7 @@ def run_demo(outdir="smplgpu-demo", backend="auto", device=None, sequences=6, se
     """Returns {what: path} of everything written. The files beside the caches (motions,
     pictures) are recorded in the folder's manifest as the cache jobs record theirs: a
     file at one of their paths that no demo wrote is a user's and is never replaced."""
-    prepare_output_folder(outdir)
+    outdir = prepare_output_folder(outdir)  # the real folder: every check and write below is in it
     # the demo's lock, as a job's: a killed demo's temporaries are told from a live one's
     # and removed by the next run
     with JobLock(outdir) as lock:
@@ -41,7 +41,7 @@ def run_demo(outdir="smplgpu-demo", backend="auto", device=None, sequences=6, se
 def _owned_write(ledger, rel, write) -> str:
     """write(fileobj)'s bytes at OUTDIR/rel, through the one commit path (jobs.commit):
     a file there that is not the demo's own is never replaced."""
-    path = os.path.join(ledger.outdir, rel)
+    path = resolve_output(ledger.outdir, rel)  # a link inside -o never leads outside it
     buf = io.BytesIO()
     write(buf)
     commit_bytes(ledger, rel, path, buf.getvalue())
@@ -61,7 +61,9 @@ def _run_demo(outdir, ledger, backend, device, sequences, seconds, fps, progress
     _owned_write(ledger, os.path.join("motion_short", "wave_short.npz"), lambda f: write_amass(wave, f))
     written = {"motion": motion}
     for fmt in STREAM_FORMATS + FRAME_FORMATS:
-        out = os.path.join(outdir, "caches", fmt)
+        out = resolve_output(outdir, os.path.join("caches", fmt))
+        if not is_inside(os.path.realpath(out), outdir):
+            raise ValueError(f"{out} resolves to {os.path.realpath(out)}, outside the output folder {outdir}")
         summary = run_cache([motion if fmt in STREAM_FORMATS else short], CacheSettings(
             outdir=out, model="default", format=fmt, backend=backend, device=device, progress=progress))
         if not summary.ok:

@@ -13,15 +13,23 @@ from __future__ import annotations
 
 import concurrent.futures
 import concurrent.futures.process
+import importlib.util
 import multiprocessing
 import os
+import subprocess
+import sys
 import time
 
 from . import fingerprint
+from .commit import writing_record
 from .errors import JobError
 from .ledger import WorkerLedger, until_done
 from .library import ModelLibrary
 from .manifest import SHARED_FILE_KIND
+
+RAY_MISSING = "--ray needs Ray: pip install 'smplgpu[ray]'"
+# How a driver joins the cluster, in RayPool and in check_ray_address's probe alike
+RAY_INIT = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
 
 
 class _Count:
@@ -67,14 +75,15 @@ class UnitWorker:
     def pid(self) -> int:
         return os.getpid()
 
-    def work(self, kind, outdir, fp, job_id, units, entries, trust_all) -> dict:
-        """Do `units` of a job of `kind` (the driver claimed them); returns the summary,
+    def work(self, kind, outdir, fp, job_id, units, entries) -> dict:
+        """Do `units` of a job of `kind` (the driver claimed them, and units whose input
+        changed while read are redone here, once: ledger.redo); returns the summary,
         the records, the progress made and the stage times."""
         kind, state = self._prepared(kind)
-        ledger = WorkerLedger(outdir, kind.name, job_id, fp, entries, trust_all)
+        ledger = WorkerLedger(outdir, kind.name, job_id, fp, entries)
         summary, count = kind.new_summary(), _Count()
         t0 = time.perf_counter()
-        stages = kind.work(units, ledger, state, count, summary)
+        stages = until_done(units, lambda todo: kind.work(todo, ledger, state, count, summary), ledger, poll=0)
         return {"summary": summary, "records": ledger.records, "stages": stages, "progress": count.n,
                 "busy": time.perf_counter() - t0, "worker": f"{os.uname().nodename}:{os.getpid()}"}
 
@@ -118,14 +127,14 @@ class _Pool:
                 return None
             if kind.marks_writing:
                 for unit in mine:
-                    ledger.record(unit.rel, output=unit.rel, state="writing", job_id=ledger.job_id)
+                    ledger.record(unit.rel, **writing_record(ledger, unit.rel, unit.out))
             # the records of what the worker may touch: its units' outputs and the files
             # its units' folders share (topology of point-only caches)
             folders = {os.path.dirname(u.rel) for u in mine}
             entries = {rel: e for rel, e in plan.manifest.entries.items()
                        if e.get("kind") == SHARED_FILE_KIND and os.path.dirname(rel) in folders}
             entries.update((u.rel, plan.manifest.get(u.rel)) for u in mine if plan.manifest.get(u.rel))
-            return "work", (kind, plan.outdir, ledger.fp, ledger.job_id, mine, entries, plan.manifest.damaged > 0)
+            return "work", (kind, plan.outdir, ledger.fp, ledger.job_id, mine, entries)
 
         def done(chunk, result):
             for rel, record in result["records"]:
@@ -173,12 +182,12 @@ class RayPool(_Pool):
         try:
             import ray
         except ImportError:
-            raise ImportError("--ray needs Ray: pip install 'smplgpu[ray]'") from None
+            raise ImportError(RAY_MISSING) from None
         self.ray = ray
         self._started = not ray.is_initialized()
         if self._started:
             try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+                ray.init(address=address, **RAY_INIT)
             except Exception as e:  # noqa: BLE001 - Ray raises many kinds when it cannot start or connect
                 raise JobError(f"--ray {address}: Ray could not start or reach the cluster "
                                f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
@@ -266,6 +275,29 @@ def expand_devices(devices) -> list:
             raise JobError("--devices all: this host has no CUDA device")
         return [f"cuda:{i}" for i in range(n)]
     return list(devices)
+
+
+def check_ray_address(address: str, timeout: float) -> None:
+    """JobError unless Ray joins the cluster at `address` ('auto' or an address; 'local'
+    starts one here) within `timeout` seconds: ray.init retries an unreachable address
+    for minutes, printing as it goes. Tried in a child process killed at the timeout, so
+    that this one holds no half-made connection and prints none of Ray's retries."""
+    joined = getattr(sys.modules.get("ray"), "is_initialized", lambda: False)()
+    if address == "local" or joined:  # RayPool uses the connection this process has
+        return
+    if importlib.util.find_spec("ray") is None:
+        raise ImportError(RAY_MISSING)
+    probe = f"import sys, ray; ray.init(address=sys.argv[1], **{RAY_INIT!r})"
+    try:
+        tried = subprocess.run([sys.executable, "-c", probe, address], capture_output=True, text=True,
+                               timeout=timeout)
+    except subprocess.TimeoutExpired:
+        raise JobError(f"--ray {address}: the cluster did not answer within {timeout:g} s; check the "
+                       "address, or give it longer with --ray-timeout") from None
+    if tried.returncode != 0:
+        said = [line for line in tried.stderr.splitlines() if line.strip()]
+        raise JobError(f"--ray {address}: Ray could not reach the cluster "
+                       f"({said[-1] if said else f'exit status {tried.returncode}'})")
 
 
 def start_pool(ray: str | None, devices, backend: str) -> _Pool:

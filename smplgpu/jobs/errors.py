@@ -2,8 +2,6 @@
 (InputFailed), and the one line a full disk stops it with."""
 from __future__ import annotations
 
-import numpy as np
-
 from ..core.atomic import disk_full_kind
 from .files import free_bytes
 
@@ -20,17 +18,13 @@ class InputFailed(Exception):
         self.path, self.reason = path, reason
 
 
-def disk_full_message(outdir, e, bar, models=(), dtype=None) -> str:
-    """The one line a job stops with on a full disk (or past a file-size limit); with
-    `models` and `dtype`, the progress bar counts frames and the vertex bytes still to
-    write are estimated (a fit's bar counts sequences: no estimate)."""
+def disk_full_message(outdir, e, still_to_write: int | None = None) -> str:
+    """The one line a job stops with on a full disk (or past a file-size limit), with
+    the bytes of the outputs not yet in place where the kind can estimate them."""
     what = disk_full_kind(e)
-    model = next(iter(models), None)
     need = ""
-    if model is not None and dtype is not None:
-        remaining = bar.total - bar.n if bar.total else 0
-        need = (", the outputs still to write need about "
-                f"{remaining * model.n_verts * 3 * np.dtype(dtype).itemsize / 2**20:.0f} MiB")
+    if still_to_write is not None:
+        need = f", the outputs still to write need about {still_to_write / 2**20:.0f} MiB"
     return (f"{what} while writing under {outdir}: {free_bytes(outdir) / 2**20:.0f} MiB free{need}; "
             "this job's temporaries are removed and a rerun finishes the rest")
 

@@ -187,11 +187,15 @@ def is_inside(path: str, folder: str) -> bool:
 
 
 def resolve_output(outdir_real: str, rel: str) -> str:
-    """The real path of output `rel` under the (resolved) output folder; ValueError if
-    a link or `..` would take it outside."""
-    path = os.path.realpath(os.path.join(outdir_real, rel))
-    if not is_inside(path, outdir_real) or path == outdir_real:
-        raise ValueError(f"its output {os.path.join(outdir_real, rel)} resolves to {path}, "
+    """The path of output `rel` under the (resolved) output folder, its folder resolved
+    but never its last component: a link at the output path is what is there (not
+    ours, see jobs.commit), never a way to write behind it. ValueError if a link or
+    `..` would take it outside."""
+    given = os.path.join(outdir_real, rel)
+    folder = os.path.realpath(os.path.dirname(given))
+    path = os.path.join(folder, os.path.basename(given))
+    if not is_inside(folder, outdir_real) or os.path.basename(given) in ("", ".", ".."):
+        raise ValueError(f"its output {given} resolves to {os.path.realpath(given)}, "
                          f"outside the output folder {outdir_real}")
     return path
 

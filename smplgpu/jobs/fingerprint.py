@@ -9,8 +9,10 @@ import importlib.resources
 import json
 import os
 import pathlib
+import time
 
-from .. import __version__
+from ..core.atomic import atomic_write, file_hash
+from ..core.version import __version__
 
 
 def code_digest() -> str:
@@ -54,3 +56,40 @@ def job_fingerprint(kind: str, settings: dict, library, identity: dict) -> str:
 
 def digest(what: dict) -> str:
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=list).encode()).hexdigest()[:16]
+
+
+# Beside a job's outputs: the SHA-256 of input files by (size, mtime_ns, inode), so that
+# a rerun hashes only the files changed since. A reserved name (jobs.files.RESERVED_PREFIX):
+# never an output, never an input.
+CONTENT_DIGESTS = ".smplgpu-content-digests.json"
+# A file modified this close to its hashing is hashed again next time: an edit within
+# one tick of the file system's clock keeps size and mtime_ns.
+RACY_NS = 2 * 10**9
+
+
+def content_digests(paths, folder) -> list:
+    """The SHA-256 of each file of `paths` (real paths), by content: copies on other
+    machines match. Digests recorded in `folder`'s CONTENT_DIGESTS for a file of the same
+    size, mtime_ns and inode are reused; the record is rewritten atomically when it
+    changed, and holds only these files."""
+    record_path = os.path.join(folder, CONTENT_DIGESTS)
+    try:
+        with open(record_path) as f:
+            known = json.load(f)
+    except (OSError, ValueError):  # none yet, or damaged: every file is hashed
+        known = {}
+    digests, record = [], {}
+    for path in paths:
+        st = os.stat(path)
+        stat = [st.st_size, st.st_mtime_ns, st.st_ino]
+        entry = known.get(path)
+        if isinstance(entry, dict) and entry.get("stat") == stat and isinstance(entry.get("sha256"), str):
+            sha = entry["sha256"]
+        else:
+            sha = file_hash(path)
+        digests.append(sha)
+        if time.time_ns() - st.st_mtime_ns > RACY_NS:
+            record[path] = {"stat": stat, "sha256": sha}
+    if record != known:
+        atomic_write(record_path, lambda f: f.write(json.dumps(record, sort_keys=True).encode()))
+    return digests

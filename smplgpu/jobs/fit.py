@@ -13,21 +13,20 @@ import numpy as np
 
 from ..core.atomic import is_disk_full
 from ..core.families import type_of
+from ..core.limits import check_extent
 from ..engine import Engine
 from ..fitting.fitter import BACKENDS as FIT_BACKENDS
 from ..fitting.fitter import fit, resolve_backend
 from ..formats.motion import FPS_RANGE, fps_in_range
 from ..formats.readers import MESH_EXTENSIONS, READERS, read_cache
 from .cache import CacheSummary
-from .commit import commit_bytes, input_identity
+from .commit import InputChanged, commit_bytes, input_identity
 from .errors import InputFailed, JobError, disk_full_message
 from .files import find_files, is_reserved_name
 from .kind import JobKind
 from .library import gender_from_name
 from .run import run_job
 from .settings import JobSettings
-
-MAX_COORDINATE = 1e5  # metres: caches beyond this are not bodies in metres, and float32 fits overflow
 
 
 @dataclass
@@ -129,18 +128,25 @@ class FitJob(JobKind):
                 continue
             try:
                 _fit_one(unit, self.settings, state, ledger, summary)
+            except InputChanged as e:
+                if ledger.redo(unit):  # until_done does it again, once
+                    continue
+                self._input_failed(ledger, unit, summary, e.path, str(e).removeprefix(e.path + ": "))
             except InputFailed as e:
-                ledger.release(unit)
-                if self.settings.strict:
-                    raise JobError(str(e)) from None
-                summary.failures.append((e.path, e.reason))
+                self._input_failed(ledger, unit, summary, e.path, e.reason)
             except OSError as e:
                 ledger.release(unit)
                 if is_disk_full(e):
-                    raise JobError(disk_full_message(ledger.outdir, e, bar)) from None
+                    raise JobError(disk_full_message(ledger.outdir, e)) from None
                 raise
             bar.update(1)
         return {}
+
+    def _input_failed(self, ledger, unit, summary, path, reason):
+        ledger.release(unit)
+        if self.settings.strict:
+            raise JobError(f"{path}: {reason}")
+        summary.failures.append((path, reason))
 
 
 def run_fit(specs, s: FitSettings) -> CacheSummary:
@@ -151,16 +157,12 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
 def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
     model, key = state.model, state.key
     try:
-        source = input_identity(unit.path)
+        source = input_identity(unit.path, with_hash=s.verify)
         cache = read_cache(unit.path, n_verts=model.n_verts)
         if cache.fps is not None and not fps_in_range(cache.fps):  # written as the fit's mocap_framerate
             raise ValueError(f"its frame rate {cache.fps:g} is not between {FPS_RANGE[0]:g} and "
                              f"{FPS_RANGE[1]:g} fps")
-        with np.errstate(invalid="ignore"):
-            extent = float(np.abs(cache.vertices).max()) if cache.vertices.size else 0.0
-        if not extent <= MAX_COORDINATE:
-            raise ValueError(f"vertices reach {extent:.3g}: beyond {MAX_COORDINATE:g} m (or not finite); "
-                             "a body in metres lies well inside")
+        check_extent("vertices", cache.vertices)
         result = fit(model, cache.vertices, iterations=s.iterations, backend=s.backend, device=s.device)
         with np.errstate(over="ignore"):
             finite = all(np.isfinite(np.asarray(a, np.float32)).all()
@@ -177,7 +179,7 @@ def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
              mocap_framerate=np.array(fps), surface_model_type=np.array(type_of(model.n_joints)),
              up_axis=np.array(s.up), fit_error=result.error, fit_max_error=result.max_error)
     try:
-        commit_bytes(ledger, unit.rel, unit.out, buf.getvalue(), **source, settings=ledger.fp,
+        commit_bytes(ledger, unit.rel, unit.out, buf.getvalue(), source=source, settings=ledger.fp,
                      frames=len(result.pose), fps=fps, model=key, mean_error=float(result.error.mean()),
                      max_error=float(result.max_error.max()))
     except ValueError as e:  # what is at the output is not ours

@@ -7,6 +7,7 @@ its manifest; `WorkerLedger` is a worker's side of a distributed run, whose driv
 claimed the units and appends the records the worker sends back."""
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -14,15 +15,17 @@ from .commit import is_ours
 
 
 class Ledger:
-    """The protocol: claim, release, may_replace, recorded, record; and `take`, the one
+    """The protocol: claim, release, may_replace, recorded, record; `take`, the one
     claim loop's step, which keeps the units to try again (`busy`) and counts those
-    another job did (`elsewhere`). Safe on several threads at once."""
+    another job did (`elsewhere`); and `redo`, for a unit whose input changed while it
+    was read. Safe on several threads at once."""
 
     def __init__(self, outdir: str, job: str, job_id: str, fp: str):
         self.outdir, self.job, self.job_id, self.fp = outdir, job, job_id, fp
         self.mutex = threading.Lock()
         self.busy: list = []  # units another live job held when this one came to them
         self.elsewhere = 0
+        self.redone: set = set()  # units redone once because their input changed
 
     def claim(self, unit) -> str:
         raise NotImplementedError
@@ -30,10 +33,11 @@ class Ledger:
     def release(self, unit) -> None:
         raise NotImplementedError
 
-    def may_replace(self, rel: str) -> bool:
-        """Whether what is at output `rel` is a project output this job may replace: the
-        one rule (commit.is_ours) over the record of `rel`."""
-        return is_ours(self.recorded(rel))
+    def may_replace(self, rel: str, path: str | None = None) -> bool:
+        """Whether what is at output `rel` (at `path`; default OUTDIR/rel) is a project
+        output this job may replace: the one rule (commit.is_ours) over the record of
+        `rel`, the same for a local job and a worker of a distributed one."""
+        return is_ours(self.recorded(rel), path or os.path.join(self.outdir, rel))
 
     def recorded(self, rel: str):
         """The manifest's record of output `rel`, or None."""
@@ -52,6 +56,16 @@ class Ledger:
                 else:
                     self.elsewhere += 1
         return claim == "ok"
+
+    def redo(self, unit) -> bool:
+        """Queue `unit` (still claimed) to be done again in this run, once: True if it
+        is, False if it was redone already (its input keeps changing)."""
+        with self.mutex:
+            if unit.rel in self.redone:
+                return False
+            self.redone.add(unit.rel)
+            self.busy.append(unit)
+            return True
 
 
 class LocalLedger(Ledger):
@@ -87,22 +101,19 @@ class LocalLedger(Ledger):
 
 class WorkerLedger(Ledger):
     """A worker's side: the driver claimed the units (and recorded them as being
-    written) and sent the manifest's records of the outputs they may touch (`entries`;
-    with `trust_all`, every output may be replaced); the records of finished units go
-    back to it (`records`)."""
+    written) and sent the manifest's records of the outputs they may touch (`entries`:
+    what they make ours is decided by the same rule as a local job's, a damaged
+    manifest or not); the records of finished units go back to it (`records`)."""
 
-    def __init__(self, outdir: str, job: str, job_id: str, fp: str, entries: dict, trust_all: bool):
+    def __init__(self, outdir: str, job: str, job_id: str, fp: str, entries: dict):
         super().__init__(outdir, job, job_id, fp)
-        self.entries, self.trust_all, self.records = entries, trust_all, []
+        self.entries, self.records = entries, []
 
     def claim(self, unit) -> str:
         return "ok"
 
     def release(self, unit) -> None:
         pass
-
-    def may_replace(self, rel: str) -> bool:
-        return self.trust_all or super().may_replace(rel)
 
     def recorded(self, rel: str):
         return self.entries.get(rel)

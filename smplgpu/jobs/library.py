@@ -48,6 +48,7 @@ class ModelLibrary:
                                 if f.lower().endswith(MODEL_EXTENSIONS))
             if not self.files:
                 raise ValueError(f"--model folder {self.spec!r} holds no .pkl/.npz model files")
+            self._check_keys()
             self._entries = None
             self._folder_entries()  # every model is checked before a job touches anything
         else:
@@ -84,6 +85,20 @@ class ModelLibrary:
                 self._entries.append((path, gender_from_name(os.path.relpath(path, self.spec)),
                                       type_of(model.n_joints)))
         return self._entries
+
+    def _check_keys(self) -> None:
+        """Two files of one key (smpl/female.npz and smpl_female.npz, female.npz beside
+        female.pkl) would pose, name and ship the topology of different models under one
+        name; keys that differ only in case collide too (topology-<key>.obj on macOS and
+        Windows)."""
+        seen = {}
+        for path in self.files:
+            key = self._key(path).casefold()
+            if key in seen:
+                first, second = (os.path.relpath(p, self.spec) for p in (seen[key], path))
+                raise ValueError(f"--model folder {self.spec!r}: {first} and {second} would both be model "
+                                 f"{self._key(path)!r} in outputs; rename or remove one")
+            seen[key] = path
 
     def _key(self, path) -> str:
         """The name a model file's outputs record."""

@@ -6,10 +6,13 @@ taking a reserved name."""
 from __future__ import annotations
 
 import os
+import stat
 from dataclasses import dataclass
 
+from ..core.atomic import NAME_MAX
 from ..formats.motion import is_shape_only_name
 from ..formats.writers import output_hash, output_size
+from .commit import frame_files_digest
 from .errors import JobError
 from .files import JobLock, is_inside, is_reserved_name, prepare_output_folder, resolve_output
 from .library import ModelLibrary
@@ -83,6 +86,11 @@ class Plan:
 
     def _make_units(self, found, inputs):
         self.units, claimed, folders = [], {}, set()
+        # one file on a case-insensitive file system (macOS, Windows): output names are
+        # compared casefolded, with each other and with what the manifest records
+        folded = {r["output"].casefold(): (r["output"], "an earlier job") for r in self.manifest.entries.values()
+                  if isinstance(r.get("output"), str)}
+        name_max = _name_max(self.outdir)
         for real, root, rel in found:
             if real is not None and real not in inputs:
                 continue
@@ -94,8 +102,12 @@ class Plan:
             try:
                 if rel_out.split(os.sep)[0] == "..":
                     raise ValueError(f"its output {rel_out} would lie outside the output folder")
+                long = [p for p in rel_out.split(os.sep) if len(os.fsencode(p)) > name_max]
+                if long:
+                    raise ValueError(f"its output name {long[0]!r} is {len(os.fsencode(long[0]))} bytes, "
+                                     f"longer than the file system's limit of {name_max}")
                 out = resolve_output(self.outdir, rel_out)
-                if out in inputs:
+                if out in inputs or os.path.realpath(out) in inputs:
                     raise ValueError(f"its output {out} is an input")
                 if any(is_reserved_name(part) for part in rel_out.split(os.sep)):
                     raise ValueError(f"its output {rel_out} takes a name the job reserves "
@@ -105,17 +117,23 @@ class Plan:
                 if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
                     raise ValueError(f"its output {out} collides with a folder or file of another "
                                      "input's output")
+                other, whose = folded.get(rel_out.casefold(), (rel_out, None))
+                if other != rel_out:
+                    raise ValueError(f"its output {rel_out} differs only in case from {other}, the output of "
+                                     f"{whose}: one file on case-insensitive file systems")
             except ValueError as e:
                 self._fail(real, str(e))
                 continue
             claimed[out] = real
+            folded[rel_out.casefold()] = (rel_out, real)
             folders |= {os.path.join(self.outdir, p) for p in parents}
             self.units.append(Unit(len(self.units), real, rel_out, out))
 
     def is_done(self, unit: Unit, fp: str) -> bool:
         """The manifest says the unit is done with these settings (fingerprint `fp`) and
-        this input, and the output still has its size and frame count (and hash with
-        the kind's `verify`)."""
+        this input (size, mtime_ns, inode; with the kind's `verify` its hash too, where
+        recorded), and the output (not a link) still has its size and frame count (and
+        hash with `verify`)."""
         entry = self.manifest.get(unit.rel)
         if not entry or entry.get("state") != "done" or entry.get("settings") != fp:
             return False
@@ -124,7 +142,13 @@ class Plan:
                 st = os.stat(unit.path)
                 if (entry.get("input_size"), entry.get("input_mtime_ns")) != (st.st_size, st.st_mtime_ns):
                     return False
-            if output_size(unit.out) != entry.get("size"):
+                if entry.get("input_inode", st.st_ino) != st.st_ino:  # records before inodes lack it
+                    return False
+                if stat.S_ISDIR(st.st_mode) and entry.get("input_files") != frame_files_digest(unit.path):
+                    return False
+                if self.kind.verify and "input_sha256" in entry and output_hash(unit.path) != entry["input_sha256"]:
+                    return False
+            if os.path.islink(unit.out) or output_size(unit.out) != entry.get("size"):
                 return False
             frames = self.kind.count_frames(unit.out)  # None: the kind records none
             if frames is not None and frames != entry.get("frames"):
@@ -132,6 +156,14 @@ class Plan:
             return not self.kind.verify or output_hash(unit.out) == entry.get("sha256")
         except (OSError, ValueError):
             return False
+
+
+def _name_max(folder: str) -> int:
+    """The longest file name the file system of `folder` takes, in bytes."""
+    try:
+        return os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return NAME_MAX
 
 
 def _parents(rel):

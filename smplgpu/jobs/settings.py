@@ -4,11 +4,15 @@ computes with."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from ..formats.motion import FPS_RANGE, fps_in_range
+from .distributed import check_ray_address
 from .errors import JobError
 
 MAX_WRITERS = 64
+DEFAULT_RAY_TIMEOUT = 60.0  # seconds; Ray itself retries an unreachable address for minutes
+MAX_RAY_TIMEOUT = 3600.0
 
 
 class JobSettings:
@@ -41,10 +45,18 @@ class JobSettings:
             raise JobError(f"--fps must be a rate between {FPS_RANGE[0]:g} and {FPS_RANGE[1]:g}, got {fps}")
 
     def check_scale_out(self) -> None:
-        """--writers, and --devices against --device (cache and synth)."""
+        """--writers, --devices against --device, and that a --ray cluster address
+        answers within --ray-timeout (cache and synth), before the folder is touched."""
         self.check_between("--writers", self.writers, 1, MAX_WRITERS)
         if self.devices and self.device:
             raise JobError(f"--devices and --device exclude each other, got --device {self.device}")
+        timeout = self.ray_timeout
+        if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) \
+                or not (math.isfinite(timeout) and 0 < timeout <= MAX_RAY_TIMEOUT):
+            raise JobError(f"--ray-timeout must be more than 0 and at most {MAX_RAY_TIMEOUT:g} seconds, "
+                           f"got {self.ray_timeout}")
+        if self.ray:
+            check_ray_address(self.ray, self.ray_timeout)
 
     def distributed(self) -> bool:
         """Whether units run on workers (--ray, --devices; cache and synth)."""

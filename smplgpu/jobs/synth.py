@@ -17,19 +17,20 @@ import numpy as np
 
 from ..core.atomic import atomic_write, file_hash, holds_bytes, is_disk_full
 from ..core.rotations import axis_angle_from_matrix, rodrigues
-from ..formats.motion import MotionError, is_shape_only_name, pose_for_model, read_motion
+from ..formats.motion import is_shape_only_name, pose_for_model, read_motion
 from ..synth.device import sampler, split_cameras
 from ..synth.procedural import MOTIONS, STAND_HEIGHT, generate
 from ..synth.sampling import genders, shard_files
 from .cache import find_motion_files, topology_engine
 from .commit import commit
 from .dataset import shard_index, shard_name
-from .errors import JobError, disk_full_message
+from .errors import JobError, disk_full_message, os_reason
+from .fingerprint import content_digests
 from .kind import JobKind
 from .library import ModelLibrary
 from .manifest import SYNTH_FORMAT_1_NAME
 from .run import run_job
-from .settings import JobSettings
+from .settings import DEFAULT_RAY_TIMEOUT, JobSettings
 from .summary import JobSummary
 
 OUTPUTS = ("joints", "joints2d", "bbox", "vertices", "vertices2d")
@@ -58,6 +59,7 @@ class SynthSettings(JobSettings):
     files_per_shard: int = 16  # motion files a shard draws its poses from
     precision: str = "fp32"
     ray: str | None = None  # "local", "auto" or a cluster address: shards run on Ray workers
+    ray_timeout: float = DEFAULT_RAY_TIMEOUT  # seconds a cluster address may take to answer
     devices: tuple = ()  # several devices of this host, a worker process each
     writers: int = 2  # threads writing shards while the device computes the next
 
@@ -89,11 +91,13 @@ class SynthSettings(JobSettings):
         backends."""
         keep = {k: v for k, v in asdict(self).items()
                 if k not in ("outdir", "count", "model", "backend", "device", "batch", "progress", "ray",
-                             "devices", "writers")}  # the models are the fingerprint's own part
+                             "ray_timeout", "devices", "writers")}  # the models are the fingerprint's own part
         keep["version"] = FORMAT_VERSION
-        if self.motion:  # the folder, however it is spelled, and its files
+        if self.motion:  # the folder, however it is spelled, and its files by content (an edit in place too)
             keep["motion"] = os.path.realpath(self.motion)
-            keep["motion_files"] = [(rel, os.path.getsize(real)) for real, _, rel in _motion_files(self.motion)]
+            files = _motion_files(self.motion)
+            digests = content_digests([real for real, _, _ in files], os.path.realpath(self.outdir))
+            keep["motion_files"] = [(rel, sha) for (_, _, rel), sha in zip(files, digests)]
         return keep
 
 
@@ -127,13 +131,15 @@ def _motion_bank(files, chosen, joint_names):
     poses = []
     for i in chosen:
         try:
-            seq = read_motion(files[i])
-        except MotionError as e:  # a bad file gives no frames; the choice of files stays the same
+            pose = pose_for_model(read_motion(files[i]).pose, joint_names)
+            if not len(pose):
+                raise ValueError("it holds no frames")
+        except (ValueError, OSError) as e:  # MotionError too: a file that cannot be read or mapped
+            # gives no frames, named once; the choice of files stays the same
             if files[i] not in _warned:
                 _warned.add(files[i])
-                log.warning("synth: skipped motion file %s", e)
+                log.warning("synth: skipped motion file %s: %s", files[i], os_reason(e).removeprefix(files[i] + ": "))
             continue
-        pose = pose_for_model(seq.pose, joint_names)
         root = rodrigues(pose[:, :3].reshape(-1, 3))
         up = root[:, :, 1].mean(axis=0)  # where the body's up axis points in the world
         if up[2] > up[1]:  # a Z-up world (AMASS): turn it Y-up
@@ -141,7 +147,8 @@ def _motion_bank(files, chosen, joint_names):
             pose[:, :3] = axis_angle_from_matrix(_Z_UP_TO_Y_UP @ root)
         poses.append(pose)
     if not poses:
-        raise ValueError("no readable motion file among those drawn for this shard")
+        raise ValueError(f"no usable motion file among the {len(chosen)} drawn for this shard "
+                         "(each one skipped is named above)")
     pose = np.concatenate(poses)
     return pose, np.full(len(pose), STAND_HEIGHT)
 
@@ -342,7 +349,7 @@ def store_shard(arrays: dict, unit, ledger) -> dict:
         return {"error": str(e)}
     except OSError as e:
         if is_disk_full(e):
-            raise JobError(disk_full_message(ledger.outdir, e, None)) from None
+            raise JobError(disk_full_message(ledger.outdir, e)) from None
         return {"error": e.strerror or str(e)}
 
 

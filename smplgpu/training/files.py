@@ -11,10 +11,9 @@ import os
 import numpy as np
 
 from ..core.atomic import atomic_write, file_hash
-from ..core.limits import npy_file_shape
+from ..core.limits import check_extent, npy_file_shape
 from ..formats.readers import read_cache
 from .pictures import save_corrective_picture, save_weights_picture
-from .trainer import check_extent
 
 PICTURES = ("weights.png", "correctives.png")
 # Beside the pictures: the SHA-256 of each picture train wrote there, so that a rerun

@@ -143,11 +143,21 @@ def template_symmetry(template: BodyModel, symmetry=None):
         if sym_error > SYMMETRY_TOLERANCE:
             raise ValueError(f"init's template is not symmetric: a mirrored vertex lies "
                              f"{sym_error * 1e3:.1f} mm from the nearest vertex (> "
-                             f"{SYMMETRY_TOLERANCE * 1e3:.0f} mm); pass symmetry=")
+                             f"{SYMMETRY_TOLERANCE * 1e3:.0f} mm); pass symmetry= (--symmetry)")
         return sym, plane
     sym = np.asarray(symmetry)
     if sym.shape != (n,) or sym.dtype.kind not in "iu" or sym.min() < 0 or sym.max() >= n:
         raise ValueError(f"symmetry must be {n} vertex indices in 0..{n - 1}, got shape "
                          f"{sym.shape} dtype {sym.dtype}")
     sym = sym.astype(np.int64)
-    return sym, float((template.v_template[:, 0] + template.v_template[sym, 0]).mean() / 2)
+    if not np.array_equal(sym[sym], np.arange(n)):
+        raise ValueError("symmetry must map each vertex to its mirror image and back "
+                         "(symmetry[symmetry[i]] == i); it does not")
+    v = template.v_template.astype(np.float64)
+    plane = float((v[:, 0] + v[sym, 0]).mean() / 2)
+    mirrored = v[sym] * [-1.0, 1.0, 1.0] + [2 * plane, 0.0, 0.0]
+    error = float(np.linalg.norm(mirrored - v, axis=1).max())
+    if error > SYMMETRY_TOLERANCE:  # e.g. the identity map, which trains a model metres off
+        raise ValueError(f"symmetry does not mirror init's template: a vertex's mirror lies {error * 1e3:.1f} mm "
+                         f"from the vertex the map names (> {SYMMETRY_TOLERANCE * 1e3:.0f} mm)")
+    return sym, plane
