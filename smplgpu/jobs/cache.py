@@ -40,8 +40,8 @@ from ..formats.motion import (
     read_motion,
     resample,
 )
-from ..formats.writers import FORMATS, UP_AXES, topology_bytes
-from .commit import InputChanged, commit_bytes, commit_temporary, input_identity
+from ..formats.writers import FORMATS, UP_AXES, topology_bytes, topology_names
+from .commit import InputChanged, commit_bytes, commit_temporary, input_identity, is_ours
 from .errors import InputFailed, JobError, disk_full_message, os_reason
 from .files import find_files, resolve_output
 from .kind import JobKind
@@ -326,8 +326,12 @@ class _Job:
                 continue
             prep = self.meta[seg.seq]
             try:
+                block = vertices[seg.offset:seg.offset + seg.count]
+                if self.s.dtype == "float16" and not np.isfinite(block).all():
+                    raise ValueError("vertices beyond float16's range (65504 m from the origin); "
+                                     "use --dtype float32")
                 writer = self.open.get(seg.seq) or self._open(prep)
-                writer.write(vertices[seg.offset:seg.offset + seg.count])
+                writer.write(block)
                 frames += seg.count
                 if writer.written == prep.n_frames:
                     self._commit(prep, writer)
@@ -373,8 +377,13 @@ class _Job:
             path = os.path.join(folder, name)
             rel = os.path.relpath(path, self.outdir)
             entry = self.ledger.recorded(rel)
-            if entry and entry.get("sha256") == hashlib.sha256(data).hexdigest() and holds_bytes(path, data):
-                continue  # written by an earlier run
+            digest = hashlib.sha256(data).hexdigest()
+            if entry and is_ours(entry, path) and entry.get("sha256") == digest and holds_bytes(path, data):
+                continue  # written by an earlier run (a record without the file's identity is made anew)
+            if entry and entry.get("state") == "done" and entry.get("sha256") != digest and os.path.lexists(path):
+                # another model of this name: its caches here would be paired with this mesh
+                raise ValueError(f"{path} holds the topology of another model named {key!r}, which caches "
+                                 "in this folder were made with; use another -o, or give the model another name")
             commit_bytes(self.ledger, rel, path, data, mark_writing=False, kind=SHARED_FILE_KIND)
 
     def _commit(self, prep, writer):
@@ -516,6 +525,19 @@ class CacheJob(JobKind):
 
     def count_frames(self, path: str) -> int:
         return FORMATS[self.settings.format].count_frames(path)
+
+    def companions_intact(self, plan, unit, entry) -> bool:
+        """A point-only cache's topology files, beside it, as recorded: a removed or
+        replaced one redoes the unit (which rewrites it, or fails the input if a file
+        that is not ours took its place)."""
+        if not FORMATS[self.settings.format].needs_topology:
+            return True
+        folder = os.path.dirname(unit.out)
+        for name in topology_names(str(entry.get("model"))):
+            path = os.path.join(folder, name)
+            if not is_ours(plan.manifest.get(os.path.relpath(path, plan.outdir)), path):
+                return False
+        return True
 
     def prepare(self, library) -> CacheWorker:
         return CacheWorker(library)

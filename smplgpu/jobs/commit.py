@@ -57,7 +57,9 @@ def _is_the_output(identity: dict, path: str) -> bool:
         return "files" not in identity and (st.st_size, st.st_mtime_ns) == (identity.get("size"),
                                                                              identity.get("output_mtime_ns"))
     if stat.S_ISDIR(st.st_mode) and "files" in identity:
-        return _frame_files(path) == sorted(identity["files"])
+        # each frame file as recorded: a frame the user edited in place is the user's now
+        return (_frame_files(path) == sorted(identity["files"])
+                and identity.get("files_digest") in (None, frame_files_digest(path)))
     return False
 
 
@@ -109,7 +111,7 @@ def output_identity(path: str) -> dict:
     """The very file (or per-frame folder, with its frame files) a record is about."""
     st = os.lstat(path)
     if stat.S_ISDIR(st.st_mode):
-        return {"output_inode": st.st_ino, "files": sorted(os.listdir(path))}
+        return {"output_inode": st.st_ino, "files": sorted(os.listdir(path)), "files_digest": frame_files_digest(path)}
     return {"output_inode": st.st_ino, "output_mtime_ns": st.st_mtime_ns, "size": st.st_size}
 
 

@@ -14,6 +14,7 @@ import fnmatch
 import hashlib
 import os
 import re
+import unicodedata
 
 from ..core.atomic import JOB_ID_PATTERN, TEMPORARY_NAME, new_job_id, remove_path, temporary_path
 from ..formats.writers import topology_names
@@ -181,6 +182,13 @@ def _ancestors(folder: str):
 
 # --- paths --------------------------------------------------------------------------
 
+def name_key(name: str) -> str:
+    """A name as case-insensitive file systems compare it: macOS APFS and Windows NTFS
+    fold case (simply: lower(), not casefold(), which takes "ß" for "ss") and APFS also
+    ignores Unicode normalisation (NFC "café" is NFD "café")."""
+    return unicodedata.normalize("NFD", name).lower()
+
+
 def is_inside(path: str, folder: str) -> bool:
     """True if real path `path` is `folder` or below it (both already resolved)."""
     return os.path.commonpath([path, folder]) == folder
@@ -265,7 +273,9 @@ def find_files(specs, accept):
     found = {}
     for spec in specs:
         spec = os.fspath(spec)
-        m = _MAGIC.search(spec)
+        # a path that exists is that path, even with glob characters in its name (what the
+        # shell hands on after expanding `in/*.npz` to `in/take[2].npz`)
+        m = None if os.path.lexists(spec) else _MAGIC.search(spec)
         if m:
             static = spec[:m.start()]
             root = static if static.endswith(os.sep) else os.path.dirname(static)

@@ -24,7 +24,6 @@ from .commit import InputChanged, commit_bytes, input_identity
 from .errors import InputFailed, JobError, disk_full_message
 from .files import find_files, is_reserved_name
 from .kind import JobKind
-from .library import gender_from_name
 from .run import run_job
 from .settings import JobSettings
 
@@ -86,13 +85,16 @@ def _npz_frames(path):
 
 @dataclass
 class FitWorker:
-    """The model every sequence is fitted with, its key and gender (from --model's
-    name), and an engine of the fit's backend and device (for the compute identity)."""
+    """The model every sequence is fitted with, its key and gender (the library's
+    choice: the gender outputs record is that model's own), an engine of the fit's
+    backend and device (for the compute identity), and why this model of a folder of
+    several genders (for the summary; empty otherwise)."""
 
     model: object
     key: str
     gender: str
     engine: Engine
+    note: str = ""
 
 
 class FitJob(JobKind):
@@ -112,9 +114,9 @@ class FitJob(JobKind):
 
     def prepare(self, library) -> FitWorker:
         s = self.settings
-        choice = library.choose("neutral", "smpl")
+        choice = library.choose("neutral", "smpl")  # a folder's neutral model where it has one
         engine = Engine(choice.model, backend=resolve_backend(s.backend), device=s.device)
-        return FitWorker(choice.model, choice.key, gender_from_name(os.path.basename(s.model)), engine)
+        return FitWorker(choice.model, choice.key, choice.gender, engine, _gender_note(library, choice))
 
     def identity_engine(self, state: FitWorker):
         return state.engine
@@ -147,6 +149,18 @@ class FitJob(JobKind):
         if self.settings.strict:
             raise JobError(f"{path}: {reason}")
         summary.failures.append((path, reason))
+
+
+def _gender_note(library, choice) -> str:
+    """Why a fit with a folder of several genders' models uses `choice`: a cache does
+    not say which of them it was made with."""
+    genders = library.genders()
+    if library.files is None or len(genders) < 2:
+        return ""
+    unknown = f"a cache does not say which of the folder's genders ({', '.join(genders)}) it was made with"
+    if choice.gender == "neutral":
+        return f"the neutral model: {unknown}"
+    return f"the {choice.gender} model: {unknown}, and the folder has no neutral model that can pose it"
 
 
 def run_fit(specs, s: FitSettings) -> CacheSummary:
@@ -188,4 +202,6 @@ def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
     summary.sequences += 1
     summary.frames += len(result.pose)
     error = f"error mean {result.error.mean() * 1e3:.3f} mm, max {result.max_error.max() * 1e3:.3f} mm"
+    if state.note:
+        error += f"; {state.note}"
     summary.written.append((unit.rel, len(result.pose), fps, key, error))

@@ -52,6 +52,11 @@ class JobKind:
         """The engine whose compute identity goes into the fingerprint."""
         raise NotImplementedError
 
+    def companions_intact(self, plan, unit, entry) -> bool:
+        """Whether the files a done unit's output needs beside it are still as recorded
+        (cache: the topology of point-only formats); anything else redoes the unit."""
+        return True
+
     def begin(self, plan, fp: str) -> None:
         """Checks of the planned job against this machine and the folder's records,
         before any unit is claimed."""

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from ..core.families import FAMILIES, type_of
 from ..core.loaders import load_model
 from ..core.model_stack import topology_groups
+from .files import name_key
 
 MODEL_EXTENSIONS = (".pkl", ".npz")
 
@@ -27,11 +28,13 @@ def gender_from_name(path: str) -> str:
 @dataclass(frozen=True)
 class Choice:
     """The model a sequence gets: `key` names it in outputs; `note` says why it is not
-    the sequence's own type and gender (empty when it is)."""
+    the sequence's own type and gender (empty when it is); `gender`, the model's own
+    (from its file's name), which an output made with it records."""
 
     key: str
     model: object
     note: str = ""
+    gender: str = "neutral"
 
 
 class ModelLibrary:
@@ -93,7 +96,7 @@ class ModelLibrary:
         Windows)."""
         seen = {}
         for path in self.files:
-            key = self._key(path).casefold()
+            key = name_key(self._key(path))
             if key in seen:
                 first, second = (os.path.relpath(p, self.spec) for p in (seen[key], path))
                 raise ValueError(f"--model folder {self.spec!r}: {first} and {second} would both be model "
@@ -121,7 +124,8 @@ class ModelLibrary:
         gender; same type, neutral; another type, same gender; another type, neutral;
         then any model of the type, then any model (joints are mapped by name)."""
         if self.files is None:
-            return Choice(self._key(self.spec), self._load(self.spec))
+            return Choice(self._key(self.spec), self._load(self.spec),
+                          gender=gender_from_name(os.path.basename(self.spec)))
         entries = [e for e in self._folder_entries() if self._can_pose(e[0], model_type)]
         for same_type, want_gender in ((True, gender), (True, "neutral"), (False, gender),
                                        (False, "neutral"), (True, None), (False, None)):
@@ -134,9 +138,15 @@ class ModelLibrary:
                                      "another shape space")
                     if g != gender:
                         notes.append(f"{g} model for a {gender} sequence")
-                    return Choice(key, self._load(path), "; ".join(notes))
+                    return Choice(key, self._load(path), "; ".join(notes), gender=g)
         raise ValueError(f"no model in {self.spec!r} can pose a {gender} {model_type} sequence "
                          "(none shares most of its joints)")
+
+    def genders(self) -> list:
+        """The genders of the folder's models, sorted (a model file: its name's alone)."""
+        if self.files is None:
+            return [gender_from_name(os.path.basename(self.spec))]
+        return sorted({g for _, g, _ in self._folder_entries()})
 
     def _can_pose(self, path, model_type) -> bool:
         """A model of another type poses a sequence only if it has most of the

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 from ..core.atomic import NAME_MAX
 from ..formats.motion import is_shape_only_name
 from ..formats.writers import output_hash, output_size
-from .commit import frame_files_digest
+from .commit import frame_files_digest, is_ours
 from .errors import JobError
-from .files import JobLock, is_inside, is_reserved_name, prepare_output_folder, resolve_output
+from .files import JobLock, is_inside, is_reserved_name, name_key, prepare_output_folder, resolve_output
 from .library import ModelLibrary
 from .manifest import Manifest, has_manifest
 
@@ -87,9 +87,10 @@ class Plan:
     def _make_units(self, found, inputs):
         self.units, claimed, folders = [], {}, set()
         # one file on a case-insensitive file system (macOS, Windows): output names are
-        # compared casefolded, with each other and with what the manifest records
-        folded = {r["output"].casefold(): (r["output"], "an earlier job") for r in self.manifest.entries.values()
-                  if isinstance(r.get("output"), str)}
+        # compared as case-insensitive file systems compare them (name_key), with each
+        # other and with what the manifest records
+        folded = {name_key(r["output"]): (r["output"], "an earlier job") for r in self.manifest.entries.values()
+                  if isinstance(r.get("output"), str) and os.path.lexists(os.path.join(self.outdir, r["output"]))}
         name_max = _name_max(self.outdir)
         for real, root, rel in found:
             if real is not None and real not in inputs:
@@ -117,7 +118,7 @@ class Plan:
                 if out in folders or any(os.path.join(self.outdir, p) in claimed for p in parents):
                     raise ValueError(f"its output {out} collides with a folder or file of another "
                                      "input's output")
-                other, whose = folded.get(rel_out.casefold(), (rel_out, None))
+                other, whose = folded.get(name_key(rel_out), (rel_out, None))
                 if other != rel_out:
                     raise ValueError(f"its output {rel_out} differs only in case from {other}, the output of "
                                      f"{whose}: one file on case-insensitive file systems")
@@ -125,7 +126,7 @@ class Plan:
                 self._fail(real, str(e))
                 continue
             claimed[out] = real
-            folded[rel_out.casefold()] = (rel_out, real)
+            folded[name_key(rel_out)] = (rel_out, real)
             folders |= {os.path.join(self.outdir, p) for p in parents}
             self.units.append(Unit(len(self.units), real, rel_out, out))
 
@@ -149,6 +150,10 @@ class Plan:
                 if self.kind.verify and "input_sha256" in entry and output_hash(unit.path) != entry["input_sha256"]:
                     return False
             if os.path.islink(unit.out) or output_size(unit.out) != entry.get("size"):
+                return False
+            if "output_inode" in entry and not is_ours(entry, unit.out):  # replaced, even by one of its size
+                return False
+            if not self.kind.companions_intact(self, unit, entry):
                 return False
             frames = self.kind.count_frames(unit.out)  # None: the kind records none
             if frames is not None and frames != entry.get("frames"):

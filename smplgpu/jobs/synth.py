@@ -98,6 +98,9 @@ class SynthSettings(JobSettings):
             files = _motion_files(self.motion)
             digests = content_digests([real for real, _, _ in files], os.path.realpath(self.outdir))
             keep["motion_files"] = [(rel, sha) for (_, _, rel), sha in zip(files, digests)]
+            # the digests of this fingerprint, by real path: every shard's read of a motion file
+            # is checked against them (SynthJob.begin takes them; not a field: never recorded)
+            self._motion_digests = {real: sha for (real, _, _), sha in zip(files, digests)}
         return keep
 
 
@@ -125,15 +128,49 @@ _Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # -90° about X
 _warned: set = set()
 
 
-def _motion_bank(files, chosen, joint_names):
+def _unchanged(path, want: str) -> None:
+    """JobError unless motion file `path` holds the bytes of SHA-256 `want` (the run's
+    fingerprint's digest of it)."""
+    try:
+        same = file_hash(path) == want
+        why = "its content is not the one this run's fingerprint holds"
+    except OSError as e:
+        same, why = False, os_reason(e)
+    if not same:
+        raise JobError(f"{path}: changed while the job ran ({why}); the shards written so far hold its "
+                       "earlier content: restore it, or run into a new -o")
+
+
+def _read_motion_as_fingerprinted(path, digests):
+    """read_motion(path); with `digests` (real path -> SHA-256 of the run's fingerprint),
+    the file's bytes are hashed before and after the read, and a file that is not the
+    one the fingerprint holds (rewritten, replaced, removed, or new) fails the job: every
+    shard of a run draws from exactly the motions its fingerprint names."""
+    if digests is None:
+        return read_motion(path)
+    want = digests.get(path)
+    if want is None:
+        raise JobError(f"{path}: changed while the job ran (it is not among the motion files this run's "
+                       "fingerprint holds); run into a new -o")
+    _unchanged(path, want)
+    try:
+        return read_motion(path)
+    finally:  # a read that failed because the file was being rewritten fails the job too
+        _unchanged(path, want)
+
+
+def _motion_bank(files, chosen, joint_names, digests=None):
     """The frames of motion files `chosen` (pose F×3K, Y-up) and their pelvis heights
-    (STAND_HEIGHT: motion files' own heights are of another world)."""
+    (STAND_HEIGHT: motion files' own heights are of another world). With `digests`,
+    each file read is checked to be the one the fingerprint holds (JobError if not)."""
     poses = []
     for i in chosen:
         try:
-            pose = pose_for_model(read_motion(files[i]).pose, joint_names)
+            pose = pose_for_model(_read_motion_as_fingerprinted(files[i], digests).pose, joint_names)
             if not len(pose):
                 raise ValueError("it holds no frames")
+        except JobError:
+            raise
         except (ValueError, OSError) as e:  # MotionError too: a file that cannot be read or mapped
             # gives no frames, named once; the choice of files stays the same
             if files[i] not in _warned:
@@ -168,6 +205,7 @@ class _Shards:
         if self.files is not None and not self.files:
             raise ValueError(f"--motion {s.motion!r} holds no motion files")
         self._motion = (None, None)  # (shard, its frames), read once for every engine
+        self.digests = None  # real path -> SHA-256 of the run's fingerprint (SynthJob.work sets it)
 
     def engine(self, key):
         """(engine key, the Engine of model `key`'s topology, `key`'s index in it)."""
@@ -188,7 +226,7 @@ class _Shards:
             else:
                 if self._motion[0] != shard:
                     chosen = shard_files(self.s.seed, shard, len(self.files), self.s.files_per_shard)
-                    self._motion = shard, _motion_bank(self.files, chosen, names)
+                    self._motion = shard, _motion_bank(self.files, chosen, names, self.digests)
                 entry[0].set_bank(*self._motion[1])
             entry[1] = bank_key
         return entry[0]
@@ -397,6 +435,7 @@ class SynthJob(JobKind):
     reads_inputs = False
     marks_writing = False
     progress_unit = "sample"
+    motion_digests = None  # of --motion's files, as the fingerprint holds them (begin)
 
     def __init__(self, settings: SynthSettings, shards=None, verify: bool = False):
         super().__init__(settings, verify=verify)
@@ -425,6 +464,8 @@ class SynthJob(JobKind):
 
     def begin(self, plan, fp: str) -> None:
         _settings_record(plan.manifest, self.settings, fp, plan.outdir, gender_codes(self.settings, plan.library))
+        if self.settings.motion:  # those of the output_settings call that made `fp`, sent to the workers
+            self.motion_digests = getattr(self.settings, "_motion_digests", None)
 
     def progress(self, unit) -> int:
         s = self.settings
@@ -451,6 +492,11 @@ class SynthJob(JobKind):
                 bar.update(record["samples"])
             ledger.release(unit)
 
+        digests = self.motion_digests
+        if digests is not None and list(maker.files) != list(digests):
+            raise JobError(f"--motion {self.settings.motion}: its motion files changed while the job ran "
+                           "(files added or removed); run into a new -o")
+        maker.digests = digests
         writers = WriterPool(self.settings.writers, finished)
         try:
             for unit in units:
