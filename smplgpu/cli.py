@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import sys
@@ -378,6 +379,27 @@ def _os_error(e: OSError) -> str:
     return f"{where}{e.strerror or e}"
 
 
+@contextlib.contextmanager
+def _warp_quiet(quiet: bool):
+    """With -q, Warp's per-module "Module ... load on device" lines (INFO, on stdout)
+    are held back for this command; the caller's log level is restored after it."""
+    warp = None
+    if quiet:
+        try:
+            import warp
+        except ImportError:
+            pass
+    if warp is None:
+        yield
+        return
+    level = warp.config.log_level
+    warp.config.log_level = max(level, warp.LOG_WARNING)
+    try:
+        yield
+    finally:
+        warp.config.log_level = level
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
     if getattr(args, "batch", "unset") is None:
@@ -388,7 +410,8 @@ def main(argv=None):
     handler.setFormatter(logging.Formatter(f"smplgpu {args.command}: warning: %(message)s"))
     logging.getLogger("smplgpu").addHandler(handler)
     try:
-        return args.func(args)
+        with _warp_quiet(getattr(args, "quiet", False)):
+            return args.func(args)
     except (ValueError, TypeError, ImportError, RuntimeError) as e:
         print(f"smplgpu {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -256,3 +256,23 @@ def test_synth_with_no_usable_motion_file_stops_with_exit_2(capsys, tmp_path):
     errors = [line for line in said.splitlines() if ": error: " in line]
     assert len(errors) == 1 and "no usable motion file" in errors[0], said
     assert "wide.npz" in said and "empty.npy" in said, said  # each skipped file named
+
+
+def test_quiet_keeps_warps_module_lines_off_stdout(tmp_path, small_model):
+    # stdout of `-q` is the summary alone (a pipe's input): Warp's "Module ... load on
+    # device" INFO lines are held back for the command, its CUDA/driver warnings stay on stderr
+    pytest.importorskip("warp")
+    motion = write_motion(str(tmp_path / "in" / "walk.npz"))
+    run = cli("cache", motion, "-o", tmp_path / "out", "--model", small_model, "--backend", "warp",
+              "--device", "cpu", "-q", timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "Module" not in run.stdout and "Warp" not in run.stdout, run.stdout
+    assert run.stdout.startswith("1 sequences"), run.stdout
+
+
+@pytest.mark.parametrize("command", ["cache", "fit", "synth"])
+def test_a_missing_model_is_named_by_its_option(capsys, tmp_path, command):
+    motion = write_motion(str(tmp_path / "in" / "walk.npz"))
+    args = {"cache": ["cache", motion], "fit": ["fit", motion], "synth": ["synth", "--count", "2"]}[command]
+    rc, out = run(capsys, *args, "-o", tmp_path / "out", "--model", tmp_path / "nonexist", "-q")
+    assert rc == 2 and "--model" in out and "nonexist" in out and "path_or_name" not in out, out

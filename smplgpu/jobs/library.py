@@ -56,6 +56,9 @@ class ModelLibrary:
             self._folder_entries()  # every model is checked before a job touches anything
         else:
             self.files = None
+            if self.spec not in ("default", "synthetic") and not os.path.isfile(self.spec):
+                raise ValueError(f"--model {self.spec!r}: no model file or folder there "
+                                 "(or 'default', the built-in free body)")
             self._load(self.spec)
 
     def fingerprint(self) -> str:
