@@ -3,13 +3,15 @@
 kind, locally or on the workers of a distributed run."""
 from __future__ import annotations
 
+import abc
 import copy
 
 
-class JobKind:
+class JobKind(abc.ABC):
     """A kind: its `name` (the command, the manifest's job), its settings (a
-    JobSettings), and five names: `discover`, `output_name`, `count_frames`, `prepare`
-    (a worker's state: engines, models) and `work(units, ledger, state, bar, summary)`.
+    JobSettings), and its abstract methods: `discover`, `output_name`, `count_frames`,
+    `prepare` (a worker's state: engines, models), `work(units, ledger, state, bar,
+    summary)`, `identity_engine` and `new_summary`.
     The rest has defaults a kind may override. A kind is pickled to the workers of a
     distributed run: it holds settings and names, never open files or devices."""
 
@@ -22,35 +24,35 @@ class JobKind:
         self.settings, self.specs = settings, list(specs)
         self.verify = settings.verify if verify is None else verify  # resume hashes finished outputs
 
-    # --- the five names -------------------------------------------------------------
+    # --- what a kind implements ------------------------------------------------------
 
+    @abc.abstractmethod
     def discover(self) -> list:
         """(real path, real root, path relative to root) of each input, before the
         output folder is touched; a unit made from settings alone has no real path."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def output_name(self, rel: str) -> str:
         """The output (relative to -o) of the input at `rel`."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def count_frames(self, path: str) -> int | None:
         """A finished output's frame count, for the resume check (None: not checked)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def prepare(self, library):
         """The state a worker keeps between calls of `work` (engines, models)."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def work(self, units, ledger, state, bar, summary) -> dict:
         """Claim (ledger.take) and do `units`, commit each output (jobs.commit) and add
         to `summary`; returns the seconds spent in each stage."""
-        raise NotImplementedError
 
-    # --- defaults -------------------------------------------------------------------
-
+    @abc.abstractmethod
     def identity_engine(self, state):
         """The engine whose compute identity goes into the fingerprint."""
-        raise NotImplementedError
+
+    # --- defaults -------------------------------------------------------------------
 
     def companions_intact(self, plan, unit, entry) -> bool:
         """Whether the files a done unit's output needs beside it are still as recorded
@@ -69,8 +71,9 @@ class JobKind:
         """Progress (see `progress`) handed to a worker of a distributed run at once."""
         return 1
 
+    @abc.abstractmethod
     def new_summary(self):
-        raise NotImplementedError
+        """The kind's summary (a JobSummary) for a new run."""
 
     def on_worker(self, backend: str, device: str | None) -> "JobKind":
         """This kind as a worker of a distributed run runs it (its own device)."""

@@ -7,6 +7,7 @@ its manifest; `WorkerLedger` is a worker's side of a distributed run, whose driv
 claimed the units and appends the records the worker sends back."""
 from __future__ import annotations
 
+import abc
 import os
 import threading
 import time
@@ -14,7 +15,7 @@ import time
 from .commit import is_ours
 
 
-class Ledger:
+class Ledger(abc.ABC):
     """The protocol: claim, release, may_replace, recorded, record; `take`, the one
     claim loop's step, which keeps the units to try again (`busy`) and counts those
     another job did (`elsewhere`); and `redo`, for a unit whose input changed while it
@@ -27,11 +28,14 @@ class Ledger:
         self.elsewhere = 0
         self.redone: set = set()  # units redone once because their input changed
 
+    @abc.abstractmethod
     def claim(self, unit) -> str:
-        raise NotImplementedError
+        """Returns "ok" (this job does `unit` now), "busy" (a live job holds it) or "elsewhere"
+        (another job finished it)."""
 
+    @abc.abstractmethod
     def release(self, unit) -> None:
-        raise NotImplementedError
+        """Give `unit` back (done, failed or left)."""
 
     def may_replace(self, rel: str, path: str | None = None) -> bool:
         """Whether what is at output `rel` (at `path`; default OUTDIR/rel) is a project
@@ -39,12 +43,13 @@ class Ledger:
         `rel`, the same for a local job and a worker of a distributed one."""
         return is_ours(self.recorded(rel), path or os.path.join(self.outdir, rel))
 
+    @abc.abstractmethod
     def recorded(self, rel: str):
         """The manifest's record of output `rel`, or None."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def record(self, rel: str, **record) -> None:
-        raise NotImplementedError
+        """Append `record` for output `rel` to the manifest (a worker: hand it to the driver)."""
 
     def take(self, unit) -> bool:
         """Claim `unit`: True if it is this job's to do now."""

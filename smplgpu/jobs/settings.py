@@ -3,6 +3,7 @@ make (one message each), and the copy of the settings a worker of a distributed 
 computes with."""
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 
@@ -15,17 +16,18 @@ DEFAULT_RAY_TIMEOUT = 60.0  # seconds; Ray itself retries an unreachable address
 MAX_RAY_TIMEOUT = 3600.0
 
 
-class JobSettings:
+class JobSettings(abc.ABC):
     """Base of CacheSettings, FitSettings and SynthSettings (dataclasses, each with
     `outdir`, `model`, `backend`, `device` and `progress`). `check` raises JobError
     naming the option, before anything is read or written."""
 
+    @abc.abstractmethod
     def check(self) -> None:
-        raise NotImplementedError
+        """JobError naming the first option out of range (see the class)."""
 
+    @abc.abstractmethod
     def output_settings(self) -> dict:
         """What of the settings changes the bytes of the outputs (for the fingerprint)."""
-        raise NotImplementedError
 
     def on_worker(self, backend: str, device: str | None):
         """These settings as a worker of a distributed run computes with them: its own
