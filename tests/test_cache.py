@@ -324,7 +324,7 @@ def test_writer_lanes_keep_every_byte(tmp_path, model_folder, batch):
         out = tmp_path / f"writers{writers}"
         summary = run_cache([root], CacheSettings(outdir=str(out), model=str(model_folder), format="npy",
                                                   batch=batch, writers=writers, backend="numpy", progress=False))
-        assert summary.ok and summary.sequences == 12
+        assert summary.ok and summary.sequences == 12, summary.report()
         outputs[writers] = {os.path.relpath(os.path.join(d, f), out): open(os.path.join(d, f), "rb").read()
                             for d, _, fs in os.walk(out) for f in fs if f != "manifest.jsonl"}
     assert outputs[1] == outputs[3]
