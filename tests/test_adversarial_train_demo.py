@@ -1,5 +1,6 @@
 """Issue 30's fresh adversarial pass over `smplgpu train` and `smplgpu demo`: each test
 shows a data-loss or silently-wrong finding on today's code (strict xfail until fixed)."""
+import contextlib
 import hashlib
 import json
 import os
@@ -69,10 +70,8 @@ def test_demo_output_folder_through_a_link_and_dotdot_never_replaces_a_users_fil
     mine.write_bytes(b"the user's own motion")
     (tmp_path / "elsewhere" / "sub").mkdir(parents=True)
     os.symlink(tmp_path / "elsewhere" / "sub", user / "link")
-    try:
+    with contextlib.suppress(OSError, ValueError, RuntimeError):  # refusing is fine; replacing the user's file is not
         run_demo(str(user / "link" / ".."), backend="numpy", sequences=1, seconds=0.5, progress=False, size=32)
-    except (OSError, ValueError, RuntimeError):
-        pass  # refusing is fine; replacing the user's file is not
     assert mine.read_bytes() == b"the user's own motion"
 
 
@@ -82,10 +81,8 @@ def test_demo_never_writes_outside_its_folder_through_a_link_inside_it(tmp_path)
     out = tmp_path / "demo"
     out.mkdir()
     os.symlink(elsewhere, out / "motion")
-    try:
+    with contextlib.suppress(OSError, ValueError, RuntimeError):  # refusing is fine; writing outside -o is not
         run_demo(str(out), backend="numpy", sequences=1, seconds=0.5, progress=False, size=32)
-    except (OSError, ValueError, RuntimeError):
-        pass  # refusing is fine
     assert os.listdir(elsewhere) == []
 
 
