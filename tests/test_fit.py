@@ -17,8 +17,13 @@ MM = 1e-3
 # error to the clean mesh ≤ 1 mm.
 CLEAN_MEAN, CLEAN_MAX, NOISY_MEAN = 0.1 * MM, 1 * MM, 1 * MM
 # from markers (400 of 6890 vertices) the unobserved vertices carry more error than a fit
-# of the whole mesh: 1.01 mm max was seen on one seed; the mean bound stays the same
+# of the whole mesh; the mean bound stays the same
 MARKERS_MAX = 2 * MM
+# A marker fit converges linearly where a part has few markers: the Gauss-Newton matrix
+# leaves out the pose blend shapes' share of the lever arms, which is large against a
+# hand's few short ones (with the blend shapes zeroed it converges in 4). 12 iterations
+# left 6.2 mm (CI seed 3907323785) and 16 mm (seed 2); 48 leave at most 0.27 mm on those.
+MARKERS_ITERATIONS = 48
 # every float32 backend and device here: OpenCL's default, Warp's CPU and CUDA devices
 FIT_BACKENDS = [pair for pair in BACKENDS if pair[0] != "numpy"]
 BACKEND_IDS = [b if d is None else f"{b}-{d}" for b, d in FIT_BACKENDS]
@@ -119,7 +124,7 @@ def test_markers(smpl_model, rng):
                                               kinds=("walk", "squat", "wave", "jump"))
     markers = rng.choice(smpl_model.n_verts, 400, replace=False)
     result = fit(smpl_model, verts[:, markers], sequences=table, vertex_indices=markers,
-                 iterations=12)
+                 iterations=MARKERS_ITERATIONS)
     err = mesh_error(smpl_model, result, verts)
     assert err.mean() <= CLEAN_MEAN and err.max() <= MARKERS_MAX, (err.mean(), err.max())
 
