@@ -9,15 +9,24 @@ same inputs, in one process. Writes JSON rows and a picture of the worst frame.
         kernels for sm_90 into Warp kernel cache DIR, so a GPU session runs them at once
 
 Each backend in --backend is timed beside smplfitter in the same process, smplfitter on
-the same CUDA device when --device is one (else on the CPU), at its default settings
-and at each of --smplfitter-iterations.
+the same CUDA device when --device is one (else on the CPU), set up as its authors
+would for the data at hand: `beta_regularizer` 0 on noise-free targets (its default 1
+is meant for noisy network output and alone leaves ~12 mm at the true pose; with
+--noise both 0 and 1 are run), each of --smplfitter-iterations, and the same shape
+sharing as ours (`--share sequence`: ours gets the start/count table, smplfitter is
+called once per sequence with share_beta=True; `--share frame`: both fit shape per
+frame). The rates are compared at matched error: each of our rows gets smplfitter's
+rate at our mean error, interpolated log-log between its two nearest settings (no
+ratio where ours is below its best error); `--plot-rates` draws fits/s against error.
 
-Inputs: the SMPL-size synthetic model, procedural motion (every kind), a random β per
+Inputs: --model `synthetic` (SMPL size, large random pose blend shapes that are hard
+for both fitters), `smooth` (the same with small, smooth pose blend shapes local to each
+joint, like SMPL's: tests/training_data.ground_truth, so run with PYTHONPATH=tests) or
+`free` (the shipped free body); procedural motion (every kind), a random β per
 sequence of 32 frames, posed by the float64 reference; `--noise` adds Gaussian noise
 (metres, per axis). Errors are to the clean meshes: mean and max vertex distance.
 smplfitter gets the model through its published-file loader (the SMPL v1.1.0 pickle
-name and an all-zero kid_template.npy), share_beta off (it shares over the whole batch
-only), its default beta_regularizer, and the same float32 inputs as ours.
+name and an all-zero kid_template.npy) and the same float32 inputs as ours.
 """
 from __future__ import annotations
 
@@ -84,16 +93,29 @@ class Smplfitter:
     def default_iterations(self):
         return inspect.signature(self.fitter.fit).parameters["num_iter"].default
 
-    def fit(self, verts, iterations=None):
-        """Its fit of `verts`; iterations None: its default settings, all of them."""
+    def fit(self, verts, iterations=None, beta_regularizer=None, sequences=None):
+        """Its fit of `verts`; iterations or beta_regularizer None: its default. With a
+        start/count table `sequences`, one call per sequence with share_beta=True (its
+        share_beta shares over the whole batch it is given)."""
         torch = self.torch
         target = torch.as_tensor(verts, dtype=torch.float32, device=self.device)
         given = {} if iterations is None else {"num_iter": iterations}
-        out = self.fitter.fit(target, requested_keys=["pose_rotvecs", "shape_betas", "trans"], **given)
+        if beta_regularizer is not None:
+            given["beta_regularizer"] = beta_regularizer
+        keys = ("pose_rotvecs", "shape_betas", "trans")
+        parts = [(0, len(target))] if sequences is None else [(int(a), int(n)) for a, n in sequences]
+        outs = []
+        for start, count in parts:
+            out = self.fitter.fit(target[start:start + count], requested_keys=list(keys),
+                                  share_beta=sequences is not None, **given)
+            outs.append([out[k].detach() for k in keys])
         if self.device.type == "cuda":
             torch.cuda.synchronize()
-        return [out[k].detach().cpu().numpy().astype(np.float64)
-                for k in ("pose_rotvecs", "shape_betas", "trans")]
+        return [torch.cat([o[i].expand(len(o[0]), -1) for o in outs]).cpu().numpy().astype(np.float64)
+                for i in range(len(keys))]
+
+    def default_beta_regularizer(self):
+        return inspect.signature(self.fitter.fit).parameters["beta_regularizer"].default
 
 
 def timed(run, warm_up, repeat):
@@ -172,7 +194,13 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch", type=int, nargs="+", default=[32, 128])
     parser.add_argument("--iterations", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--smplfitter-iterations", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--smplfitter-iterations", type=int, nargs="+", default=[1, 3, 6, 10])
+    parser.add_argument("--beta-regularizer", type=float, nargs="+", default=None,
+                        help="smplfitter's beta_regularizer values (default: 0 noise-free, 0 and 1 with --noise)")
+    parser.add_argument("--share", choices=["sequence", "frame"], default="sequence",
+                        help="shape shared per sequence (both fitters) or fitted per frame (both)")
+    parser.add_argument("--model", choices=list(MODELS), default="synthetic")
+    parser.add_argument("--plot-rates", help="PNG of fits/s against mean error, both fitters")
     parser.add_argument("--backend", nargs="+", default=["opencl"])
     parser.add_argument("--device", default=None,
                         help="our fitter's device; smplfitter runs on cuda:N when this is one, "
@@ -201,14 +229,16 @@ def main(argv=None):
     if args.compile_only:
         return compile_warp_kernels(args.arch)
 
-    model = smplgpu.synthetic_model(seed=0)
+    model = MODELS[args.model]()
+    regularizers = args.beta_regularizer or ([0.0, 1.0] if args.noise else [0.0])
     peer = None
     if not args.no_smplfitter:
         try:
             peer = Smplfitter(model, args.device if (args.device or "").startswith("cuda") else "cpu")
         except ImportError as e:
             print(f"smplfitter not run: {e}")
-    common = dict(model=model.name, n_verts=model.n_verts, noise_m=args.noise, device_name=device_name(args.device),
+    common = dict(model=model.name, model_kind=args.model, share=args.share, n_verts=model.n_verts,
+                  noise_m=args.noise, device_name=device_name(args.device),
                   pool_release_threshold=args.pool_release_threshold,
                   host=platform.node(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d"))
     rows, worst = [], None
@@ -226,37 +256,38 @@ def main(argv=None):
                 if device.is_cuda:
                     value = args.pool_release_threshold
                     wp.set_mempool_release_threshold(device, int(value) if value == 0 or value > 1 else value)
-            return fit(model, frames, sequences=sequences, iterations=n, backend=backend, device=args.device)
+            return fit(model, frames, sequences=sequences, share_betas=sequences is not None,
+                       iterations=n, backend=backend, device=args.device)
 
+        shared = table if args.share == "sequence" else None
         first = target[:SEQUENCE_FRAMES]
+        first_table = None if shared is None else table[:1]
         # smplfitter's (short) runs first, so a run stopped by a time limit still has the
         # comparison; rows are written as they come
+        settings = [(n, r) for r in regularizers for n in args.smplfitter_iterations]
         runs = [] if peer is None else [
-            (("smplfitter", "torch"), n, partial(peer.fit, target, n), partial(peer.fit, first, n))
-            for n in [None, *args.smplfitter_iterations]]
+            (("smplfitter", "torch"), (n, r), partial(peer.fit, target, n, r, shared),
+             partial(peer.fit, first, n, r, first_table)) for n, r in settings]
         if peer is not None and peer.device.type == "cuda":
             # its time without the upload: the same inputs already on the card
             on_card = peer.torch.as_tensor(target, device=peer.device)
-            runs += [(("smplfitter", "torch, inputs on the card"), n, partial(peer.fit, on_card, n),
-                      partial(peer.fit, on_card[:SEQUENCE_FRAMES], n)) for n in [None, *args.smplfitter_iterations]]
-        runs += [(("smplgpu", backend), n, partial(ours, target, table, n, backend),
-                  partial(ours, first, None, n, backend)) for backend in args.backend for n in args.iterations]
-        for (name, backend), n, run, warm_up in runs:
+            runs += [(("smplfitter", "torch, inputs on the card"), (n, r), partial(peer.fit, on_card, n, r, shared),
+                      partial(peer.fit, on_card[:SEQUENCE_FRAMES], n, r, first_table)) for n, r in settings]
+        runs += [(("smplgpu", backend), (n, None), partial(ours, target, shared, n, backend),
+                  partial(ours, first, first_table, n, backend)) for backend in args.backend for n in args.iterations]
+        for (name, backend), (n, regularizer), run, warm_up in runs:
             seconds, out = timed(run, warm_up, args.repeat)
             pose, betas, trans = (out.pose, out.betas, out.trans) if name == "smplgpu" else out
             dist, fitted = mesh_errors(model, pose, betas, trans, clean)
-            settings = "default" if n is None else "iterations"
-            if n is None:
-                n = peer.default_iterations()
-            row = dict(common, fitter=name, batch=batch, iterations=n, settings=settings,
+            row = dict(common, fitter=name, batch=batch, iterations=n, beta_regularizer=regularizer,
                        backend=backend,
                        device=args.device or "cpu", seconds=seconds, fits_per_s=batch / seconds,
                        mean_error_mm=float(dist.mean() * 1e3), max_error_mm=float(dist.max() * 1e3))
             rows.append(row)
             if args.json:
                 benchmark.write_json(rows, args.json)
-            label = f"{n} (its default)" if settings == "default" else f"{n}"
-            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {label}: "
+            extra = "" if regularizer is None else f", beta_regularizer {regularizer:g}"
+            print(f"{name:10s} {backend:6s} batch {batch:5d} iterations {n}{extra}: "
                   f"{row['fits_per_s']:9.1f} fits/s, error mean {row['mean_error_mm']:.4f} mm, "
                   f"max {row['max_error_mm']:.4f} mm")
             if name == "smplgpu" and n == max(args.iterations):
@@ -268,9 +299,92 @@ def main(argv=None):
                 row["profile"] = profile_fit(run)
                 if args.json:
                     benchmark.write_json(rows, args.json)
+    matched_error_ratios(rows)
+    if args.json:
+        benchmark.write_json(rows, args.json)
     if args.plot and worst is not None:
         plot_worst(model, *worst[:3], args.plot, worst[3])
+    if args.plot_rates:
+        plot_rates(rows, args.plot_rates)
     return rows
+
+
+def peer_rate_at(error, peer_rows):
+    """smplfitter's fits/s at mean error `error`, interpolated log-log between its two
+    settings nearest in error (its rows of one batch and input kind); None where `error`
+    is below its best (no rate of its reaches it) or no row brackets it from above."""
+    points = sorted((r["mean_error_mm"], r["fits_per_s"]) for r in peer_rows)
+    if not points or error < points[0][0]:
+        return None
+    for (e0, r0), (e1, r1) in zip(points, points[1:]):
+        if e0 <= error <= e1:
+            if e1 == e0:
+                return max(r0, r1)
+            t = (np.log(error) - np.log(e0)) / (np.log(e1) - np.log(e0))
+            return float(np.exp(np.log(r0) + t * (np.log(r1) - np.log(r0))))
+    return points[-1][1] if error >= points[-1][0] else None
+
+
+def matched_error_ratios(rows):
+    """Each smplgpu row gets `peer_fits_per_s_at_matched_error` and `ratio_at_matched_error`
+    against smplfitter at its best regularizer for the same batch and host inputs, or
+    `peer_best_error_mm` and its rate where ours is below the peer's best; printed."""
+    for ours in (r for r in rows if r["fitter"] == "smplgpu"):
+        peer = [r for r in rows if r["fitter"] == "smplfitter" and r["backend"] == "torch"
+                and r["batch"] == ours["batch"]]
+        if not peer:
+            continue
+        rate = peer_rate_at(ours["mean_error_mm"], peer)
+        if rate is None:
+            best = min(peer, key=lambda r: r["mean_error_mm"])
+            ours.update(peer_best_error_mm=best["mean_error_mm"], peer_best_fits_per_s=best["fits_per_s"])
+            print(f"smplgpu {ours['backend']} batch {ours['batch']} iterations {ours['iterations']}: "
+                  f"{ours['mean_error_mm']:.4f} mm is below smplfitter's best "
+                  f"({best['mean_error_mm']:.4f} mm at {best['fits_per_s']:.1f} fits/s): no ratio")
+        else:
+            ours.update(peer_fits_per_s_at_matched_error=rate, ratio_at_matched_error=ours["fits_per_s"] / rate)
+            print(f"smplgpu {ours['backend']} batch {ours['batch']} iterations {ours['iterations']}: "
+                  f"{ours['fits_per_s'] / rate:.2f}x smplfitter at {ours['mean_error_mm']:.4f} mm "
+                  f"({rate:.1f} fits/s interpolated)")
+
+
+def plot_rates(rows, path):
+    """Fits/s against mean error (log-log), a line per fitter, backend, batch and setting."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 5))
+    keys = sorted({(r["fitter"], r["backend"], r["batch"], r.get("beta_regularizer")) for r in rows},
+                  key=str)
+    for fitter, backend, batch, regularizer in keys:
+        line = sorted((r for r in rows if (r["fitter"], r["backend"], r["batch"], r.get("beta_regularizer"))
+                       == (fitter, backend, batch, regularizer)), key=lambda r: r["iterations"])
+        extra = "" if regularizer is None else f", beta_regularizer {regularizer:g}"
+        ax.plot([r["mean_error_mm"] for r in line], [r["fits_per_s"] for r in line], "o-",
+                label=f"{fitter} ({backend}), batch {batch}{extra}")
+        for r in line:
+            ax.annotate(str(r["iterations"]), (r["mean_error_mm"], r["fits_per_s"]), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("mean vertex error to the clean mesh (mm)")
+    ax.set_ylabel("fits/s")
+    first = rows[0]
+    ax.set_title(f"{first['model_kind']} model, {first['device_name']}, shape per {first['share']}\n"
+                 "(numbers: iterations; right and down is worse)")
+    ax.legend(fontsize=7)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def smooth_model():
+    """The SMPL-size synthetic model with small, smooth pose blend shapes local to each
+    joint, like SMPL's (tests/training_data.py builds them for training's truth)."""
+    import training_data
+    return training_data.ground_truth(smplgpu.synthetic_model(seed=0), seed=1)
+
+
+MODELS = {"synthetic": lambda: smplgpu.synthetic_model(seed=0), "smooth": smooth_model,
+          "free": lambda: smplgpu.load_model("default")}
 
 
 def profile_fit(run, top=12):

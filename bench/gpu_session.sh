@@ -108,6 +108,14 @@ timeout 100 python bench/forward.py --backend warp --batch 1,16384 --precision f
   --min-time 0.2 --json "$OUT/forward_house.json" 2>&1 | grep -v '^bench' | tail -10
 timeout 120 python bench/fit.py --backend warp --device cuda --batch 4096 --iterations 1 2 --no-smplfitter \
   --repeat 2 --json "$OUT/fit_house.json" 2>&1 | quiet | tail -6
+elif [ "$part" = peers ]; then  # issue #31 part 1: peers as their experts run them (compiled dynamic=False, CUDA graphs; smplfitter beta_regularizer 0, shape per sequence), three models
+for model in synthetic smooth free; do
+  PYTHONPATH=$PYTHONPATH:$PWD/tests timeout 110 python bench/fit.py --model "$model" --backend warp --device cuda \
+    --batch 4096 --iterations 1 2 4 --smplfitter-iterations 1 3 6 10 --repeat 1 --json "$OUT/fit_peers_$model.json" \
+    --plot-rates "$OUT/fit_peers_$model.png" 2>&1 | quiet | tail -12
+done
+timeout 240 python bench/forward.py --backend warp --batch 1,256,16384 --precision fp32,bf16 --vertex-dtype float32 \
+  --min-time 0.2 --json "$OUT/forward_peers.json" --plot "$OUT/forward_peers.png" 2>&1 | grep -v '^bench' | tail -16
 elif [ "$part" = train ]; then  # issue #15 at the paper's sizes, the model step's data term on the GPU
 timeout 560 python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 --iterations 4 --lambda-p 2.5 --lambda-w 0.1 \
   --backend warp --device cuda --json "$OUT/train_h100.json" --pictures "$OUT/train_h100_pictures" 2>&1 \

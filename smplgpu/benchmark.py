@@ -28,6 +28,8 @@ DEFAULT_BATCHES = (1, 4, 16, 64, 256, 1024, 4096, 16384)
 # Largest batch worth timing on paths that are correctness paths, not speed paths, and
 # for smplx on the CPU, whose per-vertex 4×4 matrices need about 1 MB a body.
 SLOW_PATH_LIMIT = {"numpy": 64, "warp-cpu": 256, "smplx-torch-cpu": 4096}
+# CUDA graphs (torch.compile's "reduce-overhead") pay where launch overhead dominates
+GRAPH_BATCH_LIMIT = 256
 
 
 def versions() -> dict:
@@ -236,16 +238,22 @@ class SmplfitterRunner(_TorchRunner):
 
 
 class TorchGemmRunner(_TorchRunner):
-    """The strongest PyTorch formulation we could write: shape and pose blend as one
-    GEMM, features [R_k - I | betas] (B×F) @ blend (F×3N); skinning as the weights'
-    GEMM with the joint transforms and one fused per-vertex product; on CUDA the whole
-    forward is `torch.compile`d (one compilation for every batch size). `precision`:
-    "fp32" (TF32 off), "tf32" (cuBLAS on TF32 tensor cores) or "fp16" (half operands,
-    fp32 accumulation and template), the same modes as ours."""
+    """The strongest PyTorch formulation we could write, set up as a PyTorch expert would:
+    shape and pose blend as one cuBLAS GEMM, features [R_k - I | betas] (B×F) @ blend
+    (F×3N); forward kinematics; skinning as a gather of each vertex's few joints'
+    transforms and the per-vertex 3×3 product spelled out elementwise. On CUDA the whole
+    forward is `torch.compile`d with `dynamic=False` (one static graph per batch size:
+    with dynamic shapes Inductor materialised B×N×3×4 blended transforms, 7× slower at
+    B = 16384) under `inference_mode`; `graphs=True` adds `mode="reduce-overhead"` (CUDA
+    graphs, for small batches, where launch overhead dominates). `precision`: "fp32"
+    (TF32 off), "tf32" (cuBLAS on TF32 tensor cores), "fp16" or "bf16" (half operands
+    and cuBLAS's fp32 accumulation; template and output fp32): the same modes as ours."""
 
-    MODES = tuple(p for p in PRECISIONS if p != "bf16")  # torch's bf16 path is not this formulation
+    MODES = PRECISIONS
+    # one compiled graph per batch size and mode: room for every batch the bench times
+    RECOMPILE_LIMIT = 64
 
-    def __init__(self, model, device, precision="fp32", compile=None):
+    def __init__(self, model, device, precision="fp32", compile=None, graphs=False):
         super().__init__(device)
         if precision not in self.MODES:
             raise ValueError(f"precision must be one of {self.MODES}, got {precision!r}")
@@ -254,7 +262,7 @@ class TorchGemmRunner(_TorchRunner):
         n, p = model.n_verts, model.n_pose_features
         blend = np.concatenate([model.posedirs.reshape(3 * n, p).T,
                                 model.shapedirs.reshape(3 * n, model.n_betas).T])
-        self.operand = torch.float16 if precision == "fp16" else torch.float32
+        self.operand = {"fp16": torch.float16, "bf16": torch.bfloat16}.get(precision, torch.float32)
         self.blend = f32(blend).to(self.operand)
         self.v_template = f32(model.v_template)
         self.J_template, self.J_shapedirs = f32(model.J_template), f32(model.J_shapedirs)
@@ -268,13 +276,22 @@ class TorchGemmRunner(_TorchRunner):
         self.weights = f32(model.weights)  # N×K
         self.skin_joints = torch.as_tensor(model.skin_joints.astype(np.int64), device=device)
         self.skin_weights = f32(model.skin_weights)
-        self._forward = torch.compile(self._eager, dynamic=True) if compile else self._eager
-        self.label = f"torch-gemm{'-compiled' if compile else ''}-{device}" + (
+        if compile:
+            import torch._dynamo.config as dynamo_config
+            for name in ("recompile_limit", "cache_size_limit"):  # the newer name, the older
+                if hasattr(dynamo_config, name):
+                    setattr(dynamo_config, name, max(getattr(dynamo_config, name), self.RECOMPILE_LIMIT))
+            mode = "reduce-overhead" if graphs else None
+            self._forward = torch.compile(self._eager, dynamic=False, mode=mode)
+        else:
+            self._forward = self._eager
+        self.max_batch = GRAPH_BATCH_LIMIT if graphs else None
+        self.label = f"torch-gemm{'-compiled' if compile else ''}{'-graphs' if graphs else ''}-{device}" + (
             "" if precision == "fp32" else f"-{precision}")
 
     def _call(self, pose, betas, trans):
         torch = self.torch
-        with torch.no_grad():
+        with torch.inference_mode():
             before = torch.backends.cuda.matmul.allow_tf32
             torch.backends.cuda.matmul.allow_tf32 = self.tf32
             try:
@@ -330,6 +347,8 @@ def make_peers(model, devices, precisions=("fp32",), with_smplx=True):
         kinds.append(("smplfitter", lambda d=dev: SmplfitterRunner(model, d)))
         modes = [p for p in precisions if p in TorchGemmRunner.MODES] if dev == "cuda" else ["fp32"]
         kinds += [("torch-gemm", lambda d=dev, p=p: TorchGemmRunner(model, d, p)) for p in modes]
+        if dev == "cuda":  # CUDA graphs for the small batches, where launches dominate
+            kinds += [("torch-gemm", lambda d=dev, p=p: TorchGemmRunner(model, d, p, graphs=True)) for p in modes]
         for name, make in kinds:
             try:
                 runners.append(make())
@@ -354,7 +373,8 @@ def run_benchmark(model, backends=("all",), batches=DEFAULT_BATCHES, with_smplx=
     meta = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "host": platform.node(), "versions": versions(), "model": model.name,
             "n_verts": model.n_verts, "n_joints": model.n_joints}
-    jobs = [(r, b) for r in runners for b in batches if b <= SLOW_PATH_LIMIT.get(r.label, b)]
+    jobs = [(r, b) for r in runners for b in batches
+            if b <= (getattr(r, "max_batch", None) or SLOW_PATH_LIMIT.get(r.label, b))]
     cuda = sorted({r.engine.device for r in runners
                    if isinstance(r, EngineRunner) and r.engine.device.startswith("cuda")})
     bandwidth = {dev: copy_bandwidth(dev) for dev in cuda}

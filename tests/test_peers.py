@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import PEER_TOLERANCE
+from conftest import MODE_VERTEX_TOLERANCE, PEER_TOLERANCE
 
 from smplgpu import benchmark, reference
 from smplgpu.cli import main
@@ -33,7 +33,28 @@ def test_peers_match_the_reference(smpl_model, rng, peer):
 
 def test_torch_gemm_refuses_an_unknown_mode(smpl_model):
     with pytest.raises(ValueError, match="precision must be one of"):
-        benchmark.TorchGemmRunner(smpl_model, "cpu", precision="bf16")
+        benchmark.TorchGemmRunner(smpl_model, "cpu", precision="fp8")
+
+
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_torch_gemm_half_modes_match_ours(smpl_model, rng, precision):
+    """The peer's half-operand modes (compared with ours of the same name) stay within
+    the error our mode of that name is allowed."""
+    runner = benchmark.TorchGemmRunner(smpl_model, "cpu", precision=precision)
+    pose = rng.normal(0, 0.8, (3, 72)).astype(np.float32)
+    betas = rng.normal(0, 1, (3, smpl_model.n_betas)).astype(np.float32)
+    trans = rng.uniform(-2, 2, (3, 3)).astype(np.float32)
+    expected = reference.forward(smpl_model, pose, betas, trans).vertices
+    error = np.abs(runner.vertices(pose, betas, trans) - expected).max()
+    # the half rounding shows (so the mode is not fp32 under another name), within bounds
+    assert 1e-6 < error <= MODE_VERTEX_TOLERANCE[precision], error
+
+
+def test_graph_rows_only_for_small_batches(smpl_model):
+    """CUDA-graph peers are timed only where launches dominate; compiling is lazy, so the
+    runner can be made on the CPU."""
+    runner = benchmark.TorchGemmRunner(smpl_model, "cpu", compile=True, graphs=True)
+    assert runner.max_batch == benchmark.GRAPH_BATCH_LIMIT and "-graphs-" in runner.label
 
 
 def test_bench_rows_and_roofline(tmp_path, capsys):
