@@ -4,7 +4,9 @@ multi-shape set posed by the float64 reference (plus --noise metres per axis),
 training from the degraded start (diffused weights, ring regressor, no 𝒫). Held out:
 new poses of the training subjects, and new subjects; vertex errors against the clean
 registrations; a third set of new poses ("validation") is for choosing the --lambda-*
-values, so the two reported sets never are. JSON rows, one per run; --pictures writes
+values and is the set training scores its steps on (a step that raises its error is
+rejected), so the two reported sets never are. Issue 28's wide-pose scenario:
+--spread 0.2 --regressor own (the free body's own regressor as the truth's). JSON rows, one per run; --pictures writes
 the weights and correctives.
 
     .venv/bin/python bench/train.py --verts 6890 --subjects 40 --poses 45 --shapes 3800 \\
@@ -52,6 +54,10 @@ def main():
                    help="multi-shape set size; 0: the shape space from the pose subjects' templates")
     p.add_argument("--held-out", type=int, default=2, help="poses per subject in each held-out set")
     p.add_argument("--noise", type=float, default=0.0, help="metres per axis")
+    p.add_argument("--spread", type=float, default=training_data.POSE_SPREAD,
+                   help="radians per axis added to every joint of the poses")
+    p.add_argument("--regressor", default="ring", choices=("ring", "own"),
+                   help="the truth's regressor: ring averages, or the free body's own (far vertices)")
     p.add_argument("--iterations", type=int, default=4)
     p.add_argument("--fit-iterations", type=int, default=5)
     p.add_argument("--max-cg", type=int, default=40)
@@ -78,16 +84,18 @@ def main():
     if not args.json:
         p.error("--json is required")
 
-    base = training_data.subset_model(smplgpu.load_model("default"), args.verts, seed=0)
+    base = training_data.subset_model(smplgpu.load_model("default"), args.verts, seed=0,
+                                      regressor=args.regressor)
     truth = training_data.ground_truth(base, seed=1)
+    spread = {"spread": args.spread}
     verts, subjects, _, _, betas, _ = training_data.pose_set(truth, args.subjects, args.poses, seed=2,
-                                                             noise=args.noise)
+                                                             noise=args.noise, **spread)
     _, seen_subjects, seen_clean, seen_pose, *_ = training_data.pose_set(
-        truth, args.subjects, args.held_out, seed=3, betas=betas)
-    _, new_subjects, new_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=6)
-    # a third set, for choosing λs: scored like the others, never used to report
+        truth, args.subjects, args.held_out, seed=3, betas=betas, **spread)
+    _, new_subjects, new_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=6, **spread)
+    # a third set, for choosing λs and scoring training's steps, never used to report
     _, val_subjects, val_clean, *_ = training_data.pose_set(truth, args.subjects, args.held_out, seed=7,
-                                                            betas=betas)
+                                                            betas=betas, **spread)
     shapes = training_data.shape_set(truth, args.shapes, seed=4, noise=args.noise)[0] if args.shapes else None
     seg = np.argmax(truth.weights, axis=1)
     init = training.initial_model(truth, seg, steps=2)
@@ -97,6 +105,7 @@ def main():
                                W=args.lambda_w)
     start = time.perf_counter()
     result = training.train(verts, subjects, init, segmentation=seg, shapes=shapes, lambdas=lambdas,
+                            held_out=(val_clean, val_subjects),
                             iterations=args.iterations, fit_iterations=args.fit_iterations,
                             diffusion_steps=2, max_cg=args.max_cg, backend=args.backend,
                             device=args.device, progress=True)
@@ -111,7 +120,8 @@ def main():
         "machine": platform.node(), "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(), "date": time.strftime("%Y-%m-%d"),
         "vertices": truth.n_verts, "registrations": len(verts), "subjects": args.subjects,
-        "shapes": args.shapes, "noise_m": args.noise, "iterations": args.iterations,
+        "shapes": args.shapes, "noise_m": args.noise, "spread": args.spread, "regressor": args.regressor,
+        "iterations": args.iterations,
         "max_cg": args.max_cg, "backend": args.backend, "device": args.device, "seconds": seconds,
         "seconds_model": sum(r["seconds_model"] for r in result.report["iterations"]),
         "seconds_pose": sum(r["seconds_pose"] for r in result.report["iterations"]),

@@ -5,16 +5,30 @@ import argparse
 import contextlib
 import logging
 import os
+import re
 import sys
 
 from . import training
-from .backends.registry import backend_names
+from .backends.registry import auto_candidates, backend_names, feature_class
 from .core.loaders import load_model
 from .engine import PRECISIONS
+from .fitting import BACKENDS as FIT_BACKENDS
 from .formats.writers import FORMATS
 from .jobs.cache import UP_CHOICES
+from .jobs.manifest import NAME as MANIFEST_NAME
 from .jobs.settings import DEFAULT_RAY_TIMEOUT
-from .training.files import PICTURES, check_paths, check_pictures, load_indices, read_subjects, write_pictures
+from .training.files import (
+    GENDERS,
+    PICTURES,
+    check_paths,
+    check_pickle_replaceable,
+    check_pictures,
+    load_indices,
+    model_paths,
+    read_subjects,
+    write_model_pickle,
+    write_pictures,
+)
 from .training.init import part_indices
 from .training.solve import check_lambda
 
@@ -39,9 +53,29 @@ def _positive_int(text):
     return value
 
 
+class _Parser(argparse.ArgumentParser):
+    """Choice names take any case (`--format PC2`, `--up Y`): an option whose choices are
+    all lower case, with no type of its own, lowers what is typed before argparse checks
+    it, so the command sees the canonical name. Subparsers are of this class too;
+    argument groups add theirs without it (none has choices)."""
+
+    def add_argument(self, *args, **kwargs):
+        choices = kwargs.get("choices")
+        if (choices is not None and "type" not in kwargs
+                and all(isinstance(c, str) and c == c.lower() for c in choices)):
+            kwargs["type"] = _lower_if_among(tuple(choices))
+        return super().add_argument(*args, **kwargs)
+
+
+def _lower_if_among(choices):
+    def parse(text):  # anything else as typed: argparse's "invalid choice" quotes the user
+        return text.lower() if text.lower() in choices else text
+    return parse
+
+
 def _choice_list(choices):
     def parse(text):
-        values = text.split(",")
+        values = text.lower().split(",")  # names take any case, as _Parser's choices do
         bad = [v for v in values if v not in choices]
         if bad:
             raise argparse.ArgumentTypeError(f"expected comma-separated values among {', '.join(choices)}, "
@@ -50,14 +84,63 @@ def _choice_list(choices):
     return parse
 
 
+MODEL_NAMES = ("default", "synthetic")  # what load_model takes besides a file
+
+
+def model_argument(option: str, value: str):
+    """The model a command-line argument names; `option` is the argument as the user
+    typed it (MODEL, --model, --init), which a missing file's error names."""
+    if value not in MODEL_NAMES and not os.path.isfile(value):
+        raise ValueError(f"{option} {value!r}: no model file there (or 'default', the built-in free body)")
+    return load_model(value)
+
+
+# --device without --backend: the backends that have each kind of device
+BACKEND_DEVICES = {"warp": ("cuda", "cpu"), "opencl": ("opencl",), "numpy": ("cpu",)}
+DEVICE_FORMS = {"cuda": "cuda or cuda:N", "cpu": "cpu", "opencl": "opencl:P:D"}
+
+
+def backend_and_device(backend: str, device: str | None, feature: str = "engine"):
+    """(backend, device) for a job from --backend and --device. With auto and a device:
+    the first backend that "auto" tries for `feature` (registry.auto_candidates) which
+    has a device of that kind and is installed, so --device cpu runs on Warp's CPU device,
+    or on NumPy where "auto" prefers it (the fit) or Warp is missing. Device names take
+    any case; the numpy backend's one device, cpu, is passed as None (the job's and
+    fit's name for it)."""
+    if device is None:
+        return backend, None
+    kind = device.split(":")[0].lower()
+    if kind not in DEVICE_FORMS or (kind == "opencl" and not re.fullmatch(r"opencl:\d+:\d+", device.lower())):
+        raise ValueError(f"--device {device!r}: expected {', '.join(DEVICE_FORMS.values())}")
+    if backend == "auto":
+        missing = []
+        for name, auto_kind in auto_candidates(feature):
+            if kind not in BACKEND_DEVICES[name] or auto_kind not in (None, kind):
+                continue
+            try:
+                feature_class(name, "engine")  # its library is installed
+            except ImportError as e:
+                missing.append(str(e))
+                continue
+            backend = name
+            break
+        else:
+            raise ImportError(f"--device {device}: no installed backend has it ({'; '.join(missing)})")
+    if kind not in BACKEND_DEVICES[backend]:
+        forms = " or ".join(DEVICE_FORMS[k] for k in BACKEND_DEVICES[backend])
+        raise ValueError(f"--device {device!r} is not a device of --backend {backend} (its devices: {forms}; "
+                         "or leave --device out for its default)")
+    return backend, None if backend == "numpy" else device.lower()
+
+
 def cmd_info(args):
-    from .core.loaders import load_model
-    m = load_model(args.model)
+    m = model_argument("MODEL", args.model)
     print(f"model        {m.name}")
     print(f"vertices     {m.n_verts}")
     print(f"faces        {m.faces.shape[0]}")
     print(f"joints       {m.n_joints}")
     print(f"betas        {m.n_betas}")
+    print(f"expressions  {m.n_expressions}")
     print(f"pose blends  {m.n_pose_features}")
     print(f"influences   {m.n_influences} per vertex (exact sparse skinning)")
     height = m.v_template[:, 1].max() - m.v_template[:, 1].min()
@@ -72,9 +155,8 @@ def cmd_info(args):
 
 def cmd_bench(args):
     from . import benchmark
-    from .core.loaders import load_model
     from .core.random_model import synthetic_model
-    model = load_model(args.model) if args.model else synthetic_model(seed=0)
+    model = model_argument("--model", args.model) if args.model else synthetic_model(seed=0)
     rows, skipped = benchmark.run_benchmark(model, backends=args.backend, batches=args.batch,
                                             with_smplx=not args.no_smplx, min_time=args.min_time,
                                             precisions=args.precision, vertex_dtypes=args.vertex_dtype,
@@ -91,8 +173,9 @@ def cmd_bench(args):
 
 def cmd_cache(args):
     from .jobs.cache import CacheSettings, run_cache
+    backend, device = backend_and_device(args.backend, args.device)
     settings = CacheSettings(outdir=args.outdir, model=args.model, format=args.format, fps=args.fps,
-                             backend=args.backend, device=args.device, batch=args.batch,
+                             backend=backend, device=device, batch=args.batch,
                              dtype=args.dtype, workers=args.workers, strict=args.strict,
                              progress=not args.quiet, up=args.up, verify=args.verify,
                              precision=args.precision, ray=args.ray, ray_timeout=args.ray_timeout,
@@ -105,8 +188,9 @@ def cmd_cache(args):
 
 def cmd_fit(args):
     from .jobs.fit import FitSettings, run_fit
+    backend, device = backend_and_device(args.backend, args.device, "fit_loop")
     settings = FitSettings(outdir=args.outdir, model=args.model, fps=args.fps, iterations=args.iterations,
-                           backend=args.backend, device=args.device, up=args.up, strict=args.strict,
+                           backend=backend, device=device, up=args.up, strict=args.strict,
                            progress=not args.quiet, verify=args.verify)
     summary = run_fit(args.caches, settings)
     print(summary.report())
@@ -115,7 +199,8 @@ def cmd_fit(args):
 
 def cmd_demo(args):
     from .jobs.demo import run_demo
-    written = run_demo(args.outdir, backend=args.backend, device=args.device, progress=not args.quiet)
+    backend, device = backend_and_device(args.backend, args.device)
+    written = run_demo(args.outdir, backend=backend, device=device, progress=not args.quiet)
     for what, path in written.items():
         print(f"{what:22s} {path}")
     return 0
@@ -123,12 +208,13 @@ def cmd_demo(args):
 
 def cmd_synth(args):
     from .jobs.synth import SynthSettings, run_synth
+    backend, device = backend_and_device(args.backend, args.device, "synth")
     settings = SynthSettings(outdir=args.outdir, count=args.count, seed=args.seed, model=args.model,
                              motion=args.motion, shard_size=args.shard_size, outputs=tuple(args.outputs),
-                             dtype=args.dtype, backend=args.backend, device=args.device,
+                             dtype=args.dtype, backend=backend, device=device,
                              image_size=(args.width, args.height), progress=not args.quiet,
                              precision=args.precision, ray=args.ray, ray_timeout=args.ray_timeout,
-                             devices=tuple(args.devices or ()),
+                             devices=tuple(args.devices or ()), betas=args.betas, expressions=args.expressions,
                              **({"writers": args.writers} if args.writers is not None else {}))
     summary = run_synth(settings, verify=args.verify)
     print(summary.report(args.outdir))
@@ -147,9 +233,15 @@ def add_train_command(subparsers) -> None:
         description="Each REGISTRATIONS path is one subject's multi-pose registrations: a "
         "vertex cache (NPY, PC2, MDD, USD) or a folder of OBJ/PLY frames, all in --init's "
         "topology. --shapes caches hold the multi-shape set (every frame a different body). "
-        "Writes the model (smplx's .npz layout) and a JSON report.")
+        "Writes the model twice, in smplx's .npz layout and as the published SMPL .pkl "
+        "(SMPL_<GENDER>.pkl beside the .npz, which smplx.SMPL and smplx.create read), and a "
+        "JSON report. Exit status 1 when training did not improve on the initial model "
+        "(held out); the best model it had is written then.")
     p.add_argument("registrations", nargs="+", metavar="REGISTRATIONS", help="one cache per subject")
-    p.add_argument("-o", "--output", required=True, help="model .npz to write")
+    p.add_argument("-o", "--output", required=True,
+                   help="model .npz to write (SMPL_<GENDER>.pkl beside it); or a .pkl (the .npz beside it)")
+    p.add_argument("--gender", default="neutral", choices=GENDERS,
+                   help="the gender the .pkl's name declares, SMPL_<GENDER>.pkl (default neutral)")
     p.add_argument("--init", required=True,
                    help="model giving the template, faces, kinematic tree and start (file or 'default')")
     p.add_argument("--degrade", action="store_true",
@@ -167,8 +259,9 @@ def add_train_command(subparsers) -> None:
     for key in LAMBDA_KEYS:
         p.add_argument(f"--lambda-{key.lower()}", type=float, default=getattr(d, key),
                        help=f"λ_{key} (finite, >= 0)")
-    p.add_argument("--backend", default="numpy", choices=backend_names("training"),
-                   help="where the model step runs: numpy (float64 reference) or warp (float64 kernels)")
+    p.add_argument("--backend", default=None, choices=backend_names("training"),
+                   help="where the model step runs: numpy (float64 reference; the default) or warp "
+                   "(float64 kernels; the default with --device cuda or cuda:N)")
     p.add_argument("--device", help="with --backend warp: cuda, cuda:N or cpu (default: a GPU if any)")
     p.add_argument("--report", help="JSON report (default: OUTPUT with .report.json)")
     p.add_argument("--pictures", metavar="DIR",
@@ -178,9 +271,12 @@ def add_train_command(subparsers) -> None:
     p.set_defaults(func=cmd_train)
 
 
-def _train_paths(args, report_path):
+def _train_paths(args, report_path, n_joints):
     """(outputs, inputs) of a train run for `check_paths`."""
-    outputs = [("--output", args.output, "the model file"), ("--report", report_path, "the report")]
+    npz, pkl = model_paths(args.output, args.gender, n_joints)
+    outputs = [("--output", npz, "the model file"), ("--report", report_path, "the report")]
+    if pkl is not None:
+        outputs.insert(1, ("--output", pkl, "the model's pickle"))
     if args.pictures:
         outputs += [("--pictures", os.path.join(args.pictures, name), "the picture") for name in PICTURES]
     inputs = [("registrations", path) for path in args.registrations]
@@ -193,16 +289,34 @@ def _train_paths(args, report_path):
     return outputs, inputs
 
 
+# train's Python parameters as the options that set them, for its argument errors
+TRAIN_OPTIONS = {"n_betas": "--betas", "iterations": "--iterations", "influences": "--influences",
+                 "fit_iterations": "--fit-iterations", "fit_vertices": "--fit-vertices", "shapes": "--shapes"}
+
+
+def _train_message(message: str) -> str:
+    """A training argument error in the command's words: options, not parameters."""
+    name = re.match(r"(\w+) must", message)
+    if name and name.group(1) in TRAIN_OPTIONS:
+        message = TRAIN_OPTIONS[name.group(1)] + message[len(name.group(1)):]
+    return message.replace(" or None,", " (or left out),").replace("pass symmetry= (--symmetry)", "pass --symmetry")
+
+
 def cmd_train(args) -> int:
     # every argument and path is checked before the hours of work and before any output
     lambdas = {key: getattr(args, f"lambda_{key.lower()}") for key in LAMBDA_KEYS}
     for key, value in lambdas.items():
         check_lambda(f"--lambda-{key.lower()}", value)
     report_path = args.report or os.path.splitext(args.output)[0] + ".report.json"
-    check_paths(*_train_paths(args, report_path))
+    backend = args.backend or ("warp" if (args.device or "").lower().startswith("cuda") else "numpy")
+    backend, device = backend_and_device(backend, args.device)
+    init = model_argument("--init", args.init)
+    check_paths(*_train_paths(args, report_path, init.n_joints))
+    npz, pkl = model_paths(args.output, args.gender, init.n_joints)
+    if not args.output.lower().endswith(".pkl"):
+        check_pickle_replaceable(pkl)  # a name train chose, not one the user gave
     if args.pictures:
         check_pictures(args.pictures)
-    init = load_model(args.init)
     segmentation = load_indices("--segmentation", args.segmentation)
     symmetry = load_indices("--symmetry", args.symmetry)
     if args.degrade:
@@ -213,14 +327,19 @@ def cmd_train(args) -> int:
     verts, subjects = read_subjects(args.registrations, init.n_verts)
     held_out = read_subjects(args.held_out, init.n_verts) if args.held_out else None
     shapes = read_subjects(args.shapes, init.n_verts)[0] if args.shapes else None
-    result = training.train(verts, subjects, init, shapes=shapes, held_out=held_out,
-                            segmentation=segmentation, symmetry=symmetry,
-                            n_betas=args.betas, iterations=args.iterations, influences=args.influences,
-                            lambdas=training.Lambdas(**lambdas), fit_iterations=args.fit_iterations,
-                            fit_vertices=args.fit_vertices, backend=args.backend, device=args.device,
-                            progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])
+    try:
+        result = training.train(verts, subjects, init, shapes=shapes, held_out=held_out,
+                                segmentation=segmentation, symmetry=symmetry, n_betas=args.betas,
+                                iterations=args.iterations, influences=args.influences,
+                                lambdas=training.Lambdas(**lambdas), fit_iterations=args.fit_iterations,
+                                fit_vertices=args.fit_vertices, backend=backend, device=device,
+                                progress=not args.quiet, name=os.path.splitext(os.path.basename(args.output))[0])
+    except ValueError as e:
+        raise ValueError(_train_message(str(e))) from None
     training.write_report(result.report, report_path)  # first: a report JSON cannot hold writes nothing
-    result.model.save_npz(args.output)
+    result.model.save_npz(npz)
+    if pkl is not None:
+        write_model_pickle(result.model, pkl)
     if args.pictures:
         write_pictures(args.pictures, init, result.model)
     last = result.report["iterations"][-1]
@@ -229,7 +348,11 @@ def cmd_train(args) -> int:
     if "held_out" in result.report:
         h = result.report["held_out"]
         print(f"held out: {h['trained']['mean_mm']:.2f} mm mean (initial model {h['initial']['mean_mm']:.2f} mm)")
-    print(f"wrote {args.output} and {report_path}")
+    print(f"wrote {npz}, {pkl} and {report_path}" if pkl else
+          f"wrote {npz} and {report_path} (no .pkl: the published layout is SMPL, SMPL-H and SMPL-X's)")
+    if result.report.get("failure"):
+        print(f"smplgpu train: {result.report['failure']}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -256,7 +379,7 @@ def _scale_out(parser):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(prog="smplgpu", description="Batch skinning of SMPL-family "
+    p = _Parser(prog="smplgpu", description="Batch skinning of SMPL-family "
                                 "body models on GPUs (Warp) and any OpenCL device.")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -306,10 +429,12 @@ def build_parser():
     fitp.add_argument("--model", default="default", help="the model the caches were made with")
     fitp.add_argument("--fps", type=float, default=30.0, help="rate of caches that store none (NPY, PC2, OBJ/PLY)")
     fitp.add_argument("--iterations", type=int, default=4, help="Gauss-Newton iterations after the closed-form start")
-    fitp.add_argument("--backend", default="auto")
+    fitp.add_argument("--backend", default="auto", choices=FIT_BACKENDS)
     fitp.add_argument("--device", help="e.g. cuda:0, cpu, opencl:0:0")
-    fitp.add_argument("--up", default="z", choices=["y", "z"],
-                      help="the caches' up axis, written as up_axis (AMASS convention: z)")
+    fitp.add_argument("--up", choices=["y", "z"],
+                      help="the caches' up axis, written as up_axis: a USD's own upAxis; for caches that "
+                      "declare none (PC2, MDD, NPY, OBJ/PLY) this, default z (AMASS's convention); a USD whose "
+                      "upAxis is not --up fails")
     fitp.add_argument("--strict", action="store_true", help="stop at the first bad cache")
     fitp.add_argument("--verify", action="store_true", help="on resume, check finished outputs' SHA-256")
     fitp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -325,8 +450,8 @@ def build_parser():
     demo.set_defaults(func=cmd_demo)
 
     synth = sub.add_parser("synth", help="synthetic dataset: bodies, poses, cameras, 2D/3D joints",
-                           description="Shards of plain NumPy arrays plus the job's manifest; "
-                           "deterministic per (seed, shard), resumable. Read them with "
+                           description=f"Shards of plain NumPy arrays plus the job's manifest, "
+                           f"OUTDIR/{MANIFEST_NAME}; deterministic per (seed, shard), resumable. Read them with "
                            "smplgpu.dataset.open(OUTDIR).")
     synth.add_argument("-o", "--outdir", required=True)
     synth.add_argument("--count", type=int, required=True, help="samples")
@@ -334,6 +459,11 @@ def build_parser():
     synth.add_argument("--model", default="default", help="model file, or a folder for a gender mix")
     synth.add_argument("--motion", help="folder of motion files to draw poses from (default: procedural)")
     synth.add_argument("--shard-size", type=int, default=10000)
+    synth.add_argument("--betas", type=int, metavar="N",
+                       help="shape components drawn ~N(0, 1) (default: all the model's; more is refused)")
+    synth.add_argument("--expressions", type=int, metavar="M",
+                       help="SMPL-X expression components drawn ~N(0, 1) (default: 10 where the model "
+                       "has expression components, else 0; more than the model's is refused)")
     synth.add_argument("--outputs", nargs="+", default=["joints", "joints2d", "bbox"],
                        choices=["joints", "joints2d", "bbox", "vertices", "vertices2d"],
                        help="(parameters and cameras are always kept)")
@@ -425,6 +555,8 @@ def main(argv=None):
     except KeyboardInterrupt:  # Ctrl-C: the job cleaned up on its way out; a traceback tells nothing more
         print(f"smplgpu {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:  # this command's: a later main() in the process (tests, scripts) prints its own once
+        logging.getLogger("smplgpu").removeHandler(handler)
 
 
 if __name__ == "__main__":

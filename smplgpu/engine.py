@@ -6,9 +6,10 @@ import dataclasses
 import numpy as np
 
 from .backends import PRECISIONS, VERTEX_DTYPES, Ready, auto_candidates, auto_context, device_context
-from .core.inputs import check_forward_inputs, nonfinite_message
+from .core.inputs import VALUE_LIMITS, array_kind, check_forward_inputs, check_no_grad, nonfinite_message, out_of_range
 from .core.model_stack import ModelStack
 from .core.outputs import ForwardOutput
+from .reference import MATRIX_POSE_MEAN, width_message
 
 
 class Engine:
@@ -27,8 +28,8 @@ class Engine:
     model:   a BodyModel (or a path or name `load_model` takes), or several models of
              one topology (same vertex count, faces, joints, parents and pose width) as
              a list or a dict name -> model: frames of all of them go through one launch,
-             `forward(..., model=idx)` choosing each body's; betas are as wide as the
-             widest model's (a narrower model's missing components are zero).
+             `forward(..., model=idx)` choosing each body's; betas (and expression) are
+             as wide as the widest model's (a narrower model's missing components are zero).
     context: a smplgpu.backends.Context to run on (backend and device then come from it);
              by default the one of (backend, device), shared by every engine, fit and
              sampler of the process on that device. `engine.context` is the one used.
@@ -43,7 +44,7 @@ class Engine:
                  precision: str = "fp32", *, context=None):
         self._models = ModelStack.of(model)
         # one model: that BodyModel; several: the stack, which has the shared topology
-        # (n_verts, n_joints, n_betas, parents, faces, joint_names)
+        # (n_verts, n_joints, n_betas, n_expressions, parents, faces, joint_names)
         self.model = self._models.models[0] if len(self._models) == 1 else self._models
         if not isinstance(backend, str):
             raise TypeError(f"backend must be a string, got {type(backend).__name__}")
@@ -116,13 +117,19 @@ class Engine:
         return () if held is None else held.keys()
 
     def forward(self, pose, betas=None, trans=None, *, model=None, vertex_dtype="float32",
-                check_inputs=True, out=None) -> ForwardOutput:
+                check_inputs=True, out=None, expression=None) -> ForwardOutput:
         """Pose a batch of B bodies.
 
-        pose:  B×3K axis-angle (radians), B×K×3, or B×K×3×3 rotation matrices
-        betas: B×n per body or n shared by all, n <= model.n_betas; missing
-               components (and None) mean zeros
+        pose:  B×3K axis-angle (radians), B×K×3, or B×K×3×3 rotation matrices; for a
+               model loaded with flat_hand_mean=False, axis-angle relative to its
+               mean hand pose (as smplx's)
+        betas: B×n per body or n shared by all, n <= model.n_betas shape components;
+               missing components (and None) mean zeros. Wider is a ValueError, also
+               on SMPL-X, whose expression components are not betas: pass them as
+               `expression`
         trans: B×3 root translation in metres, or None
+        expression: B×e per body or e shared, e <= model.n_expressions (SMPL-X's
+               expression components); None means zeros. NumPy or torch, as `pose`
         model: which of the engine's models poses each body: an index or name, one
                for all or (B,) (a host array: it orders the launch); None with one model
         All inputs come from one array library: NumPy (outputs are NumPy), torch
@@ -139,43 +146,87 @@ class Engine:
         (skinning transforms [R | t] with the rest pose removed, before `trans`).
         """
         with self._lock:
-            return self._run(pose, betas, trans, model, True, vertex_dtype, check_inputs, out)
+            inputs = self._inputs(pose, betas, trans, model, check_inputs, expression)
+            return self._run(inputs, True, vertex_dtype, check_inputs, out)
 
     def forward_kinematics(self, pose, betas=None, trans=None, *, model=None, check_inputs=True,
-                           out=None) -> ForwardOutput:
+                           out=None, expression=None) -> ForwardOutput:
         """Like `forward` without skinning: joints and transforms only (vertices None);
         for joint-only datasets, at a small fraction of the cost."""
         with self._lock:
-            return self._run(pose, betas, trans, model, False, "float32", check_inputs, out)
+            inputs = self._inputs(pose, betas, trans, model, check_inputs, expression)
+            return self._run(inputs, False, "float32", check_inputs, out)
 
-    def submit(self, pose, betas=None, trans=None, vertex_dtype="float32", *, model=None):
+    def submit(self, pose, betas=None, trans=None, vertex_dtype="float32", *, model=None,
+               expression=None):
         """Start `forward` without waiting for it; NumPy in, NumPy out, vertices as
         `vertex_dtype` ("float32" or "float16", written so by the kernel). Returns an
         object whose `result()` gives the ForwardOutput. On CUDA, batches go through
         pinned staging buffers on separate copy and compute streams, so the copies of
         one batch overlap the kernels of the next (two batches in flight at most);
-        elsewhere the work is done at once. `model` as for `forward`."""
+        elsewhere the work is done at once. `model` and `expression` as for `forward`."""
         with self._lock:
-            inputs = self._inputs(pose, betas, trans, model, True)
+            inputs = self._inputs(pose, betas, trans, model, True, expression)
             if inputs.kind != "numpy":
                 raise TypeError(f"submit takes NumPy inputs, got {inputs.kind} arrays: use forward")
             dtype = _vertex_dtype(vertex_dtype)
             if hasattr(self._backend, "submit"):
                 return _Locked(self._backend.submit(inputs, dtype), self._lock)
-            return Ready(self._run(inputs.pose, inputs.betas, inputs.trans, model, True, dtype, False, None))
+            return Ready(self._run(inputs, True, dtype, False, None))
 
-    def _inputs(self, pose, betas, trans, model, check_finite):
+    def _inputs(self, pose, betas, trans, model, check_finite, expression=None):
+        """The checked inputs as the backends take them: one coefficient vector (betas,
+        or the stack's shape then expression columns) and the pose as it is skinned
+        (any mean hand pose added)."""
         m = self._models
-        inputs = check_forward_inputs(pose, betas, trans, m.n_joints, m.n_betas, check_finite=check_finite)
+        width = m.n_betas
+        for name, x, limit in (("betas", betas, m.n_betas), ("expression", expression, m.n_expressions)):
+            given = _width(x)
+            if given is not None and given > limit:
+                raise ValueError(width_message(name, given, m.n_betas, m.n_expressions))
+        if expression is not None:
+            betas, width = self._coefficients(pose, betas, expression, check_finite), m.n_coefficients
+        inputs = check_forward_inputs(pose, betas, trans, m.n_joints, width, check_finite=check_finite)
         # one model: its index is checked and dropped, so its kernels run as they always have
         if len(m) > 1 or model is not None:
             index = m.model_index(model, inputs.batch)
             inputs.model_index = index if len(m) > 1 else None
+        if m.pose_mean is not None:
+            inputs.pose = self._relative_pose(inputs)
         return inputs
 
-    def _run(self, pose, betas, trans, model, skin, vertex_dtype, check_inputs, out) -> ForwardOutput:
+    def _coefficients(self, pose, betas, expression, check_finite):
+        """betas and expression (of pose's array library) as the kernels' one vector:
+        betas in the shape columns (zeros after them), expression in the expression
+        columns from n_betas on; (C,) when both are shared, else B×C."""
         m = self._models
-        inputs = self._inputs(pose, betas, trans, model, check_inputs)
+        shaped = check_forward_inputs(pose, betas, None, m.n_joints, m.n_betas, check_finite=check_finite)
+        kind = array_kind(expression)
+        if kind != shaped.kind:
+            raise TypeError(f"expression is a {kind} array but pose is {shaped.kind}: pass all inputs "
+                            "from one array library")
+        expression = _expression(expression, shaped.batch, kind, check_finite)
+        shared = expression.ndim == 1 and (shaped.betas is None or shaped.shared_betas)
+        shape = (m.n_coefficients,) if shared else (shaped.batch, m.n_coefficients)
+        return _join_columns(kind, shape, [(0, shaped.betas), (m.n_betas, expression)], like=expression)
+
+    def _relative_pose(self, inputs):
+        """inputs.pose plus each body's model's mean hand pose (flat_hand_mean=False)."""
+        if inputs.pose_is_matrix:
+            raise ValueError(MATRIX_POSE_MEAN)
+        if inputs.kind not in ("numpy", "torch"):
+            raise TypeError(f"pose must be a NumPy or torch array for a model with flat_hand_mean=False "
+                            f"(its mean hand pose is added on the way in), got {inputs.kind}")
+        means = self._models.pose_mean
+        mean = means[0] if inputs.model_index is None else means[inputs.model_index]
+        mean = mean.reshape(mean.shape[:-1] + tuple(inputs.pose.shape[1:]))
+        if inputs.kind == "torch":
+            import torch
+            mean = torch.as_tensor(mean, device=inputs.pose.device)
+        return inputs.pose + mean
+
+    def _run(self, inputs, skin, vertex_dtype, check_inputs, out) -> ForwardOutput:
+        m = self._models
         vertex_dtype = _vertex_dtype(vertex_dtype)
         if check_inputs and inputs.kind not in ("numpy", "torch"):  # those were checked on the way in
             named = {n: getattr(inputs, n) for n in ("pose", "betas", "trans")
@@ -250,6 +301,97 @@ class _Locked:
     def result(self):
         with self._lock:
             return self._pending.result()
+
+
+def _width(x):
+    """The last size of an array-like (its components); None when it tells none (the
+    checks that follow name what is wrong)."""
+    if x is None:
+        return None
+    try:
+        shape = tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
+    except ValueError:  # a ragged list
+        return None
+    return int(shape[-1]) if shape else None
+
+
+def _expression(x, batch, kind, check_finite):
+    """`expression` checked: a floating B×e or e array (device arrays: float32), on the
+    host finite within betas' bound (the backend checks device arrays with the
+    coefficients); NumPy comes back float32."""
+    if kind == "numpy":
+        x = np.asarray(x)
+    elif kind == "torch":
+        check_no_grad("expression", x)
+    dtype = str(x.dtype).replace("torch.", "").split(".")[-1].strip("<>'")
+    if not (dtype.startswith(("float", "bfloat")) if kind in ("numpy", "torch") else dtype == "float32"):
+        raise TypeError(f"expression must have a floating dtype (float32 is native; on a device, float32), "
+                        f"got {dtype}")
+    shape = tuple(x.shape)
+    if not (len(shape) == 1 or (len(shape) == 2 and shape[0] == batch)):
+        raise ValueError(f"expression must be ({batch}, e) or (e,), got shape {shape}")
+    bad = False
+    if kind == "numpy":
+        x = np.ascontiguousarray(x, np.float32)
+        bad = check_finite and out_of_range("betas", x)
+    elif kind == "torch":
+        x = x.float()
+        bad = check_finite and not bool((x.abs() <= VALUE_LIMITS["betas"]).all())
+    if bad:
+        raise ValueError(f"expression holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS['betas']:g}")
+    return x
+
+
+def _join_columns(kind, shape, parts, like):
+    """A new float32 array of `shape` ((C,) or B×C) of `like`'s library and device,
+    zero but for each (first column, array) of `parts` (None: nothing) copied in from
+    that column on. Device arrays are joined by copies on the device: both parts of
+    one form (shared or per body), each row contiguous."""
+    if kind == "numpy":
+        out = np.zeros(shape, np.float32)
+    elif kind == "torch":
+        import torch
+        out = torch.zeros(shape, dtype=torch.float32, device=like.device)
+    elif kind == "warp":
+        import warp as wp
+        out = wp.zeros(shape, dtype=wp.float32, device=like.device)
+    else:
+        import pyopencl.array as cla
+        out = cla.zeros(like.queue, shape, np.float32)
+    for start, part in parts:
+        if part is None:
+            continue
+        width = part.shape[-1]
+        if kind in ("numpy", "torch"):
+            out[..., start:start + width] = part  # a shared part broadcasts to every body
+        elif part.ndim != len(shape):
+            raise TypeError(f"betas and expression as {kind} arrays must both be shared (n,) or both per "
+                            f"body ({shape[0]}, n), got shapes {tuple(part.shape)} and {shape}")
+        elif kind == "warp":
+            import warp as wp
+            wp.copy(out[:, start:start + width] if len(shape) == 2 else out, part,
+                    dest_offset=0 if len(shape) == 2 else start, count=0 if len(shape) == 2 else width)
+        else:
+            _copy_columns_opencl(out, start, part)
+    return out
+
+
+def _copy_columns_opencl(out, start, part):
+    """pyopencl array `part` (n or B×n, rows contiguous, a view too) into columns
+    start.. of float32 `out` (C or B×C), by one (rectangular) copy on the device."""
+    import pyopencl as cl
+    item = np.dtype(np.float32).itemsize
+    if part.strides[-1] != item:
+        raise TypeError(f"betas and expression as pyopencl arrays must have contiguous rows, got strides "
+                        f"{part.strides}")
+    width = part.shape[-1] * item
+    if out.ndim == 1:
+        cl.enqueue_copy(out.queue, out.data, part.base_data, src_offset=part.offset, dst_offset=start * item,
+                        byte_count=width)
+    else:
+        cl.enqueue_copy(out.queue, out.data, part.base_data, src_origin=(part.offset, 0),
+                        dst_origin=(start * item, 0), region=(width, part.shape[0]),
+                        src_pitches=(part.strides[0],), dst_pitches=(out.strides[0],))
 
 
 def _padded(a, rows):

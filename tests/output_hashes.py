@@ -121,10 +121,10 @@ def produce(work: str) -> dict:
     {job/relative path[:array]: sha256} (see exact_hashes)}."""
     from smplgpu import cli
 
-    def run(*argv):
+    def run(*argv, expect=0):
         rc = cli.main([str(a) for a in argv])
-        if rc != 0:
-            raise RuntimeError(f"smplgpu {' '.join(map(str, argv))} exited {rc}")
+        if rc != expect:
+            raise RuntimeError(f"smplgpu {' '.join(map(str, argv))} exited {rc}, not {expect}")
 
     demo = os.path.join(work, "demo")
     run("demo", "-o", demo, "--backend", "numpy", "-q")
@@ -140,7 +140,9 @@ def produce(work: str) -> dict:
     paths = _training_caches(train)
     run("train", *paths, "-o", os.path.join(train, "out", "model.npz"), "--init", os.path.join(train, "truth.npz"),
         "--degrade", "--iterations", "1", "--betas", "1", "--fit-iterations", "1", "--backend", "numpy", "-q",
-        "--pictures", os.path.join(train, "out", "pics"))
+        "--pictures", os.path.join(train, "out", "pics"), expect=1)
+    # expect=1: on this tiny set (2 subjects × 4 poses) the one alternation raises the
+    # held-out error, so train rejects it, writes the initial model and exits 1 (issue #28)
     hashes, exact = {}, {}
     for job in JOBS:
         for rel, digest in folder_hashes(os.path.join(work, job)).items():

@@ -18,11 +18,11 @@ def _frames(rng):
     return rng.normal(0, 0.5, (N_FRAMES, N_VERTS, 3)).astype(np.float32)
 
 
-def _write(tmp_path, fmt, frames, dtype=np.float32, fps=FPS):
+def _write(tmp_path, fmt, frames, dtype=np.float32, fps=FPS, up="y"):
     """Write as the cache job does (the writer fills the path it is given; the job's
     rename into place is not the reader's concern)."""
     path = os.path.join(tmp_path, "seq" + FORMATS[fmt].suffix)
-    writer = FORMATS[fmt].open(path, len(frames), frames.shape[1], fps, FACES, dtype, "y")
+    writer = FORMATS[fmt].open(path, len(frames), frames.shape[1], fps, FACES, dtype, up)
     writer.write(frames[:2])  # in two pieces, as the cache job appends
     writer.write(frames[2:])
     writer.finish()
@@ -40,6 +40,35 @@ def test_round_trip(tmp_path, rng, fmt):
     tol = 1e-7 if fmt in ("obj", "ply") else 0
     np.testing.assert_allclose(cache.vertices, frames, rtol=0, atol=tol)
     assert cache.fps == (FPS if fmt in HAS_FPS else None)
+
+
+def usd_problems(path) -> list:
+    """What USD's own checks find wrong with the file at `path`, as text: usd-core's
+    UsdUtils.ComplianceChecker below 26 (26 removed it), its UsdValidation framework
+    (every registered validator, errors and warnings) from 26 on."""
+    from pxr import Usd
+    if Usd.GetVersion() < (0, 26, 0):
+        from pxr import UsdUtils
+        checker = UsdUtils.ComplianceChecker()
+        checker.CheckCompliance(str(path))
+        return checker.GetErrors() + checker.GetFailedChecks() + checker.GetWarnings()
+    from pxr import UsdValidation
+    context = UsdValidation.ValidationContext(UsdValidation.ValidationRegistry().GetOrLoadAllValidators())
+    problems = (UsdValidation.ValidationErrorType.Error, UsdValidation.ValidationErrorType.Warn)
+    return [e.GetErrorAsString() for e in context.Validate(Usd.Stage.Open(str(path))) if e.GetType() in problems]
+
+
+@pytest.mark.parametrize("up", ["y", "z"])
+def test_usd_passes_usds_own_checks(tmp_path, rng, up):
+    pytest.importorskip("pxr")
+    from pxr import Usd
+    path = _write(tmp_path, "usd", _frames(rng), up=up)
+    assert usd_problems(path) == []
+    # the checks look: the same file without the upAxis it declares fails them
+    stage = Usd.Stage.Open(path)
+    stage.ClearMetadata("upAxis")
+    stage.Save()
+    assert any("upAxis" in problem for problem in usd_problems(path)), usd_problems(path)
 
 
 def test_npy_float16(tmp_path, rng):

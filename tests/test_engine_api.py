@@ -166,7 +166,10 @@ def test_opencl_arrays_in_opencl_arrays_out(opencl_engine, smpl_model, rng):
     with pytest.raises(ValueError, match="pose holds NaN"):
         opencl_engine.forward(cla.to_device(queue, nan_pose))
     import pyopencl as cl
-    other = cl.CommandQueue(cl.Context([queue.device]))
+    # the context stays referenced while its queue is used (Intel's runtime refuses a
+    # queue whose context was released)
+    other_context = cl.Context([queue.device])
+    other = cl.CommandQueue(other_context)
     with pytest.raises(ValueError, match="pose belongs to another OpenCL context"):
         opencl_engine.forward(cla.to_device(other, pose))
 
@@ -212,7 +215,8 @@ def test_numpy_backend_reads_torch_tensors_that_need_grad_or_are_bfloat16():
     pose = np.random.default_rng(0).normal(0, 0.4, (2, 72)).astype(np.float32)
     eng = smplgpu.Engine(model, backend="numpy")
     ref = smplgpu.reference.forward(model, pose).vertices
-    out = eng.forward(torch.tensor(pose, requires_grad=True)).vertices
+    with torch.no_grad():  # with grad mode on, an input that requires grad is refused
+        out = eng.forward(torch.tensor(pose, requires_grad=True)).vertices
     np.testing.assert_allclose(out.numpy(), ref, atol=TOLERANCE["vertices"], rtol=0)
     assert eng.forward(torch.tensor(pose, dtype=torch.bfloat16)).vertices.shape == (2, 60, 3)
 
@@ -387,3 +391,64 @@ def test_the_cuda_pool_keeps_freed_memory_unless_the_caller_set_it(device):
                 assert kept == expected
     finally:
         wp.set_mempool_release_threshold(device, before)
+
+
+def _torch_inputs(torch, rng, batch=3):
+    """pose (float64, as torch users often hold it), betas and trans as torch CPU tensors,
+    and the same values as NumPy float32."""
+    host = (rng.normal(0, 0.7, (batch, 72)), rng.normal(0, 1, (batch, 10)), rng.normal(0, 0.5, (batch, 3)))
+    host = tuple(a.astype(np.float32) for a in host)
+    return (torch.from_numpy(host[0].astype(np.float64)), torch.from_numpy(host[1]),
+            torch.from_numpy(host[2])), host
+
+
+def test_torch_cpu_tensors_in_torch_tensors_out(engine, smpl_model, rng):
+    """Every backend that reads host memory takes torch CPU tensors (OpenCL too, which
+    "auto" picks where no CUDA device is) and gives torch tensors back, or writes `out`."""
+    torch = pytest.importorskip("torch")
+    if engine.device.startswith("cuda"):
+        pytest.skip("torch tensors on a CUDA engine are CUDA tensors")
+    tensors, host = _torch_inputs(torch, rng)
+    ref = smplgpu.reference.forward(smpl_model, *host)
+    out = engine.forward(*tensors)
+    assert all(isinstance(a, torch.Tensor) and a.device.type == "cpu"
+               for a in (out.vertices, out.joints, out.transforms))
+    assert_matches_reference(smplgpu.ForwardOutput(*(a.numpy() for a in (out.vertices, out.joints,
+                                                                          out.transforms))), ref)
+    b, n, k = len(host[0]), smpl_model.n_verts, smpl_model.n_joints
+    into = smplgpu.ForwardOutput(torch.zeros(b, n, 3), torch.zeros(b, k, 3), torch.zeros(b, k, 3, 4))
+    assert engine.forward(*tensors, out=into) is into
+    assert_matches_reference(smplgpu.ForwardOutput(into.vertices.numpy(), into.joints.numpy(),
+                                                   into.transforms.numpy()), ref)
+    fk = engine.forward_kinematics(*tensors)
+    assert fk.vertices is None
+    np.testing.assert_allclose(fk.joints.numpy(), ref.joints, atol=TOLERANCE["joints"], rtol=0)
+
+
+def test_opencl_refuses_torch_tensors_off_the_cpu_by_name(opencl_engine):
+    torch = pytest.importorskip("torch")
+    devices = ["meta"] + (["cuda"] if torch.cuda.is_available() else [])  # "meta": a device that is not the CPU
+    for device in devices:
+        with pytest.raises(TypeError, match=rf"pose is a torch tensor on {device}.*CPU only: pass pose.cpu\(\), "
+                                            "or use backend='warp'"):
+            opencl_engine.forward(torch.zeros(2, 72, device=device), check_inputs=False)
+
+
+@pytest.mark.parametrize("name", ["pose", "betas", "trans"])
+def test_inputs_that_require_grad_are_refused_while_grad_mode_is_on(engine, smpl_model, rng, name):
+    """The forward is not differentiable: a tensor that requires grad would come back
+    detached without a word; refused by name, with how to call it instead."""
+    torch = pytest.importorskip("torch")
+    tensors, host = _torch_inputs(torch, rng)
+    args = dict(zip(("pose", "betas", "trans"), tensors))
+    args[name] = args[name].clone().requires_grad_()
+    with pytest.raises(TypeError, match=rf"{name} requires grad, but the forward is not differentiable.*"
+                                        rf"torch.no_grad\(\) or torch.inference_mode\(\), or pass {name}.detach\(\)"):
+        engine.forward(**args)
+    if engine.device.startswith("cuda"):
+        return  # CPU tensors: refused above, before the backend; run only where they are native
+    ref = smplgpu.reference.forward(smpl_model, *host)
+    for mode in (torch.no_grad, torch.inference_mode):
+        with mode():
+            out = engine.forward(**args)
+        np.testing.assert_allclose(out.vertices.numpy(), ref.vertices, atol=TOLERANCE["vertices"], rtol=0)

@@ -41,12 +41,15 @@ def test_npz_round_trips(smpl_model, tmp_path):
 
 
 def test_smplx_layout_npz_sizes(tmp_path):
-    """SMPL-X (10475 vertices, 55 joints, shape + expression) and SMPL-H (52 joints, 16 betas)."""
-    for n_verts, n_joints, n_betas in ((10475, 55, 20), (6890, 52, 16), (778, 16, 10)):
-        m = smplgpu.synthetic_model(n_verts=n_verts, n_joints=n_joints, n_betas=n_betas, seed=1)
+    """SMPL-X (10475 vertices, 55 joints, 10 shape + 10 expression components, split as
+    smplx splits them), SMPL-H (52 joints, 16 betas) and MANO sizes."""
+    for n_verts, n_joints, n_betas, n_expressions in ((10475, 55, 10, 10), (6890, 52, 16, 0), (778, 16, 10, 0)):
+        m = smplgpu.synthetic_model(n_verts=n_verts, n_joints=n_joints, n_betas=n_betas,
+                                    n_expressions=n_expressions, seed=1)
         m.save_npz(tmp_path / "x.npz")
         loaded = smplgpu.load_model(tmp_path / "x.npz")
-        assert (loaded.n_verts, loaded.n_joints, loaded.n_betas) == (n_verts, n_joints, n_betas)
+        assert (loaded.n_verts, loaded.n_joints, loaded.n_betas, loaded.n_expressions) == \
+            (n_verts, n_joints, n_betas, n_expressions)
         assert loaded.n_pose_features == 9 * (n_joints - 1)
 
 

@@ -82,3 +82,47 @@ def test_python_m_on_an_old_path_resolves_relative_imports_at_the_new_home():
             "assert ns['build']([], None) == []")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
+
+
+PROVENANCE = os.path.join(os.path.dirname(__file__), os.pardir, "smplgpu", "data", "FREE_BODY_PROVENANCE.md")
+with open(PROVENANCE, encoding="utf-8") as _f:
+    _PROVENANCE = _f.read()
+# every free-body command line the docs write, old module path or new: (module, arguments)
+FREE_BODY_COMMANDS = re.findall(r"python -m (smplgpu(?:\.core)?\.free_body)([^`\n]*)", _TEXT + _PROVENANCE)
+
+
+def test_the_documented_free_body_commands_run_as_written():
+    """Each one's arguments are what its parser needs (the README once gave none: exit 2),
+    and a wheel it names is the version the converter reads."""
+    from smplgpu.core import free_body
+    assert len(FREE_BODY_COMMANDS) >= 2
+    for module, arguments in FREE_BODY_COMMANDS:
+        args = free_body.build_parser().parse_args(arguments.split())  # SystemExit(2) if incomplete
+        if args.wheel.endswith(".whl"):
+            assert os.path.basename(args.wheel) == f"anny-{free_body.ANNY_VERSION}-py3-none-any.whl", module
+    for text in (_TEXT, _PROVENANCE):
+        assert f"pip download anny=={free_body.ANNY_VERSION} --no-deps" in text
+
+
+@pytest.mark.parametrize("module", ["smplgpu.free_body", "smplgpu.core.free_body"])
+def test_free_body_without_its_wheel_is_a_usage_error(tmp_path, module):
+    """Exit 2 with one line naming the argument and how to get the wheel, not a traceback."""
+    missing = str(tmp_path / "anny.whl")
+    done = subprocess.run([sys.executable, "-m", module, missing, str(tmp_path / "out.npz")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert f"error: wheel: no file at {missing!r} (pip download anny==" in done.stderr
+    assert "Traceback" not in done.stderr and not os.path.exists(tmp_path / "out.npz")
+
+
+def test_the_readme_describes_what_read_cache_returns():
+    """Every field of the VertexCache it returns, by name, in its paragraph; its docstring too."""
+    from dataclasses import fields
+
+    from smplgpu.formats.readers import read_cache
+    from smplgpu.formats.stream import VertexCache
+    paragraph = _TEXT[_TEXT.index("`smplgpu.formats.readers.read_cache("):].split("\n\n")[0]
+    assert "`smplgpu.formats.stream.VertexCache`" in paragraph
+    for field in fields(VertexCache):
+        assert f"`{field.name}`" in paragraph, field.name
+        assert f"`{field.name}`" in read_cache.__doc__, field.name

@@ -230,3 +230,84 @@ def test_pictures_never_replace_a_users_file(truth, inputs, tmp_path, monkeypatc
         else:
             picture.unlink()
         picture.write_bytes(second[picture])
+
+
+# --- issue 26 item 6: the progress of a run whose stderr is a log file or a pipe -----
+
+def test_progress_off_a_terminal_is_one_line_per_alternation(inputs, tmp_path, capsys):
+    """Into a log (stderr not a terminal, as under capsys), tqdm's bar wrote its
+    carriage-return redraws and nothing a reader could follow: now one plain line per
+    alternation, with its energy and held-out error."""
+    out = tmp_path / "m.npz"
+    argv = [a for a in _argv(inputs, "-o", out, "--held-out", inputs["held"]) if a != "-q"]
+    argv[argv.index("--iterations") + 1] = "2"
+    assert cli.main(argv) in (0, 1)  # 1: no step improved on --init (a 2 × 2 set)
+    err = capsys.readouterr().err
+    rows = json.loads(out.with_suffix(".report.json").read_text())["iterations"]
+    lines = [line for line in err.splitlines() if line.startswith("train: iteration ")]
+    assert "\r" not in err
+    assert len(lines) == len(rows) >= 1, err
+    for line, row in zip(lines, rows):
+        assert line.startswith(f"train: iteration {row['iteration']}/2: E ") and "held out" in line, line
+
+
+# --- the pickle beside the model (issue 26 item 5) -----------------------------------
+
+def test_the_pickle_never_replaces_a_users_file(inputs, tmp_path, monkeypatch, capsys):
+    """SMPL_NEUTRAL.pkl beside -o that this project did not write (the official model in
+    a models folder) is refused before any work; one that train wrote is replaced."""
+    out = tmp_path / "models" / "smpl"
+    out.mkdir(parents=True)
+    official = out / "SMPL_NEUTRAL.pkl"
+    official.write_bytes(b"the official SMPL model")
+    _stand_in(monkeypatch)  # training must not be reached
+    assert cli.main(_argv(inputs, "-o", out / "mine.npz")) == 2
+    assert "SMPL_NEUTRAL.pkl is there and this project did not write it" in capsys.readouterr().err
+    assert official.read_bytes() == b"the official SMPL model" and not (out / "mine.npz").exists()
+    official.unlink()
+    _stand_in(monkeypatch, model=smplgpu.load_model(inputs["truth"]))
+    for _ in range(2):  # the second run replaces the pickle the first wrote
+        assert cli.main(_argv(inputs, "-o", out / "mine.npz")) == 0
+        assert smplgpu.load_model(official).n_verts == smplgpu.load_model(inputs["truth"]).n_verts
+
+
+@pytest.mark.parametrize("joints, name", [(24, "SMPL_FEMALE.pkl"), (52, "SMPLH_FEMALE.pkl"),
+                                          (55, "SMPLX_FEMALE.pkl"), (16, None)])
+def test_the_pickle_is_named_by_the_models_type(tmp_path, joints, name):
+    """smplx.create takes the model type from the name's prefix: a trained SMPL-H or
+    SMPL-X model is not written as SMPL_*.pkl; a topology without a published layout
+    (MANO's 16 joints here, or a custom one) gets the .npz alone."""
+    from smplgpu.training.files import model_paths
+    npz, pkl = model_paths(str(tmp_path / "m.npz"), "female", joints)
+    assert npz == str(tmp_path / "m.npz")
+    assert pkl == (None if name is None else str(tmp_path / name))
+
+
+def test_a_pickle_name_and_gender_that_disagree_are_refused(inputs, tmp_path, monkeypatch, capsys):
+    _stand_in(monkeypatch)
+    assert cli.main(_argv(inputs, "-o", tmp_path / "SMPL_MALE.pkl", "--gender", "female")) == 2
+    assert "names a male model, --gender says female" in capsys.readouterr().err
+
+
+def test_device_cpu_without_backend_trains(inputs, tmp_path, monkeypatch):
+    """--device cpu alone runs on the numpy backend (the float64 reference), as fit does."""
+    seen = {}
+
+    def fake(verts, subjects, init, **kwargs):
+        seen.update(kwargs)
+        return trainer.TrainResult(model=init, report={"iterations": [{"rms_mm": 1.0}]},
+                                   templates=None, joints=None, subjects=None)
+    for module in (training, trainer):
+        monkeypatch.setattr(module, "train", fake)
+    assert cli.main(_argv(inputs, "-o", tmp_path / "m.npz", "--device", "cpu")) == 0
+    assert (seen["backend"], seen["device"]) == ("numpy", None)
+
+
+@pytest.mark.parametrize("extra, named", [(("--fit-vertices", "99999"), "--fit-vertices must be in 1.."),
+                                          (("--betas", "0"), "--betas must be an integer >= 1")])
+def test_argument_errors_name_the_option(inputs, tmp_path, capsys, extra, named):
+    argv = _argv(inputs, "-o", tmp_path / "m.npz")
+    argv = argv[:argv.index("--betas")] + argv[argv.index("--betas") + 2:] + list(extra)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert named in err and "fit_vertices" not in err and "n_betas" not in err and "None" not in err

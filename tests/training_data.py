@@ -39,15 +39,21 @@ def _farthest_points(points, n, rng):
     return np.array(chosen)
 
 
-def subset_model(model: BodyModel, n_verts: int, influences: int = 4, seed: int = 0) -> BodyModel:
+def subset_model(model: BodyModel, n_verts: int, influences: int = 4, seed: int = 0,
+                 regressor: str = "ring") -> BodyModel:
     """About `n_verts` evenly spread vertices of `model`, closed under its mirror map and
     made exactly symmetric (template, shape space, weights, regressor averaged with their
     mirror images); weights kept on each vertex's `influences` largest joints. No faces
     (a point set): the training diffuses over its nearest-neighbour graph. The
     regressor mixes the ring average of the dominant-joint segmentation (where SMPL's
-    learned joints sit) with each joint's 8 nearest kept vertices, convex."""
+    learned joints sit) with each joint's 8 nearest kept vertices, convex; or, with
+    regressor="own", is `model`'s own with each weight moved to the nearest kept vertex
+    (as real regressors do, it draws on vertices far from the joint: the free body's up to
+    465 mm away)."""
     if n_verts < 16 or n_verts > model.n_verts:
         raise ValueError(f"n_verts must be in 16..{model.n_verts}, got {n_verts}")
+    if regressor not in ("ring", "own"):
+        raise ValueError(f"regressor must be 'ring' or 'own', got {regressor!r}")
     rng = np.random.default_rng(seed)
     v = model.v_template.astype(np.float64)
     sym, plane, _ = symmetry_map(v)
@@ -73,12 +79,17 @@ def subset_model(model: BodyModel, n_verts: int, influences: int = 4, seed: int 
     weights = trimmed / trimmed.sum(1, keepdims=True)
     joints = model.J_template.astype(np.float64)
     reg = np.zeros((model.n_joints, len(keep)))
-    for k in range(model.n_joints):
-        near = np.argsort(((template - joints[k]) ** 2).sum(1))[:8]
-        mix = rng.random(8) + 0.5
-        reg[k, near] = mix / mix.sum()
-    seg = np.argmax(weights, axis=1)
-    reg = 0.7 * ring_regressor(seg, mesh_edges(np.zeros((0, 3)), template), model.parents) + 0.3 * reg
+    if regressor == "own":
+        nearest = np.argmin(((v[:, None] - template[None]) ** 2).sum(-1), axis=1)  # each vertex's kept one
+        for k in range(model.n_joints):
+            np.add.at(reg[k], nearest, model.J_regressor[k].astype(np.float64))
+    else:
+        for k in range(model.n_joints):
+            near = np.argsort(((template - joints[k]) ** 2).sum(1))[:8]
+            mix = rng.random(8) + 0.5
+            reg[k, near] = mix / mix.sum()
+        seg = np.argmax(weights, axis=1)
+        reg = 0.7 * ring_regressor(seg, mesh_edges(np.zeros((0, 3)), template), model.parents) + 0.3 * reg
     reg = (reg + reg[jsym][:, vsym]) / 2
     return BodyModel(v_template=template, shapedirs=shapedirs, posedirs=np.zeros((len(keep), 3, model.n_pose_features)),
                      J_regressor=reg, weights=weights, parents=model.parents, faces=np.zeros((0, 3), np.int64),

@@ -93,9 +93,11 @@ class OpenCLContext(Context):
         with self._lock:
             prg = self._programs.get(key)
         if prg is None:
+            from .opencl_device import quiet_build_logs
             path = importlib.resources.files("smplgpu.kernels").joinpath(filename)
             try:
-                prg = self.cl.Program(self.cl_context, path.read_text()).build(options=list(options))
+                with quiet_build_logs():  # Intel's runtime logs every build, PoCL its warnings
+                    prg = self.cl.Program(self.cl_context, path.read_text()).build(options=list(options))
             except self.cl.RuntimeError as e:
                 raise RuntimeError(f"building {path} with {' '.join(options)} failed:\n{e}") from e
             with self._lock:

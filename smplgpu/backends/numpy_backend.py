@@ -19,10 +19,8 @@ class NumpyBackend:
         """The reference in float64 (whatever the precision mode), outputs rounded to
         their dtypes; `out` (torch CPU or DLPack arrays) gets a copy."""
         host = [None if a is None else _host(a) for a in (inputs.pose, inputs.betas, inputs.trans)]
-        if inputs.model_index is None:
-            ref = reference.forward(self.models.models[0], *host)
-        else:
-            ref = reference.forward_mixed(self.models.models, inputs.model_index, *host)
+        # the engine's inputs: coefficients in the stack's layout, any mean hand pose added
+        ref = reference.forward_stacked(self.models, inputs.model_index, *host)
         # float16 from the float32 values, as the kernels round them
         result = ForwardOutput(vertices=ref.vertices.astype(np.float32).astype(vertex_dtype) if skin else None,
                                joints=ref.joints.astype(np.float32),

@@ -1,6 +1,7 @@
 """OpenCL backend through PyOpenCL: any OpenCL 1.2 device; PoCL gives the CPU's cores."""
 from __future__ import annotations
 
+import dataclasses
 import weakref
 
 import numpy as np
@@ -60,7 +61,8 @@ class OpenCLBackend:
         ids, size = np.pad(ids, ((0, pad), (0, 0))), np.pad(size, (0, pad))  # empty blocks
         npad = ids.size
         options = [f"-DK={models.n_joints}", f"-DN={models.n_verts}", f"-DNPAD={npad}",
-                   f"-DP={models.n_pose_features}", f"-DS={models.n_betas}", f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
+                   f"-DP={models.n_pose_features}", f"-DS={models.n_coefficients}",  # shape + expression
+                   f"-DVB={VERTEX_TILE}", f"-DBT={BODY_TILE}",
                    # a model without pose correctives (the free body) skips the pose blend
                    f"-DPOSE_BLEND={int(models.has_pose_blend)}",
                    f"-DMIXED={int(len(models) > 1)}", "-cl-mad-enable"]
@@ -118,8 +120,8 @@ class OpenCLBackend:
 
     def _own_array(self, name, x):
         if not isinstance(x, cla.Array):
-            raise TypeError(f"{name}: the opencl backend takes NumPy or pyopencl arrays, got "
-                            f"{type(x).__name__}")
+            raise TypeError(f"{name}: the opencl backend takes NumPy or pyopencl arrays (or torch "
+                            f"CPU tensors), got {type(x).__name__}")
         if x.context != self.ctx:
             raise ValueError(f"{name} belongs to another OpenCL context than the engine's "
                              "(make it with engine.native_device)")
@@ -130,14 +132,17 @@ class OpenCLBackend:
 
     def forward(self, inputs, skin=True, vertex_dtype="float32", out=None):
         b = inputs.batch
-        if inputs.kind != "numpy" and out is None:  # NumPy batches come in parts of max_batch (Engine)
+        # NumPy batches come in parts of max_batch (Engine); torch's buffers are this backend's own
+        if inputs.kind != "numpy" and (out is None or inputs.kind == "torch"):
             fit = self.max_batch(inputs, skin, vertex_dtype)
             if b > fit:
                 raise ValueError(
                     f"pose: a batch of {b} bodies needs more memory than one call on this OpenCL device "
                     f"may take (largest buffer {self._max_alloc / 2**30:.2f} GiB"
                     f"{'' if self._cpu else f', memory {self._memory / 2**30:.1f} GiB'}): at most {fit} "
-                    "bodies a call with device arrays (NumPy inputs run in parts)")
+                    "bodies a call with device arrays or torch tensors (NumPy inputs run in parts)")
+        if inputs.kind == "torch":
+            return self._forward_torch(inputs, skin, vertex_dtype, out)
         ws = self.workspaces.get(WorkspaceKey.of(inputs, skin, vertex_dtype, "fp32"))
         pose = self._device_array("pose", inputs.pose, ws)
         n_betas = ws.key.n_betas
@@ -185,6 +190,22 @@ class OpenCLBackend:
                 # mapped now, waited for in to_numpy: one wait for all the outputs
                 array.mapped = cl.enqueue_map_buffer(self.queue, array.data, cl.map_flags.READ, 0,
                                                      array.shape, array.dtype, is_blocking=False)
+        return out
+
+    def _forward_torch(self, inputs, skin, vertex_dtype, out):
+        """torch CPU tensors through the NumPy path (staged inputs; on a CPU device the
+        kernels write the host outputs in place); NumPy results, which wrap_output makes
+        torch tensors, or `out`'s tensors written."""
+        host = dataclasses.replace(inputs, kind="numpy", **{
+            name: None if getattr(inputs, name) is None else _torch_host(name, getattr(inputs, name))
+            for name in ("pose", "betas", "trans")})
+        result = self.forward(host, skin, vertex_dtype)
+        if out is None:
+            return ForwardOutput(*(None if a is None else self.to_numpy(a)
+                                   for a in (result.vertices, result.joints, result.transforms)))
+        for name in ("vertices", "joints", "transforms"):
+            if getattr(result, name) is not None:  # .numpy() views the tensor's memory, strided or not
+                np.copyto(getattr(out, name).detach().numpy(), self.to_numpy(getattr(result, name)))
         return out
 
     def max_batch(self, inputs, skin, vertex_dtype):
@@ -245,7 +266,20 @@ class OpenCLBackend:
         return [n for n, a in named.items() if out_of_range(n, self.to_numpy(self._own_array(n, a)))]
 
     def wrap_output(self, array, kind):
+        if kind == "torch":  # _forward_torch's NumPy results, shared with the tensors
+            import torch
+            return torch.from_numpy(array)
         return array
+
+
+def _torch_host(name, tensor) -> np.ndarray:
+    """A torch CPU tensor's values as C-contiguous float32 NumPy (the tensor's own memory
+    where it is that already); a tensor on another device is refused, naming it."""
+    if tensor.device.type != "cpu":
+        raise TypeError(f"{name} is a torch tensor on {tensor.device}, and the opencl backend takes "
+                        f"torch tensors on the CPU only: pass {name}.cpu(), or use backend='warp' "
+                        "for CUDA tensors")
+    return np.ascontiguousarray(tensor.detach().float().numpy())
 
 
 class _Workspace:

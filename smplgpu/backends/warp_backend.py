@@ -68,7 +68,7 @@ class WarpBackend:
         models, up = self.models, self._upload
         m, k, n = len(models), models.n_joints, models.n_verts
         return dict(J_template=up(models.J_template.reshape(m * k, 3), wp.vec3),
-                    J_shapedirs=up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, models.n_betas, 3), wp.vec3),
+                    J_shapedirs=up(models.J_shapedirs.transpose(0, 1, 3, 2).reshape(m * k, -1, 3), wp.vec3),
                     parents=up(models.parents, int), v_template=up(models.v_template.reshape(m * n, 3), wp.vec3),
                     skin_joints=up(models.skin_joints.reshape(m * n, -1), int),
                     skin_weights=up(models.skin_weights.reshape(m * n, -1), float))

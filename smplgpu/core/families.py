@@ -66,6 +66,16 @@ def default_joint_names(n_joints: int) -> tuple:
     return family.joint_names if family else tuple(f"joint_{k}" for k in range(n_joints))
 
 
+def hand_joint_columns(joint_names, side: str) -> list[int]:
+    """Indices, in `joint_names`, of a hand's 15 finger joints in smplx's order (that of
+    hands_meanl/hands_meanr/hands_mean): side "left" or "right" (SMPL-H, SMPL-X), or
+    "mano" (MANO's unprefixed finger names). [] if the model lacks any of them."""
+    prefix = "" if side == "mano" else f"{side}_"
+    where = {name: k for k, name in enumerate(joint_names)}
+    columns = [where.get(prefix + finger) for finger in _FINGERS]
+    return [] if None in columns else columns
+
+
 def normalize_gender(value) -> str:
     """'male', 'female' or 'neutral' from what files hold (b'female', 'F', 'm', ...)."""
     if hasattr(value, "item"):

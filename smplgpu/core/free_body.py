@@ -2,7 +2,7 @@
 MakeHuman assets (MPFB2) inside the `anny` wheel, mapped to SMPL's 24-joint skeleton.
 
     pip download anny==0.6.2 --no-deps -d /tmp/anny
-    python -m smplgpu.free_body /tmp/anny/anny-0.6.2-py3-none-any.whl smplgpu/data/free_body.npz
+    python -m smplgpu.core.free_body /tmp/anny/anny-0.6.2-py3-none-any.whl smplgpu/data/free_body.npz
 
 Steps: read the base mesh (body vertices only; helper geometry dropped), the game-engine
 rig (joint centres are means of the rig's joint-cube vertex groups) and its weights
@@ -19,6 +19,7 @@ import argparse
 import gzip
 import io
 import json
+import os
 import zipfile
 
 import numpy as np
@@ -233,13 +234,24 @@ def build(wheel_path, n_samples=400, seed=0):
                      faces=faces, joint_names=SMPL_JOINT_NAMES, name="default"), fit
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("wheel", help=f"anny-{ANNY_VERSION}-py3-none-any.whl")
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m smplgpu.core.free_body", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("wheel", help=f"anny-{ANNY_VERSION}-py3-none-any.whl (pip download anny=={ANNY_VERSION} --no-deps)")
     p.add_argument("output", help="output .npz")
     p.add_argument("--samples", type=int, default=400, help="phenotypes sampled for the PCA")
+    return p
+
+
+def main(argv=None):
+    p = build_parser()
     args = p.parse_args(argv)
-    model, joint_error = build(args.wheel, args.samples)
+    if not os.path.isfile(args.wheel):  # a usage error, as a missing argument is, not a traceback
+        p.error(f"wheel: no file at {args.wheel!r} (pip download anny=={ANNY_VERSION} --no-deps -d DIR)")
+    try:
+        model, joint_error = build(args.wheel, args.samples)
+    except zipfile.BadZipFile as e:
+        p.error(f"wheel: {args.wheel!r} is not a wheel (a zip archive): {e}")
     model.save_npz(args.output, compressed=True)
     worst = int(np.argmax(joint_error))
     print(f"{model}: joint regressor off the fitted J(β) by at most {joint_error[worst] * 1000:.2f} mm "

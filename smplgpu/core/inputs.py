@@ -140,7 +140,20 @@ def _as_array(name, x, check_finite):
             x = np.ascontiguousarray(x, dtype=np.float32)
         if check_finite and out_of_range(name, x):
             raise ValueError(nonfinite_message(name))
-    elif check_finite and array_kind(x) == "torch":
-        if not bool((x.float().abs() <= VALUE_LIMITS[name]).all()):  # NaN compares false
+    elif array_kind(x) == "torch":
+        check_no_grad(name, x)
+        if check_finite and not bool((x.float().abs() <= VALUE_LIMITS[name]).all()):  # NaN compares false
             raise ValueError(nonfinite_message(name))
     return x
+
+
+def check_no_grad(name, tensor) -> None:
+    """A torch input `name` that requires grad, while grad mode is on, is a TypeError:
+    the kernels give no gradients, and outputs silently cut from the autograd graph
+    would train nothing. For every torch input of the forward (checked here for pose,
+    betas and trans)."""
+    import torch
+    if tensor.requires_grad and torch.is_grad_enabled():
+        raise TypeError(f"{name} requires grad, but the forward is not differentiable (its outputs "
+                        "would be detached from the autograd graph): call it under torch.no_grad() "
+                        f"or torch.inference_mode(), or pass {name}.detach()")

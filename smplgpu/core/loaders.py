@@ -2,6 +2,7 @@
 and smplx-layout `.npz`. Loading never executes code from the file."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import pickle
@@ -11,6 +12,7 @@ import zlib
 
 import numpy as np
 
+from .families import FAMILIES
 from .limits import (
     EXPANSION_FREE_BYTES,
     MAX_COMPONENTS,
@@ -21,14 +23,14 @@ from .limits import (
     MAX_VERTICES,
     npy_header,
 )
-from .model import BodyModel, integral
+from .model import COMPONENTS_KEY, BodyModel, integral, smplx_split
 
 REQUIRED_KEYS = ("v_template", "shapedirs", "posedirs", "J_regressor", "weights",
                  "kintree_table", "f")
 # Kept on BodyModel.extras: MANO's PCA pose space and mean hand pose.
 EXTRA_KEYS = ("hands_components", "hands_mean", "hands_componentsl", "hands_meanl",
               "hands_componentsr", "hands_meanr")
-MODEL_KEYS = REQUIRED_KEYS + EXTRA_KEYS + ("joint_names",)
+MODEL_KEYS = REQUIRED_KEYS + EXTRA_KEYS + ("joint_names", COMPONENTS_KEY)
 
 _POSE_FEATURES = 9 * (MAX_JOINTS - 1)
 # The most values each model array can hold, and how that follows from the limits.
@@ -41,6 +43,7 @@ _MAX_VALUES = {
     "kintree_table": (2 * MAX_JOINTS, "2 × MAX_JOINTS"),
     "f": (3 * MAX_FACES, "3 × MAX_FACES"),
     "joint_names": (MAX_JOINTS, "MAX_JOINTS"),
+    COMPONENTS_KEY: (2, "2"),
     **{key: (MAX_COMPONENTS * 3 * MAX_JOINTS, "MAX_COMPONENTS × 3 × MAX_JOINTS")
        for key in EXTRA_KEYS if key.startswith("hands_components")},
     **{key: (3 * MAX_JOINTS, "3 × MAX_JOINTS") for key in EXTRA_KEYS if key.startswith("hands_mean")},
@@ -368,8 +371,33 @@ def parents_from_kintree(kintree, name: str) -> np.ndarray:
     return parents
 
 
-def model_from_arrays(data: dict, name: str) -> BodyModel:
-    """Build and validate a BodyModel from a dict with SMPL's keys."""
+def split_components(name: str, shapedirs, smplx_layout: bool, widths):
+    """(shape, expression) blend shapes of a file's shapedirs: an SMPL-X file's blocks as
+    smplx splits them (`smplx_split`), others all shape; `widths` (COMPONENTS_KEY, a
+    saved model's own widths) takes that many columns of each block, so smplx's zero
+    padding is not read back as components."""
+    columns = shapedirs.shape[2]
+    shape_block, expression_block = smplx_split(name, columns) if smplx_layout else (columns, 0)
+    if widths is None:
+        return shapedirs[:, :, :shape_block], shapedirs[:, :, shape_block:shape_block + expression_block]
+    widths = np.asarray(widths)
+    if widths.shape != (2,) or not np.issubdtype(widths.dtype, np.integer) or widths.min() < 0:
+        raise ValueError(f"{name}: {COMPONENTS_KEY} must be two non-negative integers (shape, expression "
+                         f"components), got {widths.tolist()!r}")
+    n_shape, n_expression = (int(w) for w in widths)
+    if not smplx_layout:  # shape then expression, unpadded
+        shape_block, expression_block = n_shape, columns - n_shape
+    if n_shape > shape_block or n_expression > expression_block:
+        raise ValueError(f"{name}: {COMPONENTS_KEY} says {n_shape} shape and {n_expression} expression "
+                         f"components, its shapedirs of {columns} columns hold {shape_block} and "
+                         f"{expression_block}")
+    return shapedirs[:, :, :n_shape], shapedirs[:, :, shape_block:shape_block + n_expression]
+
+
+def model_from_arrays(data: dict, name: str, *, flat_hand_mean: bool = True) -> BodyModel:
+    """Build and validate a BodyModel from a dict with SMPL's keys. An SMPL-X model's
+    shapedirs split into shape and expression components as smplx splits them
+    (`smplx_split`)."""
     missing = [k for k in REQUIRED_KEYS if k not in data]
     if missing:
         raise ValueError(f"{name}: missing model keys {missing}; found {sorted(data)}")
@@ -390,34 +418,50 @@ def model_from_arrays(data: dict, name: str) -> BodyModel:
         posedirs = posedirs.T.reshape(arrays["v_template"].shape[0], 3, -1)
     names = tuple(n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n)
                   for n in data["joint_names"]) if "joint_names" in data else ()
+    parents = parents_from_kintree(arrays["kintree_table"], name)
+    shapedirs, exprdirs = split_components(name, shapedirs, len(parents) == FAMILIES["smplx"].n_joints,
+                                           data.get(COMPONENTS_KEY))
     return BodyModel(
         v_template=arrays["v_template"], shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=arrays["J_regressor"], weights=arrays["weights"],
-        parents=parents_from_kintree(arrays["kintree_table"], name), faces=arrays["f"],
-        joint_names=names, name=name,
-        extras={k: np.asarray(data[k], dtype=np.float32) for k in EXTRA_KEYS if k in data})
+        parents=parents, faces=arrays["f"], joint_names=names, name=name,
+        extras={k: np.asarray(data[k], dtype=np.float32) for k in EXTRA_KEYS if k in data},
+        exprdirs=exprdirs, flat_hand_mean=flat_hand_mean)
 
 
-def load_model(path_or_name) -> BodyModel:
+def load_model(path_or_name, *, flat_hand_mean: bool | None = None) -> BodyModel:
     """Load a body model.
 
     `path_or_name`: an SMPL/SMPL-H/MANO `.pkl` as published (chumpy objects need not be
     installed), a smplx-layout `.npz` (SMPL, SMPL-H as in AMASS, SMPL-X, MANO),
     "default" (the free body shipped with the package, CC0, SMPL's 24 joints),
     "synthetic" (`synthetic_model(seed=0)`), or a BodyModel (returned as is).
+    An SMPL-X file's shapedirs split into `n_betas` shape and `n_expressions`
+    expression components as smplx reads them (10 + 10 below 400 columns, 300 + 100
+    from SMPL-X 2020's 400 on).
+    `flat_hand_mean`: True uses hand poses as given, which is smplx's
+    `flat_hand_mean=True`; False makes them relative to the file's mean hand pose
+    (hands_meanl/hands_meanr, MANO's hands_mean), as smplx's default
+    `flat_hand_mean=False` does: the mean is added to the hand joints' axis-angle.
+    None (the default): True for a file or name, a BodyModel's own setting.
     Raises ValueError naming the file and the problem; a file that declares more than a
     body model can hold (see MAX_VERTICES and the other limits) fails before it is read.
     """
+    if flat_hand_mean is not None and not isinstance(flat_hand_mean, bool):
+        raise TypeError(f"flat_hand_mean must be True, False or None, got {flat_hand_mean!r}")
     if isinstance(path_or_name, BodyModel):
-        return path_or_name
+        if flat_hand_mean in (None, path_or_name.flat_hand_mean):
+            return path_or_name
+        return dataclasses.replace(path_or_name, flat_hand_mean=flat_hand_mean)
+    flat_hand_mean = True if flat_hand_mean is None else flat_hand_mean
     if path_or_name == "default":
         import importlib.resources
         with importlib.resources.as_file(importlib.resources.files("smplgpu") / "data/free_body.npz") as p:
-            model = model_from_arrays(read_npz(str(p)), "default")
+            model = model_from_arrays(read_npz(str(p)), "default", flat_hand_mean=flat_hand_mean)
         return model
     if path_or_name == "synthetic":
         from .random_model import synthetic_model
-        return synthetic_model(seed=0)
+        return load_model(synthetic_model(seed=0), flat_hand_mean=flat_hand_mean)
     if not isinstance(path_or_name, (str, os.PathLike)):
         raise TypeError(f"path_or_name must be a path or a model name, got "
                         f"{type(path_or_name).__name__}")
@@ -433,7 +477,7 @@ def load_model(path_or_name) -> BodyModel:
     else:
         raise ValueError(f"{path}: unknown model format (expected an SMPL .pkl or a "
                          f"smplx-layout .npz), starts with {head!r}")
-    return model_from_arrays(data, os.path.basename(path))
+    return model_from_arrays(data, os.path.basename(path), flat_hand_mean=flat_hand_mean)
 
 
 __all__ = ["load_model", "read_pickle", "read_npz", "check_npz_sizes", "model_from_arrays",

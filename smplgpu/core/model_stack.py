@@ -16,13 +16,16 @@ from .model import BodyModel
 class ModelStack:
     """Models sharing vertex count, faces, joint count, parents and pose width.
 
-    Stacked arrays (M models; S = the largest number of shape components, a model with
-    fewer padded with zero components; T = the most influences, padded with weight 0):
-        v_template   M×N×3      shapedirs    M×N×3×S     posedirs   M×N×3×P
-        J_template   M×K×3      J_shapedirs  M×K×3×S
+    Stacked arrays (M models; S = the largest number of shape components and E of
+    expression components, a model with fewer padded with zero components; C = S + E
+    coefficients, the kernels' one vector: shape then expression; T = the most
+    influences, padded with weight 0):
+        v_template   M×N×3      shapedirs    M×N×3×C     posedirs   M×N×3×P
+        J_template   M×K×3      J_shapedirs  M×K×3×C
         skin_joints  M×N×T      skin_weights M×N×T
-    Shared: n_verts, n_joints, n_betas (S), n_pose_features, n_influences (T),
-    parents, faces, joint_names (the first model's)."""
+        pose_mean    M×3K, or None when every model's hands are flat (`flat_hand_mean`)
+    Shared: n_verts, n_joints, n_betas (S), n_expressions (E), n_coefficients (C),
+    n_pose_features, n_influences (T), parents, faces, joint_names (the first model's)."""
 
     def __init__(self, models, names):
         if not models:
@@ -37,19 +40,28 @@ class ModelStack:
         self.n_verts, self.n_joints = first.n_verts, first.n_joints
         self.n_pose_features = first.n_pose_features
         self.n_betas = max(m.n_betas for m in self.models)
+        self.n_expressions = max(m.n_expressions for m in self.models)
+        self.n_coefficients = self.n_betas + self.n_expressions
         self.n_influences = max(m.n_influences for m in self.models)
         self.parents, self.faces, self.joint_names = first.parents, first.faces, first.joint_names
         # the pose blend is skipped only when no model of the stack has correctives
         self.has_pose_blend = any(m.has_pose_blend for m in self.models)
-        s, t = self.n_betas, self.n_influences
+        s, e, t = self.n_betas, self.n_expressions, self.n_influences
         stack = lambda get: np.stack([get(m) for m in self.models])  # noqa: E731
         if len(self.models) == 1:  # views of the one model's arrays, no copies
             stack = lambda get: get(first)[None]  # noqa: E731
+        # shape then expression columns; without expressions the shape columns alone
+        # (a single model's are then its own arrays)
+        blend = lambda shape, expr: shape if e == 0 else np.concatenate(  # noqa: E731
+            [_pad(shape, 2, s), _pad(expr, 2, e)], axis=2)
         self.v_template = stack(lambda m: m.v_template)
-        self.shapedirs = stack(lambda m: _pad(m.shapedirs, 2, s))
+        self.shapedirs = stack(lambda m: _pad(blend(m.shapedirs, m.exprdirs), 2, s + e))
         self.posedirs = stack(lambda m: m.posedirs)
         self.J_template = stack(lambda m: m.J_template)
-        self.J_shapedirs = stack(lambda m: _pad(m.J_shapedirs, 2, s))
+        self.J_shapedirs = stack(lambda m: _pad(blend(m.J_shapedirs, m.J_exprdirs), 2, s + e))
+        flat = np.zeros(3 * self.n_joints, np.float32)
+        self.pose_mean = (None if all(m.pose_mean is None for m in self.models) else
+                          np.stack([flat if m.pose_mean is None else m.pose_mean for m in self.models]))
         self.skin_joints = stack(lambda m: _pad(m.skin_joints, 1, t))
         self.skin_weights = stack(lambda m: _pad(m.skin_weights, 1, t))
 
@@ -73,6 +85,13 @@ class ModelStack:
 
     def __len__(self):
         return len(self.models)
+
+    def model_coefficients(self, coefficients: np.ndarray, index: int) -> tuple:
+        """(betas, expression) of model `index` from B×C stacked coefficients (shape
+        columns 0..S-1, expression columns S..C-1), each as wide as that model's."""
+        m = self.models[index]
+        s = self.n_betas
+        return coefficients[:, :m.n_betas], coefficients[:, s:s + m.n_expressions]
 
     def model_index(self, model, batch: int) -> np.ndarray:
         """`model` (an int or name, or a (batch,) array of them) as a (batch,) int32

@@ -22,16 +22,21 @@ _SMPL_REST_JOINTS = np.array([
 
 def synthetic_model(n_verts: int = 6890, n_joints: int = 24, n_betas: int = 10, seed: int = 0,
                     n_faces: int | None = None, influences: int = 4,
-                    name: str | None = None) -> BodyModel:
+                    name: str | None = None, *, n_expressions: int = 0) -> BodyModel:
     """A deterministic random model of SMPL's form.
 
     Defaults are SMPL's exact sizes and parents (6890 vertices, 24 joints, 10 betas, 207
     pose blend shapes, 13776 faces). Vertices lie along the bones of a rest skeleton,
     each skinned convexly to its `influences` nearest joints; the joint regressor is
     sparse (8 vertices a joint, convex); blend shapes are random at centimetre scale.
+    `n_expressions`: expression blend shapes, drawn after everything else (a model
+    without them is the one it always was). SMPL-X's sizes: n_verts=10475,
+    n_joints=55, n_betas=10, n_expressions=10 (saved in smplx's 10 + 10 layout), or
+    300 + 100 (SMPL-X 2020's).
     """
     for arg, value, low in (("n_verts", n_verts, 8), ("n_joints", n_joints, 1),
-                            ("n_betas", n_betas, 1), ("influences", influences, 1)):
+                            ("n_betas", n_betas, 1), ("influences", influences, 1),
+                            ("n_expressions", n_expressions, 0)):
         if int(value) != value or value < low:
             raise ValueError(f"{arg} must be an integer >= {low}, got {value!r}")
     rng = np.random.default_rng(seed)
@@ -61,12 +66,13 @@ def synthetic_model(n_verts: int = 6890, n_joints: int = 24, n_betas: int = 10, 
     np.put_along_axis(regressor, near_v, mix / mix.sum(1, keepdims=True), 1)
     n_faces = 2 * n_verts - 4 if n_faces is None else n_faces
     faces = _random_faces(rng, n_verts, n_faces)
+    shapedirs = rng.normal(0, 0.01, (n_verts, 3, n_betas))
+    posedirs = rng.normal(0, 0.005, (n_verts, 3, 9 * (n_joints - 1)))
     return BodyModel(
-        v_template=verts,
-        shapedirs=rng.normal(0, 0.01, (n_verts, 3, n_betas)),
-        posedirs=rng.normal(0, 0.005, (n_verts, 3, 9 * (n_joints - 1))),
+        v_template=verts, shapedirs=shapedirs, posedirs=posedirs,
         J_regressor=regressor, weights=weights, parents=parents, faces=faces,
-        name=name or f"synthetic(seed={seed})")
+        name=name or f"synthetic(seed={seed})",
+        exprdirs=rng.normal(0, 0.01, (n_verts, 3, n_expressions)) if n_expressions else None)
 
 
 def _random_faces(rng, n_verts, n_faces):
@@ -175,7 +181,7 @@ def write_published_pkl(model: BodyModel, path, version: str = "1.0.0", extra=No
     if version not in ("1.0.0", "1.1.0"):
         raise ValueError(f"version must be '1.0.0' or '1.1.0', got {version!r}")
     f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
-    shapedirs = f64(model.shapedirs)
+    shapedirs = f64(model.file_shapedirs())
     if version == "1.0.0":
         flat = _ch(shapedirs.ravel())
         shapedirs_obj = _Global("chumpy.reordering", "Select", _chumpy_state(
@@ -192,6 +198,6 @@ def write_published_pkl(model: BodyModel, path, version: str = "1.0.0", extra=No
         "posedirs": f64(model.posedirs), "pose_training_info": {"rot_type": "rodrigues"},
         "bs_style": "lbs", "v_template": v_template, "shapedirs": shapedirs_obj,
         "bs_type": "lrotmin",
-        **(extra or {}),
+        **model.file_keys(), **(extra or {}),
     }
     atomic_write(os.fspath(path), lambda f: _Py2Pickler(f, protocol=2).dump(data))

@@ -170,11 +170,13 @@ class OpenCLPass(Float32Pass):
         """The float32 copies, fit.cl built for the model's sizes and the skinning
         tables, on the context's queue: built and uploaded once per Fitter, not per call."""
         import pyopencl.array as cla
+
         up = lambda a, dtype=np.float32: cla.to_device(context.queue, np.ascontiguousarray(a, dtype=dtype))  # noqa: E731
         rows = lambda w: tuple(up(a, d) for a, d in zip(csr(w), (np.int32, np.int32, np.float32)))  # noqa: E731
         options = [f"-DK={prep.n_joints}", f"-DM={prep.n_verts}", f"-DT={prep.skin_joints.shape[1]}",
                    f"-DVB={cls.VERTEX_BLOCK}", "-cl-mad-enable"]
-        return dict(cls.float32_data(prep), program=context.program("fit.cl", options),
+        program = context.program("fit.cl", options)
+        return dict(cls.float32_data(prep), program=program,
                     skin_joints=up(prep.skin_joints, np.int32), skin_weights=up(prep.skin_weights),
                     skin_csr=rows(prep.weights), part_csr=rows(prep.parts))
 

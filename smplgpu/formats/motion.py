@@ -36,8 +36,10 @@ class NotASequence(MotionError):
 @dataclass
 class MotionSequence:
     """One sequence: pose T×3J axis-angle (J = joints of its source model), trans T×3,
-    betas (n,), frames per second, gender ('male', 'female', 'neutral'), model type and
-    the up axis ('y' or 'z') its world coordinates use."""
+    betas (n,), frames per second, gender ('male', 'female', 'neutral'), model type,
+    the up axis ('y' or 'z') its world coordinates use, SMPL-X expression T×e (None:
+    the file has none) and whether the file holds non-zero DMPL soft-tissue
+    coefficients (`dmpls`, which smplgpu has no model to apply)."""
 
     path: str
     pose: np.ndarray
@@ -47,6 +49,8 @@ class MotionSequence:
     gender: str = "neutral"
     model_type: str = "smpl"
     up: str = "y"
+    expression: np.ndarray | None = None
+    has_dmpls: bool = False
 
     @property
     def n_frames(self) -> int:
@@ -65,6 +69,18 @@ def is_shape_only_name(name: str) -> bool:
 def tidy_fps(fps: float) -> float:
     """Rates stored as float32 (120.00004577636719) back to the integer they mean."""
     return float(round(fps)) if abs(fps - round(fps)) < 1e-4 else float(fps)
+
+
+def _expression(path, value, n_frames):
+    """A file's expression, (e,) for every frame or T×e, as T×e float64."""
+    value = np.asarray(_real(path, "expression", value), np.float64)
+    if value.ndim == 1:
+        value = np.broadcast_to(value, (n_frames, value.size))
+    if value.ndim != 2 or value.shape[0] != n_frames:
+        _fail(path, f"expression must be (e,) or per frame ({n_frames}, e), got shape {value.shape}")
+    if out_of_range("betas", value):  # the engine holds expression to betas' bound
+        _fail(path, f"expression holds NaN or Inf as float32, or values beyond ±{VALUE_LIMITS['betas']:g}")
+    return np.ascontiguousarray(value)
 
 
 def _check(path, pose, trans, betas, fps):
@@ -151,6 +167,10 @@ def read_npz(path) -> MotionSequence:
                         if k in keys), DEFAULT_FPS)
             gender = normalize_gender(data["gender"]) if "gender" in keys else "neutral"
             up = text_of(data["up_axis"]).lower() if "up_axis" in keys else "z"
+            # AMASS SMPL-X files name it `expression`, some `expressions`
+            key = next((k for k in ("expression", "expressions") if k in keys), None)
+            expression = None if key is None else _real(path, "expression", data[key])
+            has_dmpls = "dmpls" in keys and bool(np.any(_real(path, "dmpls", data["dmpls"])))
     except MotionError:
         raise
     except Exception as e:  # noqa: BLE001 - whatever a malformed file raises fails that file alone
@@ -159,11 +179,13 @@ def read_npz(path) -> MotionSequence:
         _fail(path, f"up_axis must be 'y' or 'z', got {up!r}")
     trans = np.asarray(trans, dtype=np.float64)
     _check(path, pose, trans, np.asarray(betas, dtype=np.float64), fps)
+    if expression is not None:
+        expression = _expression(path, expression, len(pose))
     model_type = type_of(pose.shape[1] // 3) if pose.shape[1] % 3 == 0 else "custom"
     if declared in FAMILIES:
         model_type = declared
     return MotionSequence(str(path), pose, trans, np.asarray(betas, np.float64), tidy_fps(fps), gender,
-                          model_type, up)
+                          model_type, up, expression, has_dmpls)
 
 
 def read_npy(path) -> MotionSequence:
@@ -200,8 +222,12 @@ def read_smpl(path) -> MotionSequence:
     fps = float(codec.frame_rate or DEFAULT_FPS)
     trans, betas = np.asarray(trans, np.float64), np.asarray(betas, np.float64).ravel()
     _check(path, pose, trans, betas, fps)
+    # smplcodec's expression_parameters: SMPL-X's (FLAME's) expression per frame
+    expression = codec.expression_parameters
+    if expression is not None:
+        expression = _expression(path, expression, len(pose))
     return MotionSequence(str(path), pose, trans, betas, tidy_fps(fps), normalize_gender(codec.gender.name),
-                          codec.smpl_version.name.lower(), "y")
+                          codec.smpl_version.name.lower(), "y", expression)
 
 
 READERS = {".npz": read_npz, ".npy": read_npy, ".smpl": read_smpl}
@@ -238,7 +264,8 @@ def pose_for_model(pose: np.ndarray, joint_names) -> np.ndarray:
 # --- resampling -----------------------------------------------------------------------
 
 def resample(seq: MotionSequence, fps: float) -> MotionSequence:
-    """Resample to `fps`: slerp on joint rotations, linear on translation. Frame i of
+    """Resample to `fps`: slerp on joint rotations, linear on translation and
+    expression. Frame i of
     the result is at time i/fps; the last is at or before the source's last frame."""
     if fps <= 0 or not np.isfinite(fps):
         raise ValueError(f"fps must be positive, got {fps}")
@@ -257,7 +284,8 @@ def resample(seq: MotionSequence, fps: float) -> MotionSequence:
     q = quat_from_axis_angle(seq.pose.reshape(seq.n_frames, -1, 3))
     pose = axis_angle_from_quat(slerp(q[i0], q[i1], t[:, :, None])).reshape(n_out, -1)
     trans = seq.trans[i0] * (1 - t) + seq.trans[i1] * t
-    return replace(seq, pose=pose, trans=trans, fps=float(fps))
+    expression = None if seq.expression is None else seq.expression[i0] * (1 - t) + seq.expression[i1] * t
+    return replace(seq, pose=pose, trans=trans, fps=float(fps), expression=expression)
 
 
 def resampled_frames(n_frames: int, src_fps: float, fps: float) -> int:

@@ -1,6 +1,7 @@
 """Vertex-cache readers: the formats `formats.writers` produces (NPY float32/float16,
 PC2, MDD, USD, folders of per-frame OBJ or PLY) back into T×N×3 float32 and a frame
-rate (None where the format stores none: NPY, PC2, OBJ/PLY folders).
+rate (None where the format stores none: NPY, PC2, OBJ/PLY folders), and the up axis a
+file declares (USD's `upAxis`; the other formats declare none).
 
 Binary headers are checked against the file's size before anything is allocated, so a
 truncated or lying file is a ValueError naming it, never a huge allocation or a short
@@ -45,19 +46,29 @@ def read_npy(path) -> VertexCache:
     return VertexCache(data.astype(np.float32), None, os.fspath(path))
 
 
-def read_usd(path) -> VertexCache:
-    """The first UsdGeom.Mesh (the default prim's, if it has one) with time-sampled
-    points; fps is the stage's time codes per second (usd-core)."""
+def _open_usd(path, load=True):
+    """The stage of the USD file at `path` (usd-core); `load=False` opens it without
+    loading payloads, for its metadata alone."""
     try:
-        from pxr import Usd, UsdGeom
+        from pxr import Usd
     except ImportError as e:
         raise ImportError("reading USD needs usd-core: pip install 'smplgpu[io]'") from e
     try:
-        stage = Usd.Stage.Open(os.fspath(path))
+        stage = Usd.Stage.Open(os.fspath(path), Usd.Stage.LoadAll if load else Usd.Stage.LoadNone)
     except RuntimeError as e:  # Tf.ErrorException: a malformed file fails alone, not the job
         fail(path, "USD could not open the file (" + pxr_reason(e) + ")")
     if stage is None:
         fail(path, "USD could not open the file")
+    return stage
+
+
+def read_usd(path) -> VertexCache:
+    """The first UsdGeom.Mesh (the default prim's, if it has one) with time-sampled
+    points, in the stage's world space and in metres: the mesh's and its ancestors'
+    transforms applied (an exporter's axis conversion is often a turn of a root Xform,
+    not of the points) and metersPerUnit; fps is the stage's time codes per second."""
+    stage = _open_usd(path)  # first: it names the extra to install when pxr is missing
+    from pxr import Usd, UsdGeom
     root = stage.GetDefaultPrim() or stage.GetPseudoRoot()
     mesh = next((p for p in Usd.PrimRange(root) if p.IsA(UsdGeom.Mesh)), None)
     if mesh is None:
@@ -71,8 +82,20 @@ def read_usd(path) -> VertexCache:
     if len(counts) != 1 or 0 in counts:
         fail(path, f"{mesh.GetPath()}: every frame needs the same, non-zero vertex count, "
                     f"got counts {sorted(counts)}")
-    data = np.stack([np.asarray(f, dtype=np.float32) for f in frames])
+    to_world = UsdGeom.Xformable(mesh)
+    metres = float(UsdGeom.GetStageMetersPerUnit(stage))
+    data = np.stack([_world_metres(np.asarray(f, dtype=np.float32), to_world.ComputeLocalToWorldTransform(t),
+                                   metres) for f, t in zip(frames, times)])
     return VertexCache(data, float(stage.GetTimeCodesPerSecond()), os.fspath(path))
+
+
+def _world_metres(points, local_to_world, metres_per_unit: float):
+    """`points` (float32) through a Gf 4×4 (row vectors: p @ M) and scaled to metres;
+    unchanged, bit for bit, when both are the identity (the files `cache` writes)."""
+    m = np.array(local_to_world, dtype=np.float64)
+    if np.array_equal(m, np.eye(4)) and metres_per_unit == 1.0:
+        return points
+    return ((points.astype(np.float64) @ m[:3, :3] + m[3, :3]) * metres_per_unit).astype(np.float32)
 
 
 def read_mesh_folder(path) -> VertexCache:
@@ -110,12 +133,30 @@ def read_mesh_folder(path) -> VertexCache:
     return VertexCache(np.stack(frames), None, os.fspath(path))
 
 
+def declared_up_axis(path) -> tuple[str, bool] | None:
+    """(up axis "y" or "z", whether the file authors it) of the cache at `path`: a USD
+    stage's `upAxis`, USD's fallback Y where the file authors none (what every USD
+    reader then assumes); None for the formats that cannot declare one (NPY, PC2, MDD,
+    OBJ/PLY)."""
+    path = os.fspath(path)
+    if os.path.isdir(path) or os.path.splitext(path)[1].lower() not in USD_EXTENSIONS:
+        return None
+    stage = _open_usd(path, load=False)
+    from pxr import UsdGeom
+    axis = str(UsdGeom.GetStageUpAxis(stage))
+    if axis not in ("Y", "Z"):  # pxr returns whatever token the file authors; USD's are "Y" and "Z"
+        fail(path, f"upAxis must be Y or Z, the stage declares {axis!r}")
+    return axis.lower(), stage.HasAuthoredMetadata("upAxis")
+
+
 READERS = {".npy": read_npy, ".pc2": read_pc2, ".mdd": read_mdd,
            **{ext: read_usd for ext in USD_EXTENSIONS}}
 
 
 def read_cache(path, n_verts: int | None = None) -> VertexCache:
-    """Read a vertex cache by its extension, or a folder of OBJ/PLY frames.
+    """Read a vertex cache by its extension, or a folder of OBJ/PLY frames, into a
+    VertexCache: `vertices` T×N×3 float32, `fps` the frame rate the file stores (MDD,
+    USD; None for NPY, PC2, OBJ/PLY folders and a one-frame MDD), `path` as given.
     n_verts: when given, a cache of another vertex count is a ValueError."""
     path = os.fspath(path)
     if os.path.isdir(path):

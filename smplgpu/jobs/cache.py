@@ -128,6 +128,9 @@ class CacheSummary(JobSummary):
     frames: int = 0
     shape_only: list = field(default_factory=list)  # files holding a shape, no motion
     written: list = field(default_factory=list)  # (output, frames, fps, model key, note)
+    # components beyond the model's that were not used, over every sequence written:
+    # "betas", "expression" -> (components, sequences)
+    dropped: dict = field(default_factory=dict)
 
     def merge(self, other: "CacheSummary") -> None:
         super().merge(other)
@@ -135,6 +138,12 @@ class CacheSummary(JobSummary):
         self.frames += other.frames
         self.shape_only += other.shape_only
         self.written += other.written
+        for name, (components, sequences) in other.dropped.items():
+            self.count_dropped(name, components, sequences)
+
+    def count_dropped(self, name: str, components: int, sequences: int = 1) -> None:
+        had = self.dropped.get(name, (0, 0))
+        self.dropped[name] = (had[0] + components, had[1] + sequences)
 
     def report(self) -> str:
         rate = self.frames / self.seconds if self.seconds else 0.0
@@ -146,6 +155,10 @@ class CacheSummary(JobSummary):
                   for name, (frames, busy) in sorted(self.workers.items())]
         if self.stages:
             lines.append("time in stages (s, work only): " + ", ".join(f"{k} {v:.2f}" for k, v in self.stages.items()))
+        if self.dropped:
+            lines.append("components beyond the models' dropped: " + ", ".join(
+                f"{components} {name} in {sequences} sequence{'s' if sequences != 1 else ''}"
+                for name, (components, sequences) in sorted(self.dropped.items())))
         lines += [f"  {out}: {frames} frames at {fps:g} fps, model {key}" + (f" ({note})" if note else "")
                   for out, frames, fps, key, note in self.written]
         lines += [f"  skipped {path}: holds a shape, no motion" for path in self.shape_only]
@@ -186,17 +199,45 @@ class _Prepared:
     note: str
     up: str  # the axis the output's coordinates have up
     source: dict  # the input's identity when it was read (commit.input_identity)
+    expression: np.ndarray | None = None  # T×E of the model's E expression components (None: E = 0)
+    dropped: dict = field(default_factory=dict)  # "betas"/"expression" -> non-zero components not used
     n_frames: int = 0
 
     def __post_init__(self):
         self.n_frames = self.pose.shape[0]
 
 
-def _reorient(pose, trans, betas, model, rotation):
+def fitted_components(given: np.ndarray, width: int) -> tuple[np.ndarray, int]:
+    """The first `width` components of `given` (per sequence (n,) or per frame T×n;
+    zeros after the given ones) and how many beyond them are not zero: those the model
+    has no blend shapes for, dropped (zero ones change nothing)."""
+    used = np.zeros(given.shape[:-1] + (width,))
+    n = min(width, given.shape[-1])
+    used[..., :n] = given[..., :n]
+    beyond = given[..., width:]
+    if beyond.size == 0:
+        return used, 0
+    return used, int(np.count_nonzero(beyond.reshape(-1, beyond.shape[-1]).any(axis=0)))
+
+
+def dropped_note(dropped: dict, model) -> str:
+    """What the summary says of the components dropped from one sequence."""
+    has = {"betas": f"{model.n_betas} shape", "expression": f"{model.n_expressions} expression"}
+    return "; ".join(f"{n} {'shape' if name == 'betas' else name} component{'s' if n != 1 else ''} dropped "
+                     f"(the model has {has[name]} components)" for name, n in dropped.items())
+
+
+DMPL_NOTE = "DMPL soft-tissue coefficients (dmpls) not applied: smplgpu has no DMPL model"
+
+
+def _reorient(pose, trans, betas, expression, model, rotation):
     """The same motion with world coordinates rotated: the root turns with it and trans
     moves so that the rotation is about the world origin (the root joint j0 is where
-    the root rotation acts), which rotates every vertex exactly."""
+    the root rotation acts, per frame where an expression moves it), which rotates
+    every vertex exactly."""
     j0 = model.J_template[0].astype(np.float64) + model.J_shapedirs[0].astype(np.float64) @ betas
+    if expression is not None:
+        j0 = j0 + expression @ model.J_exprdirs[0].astype(np.float64).T
     pose = pose.copy()
     pose[:, :3] = axis_angle_from_matrix(rotation @ rodrigues(pose[:, :3]))
     return pose, (trans + j0) @ rotation.T - j0
@@ -238,15 +279,25 @@ class _Job:
                 seq = resample(seq, self.s.fps)
             choice = self.library.choose(seq.gender, seq.model_type)
             model = choice.model
-            betas = np.zeros(model.n_betas)
-            n = min(model.n_betas, seq.betas.size)
-            betas[:n] = seq.betas[:n]
+            betas, dropped_betas = fitted_components(seq.betas, model.n_betas)
+            expression, dropped_expression = None, 0
+            if seq.expression is not None:
+                expression, dropped_expression = fitted_components(seq.expression, model.n_expressions)
+            dropped = {name: n for name, n in (("betas", dropped_betas), ("expression", dropped_expression)) if n}
+            if dropped and self.s.strict:
+                raise ValueError(dropped_note(dropped, model) + "; --strict refuses an input with components "
+                                 "its model cannot use")
+            if not model.n_expressions:
+                expression = None
             pose, trans = pose_for_model(seq.pose, model.joint_names), seq.trans
             target = seq.up if self.s.up == "source" else self.s.up
             if target != seq.up:
-                pose, trans = _reorient(pose, trans, betas, model, _UP_ROTATION[(seq.up, target)])
+                pose, trans = _reorient(pose, trans, betas, expression, model, _UP_ROTATION[(seq.up, target)])
+            note = "; ".join(n for n in (choice.note, dropped_note(dropped, model),
+                                         DMPL_NOTE if seq.has_dmpls else "") if n)
             return _Prepared(unit, pose.astype(np.float32), betas.astype(np.float32),
-                             trans.astype(np.float32), seq.fps, choice.key, choice.note, target, source), model
+                             trans.astype(np.float32), seq.fps, choice.key, note, target, source,
+                             None if expression is None else expression.astype(np.float32), dropped), model
         except NotASequence:
             self.ledger.release(unit)
             with self.mutex:
@@ -265,9 +316,13 @@ class _Job:
         return topology_engine(self.engines, self.library, key, self.s)
 
     def start(self, batch):
-        """Start a batch on its engine; the returned callable waits for its vertices."""
-        pending = self.engines[batch.key].submit(batch.pose, batch.betas, batch.trans,
-                                                 vertex_dtype=self.s.dtype, model=batch.model)
+        """Start a batch on its engine; the returned callable waits for its vertices.
+        A batch's rows hold the pose, then the expression (`packed_frames`)."""
+        engine = self.engines[batch.key]
+        width = 3 * engine.model.n_joints
+        expression = batch.pose[:, width:] if engine.model.n_expressions else None
+        pending = engine.submit(batch.pose[:, :width], batch.betas, batch.trans, vertex_dtype=self.s.dtype,
+                                model=batch.model, expression=expression)
         return lambda: pending.result().vertices
 
     # --- write ----------------------------------------------------------------------
@@ -393,8 +448,10 @@ class _Job:
         digest = writer.finish()
         del self.open[unit.index]
         try:
+            # the components dropped are recorded only where there were some
+            dropped = {"dropped": prep.dropped} if prep.dropped else {}
             commit_temporary(self.ledger, unit.rel, unit.out, writer.tmp, digest, source=prep.source,
-                             settings=self.fp, frames=prep.n_frames, fps=prep.fps, model=prep.key)
+                             settings=self.fp, frames=prep.n_frames, fps=prep.fps, model=prep.key, **dropped)
         except InputChanged as e:
             if not self.ledger.redo(unit):
                 self.failed.add(unit.index)
@@ -405,6 +462,8 @@ class _Job:
             self.summary.sequences += 1
             self.summary.frames += prep.n_frames
             self.summary.written.append((unit.rel, prep.n_frames, prep.fps, prep.key, prep.note))
+            for name, n in prep.dropped.items():
+                self.summary.count_dropped(name, n)
 
     def abort(self):
         for writer in list(self.open.values()):
@@ -464,12 +523,13 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
                 job.models[prep.key] = model
                 job.meta[prep.unit.index] = prep
                 key, engine, index = job.engine(prep.key)
+                frames = packed_frames(prep, engine.model.n_expressions)
                 if key not in packers:
-                    packers[key] = FramePacker(key, s.batch, prep.pose.shape[1], engine.model.n_betas,
+                    packers[key] = FramePacker(key, s.batch, frames.shape[1], engine.model.n_betas,
                                                mixed=len(engine.models) > 1)
-                for batch in packers[key].add(prep.unit.index, prep.pose, prep.betas, prep.trans, index):
+                for batch in packers[key].add(prep.unit.index, frames, prep.betas, prep.trans, index):
                     pipeline.submit(batch)
-                prep.pose = prep.betas = prep.trans = None  # packed: the writer needs no arrays
+                prep.pose = prep.betas = prep.trans = prep.expression = None  # packed: the writer needs no arrays
         for packer in packers.values():
             last = packer.flush()
             if last is not None:
@@ -491,6 +551,18 @@ def _stream_through(job: _Job, todo, pipeline) -> dict:
     # the write stage only hands batches to the lanes: their own work is the writing
     return {"read (summed over readers)": read_time, "compute": pipeline.timings()["compute"],
             "write (summed over lanes)": sum(job.lane_busy)}
+
+
+def packed_frames(prep: _Prepared, n_expressions: int) -> np.ndarray:
+    """A sequence's per-frame rows as the packer takes them: the pose, then (for an
+    engine with expression components) the expression, zeros where the sequence's
+    model or file has fewer."""
+    if not n_expressions:
+        return prep.pose
+    expression = np.zeros((prep.n_frames, n_expressions), np.float32)
+    if prep.expression is not None:
+        expression[:, :prep.expression.shape[1]] = prep.expression
+    return np.concatenate([prep.pose, expression], axis=1)
 
 
 def _bytes_still_to_write(job: _Job) -> int | None:

@@ -20,7 +20,8 @@ def shard_index(name: str) -> int:
 
 class Dataset:
     """`for shard in Dataset(outdir)` yields each shard as a mapping of arrays
-    (index, gender, betas, pose, trans, joints, joints2d, cam_K, cam_R, cam_t, bbox, ...).
+    (index, gender, betas, pose, trans, joints, joints2d, cam_K, cam_R, cam_t, bbox, ...;
+    `expression` where synth drew SMPL-X expression components).
     Shards store what the settings imply compactly (format 3: gender as a code into
     the settings' table, no index, intrinsics as cam_focal and cam_center); they are
     given back decoded, with the stored arrays too."""

@@ -18,7 +18,8 @@ from ..engine import Engine
 from ..fitting.fitter import BACKENDS as FIT_BACKENDS
 from ..fitting.fitter import fit, resolve_backend
 from ..formats.motion import FPS_RANGE, fps_in_range
-from ..formats.readers import MESH_EXTENSIONS, READERS, read_cache
+from ..formats.readers import MESH_EXTENSIONS, READERS, declared_up_axis, read_cache
+from ..formats.writers import UP_AXES
 from .cache import CacheSummary
 from .commit import InputChanged, commit_bytes, input_identity
 from .errors import InputFailed, JobError, disk_full_message
@@ -36,7 +37,10 @@ class FitSettings(JobSettings):
     iterations: int = 4
     backend: str = "auto"
     device: str | None = None
-    up: str = "z"  # the up axis the caches' coordinates use, written as `up_axis`
+    # The up axis of the caches' coordinates, written as `up_axis`. None: the axis a cache
+    # declares (USD upAxis), else z (AMASS's convention) for formats that declare none.
+    # "y"/"z": that axis; a cache declaring the other fails.
+    up: str | None = None
     strict: bool = False
     progress: bool = True
     verify: bool = False
@@ -45,8 +49,8 @@ class FitSettings(JobSettings):
         self.check_fps(self.fps)
         if isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100:
             raise JobError(f"--iterations must be between 0 and 100, got {self.iterations}")
-        if self.up not in ("y", "z"):
-            raise JobError(f"--up must be 'y' or 'z', got {self.up!r}")
+        if self.up is not None and self.up not in UP_AXES:
+            raise JobError(f"--up must be 'y' or 'z' (or unset: each cache's own axis), got {self.up!r}")
         if self.backend not in FIT_BACKENDS:
             raise JobError(f"--backend must be one of {FIT_BACKENDS} for fitting, got {self.backend!r}")
 
@@ -168,10 +172,26 @@ def run_fit(specs, s: FitSettings) -> CacheSummary:
     return run_job(FitJob(s, specs))
 
 
+def _up_axis_of(path, up: str | None) -> str:
+    """The up axis of the cache at `path`: the one it declares (USD upAxis), else `up`,
+    else z (AMASS's convention). A declared axis other than `up` is a ValueError: the
+    fit would record, and a re-cache declare, an axis the points do not have."""
+    found = declared_up_axis(path)
+    if found is None:
+        return up or "z"
+    declared, authored = found
+    if up is not None and up != declared:
+        says = (f"the file declares upAxis {declared.upper()}" if authored else
+                f"the file authors no upAxis, so it is USD's fallback, {declared.upper()}, for every USD reader")
+        raise ValueError(f"{says}; --up says {up}: leave --up out to take the file's axis")
+    return declared
+
+
 def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
     model, key = state.model, state.key
     try:
         source = input_identity(unit.path, with_hash=s.verify)
+        up = _up_axis_of(unit.path, s.up)
         cache = read_cache(unit.path, n_verts=model.n_verts)
         if cache.fps is not None and not fps_in_range(cache.fps):  # written as the fit's mocap_framerate
             raise ValueError(f"its frame rate {cache.fps:g} is not between {FPS_RANGE[0]:g} and "
@@ -191,7 +211,7 @@ def _fit_one(unit, s: FitSettings, state: FitWorker, ledger, summary):
     buf = io.BytesIO()
     np.savez(buf, poses=result.pose, trans=result.trans, betas=result.betas[0], gender=np.array(state.gender),
              mocap_framerate=np.array(fps), surface_model_type=np.array(type_of(model.n_joints)),
-             up_axis=np.array(s.up), fit_error=result.error, fit_max_error=result.max_error)
+             up_axis=np.array(up), fit_error=result.error, fit_max_error=result.max_error)
     try:
         commit_bytes(ledger, unit.rel, unit.out, buf.getvalue(), source=source, settings=ledger.fp,
                      frames=len(result.pose), fps=fps, model=key, mean_error=float(result.error.mean()),

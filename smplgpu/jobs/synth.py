@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..core.atomic import atomic_write, file_hash, holds_bytes, is_disk_full
+from ..core.limits import MAX_COMPONENTS
 from ..core.rotations import axis_angle_from_matrix, rodrigues
 from ..formats.motion import is_shape_only_name, pose_for_model, read_motion
 from ..synth.device import sampler, split_cameras
@@ -62,6 +63,8 @@ class SynthSettings(JobSettings):
     ray_timeout: float = DEFAULT_RAY_TIMEOUT  # seconds a cluster address may take to answer
     devices: tuple = ()  # several devices of this host, a worker process each
     writers: int = 2  # threads writing shards while the device computes the next
+    betas: int | None = None  # shape components drawn ~N(0, 1); None: all the model's
+    expressions: int | None = None  # expression components drawn; None: 10 where the model has them
 
     def check(self) -> None:
         self.check_between("--shard-size", self.shard_size, 1, MAX_SHARD_SIZE)
@@ -83,13 +86,37 @@ class SynthSettings(JobSettings):
         self.check_scale_out()
         if self.motion and not os.path.isdir(self.motion):
             raise JobError(f"--motion must be a folder of motion files, got {self.motion!r}")
+        for option, value in (("--betas", self.betas), ("--expressions", self.expressions)):
+            if value is not None:
+                self.check_between(option, value, 0, MAX_COMPONENTS)
+
+    def recorded(self) -> dict:
+        """The settings as fingerprints and manifests hold them: --betas and
+        --expressions only where given (datasets of earlier versions stay resumable)."""
+        return {k: v for k, v in asdict(self).items() if not (k in COMPONENT_OPTIONS and v is None)}
+
+    def components(self, model) -> tuple[int, int]:
+        """(shape, expression) components drawn for an engine's `model` (or stack):
+        --betas or all its shape components, --expressions or up to
+        DEFAULT_EXPRESSIONS of its expression components."""
+        shape = model.n_betas if self.betas is None else self.betas
+        expressions = min(DEFAULT_EXPRESSIONS, model.n_expressions) if self.expressions is None else self.expressions
+        return shape, expressions
+
+    def check_model(self, key: str, model) -> None:
+        """JobError unless `model` has the components --betas and --expressions ask for
+        (a request beyond the model's is refused, never drawn short without a word)."""
+        for option, value, has, what in (("--betas", self.betas, model.n_betas, "shape"),
+                                         ("--expressions", self.expressions, model.n_expressions, "expression")):
+            if value is not None and value > has:
+                raise JobError(f"{option} {value}: model {key} has {has} {what} components")
 
     def output_settings(self) -> dict:
         """What shard contents depend on (not where or how fast they are computed; the
         backend that computes them is the fingerprint's compute identity): shards of
         equal fingerprints are byte-identical, so a resumed or split run never mixes
         backends."""
-        keep = {k: v for k, v in asdict(self).items()
+        keep = {k: v for k, v in self.recorded().items()
                 if k not in ("outdir", "count", "model", "backend", "device", "batch", "progress", "ray",
                              "ray_timeout", "devices", "writers")}  # the models are the fingerprint's own part
         keep["version"] = FORMAT_VERSION
@@ -108,6 +135,8 @@ def _motion_files(folder):
     return [f for f in find_motion_files([folder]) if not is_shape_only_name(os.path.basename(f[0]))]
 
 
+COMPONENT_OPTIONS = ("betas", "expressions")
+DEFAULT_EXPRESSIONS = 10  # drawn where a model has expression components and --expressions is not given
 MAX_IMAGE_SIZE = 1 << 16
 CPU_VERTEX_BYTES = 8 << 20  # skinned vertices of one batch on a CPU device (_Shards._batch_size)
 MAX_SHARD_SIZE = 1 << 20
@@ -238,13 +267,15 @@ class _Shards:
         codes = genders(s.seed, first + np.arange(n), self.genders)
         out = {"gender": codes.astype(np.uint8)}  # an index into the settings' gender table
         chosen = {int(c): self.library.choose(self.genders[c], "smpl") for c in np.unique(codes)}
-        n_betas = max(c.model.n_betas for c in chosen.values())
+        # stored as wide as drawn for the widest model
+        stored = {"betas": max(s.components(c.model)[0] for c in chosen.values()),
+                  "expression": max(s.components(c.model)[1] for c in chosen.values())}
         groups = {}  # engine key -> the gender codes it poses
         model_of = np.zeros(len(self.genders), np.int32)  # per gender code: its model in its engine
-        width_of = np.zeros(len(self.genders), np.int64)  # and that model's shape components
+        width_of = {name: np.zeros(len(self.genders), np.int64) for name in stored}  # and that model's components
         for code, c in chosen.items():
             key, _, model_of[code] = self.engine(c.key)
-            width_of[code] = c.model.n_betas
+            width_of["betas"][code], width_of["expression"][code] = c.model.n_betas, c.model.n_expressions
             groups.setdefault(key, []).append(code)
         for key, members in groups.items():
             smp, eng = self._sampler(key, index), self.engines[key]
@@ -254,12 +285,12 @@ class _Shards:
                 r = rows[lo:lo + step]
                 for name, a in self._batch(smp, eng, first, r, model_of[codes[r]]).items():
                     if name not in out:
-                        width = (n_betas,) if name == "betas" else a.shape[1:]
+                        width = (stored[name],) if name in stored else a.shape[1:]
                         out[name] = np.zeros((n, *width), a.dtype)
-                    if name == "betas":  # a model's betas beyond its own components stay 0
-                        widths = width_of[codes[r]]
+                    if name in stored:  # a model's components beyond its own stay 0
+                        widths = width_of[name][codes[r]]
                         a = np.where(np.arange(a.shape[1]) < widths[:, None], a, 0).astype(a.dtype)
-                        out[name][r] = a[:, :n_betas]  # the engine may hold a wider model not drawn
+                        out[name][r] = a[:, :stored[name]]  # the engine may hold a wider model not drawn
                     else:
                         out[name][r] = a
         return out
@@ -269,7 +300,9 @@ class _Shards:
         forward_kinematics: meshes stored, or boxes the sampler cannot find from the
         transforms alone (mesh_boxes: OpenCL, models without pose blend shapes)."""
         want = set(self.s.outputs)
-        boxes_alone = getattr(smp, "boxes_from_transforms", False)
+        # mesh_boxes blends all the model's shape components and no expression
+        boxes_alone = getattr(smp, "boxes_from_transforms", False) and self.s.components(eng.model) == (
+            eng.model.n_betas, 0)
         return bool(want & {"vertices", "vertices2d"}) or ("bbox" in want and not boxes_alone)
 
     def _batch_size(self, smp, eng) -> int:
@@ -285,13 +318,21 @@ class _Shards:
         """One batch of a shard's rows on the device (`model`: each row's model in the
         engine); only the stored arrays come back. Betas are drawn as wide as the
         engine's widest model: a narrower model's extra components meet zero blend
-        shapes, and the generator draws each component alike at any width."""
+        shapes, and the generator draws each component alike at any width. Expression
+        components are the draws after the engine's shape components (n_betas + e), so
+        --betas does not change them."""
         want = set(self.s.outputs)
         skin = self._skins(smp, eng)
-        pose, betas, trans = smp.sample(first, rows, eng.model.n_betas)
+        n_shape, n_expression = self.s.components(eng.model)
+        pose, drawn, trans = smp.sample(first, rows, eng.model.n_betas + n_expression if n_expression else n_shape)
+        betas, expression = drawn, None
+        if n_expression:
+            start = eng.model.n_betas
+            betas = drawn[:, :n_shape] if n_shape else None
+            expression = drawn[:, start:start + n_expression]
         run = eng.forward if skin else eng.forward_kinematics
         res = run(pose, betas, trans, model=model if len(eng.models) > 1 else None, check_inputs=False,
-                  out=smp.outputs(len(rows), skin))
+                  out=smp.outputs(len(rows), skin), expression=expression)
         cameras, joints2d, boxes = smp.cameras(first, rows, res.joints)
         vertices2d = None
         if "bbox" in want and not skin:
@@ -300,7 +341,11 @@ class _Shards:
             vertices2d = smp.project_vertices(res.vertices, cameras, boxes,
                                               self.s.dtype if "vertices2d" in want else None)
         f32 = lambda a: smp.to_numpy(a).astype(np.float32, copy=False)  # noqa: E731
-        part = {"betas": f32(betas), "pose": f32(pose), "trans": f32(trans), **split_cameras(smp.to_numpy(cameras))}
+        drawn = f32(drawn)  # views of it are not read back: the whole, cut on the host
+        part = {"betas": drawn[:, :n_shape], "pose": f32(pose), "trans": f32(trans),
+                **split_cameras(smp.to_numpy(cameras))}
+        if n_expression:
+            part["expression"] = drawn[:, eng.model.n_betas:eng.model.n_betas + n_expression]
         if "joints" in want:
             part["joints"] = f32(res.joints)
         if "joints2d" in want:
@@ -347,7 +392,7 @@ def _settings_record(manifest, s, fp, outdir, gender_table):
     # of two jobs started at once on a new folder, the second sees the first's settings
     have = manifest.append_once("settings", state="settings", version=FORMAT_VERSION, count=s.count, seed=s.seed,
                                 shard_size=s.shard_size, fingerprint=fp, gender_codes=list(gender_table),
-                                settings={k: v for k, v in asdict(s).items() if k not in ("progress",)})
+                                settings={k: v for k, v in s.recorded().items() if k not in ("progress",)})
     if have.get("version") != FORMAT_VERSION:
         raise JobError(f"{outdir} holds a dataset of synth format version {have.get('version')}; this "
                          f"version writes format {FORMAT_VERSION} with other sampling and shard layout: "
@@ -463,6 +508,9 @@ class SynthJob(JobKind):
         return state.engine(state.library.choose("neutral", "smpl").key)[1]
 
     def begin(self, plan, fp: str) -> None:
+        for gender in gender_codes(self.settings, plan.library):
+            choice = plan.library.choose(gender, "smpl")
+            self.settings.check_model(choice.key, choice.model)
         _settings_record(plan.manifest, self.settings, fp, plan.outdir, gender_codes(self.settings, plan.library))
         if self.settings.motion:  # those of the output_settings call that made `fp`, sent to the workers
             self.motion_digests = getattr(self.settings, "_motion_digests", None)

@@ -1,21 +1,30 @@
 """The files of a `smplgpu train` run: registration caches and index arrays read with
-their checks, every output checked against every input before any work, and the
-pictures written without ever replacing a file that this project did not write."""
+their checks, every output checked against every input before any work, the model in
+both layouts (smplx's .npz and the published SMPL .pkl that smplx's `SMPL` class
+reads), and the pictures written without ever replacing a file that this project did
+not write."""
 from __future__ import annotations
 
 import hashlib
 import io
 import json
 import os
+import re
 
 import numpy as np
 
 from ..core.atomic import atomic_write, file_hash
+from ..core.families import type_of
 from ..core.limits import check_extent, npy_file_shape
+from ..core.model import COMPONENTS_KEY
+from ..core.random_model import write_published_pkl
 from ..formats.readers import read_cache
 from .pictures import save_corrective_picture, save_weights_picture
 
 PICTURES = ("weights.png", "correctives.png")
+GENDERS = ("neutral", "female", "male")
+# The published .pkl name's model type, as smplx.create reads it, by family
+PICKLE_PREFIXES = {"smpl": "SMPL", "smplh": "SMPLH", "smplx": "SMPLX"}
 # Beside the pictures: the SHA-256 of each picture train wrote there, so that a rerun
 # replaces its own pictures and never a user's file of the same name.
 PICTURES_RECORD = ".smplgpu-pictures.json"
@@ -34,6 +43,54 @@ def read_subjects(paths, n_verts):
     """One cache a subject: (R×N×3 vertices of them all, R subject indices 0..S−1)."""
     caches = read_registrations(paths, n_verts)
     return np.concatenate(caches), np.repeat(np.arange(len(caches)), [len(v) for v in caches])
+
+
+def model_paths(output, gender="neutral", n_joints=24):
+    """(the .npz, the .pkl or None) a train run writes for `-o output` and a model of
+    `n_joints` joints: `output` and <TYPE>_<GENDER>.pkl beside it (SMPL_, SMPLH_ or
+    SMPLX_: the name `smplx.create` looks for in a folder and takes the model type
+    from; None for other topologies, which have no published layout), or, where
+    `output` names a .pkl, that and the .npz beside it. A .pkl named with a gender
+    other than `gender` is a ValueError."""
+    if gender not in GENDERS:
+        raise ValueError(f"--gender must be one of {', '.join(GENDERS)}, got {gender!r}")
+    stem, ext = os.path.splitext(output)
+    if ext.lower() == ".pkl":
+        named = re.fullmatch(r"(?:SMPL|SMPLH|SMPLX)_(NEUTRAL|FEMALE|MALE)", os.path.basename(stem), re.IGNORECASE)
+        if named and named.group(1).lower() != gender:
+            raise ValueError(f"--output {output} names a {named.group(1).lower()} model, --gender says {gender}")
+        return stem + ".npz", output
+    prefix = PICKLE_PREFIXES.get(type_of(n_joints))
+    if prefix is None:
+        return output, None
+    return output, os.path.join(os.path.dirname(output), f"{prefix}_{gender.upper()}.pkl")
+
+
+def check_pickle_replaceable(path) -> None:
+    """The pickle train would write beside the .npz (a name it chose, not one the user
+    gave) may replace only a pickle that this project wrote (its `COMPONENTS_KEY`
+    marks it): the official SMPL_NEUTRAL.pkl in a models folder is never replaced."""
+    if path is None or not os.path.lexists(path):
+        return
+    ours = os.path.isfile(path) and not os.path.islink(path)
+    if ours:
+        with open(path, "rb") as f:
+            ours = COMPONENTS_KEY.encode() in f.read()
+    if not ours:
+        raise ValueError(f"--output: {path} is there and this project did not write it; not replaced "
+                         "(name the pickle with -o NAME.pkl, or choose another folder)")
+
+
+def write_model_pickle(model, path) -> None:
+    """`model` in the published SMPL .pkl layout (atomic), every array plain NumPy: what
+    smplx's `SMPL(model_path=...)` and `smplx.create` read with NumPy alone. The
+    published files' chumpy objects need chumpy, which no longer installs on current
+    NumPy (smplx's tools/clean_ch.py strips them the same way), and their scipy csc
+    regressors need scipy, under a module path (`scipy.sparse.csc`) that SciPy 2 removes."""
+    f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+    write_published_pkl(model, path, version="1.1.0", extra={
+        "shapedirs": f64(model.shapedirs), "J_regressor": f64(model.J_regressor),
+        "J_regressor_prior": f64(model.J_regressor)})
 
 
 def load_indices(option, path):

@@ -322,11 +322,25 @@ def nnls(a, b, max_iterations: int | None = None):
     return x
 
 
-def learn_regressor(templates, joints, candidates: int = 64):
+def regressor_candidates_for(n_verts: int, candidates: int | None) -> int:
+    """Candidate vertices a joint's regressor row draws on: `candidates`, or by default
+    the nearest eighth of the vertices (at least 64, at most all). Real regressors draw
+    on far vertices: the free body's on vertices up to 465 mm away, among the nearest
+    11 % (its collars' and shoulders' 190–240 mm); the nearest eighth represents it
+    exactly from 40 shapes (0.04 mm mean from 8), the nearest 64 miss it by 39 mm."""
+    if candidates is None:
+        candidates = max(64, n_verts // 8)
+    return min(int(candidates), n_verts)
+
+
+def learn_regressor(templates, joints, candidates: int | None = None):
     """Sparse non-negative 𝒥 (K×N): per joint, NNLS over the `candidates` vertices of
-    the mean template nearest its mean rest joint, reproducing every subject's joint
-    from its template, with a sum-to-one row (a regressor that moves with the body)."""
+    the mean template nearest its mean rest joint (None: `regressor_candidates_for`),
+    reproducing every subject's joint from its template, with a sum-to-one row (a
+    regressor that moves with the body). NNLS keeps it sparse: at most 3S + 1 nonzeros
+    a row for S subjects."""
     s, n = templates.shape[:2]
+    candidates = regressor_candidates_for(n, candidates)
     k = joints.shape[1]
     mean_t, mean_j = templates.mean(0), joints.mean(0)
     reg = np.zeros((k, n))

@@ -41,7 +41,7 @@ over registrations run in a fixed order; the conjugate gradients' vectors, the
 regularisers and the preconditioner stay on the host, O(S·N + N·P) an iteration.
 
 Then the joint regressor 𝒥: per joint, non-negative least squares over the nearest
-vertices of the mean template, reproducing every subject's Ĵ from its T̂ with a
+eighth of the mean template's vertices, reproducing every subject's Ĵ from its T̂ with a
 sum-to-one row. Shape training, on a multi-shape set: pose each registration with the
 mean template (round 1) or the learned shape space (later rounds), pose-normalise it
 exactly (the posed mesh is an invertible linear map of the rest mesh once the pose and
@@ -56,6 +56,15 @@ C candidate joints a vertex, G conjugate-gradient iterations):
 Regressor O(K·it·(3S + M)·M²) for M candidate vertices; shape O(R_shape·N·K) plus a
 randomised PCA O(R_shape·N·k·q).
 
+Training never silently makes the model worse: after each alternation the model it
+would write then (its regressor, and the PCA of T̂ as the shape space) is scored on
+held-out registrations (`held_out`, or a slice of the registrations kept out,
+`hold_out_mask`); an alternation, or the shape step, that raises that error is
+rejected (its state dropped; training stops there, as the next alternation would
+start from the same model again) and named in the report, and the best model scored is the one returned.
+When no step improved on the initial model, the report's "failure" names the step
+(`smplgpu train` exits 1 then).
+
 The modules: `init` (the degraded start and the template's symmetry), `data` (the data
 term), `solve` (the model step and the regressor), `shape` (pose normalisation and the
 shape space), and this one, the alternation that drives them.
@@ -63,7 +72,9 @@ shape space), and this one, the alternation that drives them.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -78,11 +89,23 @@ from ..core.rotations import rodrigues
 from ..fitting.fitter import fit
 from .init import diffused_weights, joint_symmetry, mesh_edges, part_indices, ring_regressor, template_symmetry
 from .shape import pose_normalise, shape_space
-from .solve import Lambdas, Priors, candidate_joints, learn_regressor, model_step
+from .solve import Lambdas, Priors, candidate_joints, learn_regressor, model_step, regressor_candidates_for
 
 # Gauss-Newton iterations of the fits that score held-out registrations: the true model
 # itself scores 1.03 mm mean after 3, 0.54 after 5, 0.18 after 10 (477 vertices).
 HELD_OUT_FIT_ITERATIONS = 10
+# Without a held-out set, every this-many-th registration of a subject is kept out to
+# score the steps (12.5 %: enough frames to score, most of them left to train on).
+HOLD_OUT_EVERY = 8
+# A step is rejected when it raises the held-out mean error by more than this (mm): the
+# scoring fits are deterministic, so anything above their float64 rounding is real.
+HELD_OUT_TOLERANCE_MM = 1e-3
+# A learned regressor that misses the subjects' own joints by more than this (mm, worst
+# joint) cannot represent them: a warning (the free body's regressor, restricted to the
+# 64 nearest vertices, misses them by up to 39 mm; to the nearest eighth, by 0.00).
+REGRESSOR_WARNING_MM = 5.0
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -130,6 +153,73 @@ def _rotations(result, k):
     return rodrigues(result.pose.reshape(len(result.pose), k, 3))
 
 
+def hold_out_mask(subjects, every: int = HOLD_OUT_EVERY) -> np.ndarray:
+    """Which registrations train keeps out to score its steps when no held-out set is
+    given (R booleans): of each subject's registrations, in the order given, every
+    `every`-th from the `every`-th on: spread over each subject's session rather than
+    its end (sequential captures put one motion at the end), and never a subject's
+    first, so every subject still trains. Where that keeps out none (no subject has
+    `every` registrations), the last registration of each subject that has two or more.
+    every=0: none."""
+    subjects = np.asarray(subjects)
+    if every == 0:
+        return np.zeros(len(subjects), bool)
+    rank = np.empty(len(subjects), np.int64)  # each registration's place within its subject
+    count = {}
+    for i, s in enumerate(subjects.tolist()):
+        rank[i] = count.get(s, 0)
+        count[s] = rank[i] + 1
+    mask = (rank + 1) % every == 0
+    if not mask.any():
+        last = np.array([count[s] for s in subjects.tolist()]) - 1
+        mask = (rank == last) & (last > 0)
+    return mask
+
+
+def pose_subjects_model(templates, joints, posedirs, weights, init: BodyModel, n_betas: int,
+                        candidates: int, name: str) -> BodyModel:
+    """The model pose training holds: 𝒫 and 𝒲, the regressor learned from (T̂, Ĵ), and
+    as shape space the PCA of the subjects' templates T̂ (one subject: its template,
+    no shape space); what train returns without a multi-shape set."""
+    n = init.n_verts
+    regressor = learn_regressor(templates, joints, candidates)
+    if len(templates) > 1:
+        mean, shapedirs, _ = shape_space(templates, n_betas)
+    else:
+        mean, shapedirs = templates[0], np.zeros((n, 3, 1))
+    return BodyModel(v_template=mean, shapedirs=shapedirs, posedirs=posedirs.reshape(n, 3, -1),
+                     J_regressor=regressor, weights=weights, parents=init.parents, faces=init.faces,
+                     joint_names=init.joint_names, name=name)
+
+
+class _Progress:
+    """The alternations' progress on stderr: a bar on a terminal; elsewhere (a log file,
+    a pipe, CI) one plain line per alternation, no carriage returns."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.bar, self.lines = total, None, False
+        if enabled and sys.stderr.isatty():
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc="train", unit="it")
+        else:
+            self.lines = enabled
+
+    def update(self, row: dict) -> None:
+        held = (f", held out {row['held_out_mm']:.2f} mm{'' if row['accepted'] else ' (rejected)'}"
+                if "held_out_mm" in row else "")
+        if self.bar is not None:
+            self.bar.set_postfix(E=f"{row['E']:.4g}", rms_mm=f"{row['rms_mm']:.2f}",
+                                 **({"held_out_mm": f"{row['held_out_mm']:.2f}"} if held else {}))
+            self.bar.update()
+        elif self.lines:
+            print(f"train: iteration {row['iteration']}/{self.total}: E {row['E']:.4g} (E_D {row['E_D']:.4g}), "
+                  f"rms {row['rms_mm']:.2f} mm{held}, {row['seconds']:.1f} s", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def evaluate(model, vertices, subjects, fit_iterations: int = HELD_OUT_FIT_ITERATIONS) -> dict:
     """Error of `model` on registrations: each subject's frames fitted with one shape
     (`smplgpu.fitting.fit`), then the fitted meshes' distance to `vertices` (mm)."""
@@ -168,9 +258,9 @@ def check_subjects(name, subjects, n):
 def train(registrations, subjects, init, *, shapes=None, held_out=None, segmentation=None,
           symmetry=None, n_betas: int = 10, iterations: int = 4, influences: int = 4,
           lambdas: Lambdas = Lambdas(), fit_iterations: int = 3, fit_vertices: int | None = None,
-          regressor_candidates: int = 64, shape_rounds: int = 2, diffusion_steps: int = 8,
+          regressor_candidates: int | None = None, shape_rounds: int = 2, diffusion_steps: int = 8,
           max_cg: int = 40, scale_lambdas: bool = True, backend: str = "numpy", device: str | None = None,
-          progress: bool = False, name: str = "trained") -> TrainResult:
+          progress: bool = False, name: str = "trained", hold_out_every: int = HOLD_OUT_EVERY) -> TrainResult:
     """Learn a body model from registrations (the SMPL paper's Section 4).
 
     registrations: R×N×3 multi-pose set, metres, in `init`'s topology
@@ -180,11 +270,16 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                    (`initial_model(template)` gives the paper's degraded start)
     shapes:        M×N×3 multi-shape set (one body each) for T̄ and 𝒮; None: the PCA of
                    the pose subjects' templates (n_betas <= S − 1)
-    held_out:      (vertices, subjects) reported on for `init` and the learned model
+    held_out:      (vertices, subjects) reported on for `init` and the learned model, and
+                   scoring every step (a step that raises their error is rejected); None:
+                   `hold_out_mask(subjects, hold_out_every)` of the registrations are kept
+                   out for that (hold_out_every=0: none, and no step can be rejected)
     segmentation:  N part indices for 𝒲_I and 𝒥_I (default: init's dominant joints)
     symmetry:      N vertex symmetry map (default: `symmetry_map(init.v_template)`)
     influences:    candidate joints per vertex for 𝒲 (the largest of 𝒲_I)
     fit_vertices:  fit poses on this many evenly spread vertices (None: all)
+    regressor_candidates: vertices a joint's regressor row may draw on, the nearest to
+                   the joint (None: the nearest eighth, `regressor_candidates_for`)
     max_cg:        conjugate-gradient iterations per model step; each step starts from
                    the last one's solution, so a few tens suffice (477 vertices, 10 × 40
                    poses, 4 iterations: 40 or 200 give the same held-out error to 1 µm,
@@ -195,7 +290,10 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                    the reference) or "warp" (float64 Warp kernels on `device`: "cuda",
                    "cuda:N" or "cpu"; None: the first CUDA device, else the CPU). The
                    pose fits run on `smplgpu.fit`'s "auto" backend either way
-    Returns a TrainResult (model, JSON-ready report, per-subject T̂ and Ĵ).
+    progress:      each alternation on stderr (`_Progress`: a bar on a terminal, else a line)
+    Returns a TrainResult: the best model scored (the initial model when no step improved
+    on it: then report["failure"] names the step), the JSON-ready report, per-subject
+    T̂ and Ĵ of the best state.
     """
     started = time.perf_counter()
     init = load_model(init)
@@ -205,9 +303,10 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     device = data_term.check_device(device)
     for arg, value, low in (("iterations", iterations, 1), ("n_betas", n_betas, 1),
                             ("influences", influences, 1), ("fit_iterations", fit_iterations, 0),
-                            ("regressor_candidates", regressor_candidates, 1),
                             ("shape_rounds", shape_rounds, 1), ("diffusion_steps", diffusion_steps, 0),
-                            ("max_cg", max_cg, 1)):
+                            ("max_cg", max_cg, 1), ("hold_out_every", hold_out_every, 0),
+                            *((("regressor_candidates", regressor_candidates, 1),)
+                              if regressor_candidates is not None else ())):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
             raise ValueError(f"{arg} must be an integer >= {low}, got {value!r}")
     if influences > min(init.n_joints, 8):
@@ -229,6 +328,12 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
             raise TypeError(f"held_out must be a (vertices, subjects) pair, got {type(held_out).__name__}")
         held_verts = check_registrations("held_out vertices", held_out[0], n)
         held_out = (held_verts, check_subjects("held_out subjects", held_out[1], len(held_verts)))
+        validation, validation_source = held_out, "held_out"
+    else:
+        kept_out = hold_out_mask(subjects, hold_out_every)
+        validation = (verts[kept_out], subjects[kept_out]) if kept_out.any() else None
+        validation_source = f"1 in {hold_out_every} registrations of each subject (hold_out_mask)"
+        verts, subjects = verts[~kept_out], subjects[~kept_out]
     sym, plane = template_symmetry(init, symmetry)
     fit_idx = None
     if fit_vertices is not None:
@@ -244,6 +349,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     pri = Priors(sym=sym, joint_sym=joint_symmetry(init.joint_names, init.J_template, 0, plane),
                   plane=plane, regressor=prior_j, weights=prior_w, lam=lam)
     candidates = candidate_joints(prior_w, influences)
+    n_candidates = regressor_candidates_for(n, regressor_candidates)
 
     order, subj, ids, table = _groups(subjects)
     verts = verts[order]
@@ -259,11 +365,12 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
     rot, trans = _rotations(first, k), first.trans
 
     data = data_term(init.parents, weights, rot, trans, verts, subj, n_subj, device)
-    history = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=iterations, desc="train", unit="it")
+    history, rejected = [], []
+    # the best model scored so far: (the step that made it, the model, its score)
+    initial_score = evaluate(init, *validation) if validation is not None else None
+    best = ("initial model", init, initial_score)
+    state = (weights, templates, joints, posedirs)
+    bar = _Progress(iterations, progress)
     for it in range(iterations):
         tick = time.perf_counter()
         if it:
@@ -293,16 +400,99 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
                "seconds_model": time.perf_counter() - tick - t_pose,
                "seconds": time.perf_counter() - tick}
         history.append(row)
-        if bar is not None:
-            bar.set_postfix(E_D=f"{e['E_D']:.3g}", E_Y=f"{e['E_Y']:.3g}", E_J=f"{e['E_J']:.3g}",
-                            E_P=f"{e['E_P']:.3g}", E_W=f"{e['E_W']:.3g}", rms_mm=f"{row['rms_mm']:.2f}")
-            bar.update()
-    if bar is not None:
-        bar.close()
+        if validation is not None:
+            step = f"iteration {it + 1}"
+            model_it = pose_subjects_model(templates, joints, posedirs, weights, init, n_betas,
+                                           n_candidates, name)
+            score = evaluate(model_it, *validation)
+            row.update(held_out_mm=score["mean_mm"], held_out_max_mm=score["max_mm"],
+                       accepted=_no_worse(score, best[2]))
+            if not row["accepted"]:
+                rejected.append(_rejection(step, score, best))
+                weights, templates, joints, posedirs = state
+                bar.update(row)
+                break  # the next alternation would start again from the same model and repeat this one
+            best, state = (step, model_it, score), (weights, templates, joints, posedirs)
+        bar.update(row)
+    bar.close()
 
-    regressor = learn_regressor(templates, joints, regressor_candidates)
+    regressor = learn_regressor(templates, joints, n_candidates)
     reg_error = np.linalg.norm(np.einsum("kn,snc->skc", regressor, templates) - joints, axis=-1)
+    warnings = []
+    worst = int(np.argmax(reg_error.max(0)))
+    if reg_error.max() * 1e3 > REGRESSOR_WARNING_MM:
+        warnings.append(f"the learned joint regressor cannot represent the subjects' joints: "
+                        f"{init.joint_names[worst]} is {reg_error[:, worst].max() * 1e3:.1f} mm off "
+                        f"(worst subject; {n_candidates} candidate vertices a joint, regressor_candidates)")
 
+    failed = best[0] == "initial model" and bool(rejected)
+    if failed:  # nothing learned to build on: the initial model is the one written
+        shape_report = []
+    else:
+        mean, shapedirs, shape_report = _shape_training(templates, shapes, n_betas, shape_rounds, fit_iterations,
+                                                        posedirs, weights, regressor, init)
+        model = BodyModel(v_template=mean, shapedirs=shapedirs, posedirs=posedirs.reshape(n, 3, -1),
+                          J_regressor=regressor, weights=weights, parents=init.parents, faces=init.faces,
+                          joint_names=init.joint_names, name=name)
+        if validation is None:
+            best = ("final model", model, None)
+        elif shapes is None:  # the model is the best step's own, already scored
+            best = (best[0], model, best[2])
+        else:
+            # a slice of the registrations shows only the pose subjects, whom the PCA of
+            # their own T̂ spans exactly: there the shape space, meant for every body, need
+            # only be no worse than the initial model's
+            base = best if held_out is not None else ("initial model", init, initial_score)
+            score = evaluate(model, *validation)
+            if _no_worse(score, base[2]):
+                best = ("shape step", model, score)
+            else:
+                rejected.append(_rejection("shape step", score, base))
+    if validation is None:
+        warnings.append("no held-out registrations (too few to keep any out): no step could be checked")
+    written, model, written_score = best
+    for r in rejected:
+        warnings.append(f"{r['step']} rejected: it raised the held-out error from {r['best_mm']:.2f} mm "
+                        f"({r['best']}) to {r['held_out_mm']:.2f} mm")
+
+    report = {
+        "sizes": {"registrations": int(len(verts)), "subjects": int(n_subj), "vertices": n, "joints": k,
+                  "pose_features": int(posedirs.shape[1]), "influences": influences,
+                  "shapes": 0 if shapes is None else int(len(shapes)), "betas": int(model.n_betas)},
+        "lambdas": asdict(lambdas), "lambdas_used": asdict(lam),
+        "symmetry": {"plane_x": plane},
+        "start": {"fit_mean_mm": float(first.error.mean() * 1e3)},
+        "iterations": history,
+        "regressor": {"candidates": n_candidates, "nonzeros_per_joint": (regressor > 0).sum(1).tolist(),
+                      "joint_error_mean_mm": float(reg_error.mean() * 1e3),
+                      "joint_error_max_mm": float(reg_error.max() * 1e3),
+                      "joint_error_max_mm_per_joint": (reg_error.max(0) * 1e3).tolist()},
+        "shape": shape_report,
+        "model_step": {"backend": backend, "device": None if device is None else str(device),
+                       "device_bytes": int(data.device_bytes)},
+    }
+    report["validation"] = {"source": None if validation is None else validation_source,
+                            "frames": 0 if validation is None else int(len(validation[0])),
+                            "initial": initial_score, "written": written, "written_score": written_score,
+                            "rejected": rejected}
+    if held_out is not None:
+        report["held_out"] = {"initial": initial_score, "trained": written_score}
+    if failed:
+        report["failure"] = (f"training did not improve on the initial model: {rejected[0]['step']} raised the "
+                             f"held-out error from {rejected[0]['best_mm']:.2f} to "
+                             f"{rejected[0]['held_out_mm']:.2f} mm; the initial model is the one written")
+    report["warnings"] = warnings
+    for line in warnings:
+        log.warning(line)
+    report["seconds"] = time.perf_counter() - started
+    return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)
+
+
+def _shape_training(templates, shapes, n_betas, rounds, fit_iterations, posedirs, weights, regressor,
+                    init: BodyModel):
+    """T̄, 𝒮 and the shape report: the PCA of the pose subjects' templates T̂ without a
+    multi-shape set `shapes`, else of `shapes` pose-normalised with the pose model."""
+    n, k, n_subj = init.n_verts, init.n_joints, len(templates)
     posedirs3 = posedirs.reshape(n, 3, -1)
     shape_report = []
     if shapes is None:
@@ -317,7 +507,7 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
         # learned; with a single pose subject, round 1 is the paper's mean template.
         mean, shapedirs = (shape_space(templates, n_betas)[:2] if n_subj > 1
                            else (templates.mean(0), None))
-        for rnd in range(shape_rounds):
+        for rnd in range(rounds):
             model_r = BodyModel(v_template=mean, shapedirs=np.zeros((n, 3, 1)) if shapedirs is None else shapedirs,
                                 posedirs=posedirs3, J_regressor=regressor, weights=weights,
                                 parents=init.parents, faces=init.faces, joint_names=init.joint_names)
@@ -328,29 +518,15 @@ def train(registrations, subjects, init, *, shapes=None, held_out=None, segmenta
             shape_report.append({"round": rnd + 1, "meshes": int(len(shapes)),
                                  "pose_fit_mean_mm": float(r.error.mean() * 1e3),
                                  "explained": explained.tolist()})
-    model = BodyModel(v_template=mean, shapedirs=shapedirs, posedirs=posedirs3, J_regressor=regressor,
-                      weights=weights, parents=init.parents, faces=init.faces,
-                      joint_names=init.joint_names, name=name)
+    return mean, shapedirs, shape_report
 
-    report = {
-        "sizes": {"registrations": int(len(verts)), "subjects": int(n_subj), "vertices": n, "joints": k,
-                  "pose_features": int(posedirs.shape[1]), "influences": influences,
-                  "shapes": 0 if shapes is None else int(len(shapes)), "betas": int(model.n_betas)},
-        "lambdas": asdict(lambdas), "lambdas_used": asdict(lam),
-        "symmetry": {"plane_x": plane},
-        "start": {"fit_mean_mm": float(first.error.mean() * 1e3)},
-        "iterations": history,
-        "regressor": {"nonzeros_per_joint": (regressor > 0).sum(1).tolist(),
-                      "joint_error_mean_mm": float(reg_error.mean() * 1e3),
-                      "joint_error_max_mm": float(reg_error.max() * 1e3)},
-        "shape": shape_report,
-        "model_step": {"backend": backend, "device": None if device is None else str(device),
-                       "device_bytes": int(data.device_bytes)},
-    }
-    if held_out is not None:
-        report["held_out"] = {"initial": evaluate(init, *held_out), "trained": evaluate(model, *held_out)}
-    report["seconds"] = time.perf_counter() - started
-    return TrainResult(model=model, report=report, templates=templates, joints=joints, subjects=ids)
+
+def _no_worse(score, best_score) -> bool:
+    return score["mean_mm"] <= best_score["mean_mm"] + HELD_OUT_TOLERANCE_MM
+
+
+def _rejection(step, score, best) -> dict:
+    return {"step": step, "held_out_mm": score["mean_mm"], "best": best[0], "best_mm": best[2]["mean_mm"]}
 
 
 def write_report(report: dict, path) -> None:
