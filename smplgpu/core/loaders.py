@@ -376,6 +376,8 @@ def split_components(name: str, shapedirs, smplx_layout: bool, widths):
     smplx splits them (`smplx_split`), others all shape; `widths` (COMPONENTS_KEY, a
     saved model's own widths) takes that many columns of each block, so smplx's zero
     padding is not read back as components."""
+    if shapedirs.ndim != 3:  # malformed: BodyModel's checks name it
+        return shapedirs, None
     columns = shapedirs.shape[2]
     shape_block, expression_block = smplx_split(name, columns) if smplx_layout else (columns, 0)
     if widths is None:
