@@ -144,3 +144,18 @@ def test_a_workers_strict_failure_is_the_jobs_one_line_error(cluster, data, tmp_
         run_cache([tmp_path / "in"], CacheSettings(outdir=str(tmp_path / "o"), ray="auto", strict=True, **settings))
     assert type(raised.value) is JobError and "bad.npz" in str(raised.value)
     assert "Traceback" not in str(raised.value) and len(str(raised.value).splitlines()) == 1
+
+
+@pytest.mark.parametrize("devices, backend", [(("all",), "warp"), (("cuda:0", "CUDA:1"), "warp"),
+                                              (("opencl:0:0", "opencl:1:0"), "opencl"),
+                                              (("cpu", "cpu"), None), (("cuda:0", "opencl:0:0"), None)])
+def test_devices_name_their_backend_where_they_can(devices, backend):
+    """--devices with --backend auto: CUDA devices are Warp's, opencl:P:D OpenCL's; cpu
+    (Warp's or NumPy's) and mixed lists need --backend."""
+    from smplgpu.jobs.distributed import backend_of_devices
+    from smplgpu.jobs.errors import JobError
+    if backend is None:
+        with pytest.raises(JobError, match="needs --backend"):
+            backend_of_devices(devices)
+    else:
+        assert backend_of_devices(devices) == backend

@@ -306,5 +306,17 @@ def start_pool(ray: str | None, devices, backend: str) -> _Pool:
     if ray:
         return RayPool(ray, backend)
     if backend == "auto":
-        raise JobError("--devices needs --backend (warp, opencl or numpy): each device gets a worker of it")
+        backend = backend_of_devices(devices)
     return DevicePool(expand_devices(devices), backend)
+
+
+def backend_of_devices(devices) -> str:
+    """The backend a --devices list names by itself: warp for CUDA devices (`all` is
+    every CUDA device), opencl for opencl:P:D; JobError where it names both or cpu
+    (Warp's CPU device or NumPy: --backend says which)."""
+    kinds = {"warp" if d == "all" or d.lower().startswith("cuda") else
+             "opencl" if d.lower().startswith("opencl:") else None for d in devices}
+    if len(kinds) != 1 or None in kinds:
+        raise JobError(f"--devices {','.join(devices)} needs --backend (warp, opencl or numpy): "
+                       "each device gets a worker of it")
+    return kinds.pop()
