@@ -271,9 +271,9 @@ def add_train_command(subparsers) -> None:
     p.set_defaults(func=cmd_train)
 
 
-def _train_paths(args, report_path, n_joints):
-    """(outputs, inputs) of a train run for `check_paths`."""
-    npz, pkl = model_paths(args.output, args.gender, n_joints)
+def _train_paths(args, report_path, npz, pkl):
+    """(outputs, inputs) of a train run for `check_paths`: the model (.npz, .pkl or None),
+    the report and the pictures; every input path."""
     outputs = [("--output", npz, "the model file"), ("--report", report_path, "the report")]
     if pkl is not None:
         outputs.insert(1, ("--output", pkl, "the model's pickle"))
@@ -311,8 +311,8 @@ def cmd_train(args) -> int:
     backend = args.backend or ("warp" if (args.device or "").lower().startswith("cuda") else "numpy")
     backend, device = backend_and_device(backend, args.device)
     init = model_argument("--init", args.init)
-    check_paths(*_train_paths(args, report_path, init.n_joints))
     npz, pkl = model_paths(args.output, args.gender, init.n_joints)
+    check_paths(*_train_paths(args, report_path, npz, pkl))
     if not args.output.lower().endswith(".pkl"):
         check_pickle_replaceable(pkl)  # a name train chose, not one the user gave
     if args.pictures:

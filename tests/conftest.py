@@ -124,3 +124,12 @@ def rng(request):
     request.node.user_properties.append(("seed", seed))
     print(f"random seed {seed}")
     return np.random.default_rng(seed)
+
+
+def run_cli(capsys, *args):
+    """(exit status, stdout + stderr) of the command line run in this process."""
+    from smplgpu.cli import main
+    capsys.readouterr()
+    rc = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return rc, captured.out + captured.err

@@ -7,6 +7,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 import smplgpu
 from smplgpu.cli import backend_and_device, build_parser, main
@@ -14,14 +15,6 @@ from smplgpu.jobs.manifest import NAME as MANIFEST_NAME
 
 WARP = importlib.util.find_spec("warp") is not None
 COMMANDS = ("info", "cache", "fit", "synth", "demo", "train", "bench")
-
-
-def run(capsys, *args):
-    """(exit status, stdout + stderr) of the command line run in this process."""
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return rc, captured.out + captured.err
 
 
 def help_text(capsys, command):
@@ -58,7 +51,7 @@ def motion_dir(tmp_path, rng):
 ])
 def test_a_missing_model_is_named_as_typed_not_as_a_python_parameter(capsys, tmp_path, argv, named):
     missing = str(tmp_path / "nonexistent")
-    rc, text = run(capsys, *(a.format(missing=missing) for a in argv))
+    rc, text = run_cli(capsys, *(a.format(missing=missing) for a in argv))
     assert rc == 2, text
     assert f"error: {named} {missing!r}: no model file there" in text
     assert "path_or_name" not in text
@@ -89,7 +82,7 @@ def test_an_unknown_choice_is_still_refused_and_quoted_as_typed(capsys):
 
 
 def test_an_upper_case_format_writes_that_format(capsys, tmp_path, model_file, motion_dir):
-    rc, text = run(capsys, "cache", motion_dir, "-o", tmp_path / "out", "--model", model_file,
+    rc, text = run_cli(capsys, "cache", motion_dir, "-o", tmp_path / "out", "--model", model_file,
                    "--format", "PC2", "--backend", "NUMPY", "-q")
     assert rc == 0, text
     assert {p for p in os.listdir(tmp_path / "out") if p.endswith(".pc2")} == {"m0.pc2", "m1.pc2"}
@@ -130,10 +123,10 @@ def test_a_device_no_backend_has_is_named_as_typed(backend, device, message):
 
 
 def test_device_cpu_alone_runs_cache_and_fit(capsys, tmp_path, model_file, motion_dir):
-    rc, text = run(capsys, "cache", motion_dir, "-o", tmp_path / "caches", "--model", model_file,
+    rc, text = run_cli(capsys, "cache", motion_dir, "-o", tmp_path / "caches", "--model", model_file,
                    "--format", "npy", "--device", "cpu", "-q")
     assert rc == 0, text
-    rc, text = run(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--model", model_file,
+    rc, text = run_cli(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--model", model_file,
                    "--device", "cpu", "--iterations", "1", "-q")
     assert rc == 0, text  # 1 if any sequence failed
     assert sorted(p for p in os.listdir(tmp_path / "fits") if p.endswith(".npz")) == ["m0.npz", "m1.npz"]
@@ -161,5 +154,5 @@ def test_a_command_s_warning_handler_ends_with_it(capsys):
     import logging
     handlers = list(logging.getLogger("smplgpu").handlers)
     for argv in (["info", "default"], ["info", "nonexistent-model"]):  # one that ends well, one that fails
-        run(capsys, *argv)
+        run_cli(capsys, *argv)
         assert logging.getLogger("smplgpu").handlers == handlers

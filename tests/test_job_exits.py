@@ -13,17 +13,9 @@ import time
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 import smplgpu
-from smplgpu.cli import main
-
-
-def run(capsys, *args):
-    """(exit status, stdout + stderr) of the command line run in this process."""
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return rc, captured.out + captured.err
 
 
 def cli(*args, **kw):
@@ -62,7 +54,7 @@ def test_synth_names_and_skips_an_unmappable_motion_file(capsys, tmp_path, make_
         write_motion(tmp_path / "motion" / f"good{i}.npz", seed=i, frames=8)
     make_bad(tmp_path / "motion" / "bad.npz")
     out = tmp_path / "out"
-    rc, said = run(capsys, "synth", "-o", out, "--count", "10", "--shard-size", "10", "--motion",
+    rc, said = run_cli(capsys, "synth", "-o", out, "--count", "10", "--shard-size", "10", "--motion",
                    tmp_path / "motion", "--backend", "numpy", "-q")
     assert rc == 0, said
     assert "bad.np" in said, said  # the skipped file is named
@@ -91,8 +83,8 @@ def test_fit_on_a_bogus_device_stops_once_with_exit_2(capsys, tmp_path, small_mo
     for i in range(2):
         write_motion(tmp_path / "in" / f"m{i}.npz", seed=i)
     base = ["--model", small_model, "-q"]
-    assert run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--backend", "numpy", *base)[0] == 0
-    rc, said = run(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--device", "bogus", *base)
+    assert run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--backend", "numpy", *base)[0] == 0
+    rc, said = run_cli(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--device", "bogus", *base)
     assert rc == 2, said
     assert "bogus" in said and len(said.strip().splitlines()) == 1, said
 
@@ -106,7 +98,7 @@ def test_fit_on_a_bogus_device_stops_once_with_exit_2(capsys, tmp_path, small_mo
 def test_a_cache_name_27_bytes_short_of_name_max_is_written(capsys, tmp_path, small_model):
     stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 27 - len(".pc2"))
     write_motion(tmp_path / "in" / f"{stem}.npz")
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "out", "--model", small_model,
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "out", "--model", small_model,
                    "--backend", "numpy", "-q")
     assert rc == 0, said
     assert os.path.getsize(tmp_path / "out" / f"{stem}.pc2") > 0
@@ -116,9 +108,9 @@ def test_a_fit_name_30_bytes_short_of_name_max_is_written(capsys, tmp_path, smal
     stem = "w" * (os.pathconf(tmp_path, "PC_NAME_MAX") - 30 - len(".npz"))
     write_motion(tmp_path / "in" / "short.npz")
     base = ["--model", small_model, "--backend", "numpy", "-q"]
-    assert run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--format", "npy", *base)[0] == 0
+    assert run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--format", "npy", *base)[0] == 0
     os.rename(tmp_path / "caches" / "short.npy", tmp_path / "caches" / f"{stem}.npy")
-    rc, said = run(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--iterations", "0", *base)
+    rc, said = run_cli(capsys, "fit", tmp_path / "caches", "-o", tmp_path / "fits", "--iterations", "0", *base)
     assert rc == 0, said
     assert os.path.getsize(tmp_path / "fits" / f"{stem}.npz") > 0
 
@@ -128,7 +120,7 @@ def test_an_output_name_longer_than_name_max_fails_its_input_named(capsys, tmp_p
     write_motion(tmp_path / "in" / f"{stem}.npz")
     write_motion(tmp_path / "in" / "short.npz", seed=1)
     out = tmp_path / "out"
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
                    "-q", "--format", "obj")
     assert rc == 1 and "1 failed" in said and f"{stem}.npz" in said and "longer than" in said, said
     assert os.path.isdir(out / "short.obj.d")
@@ -146,7 +138,7 @@ def test_a_dead_jobs_shortened_temporary_is_removed(capsys, tmp_path, small_mode
     os.makedirs(out)
     with open(dead, "wb") as f:
         f.write(b"half a cache")
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
                    "-q")
     assert rc == 0, said
     assert not os.path.exists(dead)
@@ -159,7 +151,7 @@ def test_outputs_differing_only_in_case_fail_the_second_input_named(capsys, tmp_
     write_motion(tmp_path / "in" / "Walk.npz", seed=0)
     write_motion(tmp_path / "in" / "walk.npz", seed=1)
     out = tmp_path / "out"
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", out, "--model", small_model, "--backend", "numpy",
                    "-q")
     assert rc == 1 and "1 failed" in said, said
     assert re.search(r"[Ww]alk\.npz", said), said
@@ -170,10 +162,10 @@ def test_an_output_differing_only_in_case_from_a_recorded_one_fails_named(capsys
     write_motion(tmp_path / "in" / "Walk.npz", seed=0)
     out = tmp_path / "out"
     base = ["--model", small_model, "--backend", "numpy", "-q"]
-    assert run(capsys, "cache", tmp_path / "in", "-o", out, *base)[0] == 0
+    assert run_cli(capsys, "cache", tmp_path / "in", "-o", out, *base)[0] == 0
     os.rename(tmp_path / "in" / "Walk.npz", tmp_path / "in" / "walk.npz")
     before = (out / "Walk.pc2").read_bytes()
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, *base)
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", out, *base)
     assert rc == 1 and "walk.npz" in said and "only in case" in said, said
     assert (out / "Walk.pc2").read_bytes() == before and not (out / "walk.pc2").exists()
 
@@ -187,7 +179,7 @@ def test_demo_never_replaces_a_users_picture(capsys, tmp_path, monkeypatch):
     out = tmp_path / "demo"
     (out / "motion").mkdir(parents=True)
     (out / "motion" / "walk_000.npz").write_bytes(b"a user's own file")  # there before any demo
-    rc, said = run(capsys, "demo", "-o", out, "--backend", "numpy", "-q")
+    rc, said = run_cli(capsys, "demo", "-o", out, "--backend", "numpy", "-q")
     assert (out / "motion" / "walk_000.npz").read_bytes() == b"a user's own file"
     assert rc == 2 and "walk_000.npz" in said, said
 
@@ -233,7 +225,7 @@ def test_disk_full_estimate_counts_only_outputs_still_to_write(tmp_path):
 
 
 def test_synth_refuses_zero_writers_by_name(capsys, tmp_path):
-    rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
+    rc, said = run_cli(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
                    "--writers", "0")
     assert rc == 2 and "--writers" in said, said
     assert not os.path.exists(tmp_path / "out")
@@ -241,7 +233,7 @@ def test_synth_refuses_zero_writers_by_name(capsys, tmp_path):
 
 @pytest.mark.parametrize("timeout", ["0", "nan", "-1"])
 def test_a_ray_timeout_out_of_range_is_refused_by_name(capsys, tmp_path, timeout):
-    rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
+    rc, said = run_cli(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--backend", "numpy", "-q",
                    "--ray", "10.255.255.1:6379", "--ray-timeout", timeout)
     assert rc == 2 and "--ray-timeout" in said, said
     assert not os.path.exists(tmp_path / "out")
@@ -250,7 +242,7 @@ def test_a_ray_timeout_out_of_range_is_refused_by_name(capsys, tmp_path, timeout
 def test_synth_with_no_usable_motion_file_stops_with_exit_2(capsys, tmp_path):
     _wide_poses(tmp_path / "motion" / "wide.npz")
     _no_frames(tmp_path / "motion" / "empty.npz")
-    rc, said = run(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--motion", tmp_path / "motion",
+    rc, said = run_cli(capsys, "synth", "-o", tmp_path / "out", "--count", "10", "--motion", tmp_path / "motion",
                    "--backend", "numpy", "-q")
     assert rc == 2, said
     errors = [line for line in said.splitlines() if ": error: " in line]
@@ -274,5 +266,5 @@ def test_quiet_keeps_warps_module_lines_off_stdout(tmp_path, small_model):
 def test_a_missing_model_is_named_by_its_option(capsys, tmp_path, command):
     motion = write_motion(str(tmp_path / "in" / "walk.npz"))
     args = {"cache": ["cache", motion], "fit": ["fit", motion], "synth": ["synth", "--count", "2"]}[command]
-    rc, out = run(capsys, *args, "-o", tmp_path / "out", "--model", tmp_path / "nonexist", "-q")
+    rc, out = run_cli(capsys, *args, "-o", tmp_path / "out", "--model", tmp_path / "nonexist", "-q")
     assert rc == 2 and "--model" in out and "nonexist" in out and "path_or_name" not in out, out

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 import smplgpu
 import smplgpu.formats.motion
@@ -101,14 +102,6 @@ def test_demo_never_replaces_a_users_file_put_where_its_motion_was(capsys, tmp_p
     assert rc == 2 and "walk_000.npz" in said, said
 
 
-def run(capsys, *args):
-    """(exit status, stdout + stderr) of any command run in this process."""
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return rc, captured.out + captured.err
-
-
 def link_to_a_users_file(path, keep):
     """Replace the output at `path` by a link to a user's file in folder `keep`."""
     keep.mkdir()
@@ -119,12 +112,12 @@ def link_to_a_users_file(path, keep):
 
 
 def fit(capsys, caches, out, model, *extra):
-    return run(capsys, "fit", caches, "-o", out, "--model", model, "--backend", "numpy", "-q",
+    return run_cli(capsys, "fit", caches, "-o", out, "--model", model, "--backend", "numpy", "-q",
                "--iterations", "0", *extra)
 
 
 def synth(capsys, out, *extra):
-    return run(capsys, "synth", "-o", out, "--count", "10", "--shard-size", "10", "--backend", "numpy", "-q",
+    return run_cli(capsys, "synth", "-o", out, "--count", "10", "--shard-size", "10", "--backend", "numpy", "-q",
                *extra)
 
 

@@ -9,19 +9,11 @@ import struct
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 import smplgpu
 import smplgpu.formats.motion
 import smplgpu.formats.readers
-from smplgpu.cli import main
-
-
-def run(capsys, *args):
-    """(exit status, stdout + stderr) of the command line run in this process."""
-    capsys.readouterr()
-    rc = main([str(a) for a in args])
-    captured = capsys.readouterr()
-    return rc, captured.out + captured.err
 
 
 def write_motion(path, seed, frames=4, joints=52, gender="male"):
@@ -81,7 +73,7 @@ def test_model_files_whose_keys_collide_never_pose_with_another_models_data(caps
     save(second_model, models / second)
     write_motion(tmp_path / "in" / "walk.npz", seed=0, frames=3, joints=24, gender="female")
     out = tmp_path / "out"
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", out, "--model", models, "--backend", "numpy")
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", out, "--model", models, "--backend", "numpy")
     if rc == 2:  # a collision refused: both files named
         assert first in said and second in said, said
         return
@@ -119,20 +111,20 @@ def test_cache_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, 
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     args = ["cache", tmp_path / "in", "--model", small_model, "--backend", "numpy", "-q"]
     rewritten = rewrite_after_reading(monkeypatch, times=1)
-    rc, said = run(capsys, *args, "-o", tmp_path / "out")
+    rc, said = run_cli(capsys, *args, "-o", tmp_path / "out")
     monkeypatch.undo()
     assert rewritten and rc == 0, said
-    assert run(capsys, *args, "-o", tmp_path / "clean")[0] == 0  # the input as it is now
+    assert run_cli(capsys, *args, "-o", tmp_path / "clean")[0] == 0  # the input as it is now
     out, clean = tmp_path / "out" / "wave.pc2", tmp_path / "clean" / "wave.pc2"
     assert out.read_bytes() == clean.read_bytes(), "the old take's cache was kept as done"
-    rc, said = run(capsys, *args, "-o", tmp_path / "out", "--verify")
+    rc, said = run_cli(capsys, *args, "-o", tmp_path / "out", "--verify")
     assert rc == 0 and out.read_bytes() == clean.read_bytes(), said
 
 
 def test_cache_input_that_keeps_changing_while_read_fails_named(capsys, tmp_path, small_model, monkeypatch):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     rewrite_after_reading(monkeypatch, times=10)
-    rc, said = run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "out", "--model", small_model,
+    rc, said = run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "out", "--model", small_model,
                    "--backend", "numpy", "-q")
     assert rc == 1 and "1 failed" in said, said
     assert "wave.npz" in said and "changed while it was read" in said, said
@@ -157,10 +149,10 @@ def test_with_verify_an_input_rewritten_keeping_size_and_mtime_is_redone(capsys,
         return seq
 
     monkeypatch.setitem(smplgpu.formats.motion.READERS, ".npz", read_then_rewrite)
-    rc, said = run(capsys, *args, "-o", tmp_path / "out")
+    rc, said = run_cli(capsys, *args, "-o", tmp_path / "out")
     monkeypatch.undo()
     assert rewritten and rc == 0, said
-    assert run(capsys, *args, "-o", tmp_path / "clean")[0] == 0
+    assert run_cli(capsys, *args, "-o", tmp_path / "clean")[0] == 0
     assert (tmp_path / "out" / "wave.pc2").read_bytes() == (tmp_path / "clean" / "wave.pc2").read_bytes()
 
 
@@ -179,8 +171,8 @@ def test_fit_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, tm
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     write_motion(tmp_path / "other" / "wave.npz", seed=1)
     base = ["--model", small_model, "--backend", "numpy", "-q"]
-    assert run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", *base)[0] == 0
-    assert run(capsys, "cache", tmp_path / "other", "-o", tmp_path / "new", *base)[0] == 0
+    assert run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", *base)[0] == 0
+    assert run_cli(capsys, "cache", tmp_path / "other", "-o", tmp_path / "new", *base)[0] == 0
     cache_file = tmp_path / "caches" / "wave.pc2"
     new_take = (tmp_path / "new" / "wave.pc2").read_bytes()
     assert len(new_take) == os.path.getsize(cache_file)
@@ -199,27 +191,27 @@ def test_fit_input_rewritten_while_the_job_runs_is_redone_in_that_run(capsys, tm
 
     fit = ["fit", tmp_path / "caches", *base, "--iterations", "2"]
     monkeypatch.setitem(smplgpu.formats.readers.READERS, ".pc2", read_then_rewrite)
-    rc, said = run(capsys, *fit, "-o", tmp_path / "fits")
+    rc, said = run_cli(capsys, *fit, "-o", tmp_path / "fits")
     monkeypatch.undo()
     assert rewritten and rc == 0, said
-    assert run(capsys, *fit, "-o", tmp_path / "clean")[0] == 0
+    assert run_cli(capsys, *fit, "-o", tmp_path / "clean")[0] == 0
     same_fit(tmp_path / "fits" / "wave.npz", tmp_path / "clean" / "wave.npz")
-    assert run(capsys, *fit, "-o", tmp_path / "fits", "--verify")[0] == 0
+    assert run_cli(capsys, *fit, "-o", tmp_path / "fits", "--verify")[0] == 0
     same_fit(tmp_path / "fits" / "wave.npz", tmp_path / "clean" / "wave.npz")
 
 
 def test_fit_resume_sees_a_changed_frame_of_an_obj_folder(capsys, tmp_path, small_model):
     write_motion(tmp_path / "in" / "wave.npz", seed=0)
     base = ["--model", small_model, "--backend", "numpy", "-q"]
-    assert run(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--format", "obj", *base)[0] == 0
+    assert run_cli(capsys, "cache", tmp_path / "in", "-o", tmp_path / "caches", "--format", "obj", *base)[0] == 0
     fit = ["fit", tmp_path / "caches", *base, "--iterations", "2"]
-    assert run(capsys, *fit, "-o", tmp_path / "fits")[0] == 0
+    assert run_cli(capsys, *fit, "-o", tmp_path / "fits")[0] == 0
     frames = tmp_path / "caches" / "wave.obj.d"
     # one frame rewritten in place: the folder's own size and mtime do not change
     (frames / "frame_000001.obj").write_bytes((frames / "frame_000003.obj").read_bytes())
-    rc, said = run(capsys, *fit, "-o", tmp_path / "fits")
+    rc, said = run_cli(capsys, *fit, "-o", tmp_path / "fits")
     assert rc == 0, said
-    assert run(capsys, *fit, "-o", tmp_path / "clean")[0] == 0
+    assert run_cli(capsys, *fit, "-o", tmp_path / "clean")[0] == 0
     same_fit(tmp_path / "fits" / "wave.npz", tmp_path / "clean" / "wave.npz")
 
 
@@ -232,15 +224,15 @@ def test_synth_resume_never_mixes_motions_edited_in_place(capsys, tmp_path):
         write_motion(tmp_path / "motion" / f"m{i}.npz", seed=i, frames=8)
     args = ["synth", "--count", "20", "--shard-size", "10", "--seed", "3", "--motion", tmp_path / "motion",
             "--backend", "numpy", "-q"]
-    assert run(capsys, *args, "-o", tmp_path / "out")[0] == 0
+    assert run_cli(capsys, *args, "-o", tmp_path / "out")[0] == 0
     for i in range(2):  # new takes of the same size
         rewrite_in_place(tmp_path / "motion" / f"m{i}.npz", seed=10 + i, frames=8)
     first, *_ = shards(tmp_path / "out")
     os.unlink(tmp_path / "out" / first)  # as if the first run had stopped before this shard
-    rc, said = run(capsys, *args, "-o", tmp_path / "out")
+    rc, said = run_cli(capsys, *args, "-o", tmp_path / "out")
     if rc == 2:  # the edited motions refused as other settings: nothing mixed in
         assert first not in shards(tmp_path / "out"), said
         return
     assert rc == 0, said
-    assert run(capsys, *args, "-o", tmp_path / "clean")[0] == 0
+    assert run_cli(capsys, *args, "-o", tmp_path / "clean")[0] == 0
     assert shards(tmp_path / "out") == shards(tmp_path / "clean"), "old and new motions mixed in one dataset"
